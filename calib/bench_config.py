@@ -19,7 +19,7 @@ from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 from .devices.robot import RobotGeometry, SafetyEnvelope
 from .devices.tracker import Registration
 from .plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, EffectConfig
-from .procedures import PROCEDURES_DIR, ProcedureError, Table, load_toml
+from .procedures import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
 
 DEFAULT_BENCH = PROCEDURES_DIR / "bench" / "sim.toml"
 
@@ -144,7 +144,7 @@ def _sim(t: Table) -> SimSettings:
 
 
 def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
-    root = load_toml(path)
+    root = load_toml_extending(path)
     root.unknown({"bench", "array", "magnet", "link", "robot", "tracker", "collect", "sim"})
     b = root.table("bench")
     b.unknown({"name", "kind", "description", "array_id"})

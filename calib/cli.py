@@ -247,6 +247,7 @@ def diagnose(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for diagnosis.json, physics.json, report.html.")] = Path("out/diagnosis"),
     folds: Annotated[int, typer.Option(help="Cross-validation folds (by configuration).")] = 3,
     seed: Annotated[int, typer.Option(help="Seed of the split into folds.")] = 0,
+    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
     self_test: Annotated[bool, typer.Option("--self-test", help="Check the diagnosis on simulated data whose effect is withheld.")] = False,
     quick: Annotated[bool, typer.Option(help="With --self-test: fewer, smaller cases.")] = False,
 ):
@@ -272,6 +273,13 @@ def diagnose(
     from .diagnosis.files import write_outputs
 
     ds = read_dataset(str(dataset))
+    if subset is not None:
+        from .subsets import check_subset_matches, read_subset
+
+        sub = read_subset(subset)
+        check_subset_matches(sub, dataset, ds.n_configs, where=str(subset))
+        ds = ds.take(sub.configs)
+        console.print(f"diagnosing the {ds.n_configs} configurations of {subset}", highlight=False)
     with console.status("diagnosing…") as status:
         res = run(ds, folds=folds, seed=seed, progress=lambda s: status.update(f"diagnosing: {s}"))
     paths = write_outputs(res, out_dir)
@@ -461,6 +469,10 @@ def pretrain(
     console.print(f"wrote {out_path}: {pre.corpus_info['n_samples']} samples, best epoch "
                   f"{pre.log.best_epoch} (validation loss {pre.log.best_val:.4g}), {pre.seconds:.0f} s",
                   highlight=False)
+    if pre.log.best_epoch == 0:
+        console.print("no epoch beat the initial weights (a zero correction) on the held-out samples, so "
+                      "they are kept: expected on the plain corpus, whose residual is pure noise "
+                      "(docs/pirnet.md)", highlight=False)
 
 
 @app.command("select")
@@ -497,6 +509,7 @@ def finetune(
     evaluate: Annotated[bool, typer.Option(help="Score the result on the validation configurations (field RMS, in-the-loop LM).")] = True,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the minibatch order.")] = 0,
+    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
     training configuration is a sample; early stopping on the validation configurations)."""
@@ -530,7 +543,14 @@ def finetune(
     cfg = FINETUNE_DEFAULTS
     cfg = replace(cfg, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                        ("lambda_pdiv", lambda_pdiv)) if v is not None})
-    prep = prepare(ds)
+    phys = None
+    if physics is not None:
+        from .diagnosis.files import load_physics
+
+        phys = load_physics(physics, ds.array, ds.magnet)
+    prep = prepare(ds, phys)
+    for note in prep.notes:
+        console.print(note, highlight=False)
     console.print(f"fine-tuning {pretrained} on {len(sub.train)} configurations of {data} "
                   f"({len(sub.val)} for validation)", highlight=False)
     with _training_bar() as bar:
@@ -542,17 +562,21 @@ def finetune(
         with console.status("scoring on the validation configurations…"):
             ft.evaluation = {"validation": evaluate_pirnet(pirnet_model(ft.net, ck, prep, torch.float32),
                                                            prep, sub.val),
-                             "dipole_validation": evaluate_pirnet(None, prep, sub.val)}
+                             "base_validation": evaluate_pirnet(None, prep, sub.val)}
     save_finetuned(out_path, ft, prep, str(data), sha256_file(data))
     console.print(f"wrote {out_path} ({ft.seconds:.0f} s, best epoch {ft.log.best_epoch}, {ft.log.stopped})",
                   highlight=False)
+    if ft.log.best_epoch == 0:
+        console.print("no epoch beat the pretrained weights on the validation configurations: the model "
+                      "written is the pretrained one", highlight=False)
     ev = ft.evaluation.get("validation")
     if ev:
-        d = ft.evaluation["dipole_validation"]
+        d = ft.evaluation["base_validation"]
         t = Table(title=f"validation configurations ({ev['n']})")
         for col in ("", "field RMS at the recorded pose (µT)", "position error (mm)", "orientation error (°)"):
             t.add_column(col, justify="left" if not col else "right")
-        for name, r, f in (("dipole LM", d, d["field_rms_uT_before"]),
+        base = "dipole LM" if phys is None else f"LM on {physics}"
+        for name, r, f in ((base, d, d["field_rms_uT_before"]),
                            ("PIRNet-in-the-Loop", ev, ev["field_rms_uT_after"])):
             t.add_row(name, f"{f:.2f}", f"{r['pos_err_mm']['mean']:.2f} ± {r['pos_err_mm']['std']:.2f}",
                       f"{r['ori_err_deg']['mean']:.2f} ± {r['ori_err_deg']['std']:.2f}")
@@ -572,8 +596,10 @@ def study_few_shot(
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
 ):
     """The paper's few-shot study (Fig. 6) and ablation (Table III) on the simulated bench: PIRNet
-    (plain and randomized priors) and the ResNet baseline at 0/5/20/50/100 % of 288 configurations,
-    scored on a held-out simulated run of the same bench."""
+    (plain and randomized priors) and the ResNet baseline at 0/5/10/20/50/100 % of 288
+    configurations, the ablation over three seeds, and PIRNet on the physics diagnosed from the
+    same few configurations (also on sim-unmodelled.toml), scored on a held-out simulated run of
+    the same bench. About 20 minutes on 2 cores."""
     import os
 
     from .study import StudySettings, markdown, plot, run_study, write_section

@@ -116,6 +116,26 @@ class Dataset:
     def n_sensors(self) -> int:
         return int(self.B.shape[2])
 
+    def take(self, configs: Any) -> Dataset:
+        """The same run restricted to ``configs`` (indices, in that order): every per-
+        configuration array is sliced, the background capture and the stream are kept, and
+        ``attrs["configs_taken"]`` lists the indices (of the file's configurations)."""
+        c = np.asarray(configs, dtype=int).reshape(-1)
+        if c.size and (c.min() < 0 or c.max() >= self.n_configs):
+            raise IndexError(f"configuration indices must lie in [0, {self.n_configs})")
+
+        def cut(a: Any) -> Any:
+            return None if a is None else np.asarray(a)[c]
+
+        C = self.n_configs
+        extras = {k: (np.asarray(v)[c] if np.ndim(v) >= 1 and np.shape(v)[0] == C else v)
+                  for k, v in self.extras.items()}
+        attrs = dict(self.attrs)
+        attrs["configs_taken"] = c.tolist()  # provenance: which of the file's configurations
+        return Dataset(self.path, attrs, self.array, self.magnet, cut(self.pose), cut(self.B),
+                       cut(self.t), cut(self.valid), cut(self.pose_std), cut(self.temperature),
+                       cut(self.tcp), self.background_B, self.background_t, self.stream, extras)
+
     def valid_mask(self) -> np.ndarray:
         """(C, S) bool: the readings that may be used (all True when ``valid`` is absent)."""
         if self.valid is None:

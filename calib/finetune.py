@@ -9,9 +9,17 @@ Early stopping watches the data loss on the validation configurations' burst mea
 noise-free target the training converges to, up to its σ/√50 noise), and the best epoch's
 weights are kept.
 
+With the physics of a diagnosis (``prepare(ds, physics)``) the correction is added to that
+physics instead of the point dipole: the network learns ``B_real − B_physics``, what the
+diagnosis left unexplained, and the diagnosis' registration effects (magnet offset,
+magnetic axis) correct the recorded poses the model is trained and scored on, as
+``calib localize --physics`` does.
+
 Evaluation (:func:`evaluate_pirnet`): on burst means, the field residual RMS at the
-recorded pose before (``B − B_sim``) and after (``B − B_corr``) correction, and the pose
-errors of PIRNet-in-the-Loop, ``lm.solve(PIRNetModel, B)``, against the recorded poses.
+recorded pose before (``B − B_base``: the dipole or the physics) and after (``B − B_corr``)
+correction, and the pose
+errors of PIRNet-in-the-Loop, ``lm.solve(PIRNetModel, B)``, against the recorded (or
+re-registered) poses.
 The data-driven ResNet baseline (:func:`train_resnet`, :func:`evaluate_resnet`) learns
 the pose directly from single readings of the same configurations (no pretraining, no
 physics branch, no L_p-div) and is scored on the same burst means.
@@ -29,7 +37,9 @@ import numpy as np
 import torch
 
 from pirnet import lm
+from pirnet.augmented import Physics
 from pirnet.dipole import dipole_field
+from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.network import NetConfig, ResNetBaseline, require_grid
 from pirnet.pirnet_model import Checkpoint, PIRNetModel, check_compatible, save_checkpoint
@@ -37,20 +47,22 @@ from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set
                              fit_resnet, kernel_fields, pose_set, predict_pose)
 
 from .dataset import Dataset
-from .localize import prepare_frames
+from .localize import prepare_frames, register_ground_truth
 from .subsets import Subset
 
 FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
                                 max_time_s=110.0)
-RESNET_DEFAULTS = TrainConfig(epochs=200, batch_size=256, lr=2e-3, lambda_pdiv=0.0, patience=25,
-                              max_time_s=120.0, weight_decay=1e-5)
+# budgeted by epochs, not seconds (~2.3 s an epoch at 100 % on one thread): the cosine
+# schedule then runs to its end and the result does not depend on how busy the machine is
+RESNET_DEFAULTS = TrainConfig(epochs=50, batch_size=256, lr=2e-3, lambda_pdiv=0.0, patience=25,
+                              max_time_s=None, weight_decay=1e-5)
 
 
 @dataclass
 class Prepared:
     """A dataset as the training and the evaluation use it (all SI, float64)."""
 
-    pose: np.ndarray  # (C, 6) recorded poses
+    pose: np.ndarray  # (C, 6) recorded poses (re-registered by the physics, when it has that)
     B: np.ndarray  # (C, S, N, 3) background-subtracted readings
     valid: np.ndarray  # (C, S, N, 3)
     Bm: np.ndarray  # (C, N, 3) burst means
@@ -60,22 +72,41 @@ class Prepared:
     kernel: np.ndarray  # (C, 3, N, 3) unit-axis dipole fields at the recorded positions
     moment: float
     ds: Dataset
+    base: ForwardModel  # what ΔB is added to: the point dipole or the diagnosed physics
+    B_base: np.ndarray  # (C, N, 3) the base at ``pose``
+    physics: Physics | None = None  # as diagnosed (with its registration effects)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def n_configs(self) -> int:
         return self.pose.shape[0]
 
+    @property
+    def shift(self) -> np.ndarray:
+        """B_base − B_sim (C, N, 3): subtracted from the targets, so the network (whose
+        output is added to B_sim in its training loss) learns B_real − B_base."""
+        return self.B_base - self.B_sim
 
-def prepare(ds: Dataset) -> Prepared:
+
+def prepare(ds: Dataset, physics: Physics | None = None) -> Prepared:
+    """``ds`` for fine-tuning and scoring; with ``physics`` (a diagnosis of this bench) as
+    the base of the correction, its registration effects applied to the recorded poses."""
     require_grid(ds.array)
     per = prepare_frames(ds, per_sample=True)
     mean = prepare_frames(ds)
     C, S, N = ds.n_configs, ds.n_samples, ds.n_sensors
     moment = ds.magnet.nominal_moment_Am2
-    B_sim = dipole_field(ds.pose, ds.array.positions, moment, ds.array.rotations)
-    K = kernel_fields(ds.pose, ds.array.positions, moment, ds.array.rotations)
-    return Prepared(ds.pose.copy(), per.B.reshape(C, S, N, 3), per.valid.reshape(C, S, N, 3),
-                    mean.B, mean.valid, mean.noise_T, B_sim, K, moment, ds)
+    pose, notes = np.array(ds.pose, dtype=np.float64), []
+    base: ForwardModel = DipoleModel(ds.array, moment)
+    if physics is not None:
+        pose, note = register_ground_truth(ds, physics, pose, np.arange(C))
+        notes += [note] if note else []
+        base = physics.for_localization()
+    B_sim = dipole_field(pose, ds.array.positions, moment, ds.array.rotations)
+    K = kernel_fields(pose, ds.array.positions, moment, ds.array.rotations)
+    B_base = B_sim if physics is None else base.field(pose)
+    return Prepared(pose, per.B.reshape(C, S, N, 3), per.valid.reshape(C, S, N, 3),
+                    mean.B, mean.valid, mean.noise_T, B_sim, K, moment, ds, base, B_base, physics, notes)
 
 
 def sample_rows(prep: Prepared, configs, scaling: Scaling, dtype=torch.float32, *,
@@ -84,7 +115,8 @@ def sample_rows(prep: Prepared, configs, scaling: Scaling, dtype=torch.float32, 
     c = np.asarray(configs, int)
     S = prep.B.shape[1]
     rows = np.repeat(c, S)
-    return field_set(scaling, prep.pose[rows], prep.B_sim[rows], prep.B[c].reshape(-1, *prep.B.shape[2:]),
+    target = prep.B[c] - prep.shift[c][:, None]
+    return field_set(scaling, prep.pose[rows], prep.B_sim[rows], target.reshape(-1, *prep.B.shape[2:]),
                      prep.valid[c].reshape(-1, *prep.valid.shape[2:]), rows, dtype,
                      prep.kernel[rows] if kernel else None)
 
@@ -96,7 +128,7 @@ def mean_rows(prep: Prepared, configs, scaling: Scaling, dtype=torch.float32, *,
     training on every reading (see :func:`finetune`) up to a constant."""
     c = np.asarray(configs, int)
     w = prep.valid[c].sum(axis=1).astype(np.float64) if weighted else prep.valid_m[c]
-    return field_set(scaling, prep.pose[c], prep.B_sim[c], prep.Bm[c], w, c, dtype,
+    return field_set(scaling, prep.pose[c], prep.B_sim[c], prep.Bm[c] - prep.shift[c], w, c, dtype,
                      prep.kernel[c] if kernel else None)
 
 
@@ -141,13 +173,13 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
 
 
 def pirnet_model(net, ck: Checkpoint, prep: Prepared, dtype=torch.float64) -> PIRNetModel:
-    return PIRNetModel(prep.ds.array, prep.moment, net, ck.scaling, dtype=dtype)
+    return PIRNetModel(prep.ds.array, prep.moment, net, ck.scaling, base=prep.base, dtype=dtype)
 
 
 def field_rms_uT(prep: Prepared, model=None, configs=None) -> float:
-    """RMS over valid readings of B_mean − (B_sim or B_corr) at the recorded poses, µT."""
+    """RMS over valid readings of B_mean − (B_base or B_corr) at the recorded poses, µT."""
     c = np.arange(prep.n_configs) if configs is None else np.asarray(configs, int)
-    pred = prep.B_sim[c] if model is None else model.field(prep.pose[c])
+    pred = prep.B_base[c] if model is None else model.field(prep.pose[c])
     r = np.where(prep.valid_m[c], prep.Bm[c] - pred, 0.0)
     return float(np.sqrt((r ** 2).sum() / max(prep.valid_m[c].sum(), 1)) * 1e6)
 
@@ -175,19 +207,21 @@ def localize_with(model, prep: Prepared, configs=None, *, warm: np.ndarray | Non
 
 
 def evaluate_pirnet(model, prep: Prepared, configs=None, *, loop: bool = True) -> dict:
-    """Field RMS before/after and (``loop``) PIRNet-in-the-Loop pose errors on burst means.
+    """Field RMS before (the base) / after (``model``) and (``loop``) the pose errors of LM
+    on ``model`` (None: on the base alone) on burst means.
 
-    In the loop, each frame's LM on B_corr starts from the point-dipole LM solution (the
-    cold-start seeds follow only if it does not converge): a solve from the seeds as well
-    would be ~3× slower, since with a model error far above the noise no start reaches the
-    χ² that ends the search early."""
-    from pirnet.forward import DipoleModel
-
+    Each frame's LM on B_corr starts from the point-dipole LM solution (through the base's
+    when that is the diagnosed physics; the cold-start seeds follow only if it does not
+    converge): a solve from the seeds as well would be ~3× slower, since with a model error
+    far above the noise no start reaches the χ² that ends the search early."""
     c = np.arange(prep.n_configs) if configs is None else np.asarray(configs, int)
     out = {"n": int(c.size), "field_rms_uT_before": field_rms_uT(prep, None, c),
            "field_rms_uT_after": field_rms_uT(prep, model, c) if model is not None else None}
     if loop:
         res, secs = localize_with(DipoleModel(prep.ds.array, prep.moment), prep, c)
+        if prep.physics is not None:
+            out["dipole"] = _pose_summary(res.pose, prep.pose[c])  # against the same poses
+            res, secs = localize_with(prep.base, prep, c, warm=res.pose, options=LOOP_OPTIONS)
         if model is not None:
             f32 = getattr(model, "dtype", torch.float64) == torch.float32
             res, secs = localize_with(model, prep, c, warm=res.pose,
@@ -212,28 +246,48 @@ def resnet_scaling(prep: Prepared, like: Scaling | None = None) -> Scaling:
                    pos_half_range_m=tuple(np.maximum((hi - lo) / 2, 1e-3)))
 
 
+def reading_means(prep: Prepared, configs, readings: slice) -> tuple[np.ndarray, np.ndarray]:
+    """Burst means over ``readings`` of ``configs`` (valid readings only) and their mask."""
+    c = np.asarray(configs, int)
+    B, v = prep.B[c][:, readings], prep.valid[c][:, readings]
+    n = v.sum(axis=1)
+    return np.where(v, B, 0.0).sum(axis=1) / np.maximum(n, 1), n > 0
+
+
 def train_resnet(prep: Prepared, sub: Subset, scaling: Scaling, cfg: TrainConfig | None = None, *,
-                 net_config: NetConfig | None = None, progress=None) -> tuple[ResNetBaseline, TrainLog, float]:
-    """The ResNet baseline from scratch on ``sub``: single readings in, recorded pose out."""
+                 net_config: NetConfig | None = None, progress=None, readings: slice = slice(None),
+                 val_readings: slice | None = None) -> tuple[ResNetBaseline, TrainLog, float]:
+    """The ResNet baseline from scratch on ``sub``: single readings in, recorded pose out.
+
+    ``readings`` selects the readings of each training configuration that are trained on
+    (default all); early stopping watches the validation configurations' burst means, over
+    ``val_readings`` only when given."""
     cfg = cfg or RESNET_DEFAULTS
     t0 = time.perf_counter()
-    S = prep.B.shape[1]
     tr = np.asarray(sub.train, int)
-    rows = np.repeat(tr, S)
-    train = pose_set(scaling, prep.B[tr].reshape(-1, *prep.B.shape[2:]), prep.pose[rows],
-                     prep.valid[tr].reshape(-1, *prep.valid.shape[2:]))
+    Btr, vtr = prep.B[tr][:, readings], prep.valid[tr][:, readings]
+    rows = np.repeat(tr, Btr.shape[1])
+    train = pose_set(scaling, Btr.reshape(-1, *prep.B.shape[2:]), prep.pose[rows],
+                     vtr.reshape(-1, *prep.valid.shape[2:]))
     va = np.asarray(sub.val, int)
-    val = pose_set(scaling, prep.Bm[va], prep.pose[va], prep.valid_m[va]) if va.size else None
+    val = None
+    if va.size:
+        Bv, vv = ((prep.Bm[va], prep.valid_m[va]) if val_readings is None
+                  else reading_means(prep, va, val_readings))
+        val = pose_set(scaling, Bv, prep.pose[va], vv)
     torch.manual_seed(cfg.seed)
     net = ResNetBaseline(net_config or NetConfig(grid_shape=scaling.grid_shape))
     log = fit_resnet(net, scaling, train, val, cfg, progress=progress)
     return net, log, time.perf_counter() - t0
 
 
-def evaluate_resnet(net, scaling: Scaling, prep: Prepared, configs=None) -> dict:
+def evaluate_resnet(net, scaling: Scaling, prep: Prepared, configs=None, *,
+                    readings: slice | None = None) -> dict:
+    """Pose errors of the ResNet on burst means (over ``readings`` only, when given)."""
     c = np.arange(prep.n_configs) if configs is None else np.asarray(configs, int)
     t0 = time.perf_counter()
-    est = predict_pose(net, scaling, prep.Bm[c], prep.valid_m[c])
+    Bm, vm = (prep.Bm[c], prep.valid_m[c]) if readings is None else reading_means(prep, c, readings)
+    est = predict_pose(net, scaling, Bm, vm)
     out = {"n": int(c.size), "seconds": time.perf_counter() - t0}
     out.update(_pose_summary(est, prep.pose[c]))
     return out
@@ -286,6 +340,7 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
     """Checkpoint + ``.log.json`` + loss-curve ``.png`` beside it; returns the log dict."""
     ck = ft.checkpoint
     meta = {"stage": "finetuned", "variant": ck.variant,
+            "physics": None if prep.physics is None else prep.physics.to_json(),
             "pretrained": {"path": ck.path, "corpus": ck.meta.get("corpus"),
                            "data_sha256": ck.meta.get("data_sha256")},
             "data_sha256": data_sha256, "data_path": data_path, "subset": ft.subset.to_dict(),

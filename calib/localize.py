@@ -173,23 +173,29 @@ def localize(
     return Localization(method, fr, res, lat, ds.path)
 
 
-def _correct_ground_truth(ds: Dataset, fr: Frames, physics) -> None:
-    """Apply the diagnosis' registration effects (magnet offset, magnetic axis) to the
-    recorded body poses: the errors are then those of the magnetic pose."""
+def register_ground_truth(ds: Dataset, physics, poses: np.ndarray, configs: np.ndarray) -> tuple[np.ndarray, str | None]:
+    """Apply the diagnosis' registration effects (magnet offset, magnetic axis) to recorded
+    body ``poses`` of ``ds``'s configurations ``configs``: the errors are then those of the
+    magnetic pose. Returns the poses (unchanged when nothing applies) and a note, or None."""
     from pirnet.augmented import REGISTRATION_EFFECTS, Context
 
     reg = [e for e in REGISTRATION_EFFECTS if e in physics.params]
     if not reg:
-        return
+        return poses, None
     body = ds.extras.get("body_quat_wxyz")
     needs_roll = "magnetization_tilt" in reg or physics.params.get("magnet_offset", np.zeros(1)).size == 3
     if body is None and needs_roll:
-        fr.notes.append(f"the physics corrects the ground truth ({', '.join(reg)}) but the file has no "
-                        "body orientation: scored against the uncorrected poses")
-        return
-    ctx = Context.from_quats(None if body is None else np.asarray(body)[fr.config_index])
-    fr.gt = physics.magnet_pose(fr.gt, ctx)
-    fr.notes.append(f"ground truth corrected by the diagnosis' registration effects: {', '.join(reg)}")
+        return poses, (f"the physics corrects the ground truth ({', '.join(reg)}) but the file has no "
+                       "body orientation: scored against the uncorrected poses")
+    ctx = Context.from_quats(None if body is None else np.asarray(body)[np.asarray(configs, int)])
+    return (physics.magnet_pose(poses, ctx),
+            f"ground truth corrected by the diagnosis' registration effects: {', '.join(reg)}")
+
+
+def _correct_ground_truth(ds: Dataset, fr: Frames, physics) -> None:
+    fr.gt, note = register_ground_truth(ds, physics, fr.gt, fr.config_index)
+    if note:
+        fr.notes.append(note)
 
 
 def _sha256(path: str) -> str:

@@ -97,6 +97,31 @@ def load_toml(path: str | Path) -> Table:
     return Table(data, str(path), "")
 
 
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_toml_extending(path: str | Path, _seen: tuple[Path, ...] = ()) -> Table:
+    """A TOML file whose top-level ``extends = "other.toml"`` (relative to the file) names a
+    file it amends: tables are merged key by key, the extending file's values (arrays
+    whole) win. Chains are followed; a cycle is refused."""
+    path = Path(path)
+    here = path.resolve()
+    if here in _seen:
+        raise ProcedureError(f"{path}: extends itself (through {' → '.join(p.name for p in _seen)})")
+    t = load_toml(path)
+    parent = t.data.pop("extends", None)
+    if parent is None:
+        return t
+    if not isinstance(parent, str):
+        raise t.fail("extends", f"expected the path of a TOML file, got {type(parent).__name__}")
+    base = load_toml_extending(path.parent / parent, (*_seen, here))
+    return Table(_merge(base.data, t.data), str(path), "")
+
+
 # --------------------------------------------------------------------------------------
 # collection plans
 

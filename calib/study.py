@@ -14,7 +14,13 @@ means against the recorded (tracker) poses:
 * the data-driven ResNet baseline trained from scratch on the same subsets (direct pose
   regression);
 * the ablation variants (no physics branch, no gated fusion, no L_p-div), each pretrained
-  and fine-tuned like the full model at one fraction.
+  and fine-tuned like the full model at one fraction;
+* the diagnosed physics as the base: at each fraction, ``calib diagnose`` on the subset's
+  configurations only, LM on that physics, and PIRNet fine-tuned on the same subset to
+  learn what the diagnosis left unexplained — on the study's bench and on
+  ``sim-unmodelled.toml`` (the same bench plus an effect outside the diagnosis' catalog).
+  These rows are scored against the poses re-registered with the subset's diagnosed
+  registration (magnet offset, magnetic axis), as ``calib localize --physics`` scores.
 
 Writes ``<work>/few-shot.json`` (every number, the settings and the timings), the figure,
 and the Markdown section of ``docs/results.md`` between ``<!-- few-shot study -->`` and
@@ -38,6 +44,7 @@ from pirnet.network import NetConfig
 
 from .bench_config import DEFAULT_BENCH, load_bench
 from .dataset import read_dataset
+from .diagnosis.engine import diagnose
 from .finetune import (FINETUNE_DEFAULTS, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
                        finetune, pirnet_model, prepare, train_resnet)
 from .pretrain import pretrain, source_from_bench
@@ -46,6 +53,7 @@ from .simulate import simulate_dataset
 from .subsets import Subset, select
 
 TEST_PLAN = PROCEDURES_DIR / "plans" / "test-120.toml"
+UNMODELLED_BENCH = PROCEDURES_DIR / "bench" / "sim-unmodelled.toml"
 MARK_BEGIN = "<!-- few-shot study -->"
 MARK_END = "<!-- /few-shot study -->"
 
@@ -56,10 +64,14 @@ class StudySettings:
     train_plan: str = str(DEFAULT_PLAN)
     test_plan: str = str(TEST_PLAN)
     seed: int | None = None  # plant seed; None: the bench's
-    fractions: tuple = (0.05, 0.2, 0.5, 1.0)
+    fractions: tuple = (0.05, 0.1, 0.2, 0.5, 1.0)
     randomized_fractions: tuple = (0.05, 0.2)  # the randomized prior is fine-tuned at these
     ablation_fraction: float = 0.2
     ablations: tuple = ("no-physics", "no-gate", "no-pdiv", "no-kernel")
+    ablation_seeds: tuple = (0, 1, 2)  # each variant: initialisation and minibatch order
+    physics_fractions: tuple = (0.05, 0.1, 0.2, 0.5)  # diagnosed physics as the base
+    unmodelled_bench: str | None = str(UNMODELLED_BENCH)
+    unmodelled_fractions: tuple = (0.1, 0.2, 1.0)
     strategy: str = "spread"
     subset_seed: int = 0
     val_fraction: float = 0.2
@@ -77,7 +89,9 @@ class StudySettings:
         ft = replace(FINETUNE_DEFAULTS, epochs=300, max_time_s=20.0, patience=60).to_dict()
         rn = replace(RESNET_DEFAULTS, epochs=60, max_time_s=25.0, patience=15).to_dict()
         base = dict(fractions=(0.05, 0.2, 1.0), randomized_fractions=(0.2,), pretrain_epochs=1,
-                    corpus_size=12000, finetune=ft, resnet=rn, quick=True)
+                    corpus_size=12000, finetune=ft, resnet=rn, physics_fractions=(0.2,),
+                    unmodelled_fractions=(0.2,), ablations=("no-physics",), ablation_seeds=(0,),
+                    quick=True)
         base.update(kw)
         return cls(**base)
 
@@ -116,8 +130,9 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
     log(f"simulating {st.train_plan} and {st.test_plan} (plant seed {seed})")
     simulate_dataset(str(train_path), cfg, load_plan(st.train_plan), seed=seed, overwrite=True)
     simulate_dataset(str(test_path), cfg, load_plan(st.test_plan), seed=seed, overwrite=True)
-    tr: Prepared = prepare(read_dataset(str(train_path)))
-    te: Prepared = prepare(read_dataset(str(test_path)))
+    tr_ds, te_ds = read_dataset(str(train_path)), read_dataset(str(test_path))
+    tr: Prepared = prepare(tr_ds)
+    te: Prepared = prepare(te_ds)
     dtype = torch.float64 if st.loop_dtype == "float64" else torch.float32
     res: dict = {"settings": asdict(st), "seed": seed, "machine": _machine(), "timings_s": {}}
     base = evaluate_pirnet(None, te)
@@ -126,33 +141,34 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
         f"{base['ori_err_deg']['mean']:.2f} ± {base['ori_err_deg']['std']:.2f}°")
     src = source_from_bench(st.bench)
     subsets: dict[float, Subset] = {}
-    for f in sorted(set(st.fractions) | set(st.randomized_fractions) | {st.ablation_fraction}):
+    for f in sorted(set(st.fractions) | set(st.randomized_fractions) | {st.ablation_fraction}
+                    | set(st.physics_fractions) | set(st.unmodelled_fractions)):
         t, v = select(tr.pose, f, st.strategy, st.subset_seed, st.val_fraction)
         subsets[f] = Subset(t, v, tr.n_configs, st.strategy, f, st.subset_seed, st.val_fraction,
                             str(train_path))
     ft_cfg, rn_cfg = _tc(st.finetune), _tc(st.resnet)
 
-    def pre(corpus: str, variant: str):
+    def pre(corpus: str, variant: str, seed: int = 0):
         from pirnet.pirnet_model import Checkpoint
 
-        log(f"pretraining {variant} on the {corpus} corpus")
+        log(f"pretraining {variant} on the {corpus} corpus" + (f" (seed {seed})" if seed else ""))
         kernel = st.kernel_channels and variant != "no-kernel"
         p = pretrain(src, corpus=corpus, variant="full" if variant == "no-kernel" else variant,
-                     epochs=st.pretrain_epochs, seed=0, corpus_size=st.corpus_size,
+                     epochs=st.pretrain_epochs, seed=seed, corpus_size=st.corpus_size,
                      net_config=NetConfig(grid_shape=tuple(cfg.array.grid_shape),
                                           variant="full" if variant == "no-kernel" else variant,
                                           kernel_channels=kernel))
-        res["timings_s"][f"pretrain {variant} {corpus}"] = p.seconds
+        res["timings_s"][f"pretrain {variant} {corpus}" + (f" seed {seed}" if seed else "")] = p.seconds
         return Checkpoint("pirnet", p.net, p.net_config, p.scaling, src.array, src.magnet,
                           {"corpus": p.corpus_info}, None), p
 
     nets: dict = {}
 
-    def tune_and_score(ck, f: float, label: str) -> dict:
+    def tune_and_score(ck, f: float, label: str, seed: int = 0) -> dict:
         if f == 0.0:
             net, secs, best = ck.net, 0.0, 0
         else:
-            ft = finetune(ck, tr, subsets[f], ft_cfg)
+            ft = finetune(ck, tr, subsets[f], replace(ft_cfg, seed=seed) if seed else ft_cfg)
             net, secs, best = ft.net, ft.seconds, ft.log.best_epoch
         nets[label, f] = (net, ck)
         t0 = time.perf_counter()
@@ -193,11 +209,80 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
             f"{row['ori_err_deg']['mean']:.2f} ± {row['ori_err_deg']['std']:.2f}° (train {secs:.0f} s)")
         rn_rows.append(row)
     res["resnet"] = rn_rows
-    abl = {"full": next(r for r in curves["pirnet-plain"] if r["fraction"] == st.ablation_fraction)}
-    for v in st.ablations:
-        ck, _ = pre("plain", v)
-        abl[v] = tune_and_score(ck, st.ablation_fraction, f"PIRNet {v}")
+    # the easier protocol: poses it has seen. Every configuration's first readings are
+    # trained on; the validation configurations' last readings stop early, and the training
+    # configurations' last readings (never trained on) are scored
+    full = subsets[max(st.fractions)]
+    n_s = tr.B.shape[1]
+    cut = slice(0, max(1, int(round(0.8 * n_s)))), slice(max(1, int(round(0.8 * n_s))), n_s)
+    seen = Subset(sorted(full.train + full.val), full.val, tr.n_configs, full.strategy, full.fraction,
+                  full.seed, full.val_fraction)
+    net, lg, secs = train_resnet(tr, seen, plain_ck.scaling, rn_cfg, readings=cut[0], val_readings=cut[1])
+    ev = _row(evaluate_resnet(net, plain_ck.scaling, tr, full.train, readings=cut[1]))
+    ev.update({"fraction": full.fraction, "train_readings": [cut[0].start, cut[0].stop],
+               "scored_readings": [cut[1].start, cut[1].stop], "n_scored": len(full.train), "train_s": secs,
+               "best_epoch": lg.best_epoch})
+    res["resnet_seen_poses"] = ev
+    log(f"ResNet scored on unseen readings of seen poses: {ev['pos_err_mm']['mean']:.2f} mm, "
+        f"{ev['ori_err_deg']['mean']:.2f}°")
+    # each variant with several seeds (initialisation and minibatch order): one run says
+    # little when variants differ by less than a run-to-run spread
+    abl: dict[str, list] = {}
+    for v in ("full", *st.ablations):
+        abl[v] = []
+        for sd in st.ablation_seeds:
+            if v == "full" and sd == 0:
+                abl[v].append(next(r for r in curves["pirnet-plain"] if r["fraction"] == st.ablation_fraction))
+                continue
+            ck, _ = pre("plain", v, sd)
+            abl[v].append({**tune_and_score(ck, st.ablation_fraction, f"PIRNet {v} seed {sd}", sd), "seed": sd})
     res["ablation"] = abl
+
+    def physics_rows(train_ds, test_ds, fractions, label: str) -> list[dict]:
+        rows = []
+        for f in fractions:
+            sub = subsets[f]
+            t0 = time.perf_counter()
+            dg = diagnose(train_ds.take(sub.configs))
+            d_s = time.perf_counter() - t0
+            rep = dg.report
+            p_tr, p_te = prepare(train_ds, dg.physics), prepare(test_ds, dg.physics)
+            alone = evaluate_pirnet(None, p_te)
+            ft = finetune(plain_ck, p_tr, sub, ft_cfg)
+            ev = evaluate_pirnet(pirnet_model(ft.net, plain_ck, p_te, dtype), p_te)
+            row = {"fraction": f, "n_train": len(sub.train), "n_val": len(sub.val),
+                   "selected": rep["selected"], "diagnose_s": d_s,
+                   "unexplained_ratio_to_floor": rep["unexplained"]["ratio_to_floor"],
+                   "notes": p_te.notes, "dipole": alone.get("dipole"), "physics": _row(alone),
+                   "physics_pirnet": {**_row(ev), "finetune_s": ft.seconds, "best_epoch": ft.log.best_epoch}}
+            pp = row["physics_pirnet"]
+            log(f"{label} at {f * 100:g} %: diagnosed {', '.join(rep['selected']) or 'nothing'} ({d_s:.0f} s); "
+                f"physics LM {row['physics']['pos_err_mm']['mean']:.3f} mm, {row['physics']['ori_err_deg']['mean']:.3f}°; "
+                f"+ PIRNet {pp['pos_err_mm']['mean']:.3f} mm, {pp['ori_err_deg']['mean']:.3f}° "
+                f"(field {pp['field_rms_uT_before']:.3f} → {pp['field_rms_uT_after']:.3f} µT)")
+            rows.append(row)
+        return rows
+
+    res["physics_base"] = {"bench": st.bench, "dipole": res["dipole"],
+                           "rows": physics_rows(tr_ds, te_ds, st.physics_fractions, "diagnosed physics")}
+    if st.unmodelled_bench and st.unmodelled_fractions:
+        ucfg = load_bench(st.unmodelled_bench)
+        u_tr, u_te = work / "train-unmodelled.h5", work / "test-unmodelled.h5"
+        log(f"simulating {Path(st.unmodelled_bench).name} (plant seed {seed})")
+        simulate_dataset(str(u_tr), ucfg, load_plan(st.train_plan), seed=seed, overwrite=True)
+        simulate_dataset(str(u_te), ucfg, load_plan(st.test_plan), seed=seed, overwrite=True)
+        utr_ds, ute_ds = read_dataset(str(u_tr)), read_dataset(str(u_te))
+        u_plain = prepare(utr_ds), prepare(ute_ds)
+        dip = _row(evaluate_pirnet(None, u_plain[1]))
+        pir = []
+        for f in st.unmodelled_fractions:
+            ft = finetune(plain_ck, u_plain[0], subsets[f], ft_cfg)
+            ev = _row(evaluate_pirnet(pirnet_model(ft.net, plain_ck, u_plain[1], dtype), u_plain[1]))
+            ev.update({"fraction": f, "finetune_s": ft.seconds, "best_epoch": ft.log.best_epoch})
+            pir.append(ev)
+        res["physics_base_unmodelled"] = {
+            "bench": st.unmodelled_bench, "dipole": dip, "pirnet": pir,
+            "rows": physics_rows(utr_ds, ute_ds, st.unmodelled_fractions, "unmodelled bench")}
     res["timings_s"]["total"] = time.perf_counter() - t_all
     (work / "few-shot.json").write_text(json.dumps(res, indent=1, allow_nan=True) + "\n")
     return res
@@ -212,6 +297,13 @@ def _machine() -> dict:
 # figure and Markdown
 
 
+#: the paper's §IV-C and Table II (means): PIRNet at 0 and 20 %, its in-the-loop result (Table II)
+#: as the 100 % point, and the ResNet at 100 %
+PAPER_FIG6 = {"pirnet": {"pos_err_mm": [(0, 1.78), (20, 0.92), (100, 0.69)],
+                         "ori_err_deg": [(0, 5.85), (20, 1.42), (100, 0.70)]},
+              "resnet": {"pos_err_mm": (100, 1.45), "ori_err_deg": (100, 1.95)}}
+
+
 def plot(res: dict, path: str | os.PathLike) -> None:
     import matplotlib
 
@@ -223,7 +315,7 @@ def plot(res: dict, path: str | os.PathLike) -> None:
         sd = np.array([r[key]["std"] for r in rows])
         return m, np.vstack([np.minimum(sd, 0.9 * m), sd])
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), dpi=120)
     for ax, key, unit in ((axes[0], "pos_err_mm", "position error (mm)"),
                           (axes[1], "ori_err_deg", "orientation error (°)")):
         d = res["dipole"][key]
@@ -235,18 +327,29 @@ def plot(res: dict, path: str | os.PathLike) -> None:
             x = [r["fraction"] * 100 for r in rows]
             mean, err = bars(rows, key)
             ax.errorbar(x, mean, yerr=err, color=c, marker=m, capsize=3, label=lab)
+        pb = res.get("physics_base")
+        if pb:
+            rows = pb["rows"]
+            mean, err = bars([r["physics_pirnet"] for r in rows], key)
+            ax.errorbar([r["fraction"] * 100 for r in rows], mean, yerr=err, color="tab:purple", marker="D",
+                        capsize=3, label="diagnosed physics + PIRNet (re-registered poses)")
         rows = res["resnet"]
         mean, err = bars(rows, key)
         ax.errorbar([r["fraction"] * 100 for r in rows], mean, yerr=err, color="tab:red", marker="^",
                     capsize=3, label="data-driven ResNet (no physics)")
+        px, py = zip(*PAPER_FIG6["pirnet"][key])
+        ax.plot(px, py, ls=":", marker="o", mfc="none", color="tab:blue", label="paper: PIRNet (real bench)")
+        rx, ry = PAPER_FIG6["resnet"][key]
+        ax.plot([rx], [ry], ls="none", marker="^", mfc="none", color="tab:red", label="paper: ResNet, 100 %")
         ax.set_xlabel("real configurations used (% of 288)")
         ax.set_ylabel(unit)
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)
     fig.suptitle(f"few-shot study on the simulated bench{' (--quick)' if res['settings']['quick'] else ''}: "
                  "mean ± 1 std over the 120 test configurations", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + f".tmp-{os.getpid()}.png")
@@ -256,7 +359,8 @@ def plot(res: dict, path: str | os.PathLike) -> None:
 
 
 def _pm(s: dict) -> str:
-    return f"{s['mean']:.2f} ± {s['std']:.2f}"
+    d = 3 if abs(s["mean"]) < 0.2 else 2  # sub-0.2 figures keep a third digit
+    return f"{s['mean']:.{d}f} ± {s['std']:.{d}f}"
 
 
 def markdown(res: dict, figure: str, command: str) -> str:
@@ -289,26 +393,92 @@ def markdown(res: dict, figure: str, command: str) -> str:
     for r in res["resnet"]:
         lines.append(f"| data-driven ResNet | {r['fraction'] * 100:g} % ({r['n_train']} + {r['n_val']}) | — | "
                      f"{_pm(r['pos_err_mm'])} | {_pm(r['ori_err_deg'])} | {r['train_s']:.0f} |")
+    rs = res.get("resnet_seen_poses")
+    if rs:
+        lines += ["", f"The ResNet on poses it has seen (the split by reading the paper's 1.45 mm suggests): "
+                      f"trained on readings {rs['train_readings'][0]}–{rs['train_readings'][1] - 1} of all "
+                      f"{res['settings']['fractions'][-1] * 100:g} % of the configurations, scored on the burst means "
+                      f"of readings {rs['scored_readings'][0]}–{rs['scored_readings'][1] - 1} of {rs['n_scored']} "
+                      f"of them: {_pm(rs['pos_err_mm'])} mm, {_pm(rs['ori_err_deg'])}° — against "
+                      f"{_pm(res['resnet'][-1]['pos_err_mm'])} mm on the test run's new positions."]
     ab = res["ablation"]
+    n_seeds = len(next(iter(ab.values())))
     lines += ["", f"Ablation (Table III analogue), every variant pretrained on the plain corpus and "
-                  f"fine-tuned on {st['ablation_fraction'] * 100:g} % of the configurations:", "",
+                  f"fine-tuned on {st['ablation_fraction'] * 100:g} % of the configurations, {n_seeds} seed(s) "
+                  "each (initialisation and minibatch order): the mean over the seeds of each run's mean "
+                  "error over the 120 test configurations, and in brackets the lowest and highest run:", "",
               "| configuration | field RMS after (µT) | position error (mm) | orientation error (°) |",
               "|---|---|---|---|"]
+
+    def over_seeds(runs, key):
+        m = [r[key]["mean"] if isinstance(r[key], dict) else r[key] for r in runs]
+        return f"{np.mean(m):.2f} ({min(m):.2f}–{max(m):.2f})" if len(m) > 1 else f"{m[0]:.2f}"
+
     label = {"full": "full PIRNet", "no-physics": "w/o physics branch", "no-gate": "w/o gated fusion (sum)",
              "no-gate-concat": "w/o gated fusion (concat + conv)", "no-pdiv": "w/o L_p-div",
              "no-kernel": "w/o kernel channels (B_sim only: the paper's input)"}
-    for k, r in ab.items():
-        lines.append(f"| {label.get(k, k)} | {r['field_rms_uT_after']:.2f} | {_pm(r['pos_err_mm'])} | "
-                     f"{_pm(r['ori_err_deg'])} |")
+    for k, runs in ab.items():
+        lines.append(f"| {label.get(k, k)} | {over_seeds(runs, 'field_rms_uT_after')} | "
+                     f"{over_seeds(runs, 'pos_err_mm')} | {over_seeds(runs, 'ori_err_deg')} |")
     fc = res.get("float64_check")
     if fc:
         lines += ["", f"The network runs in float32 inside LM (B_sim and the sum in float64); the same "
                       f"{fc['fraction'] * 100:g} % model in float64: {_pm(fc['float64']['pos_err_mm'])} mm, "
                       f"{_pm(fc['float64']['ori_err_deg'])}°."]
+    lines += _physics_markdown(res)
     lines += ["", "One run and one seed per row; training times are wall-clock on a shared machine (other "
                   "jobs ran at the same time). What the rows mean, and how much they move between seeds: "
                   "[pirnet.md](pirnet.md#results).", ""]
     return "\n".join(lines)
+
+
+def _physics_markdown(res: dict) -> list[str]:
+    pb = res.get("physics_base")
+    if not pb:
+        return []
+    short = {"magnetization_tilt": "tilt", "sensor_misalignment": "misalignment", "sensor_gain": "gain",
+             "sensor_position": "sensor position", "magnet_offset": "magnet offset",
+             "sensor_offset": "offset", "moment_scale": "moment", "array_pose": "array pose"}
+
+    def table(rows, extra=None):
+        head = ("| real configs (train + val) | diagnosed on the subset | dipole LM | diagnosed physics LM "
+                "| physics + PIRNet | field RMS: physics → + PIRNet (µT) |")
+        out = [head + (" PIRNet on the dipole (recorded poses) |" if extra else ""),
+               "|---|---|---|---|---|---|" + ("---|" if extra else "")]
+        for i, r in enumerate(rows):
+            pp = r["physics_pirnet"]
+            cells = [f"{r['fraction'] * 100:g} % ({r['n_train']} + {r['n_val']})",
+                     ", ".join(short.get(e, e) for e in r["selected"]) or "nothing significant",
+                     f"{_pm(r['dipole']['pos_err_mm'])} mm, {_pm(r['dipole']['ori_err_deg'])}°" if r["dipole"]
+                     else "—",
+                     f"{_pm(r['physics']['pos_err_mm'])} mm, {_pm(r['physics']['ori_err_deg'])}°",
+                     f"{_pm(pp['pos_err_mm'])} mm, {_pm(pp['ori_err_deg'])}°",
+                     f"{pp['field_rms_uT_before']:.3f} → {pp['field_rms_uT_after']:.3f}"]
+            if extra:
+                e = extra[i]
+                cells.append(f"{_pm(e['pos_err_mm'])} mm, {_pm(e['ori_err_deg'])}°")
+            out.append("| " + " | ".join(cells) + " |")
+        return out
+
+    lines = ["", "### The diagnosed physics as PIRNet's base", "",
+             "At each fraction `calib diagnose` runs on the subset's configurations only; LM on the diagnosed "
+             "physics, and PIRNet (the plain prior) fine-tuned on the same subset to learn what the diagnosis "
+             "left unexplained (`calib finetune --physics`). These rows are scored against the test poses "
+             "re-registered with the subset's diagnosed registration (magnet offset, magnetic axis vs the "
+             "tracked body), as `calib localize --physics` scores; the dipole LM column is scored against the "
+             "same poses. The bench's 5.5° magnetisation tilt is a registration error, not a field-model "
+             "error: with the roll unknown no forward model can localize the geometric axis better than the "
+             "tilt, and the PIRNet rows above learn it only through the plan's fixed roll convention.", ""]
+    lines += table(pb["rows"])
+    pu = res.get("physics_base_unmodelled")
+    if pu:
+        d = pu["dipole"]
+        lines += ["", f"The same on `{Path(pu['bench']).name}`, the bench plus a per-sensor cross-axis "
+                      "nonlinearity that the diagnosis has no model for (dipole LM against the recorded poses: "
+                      f"{_pm(d['pos_err_mm'])} mm, {_pm(d['ori_err_deg'])}°; the last column is PIRNet on the "
+                      "dipole, fine-tuned and scored against the recorded poses as in the tables above):", ""]
+        lines += table(pu["rows"], pu["pirnet"])
+    return lines
 
 
 def write_section(results_md: str | os.PathLike, text: str) -> None:

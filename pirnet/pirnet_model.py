@@ -2,10 +2,12 @@
 
 :class:`PIRNetModel` implements :class:`pirnet.forward.ForwardModel`, so PIRNet-in-the-Loop
 is ``lm.solve(PIRNetModel(...), B)`` (the generic LM driver evaluates it batched once per
-iteration). The Jacobian of B_corr with respect to the ambient pose (x, y, z, ux, uy, uz)
-comes from torch forward-mode autodiff (``torch.func.vmap(torch.func.jacfwd(...))``): six
-tangents per pose, through the dipole field (``pirnet.dipole.dipole_field_torch``), the
-field scaling, both network branches and the output scaling. float64 by default.
+iteration). The correction is added to a base model: the point dipole B_sim (the paper's),
+or the physics a diagnosis fitted. The Jacobian of ΔB with respect to the ambient pose
+(x, y, z, ux, uy, uz) comes from torch forward-mode autodiff
+(``torch.func.vmap(torch.func.jacfwd(...))``): six tangents per pose, through the dipole
+field the network reads (``pirnet.dipole.dipole_field_torch``), the field scaling, both
+network branches and the output scaling; the base brings its own. float64 by default.
 
 Checkpoints are a plain dict — ``{"format", "state_dict": {name: tensor}, "meta_json"}`` —
 saved with ``torch.save`` (atomically: temp file beside the target, then ``os.replace``) and
@@ -31,6 +33,7 @@ import numpy as np
 import torch
 
 from .dipole import dipole_field_torch
+from .forward import DipoleModel
 from .geometry import MagnetSpec, SensorArray
 from .network import NetConfig, build, require_grid
 from .training import Scaling, kernel_fields
@@ -218,22 +221,32 @@ def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | No
 
 
 class PIRNetModel:
-    """``B_corr(pose) = B_sim(pose) + ΔB(pose)``: the ForwardModel protocol over a PIRNet.
+    """``B_corr(pose) = B_base(pose) + ΔB(pose)``: the ForwardModel protocol over a PIRNet.
 
     ``array`` must be the grid the network was built for; ``moment`` is the nominal moment
-    (A·m²) of B_sim. The network is copied, frozen, and cast to ``dtype`` (float64 by
-    default; float32 runs the network ~10× faster on CPU). B_sim, the scaling and the sum
-    are always float64, so a float32 network only rounds ΔB (a few % of the field) to
-    ~1e-7 of itself.
+    (A·m²) of B_sim, the point-dipole field the network reads. ``base`` is the field the
+    correction is added to: the point dipole (default, the paper's B_sim) or any other
+    ForwardModel of the same array — in practice the physics a diagnosis fitted
+    (:class:`pirnet.augmented.Physics`, ``for_localization``), when PIRNet learns only what
+    the diagnosis left unexplained. The network input is B_sim in either case.
+
+    The network is copied, frozen, and cast to ``dtype`` (float64 by default; float32 runs
+    the network ~10× faster on CPU). B_sim, the scaling and the sum are always float64, so a
+    float32 network only rounds ΔB (a few % of the field) to ~1e-7 of itself. The Jacobian is
+    the base's plus ΔB's by forward-mode autodiff (ΔB depends on the pose directly and through
+    B_sim).
     """
 
     def __init__(self, array: SensorArray, moment: float, net: torch.nn.Module, scaling: Scaling, *,
-                 dtype: torch.dtype = torch.float64, chunk: int = 1024) -> None:
+                 base: Any = None, dtype: torch.dtype = torch.float64, chunk: int = 1024) -> None:
         gs = require_grid(array)
         if tuple(scaling.grid_shape) != gs:
             raise CheckpointError(f"network built for a {scaling.grid_shape} grid, array is {gs}")
         self.array = array
         self.moment = float(moment)
+        self.base = DipoleModel(array, self.moment) if base is None else base
+        if self.base.array.n != array.n:
+            raise ValueError(f"base model of {self.base.array.n} sensors for an array of {array.n}")
         self.scaling = scaling
         self.dtype = dtype
         self.chunk = int(chunk)
@@ -244,36 +257,33 @@ class PIRNetModel:
         self._rot = None if array.rotations is None else torch.as_tensor(array.rotations,
                                                                           dtype=torch.float64)
         self._kernel = bool(getattr(getattr(net, "cfg", None), "kernel_channels", False))
-        self._jac = torch.func.vmap(torch.func.jacfwd(self._one))
+        self._jac = torch.func.vmap(torch.func.jacfwd(lambda pose: self.delta_torch(pose[None])[0]))
+        if hasattr(self.base, "static_reading"):
+            self.static_reading = self.base.static_reading  # the LM seeds on B minus it
 
     @classmethod
     def from_checkpoint(cls, path_or_ck: Any, array: SensorArray | None = None,
                         magnet: MagnetSpec | None = None, **kw) -> PIRNetModel:
+        """The checkpoint's model; its base is the physics stored with it (``meta["physics"]``,
+        written by a fine-tuning on a diagnosis), else the point dipole."""
         ck = path_or_ck if isinstance(path_or_ck, Checkpoint) else load_checkpoint(path_or_ck)
         if ck.kind != "pirnet":
             raise CheckpointError(f"{ck.path}: a {ck.kind} model is not a forward model")
         if array is not None:
             check_compatible(ck, array, magnet)
-        mag = magnet or ck.magnet
-        return cls(array or ck.array, mag.nominal_moment_Am2, ck.net, ck.scaling, **kw)
+        arr, mag = array or ck.array, magnet or ck.magnet
+        if "base" not in kw:
+            kw["base"] = base_physics(ck, arr, mag)
+        return cls(arr, mag.nominal_moment_Am2, ck.net, ck.scaling, **kw)
 
     # ------------------------------------------------------------ torch
-    def b_corr(self, pose: torch.Tensor) -> torch.Tensor:
-        """Differentiable B_corr (..., N, 3) of float64 poses (..., 6)."""
+    def delta_torch(self, pose: torch.Tensor) -> torch.Tensor:
+        """Differentiable ΔB (..., N, 3) of float64 poses (..., 6)."""
         Bs = dipole_field_torch(pose, self._pos, self.moment, self._rot)
-        return Bs + self._delta(Bs, pose)
-
-    def _delta(self, Bs: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         K = kernel_fields(pose, self._pos, self.moment, self._rot) if self._kernel else None
         b, pin, s = self.scaling.pirnet_in(Bs, pose, K)
         y = self.net(b.to(self.dtype), pin.to(self.dtype)).to(torch.float64)
         return self.scaling.delta_out(y, s)
-
-    def delta_torch(self, pose: torch.Tensor) -> torch.Tensor:
-        return self._delta(dipole_field_torch(pose, self._pos, self.moment, self._rot), pose)
-
-    def _one(self, pose: torch.Tensor) -> torch.Tensor:
-        return self.b_corr(pose[None])[0]
 
     # ------------------------------------------------------------ ForwardModel
     def _poses(self, poses) -> tuple[torch.Tensor, tuple]:
@@ -281,31 +291,42 @@ class PIRNetModel:
         lead = p.shape[:-1]
         return torch.as_tensor(p.reshape(-1, 6), dtype=torch.float64), lead
 
-    def field(self, poses: np.ndarray) -> np.ndarray:
+    def delta(self, poses: np.ndarray) -> np.ndarray:
+        """ΔB alone (..., N, 3)."""
         p, lead = self._poses(poses)
         n = self.array.n
         out = np.empty((p.shape[0], n, 3))
         with torch.no_grad():
             for i in range(0, p.shape[0], self.chunk):
-                out[i:i + self.chunk] = self.b_corr(p[i:i + self.chunk]).numpy()
+                out[i:i + self.chunk] = self.delta_torch(p[i:i + self.chunk]).numpy()
         return out.reshape(*lead, n, 3)
 
-    def delta(self, poses: np.ndarray) -> np.ndarray:
-        """ΔB alone (..., N, 3)."""
-        p, lead = self._poses(poses)
-        with torch.no_grad():
-            d = torch.cat([self.delta_torch(p[i:i + self.chunk]) for i in range(0, p.shape[0], self.chunk)]) \
-                if p.shape[0] else p.new_zeros((0, self.array.n, 3))
-        return d.double().numpy().reshape(*lead, self.array.n, 3)
+    def field(self, poses: np.ndarray) -> np.ndarray:
+        p = np.asarray(poses, dtype=np.float64)
+        return self.base.field(p) + self.delta(p)
 
     def field_and_jacobian(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p, lead = self._poses(poses)
         n = self.array.n
-        B = np.empty((p.shape[0], n, 3))
-        J = np.empty((p.shape[0], n, 3, 6))
+        B, J = self.base.field_and_jacobian(p.numpy())
+        B, J = np.array(B, dtype=np.float64), np.array(J, dtype=np.float64)
         with torch.no_grad():
             for i in range(0, p.shape[0], self.chunk):
                 pc = p[i:i + self.chunk]
-                B[i:i + self.chunk] = self.b_corr(pc).numpy()
-                J[i:i + self.chunk] = self._jac(pc).numpy()
+                B[i:i + self.chunk] += self.delta_torch(pc).numpy()
+                J[i:i + self.chunk] += self._jac(pc).numpy()
         return B.reshape(*lead, n, 3), J.reshape(*lead, n, 3, 6)
+
+
+def base_physics(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec):
+    """The diagnosed physics a checkpoint was fine-tuned on (for localization: without its
+    registration effects), or None (the point dipole)."""
+    d = ck.meta.get("physics")
+    if not d:
+        return None
+    from .augmented import Physics
+
+    try:
+        return Physics.from_json(d, array, magnet).for_localization()
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{ck.path}: damaged physics in the checkpoint ({e})") from None

@@ -306,8 +306,9 @@ class TrainLog:
     train_data: list[float] = field(default_factory=list)
     train_pdiv: list[float] = field(default_factory=list)
     val_loss: list[float] = field(default_factory=list)
-    best_epoch: int = 0
+    best_epoch: int = 0  # 0: no epoch beat the starting weights on validation
     best_val: float = float("nan")
+    start_val: float = float("nan")  # validation loss of the starting weights
     stopped: str = ""
     seconds: float = 0.0
     samples_seen: int = 0
@@ -328,7 +329,8 @@ def _batches(n: int, bs: int, gen: torch.Generator):
 def _fit(net, step_loss, val_loss, n_train: int, cfg: TrainConfig, progress: ProgressFn | None,
          log: TrainLog) -> TrainLog:
     """Adam over shuffled minibatches, early stopping on ``val_loss()`` (restores the best
-    weights). ``step_loss(idx)`` returns (loss, parts dict) for a batch of row indices."""
+    weights, the starting ones included). ``step_loss(idx)`` returns (loss, parts dict) for
+    a batch of row indices."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     # weights that pretraining on noise drove towards zero become denormal floats, which
@@ -342,6 +344,14 @@ def _fit(net, step_loss, val_loss, n_train: int, cfg: TrainConfig, progress: Pro
     t0 = time.perf_counter()
     best, best_state, bad = math.inf, None, 0
     log.stopped = "epochs"
+    if val_loss is not None:
+        # the starting weights are a candidate: a fine-tuning that cannot improve on them
+        # on the validation configurations returns them (best epoch 0)
+        net.eval()
+        with torch.no_grad():
+            best = log.start_val = float(val_loss())
+        best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
+        log.best_epoch = 0
     for ep in range(1, cfg.epochs + 1):
         net.train()
         tot = {"loss": 0.0, "data": 0.0, "pdiv": 0.0}

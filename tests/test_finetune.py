@@ -31,6 +31,19 @@ ARRAY = SensorArray.grid(5, 5, 0.04)
 MAGNET = MagnetSpec.paper_ring()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Train on one torch thread, as the commands do (``--threads 1``). With torch's default
+    (one per core) the small per-op parallel regions spin-wait for a descheduled thread on a
+    busy machine: the 300-epoch fine-tune below took 115–170 s instead of 5 s with one other
+    busy process on 2 cores, and can run into pytest's --timeout. The results do not depend
+    on it (checked: the same ratios with 1 and 2 threads)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def small_ck(**kw) -> Checkpoint:
     cfg = NetConfig(**{**SMALL, **kw})
     torch.manual_seed(0)
@@ -220,6 +233,23 @@ def test_tiny_finetune_learns_a_gain_and_improves_the_loop():
     assert base["pos_err_mm"]["mean"] > 0.3  # the gain does bias the plain dipole
 
 
+def test_resnet_reading_split_trains_and_scores_disjoint_readings():
+    """The seen-pose protocol: the first readings train, the last ones are scored."""
+    from calib.finetune import reading_means, resnet_scaling, train_resnet
+    from calib.subsets import Subset
+    from pirnet.training import TrainConfig
+
+    prep = prepare(gain_dataset(n_configs=6, samples=5))
+    Bm, v = reading_means(prep, [4, 1], slice(3, 5))
+    np.testing.assert_allclose(Bm, prep.B[[4, 1], 3:5].mean(axis=1), rtol=1e-12)
+    assert v.all() and not np.allclose(Bm, prep.Bm[[4, 1]])
+    sub = Subset([0, 1, 2, 3], [4, 5], 6, "manual", 1.0, 0)
+    cfg = TrainConfig(epochs=2, batch_size=4, lr=1e-3, lambda_pdiv=0.0, patience=5, max_time_s=None)
+    _, log, _ = train_resnet(prep, sub, resnet_scaling(prep), cfg, net_config=NetConfig(**SMALL),
+                             readings=slice(0, 3), val_readings=slice(3, 5))
+    assert log.samples_seen == 2 * 4 * 3  # epochs × configurations × readings trained on
+
+
 def test_per_reading_rows_give_the_same_gradient_as_weighted_means():
     from calib.finetune import mean_rows, sample_rows
     from pirnet.training import pirnet_loss
@@ -274,11 +304,12 @@ def test_pretrain_select_finetune_end_to_end(small_run):
     assert len(s.train) + len(s.val) == 9 and not set(s.train) & set(s.val)
     out = d / "models" / "ring.pt"
     r = runner.invoke(app, ["finetune", "--pretrained", str(pre), "--data", str(data), "--subset", str(sub),
-                            "--out", str(out), "--epochs", "15", "--max-time", "20"])
+                            "--out", str(out), "--epochs", "15", "--max-time", "600"])  # budget by epochs
     assert r.exit_code == 0, r.output
     log = json.loads((d / "models" / "ring.log.json").read_text())
     assert (d / "models" / "ring.png").stat().st_size > 1000
-    assert log["subset"]["train"] == s.train and len(log["train_log"]["epochs"]) >= 1
+    assert log["subset"]["train"] == s.train
+    assert log["train_log"]["epochs"] == list(range(1, 16)) and log["train_log"]["stopped"] == "epochs"
     assert "validation" in log["evaluation"]
     ft = load_checkpoint(out)
     assert ft.meta["stage"] == "finetuned" and len(ft.meta["data_sha256"]) == 64
@@ -321,4 +352,5 @@ def test_study_quick_runs(tmp_path, request):
     text = (tmp_path / "r.md").read_text()
     assert "<!-- few-shot study -->" in text and "<!-- /few-shot study -->" in text
     res = json.loads((tmp_path / "w" / "few-shot.json").read_text())
-    assert {"dipole", "pirnet", "resnet", "ablation"} <= set(res)
+    assert {"dipole", "pirnet", "resnet", "ablation", "physics_base", "physics_base_unmodelled"} <= set(res)
+    assert "### The diagnosed physics as PIRNet's base" in text

@@ -58,7 +58,9 @@ def _fingerprint(array: SensorArray, magnet: MagnetSpec) -> dict:
 def physics_document(res: DiagnosisResult) -> dict:
     phys = res.physics
     ds = res.data.ds
-    doc = {"schema": PHYSICS_SCHEMA, "dataset": ds.path, "fitted_on": "every configuration",
+    taken = ds.attrs.get("configs_taken")
+    doc = {"schema": PHYSICS_SCHEMA, "dataset": ds.path,
+           "fitted_on": "every configuration" if taken is None else f"configurations {list(taken)}",
            **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet)}
     reg = {}
     if "magnet_offset" in phys.params:
