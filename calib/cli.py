@@ -543,11 +543,13 @@ def finetune(
     cfg = FINETUNE_DEFAULTS
     cfg = replace(cfg, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                        ("lambda_pdiv", lambda_pdiv)) if v is not None})
-    phys = None
+    phys, fitted_on_val = None, False
     if physics is not None:
-        from .diagnosis.files import load_physics
+        from .diagnosis.files import fitted_on_configs, load_physics
 
         phys = load_physics(physics, ds.array, ds.magnet)
+        fitted = fitted_on_configs(physics)
+        fitted_on_val = fitted is None or bool(set(fitted) & set(sub.val))
     prep = prepare(ds, phys)
     for note in prep.notes:
         console.print(note, highlight=False)
@@ -581,6 +583,10 @@ def finetune(
             t.add_row(name, f"{f:.2f}", f"{r['pos_err_mm']['mean']:.2f} ± {r['pos_err_mm']['std']:.2f}",
                       f"{r['ori_err_deg']['mean']:.2f} ± {r['ori_err_deg']['std']:.2f}")
         out.print(t)
+        if fitted_on_val:
+            out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
+                      "its rows are not held-out scores (calib localize --physics on another run gives those)",
+                      highlight=False)
 
 
 @study_app.command("few-shot")

@@ -214,11 +214,13 @@ def test_diagnose_a_subset_then_finetune_on_its_physics(run):
     assert rep["n_configs"] == len(s["train"]) + len(s["val"])
     phys = json.loads((d / "diag" / "physics.json").read_text())
     assert phys["fitted_on"] == f"configurations {sorted(s['train'] + s['val'])}"
+    assert phys["fitted_on_configs"] == sorted(s["train"] + s["val"])
     out = d / "hybrid.pt"
     r = runner.invoke(app, ["finetune", "--pretrained", str(pre), "--data", str(data), "--subset", str(sub),
                             "--physics", str(d / "diag" / "physics.json"), "--out", str(out),
                             "--epochs", "5", "--max-time", "600"])
     assert r.exit_code == 0, r.output
+    assert "not held-out scores" in " ".join(r.output.split())  # the physics saw the validation configs
     ck = load_checkpoint(out)
     assert ck.meta["physics"]["params"].keys() == phys["params"].keys()
     m = PIRNetModel.from_checkpoint(out, ck.array, ck.magnet)

@@ -61,6 +61,7 @@ def physics_document(res: DiagnosisResult) -> dict:
     taken = ds.attrs.get("configs_taken")
     doc = {"schema": PHYSICS_SCHEMA, "dataset": ds.path,
            "fitted_on": "every configuration" if taken is None else f"configurations {list(taken)}",
+           "fitted_on_configs": None if taken is None else [int(i) for i in taken],
            **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet)}
     reg = {}
     if "magnet_offset" in phys.params:
@@ -88,6 +89,15 @@ def write_outputs(res: DiagnosisResult, out: Path) -> dict[str, Path]:
     _atomic_write(paths["physics"], json.dumps(physics_document(res), indent=1) + "\n")
     _atomic_write(paths["report"], render(res))
     return paths
+
+
+def fitted_on_configs(path: str | Path) -> list[int] | None:
+    """The configurations of its run a physics.json was fitted on (None: every one)."""
+    try:
+        v = json.loads(Path(path).read_text()).get("fitted_on_configs")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return None if v is None else [int(i) for i in v]
 
 
 def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec) -> Physics:
@@ -119,4 +129,4 @@ def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec) -> Ph
         raise PhysicsFileError(f"{path}: {e}") from None
 
 
-__all__ = ["write_outputs", "load_physics", "PhysicsFileError", "REGISTRATION_EFFECTS"]
+__all__ = ["write_outputs", "load_physics", "fitted_on_configs", "PhysicsFileError", "REGISTRATION_EFFECTS"]
