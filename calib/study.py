@@ -272,12 +272,12 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
         simulate_dataset(str(u_tr), ucfg, load_plan(st.train_plan), seed=seed, overwrite=True)
         simulate_dataset(str(u_te), ucfg, load_plan(st.test_plan), seed=seed, overwrite=True)
         utr_ds, ute_ds = read_dataset(str(u_tr)), read_dataset(str(u_te))
-        u_plain = prepare(utr_ds), prepare(ute_ds)
-        dip = _row(evaluate_pirnet(None, u_plain[1]))
+        u_train, u_test = prepare(utr_ds), prepare(ute_ds)  # PIRNet on the dipole, recorded poses
+        dip = _row(evaluate_pirnet(None, u_test))
         pir = []
         for f in st.unmodelled_fractions:
-            ft = finetune(plain_ck, u_plain[0], subsets[f], ft_cfg)
-            ev = _row(evaluate_pirnet(pirnet_model(ft.net, plain_ck, u_plain[1], dtype), u_plain[1]))
+            ft = finetune(plain_ck, u_train, subsets[f], ft_cfg)
+            ev = _row(evaluate_pirnet(pirnet_model(ft.net, plain_ck, u_test, dtype), u_test))
             ev.update({"fraction": f, "finetune_s": ft.seconds, "best_epoch": ft.log.best_epoch})
             pir.append(ev)
         res["physics_base_unmodelled"] = {
