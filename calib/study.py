@@ -426,7 +426,7 @@ def markdown(res: dict, figure: str, command: str) -> str:
                       f"{fc['fraction'] * 100:g} % model in float64: {_pm(fc['float64']['pos_err_mm'])} mm, "
                       f"{_pm(fc['float64']['ori_err_deg'])}°."]
     lines += _physics_markdown(res)
-    lines += ["", "One run and one seed per row; training times are wall-clock on a shared machine (other "
+    lines += ["", "One run and one seed per row outside the ablation; training times are wall-clock on a shared machine (other "
                   "jobs ran at the same time). What the rows mean, and how much they move between seeds: "
                   "[pirnet.md](pirnet.md#results).", ""]
     return "\n".join(lines)
