@@ -257,7 +257,8 @@ class PIRNetModel:
         self._rot = None if array.rotations is None else torch.as_tensor(array.rotations,
                                                                           dtype=torch.float64)
         self._kernel = bool(getattr(getattr(net, "cfg", None), "kernel_channels", False))
-        self._jac = torch.func.vmap(torch.func.jacfwd(lambda pose: self.delta_torch(pose[None])[0]))
+        # ΔB's Jacobian and ΔB itself (as the aux output) from one forward-mode pass
+        self._jac = torch.func.vmap(torch.func.jacfwd(self._delta_twice, has_aux=True))
         if hasattr(self.base, "static_reading"):
             self.static_reading = self.base.static_reading  # the LM seeds on B minus it
 
@@ -284,6 +285,10 @@ class PIRNetModel:
         b, pin, s = self.scaling.pirnet_in(Bs, pose, K)
         y = self.net(b.to(self.dtype), pin.to(self.dtype)).to(torch.float64)
         return self.scaling.delta_out(y, s)
+
+    def _delta_twice(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d = self.delta_torch(pose[None])[0]
+        return d, d
 
     # ------------------------------------------------------------ ForwardModel
     def _poses(self, poses) -> tuple[torch.Tensor, tuple]:
@@ -312,9 +317,9 @@ class PIRNetModel:
         B, J = np.array(B, dtype=np.float64), np.array(J, dtype=np.float64)
         with torch.no_grad():
             for i in range(0, p.shape[0], self.chunk):
-                pc = p[i:i + self.chunk]
-                B[i:i + self.chunk] += self.delta_torch(pc).numpy()
-                J[i:i + self.chunk] += self._jac(pc).numpy()
+                Jd, d = self._jac(p[i:i + self.chunk])
+                B[i:i + self.chunk] += d.numpy()
+                J[i:i + self.chunk] += Jd.numpy()
         return B.reshape(*lead, n, 3), J.reshape(*lead, n, 3, 6)
 
 
