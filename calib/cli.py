@@ -29,8 +29,8 @@ benchmark_app = typer.Typer(help="Speed and accuracy benchmarks (print one JSON 
                             no_args_is_help=True)
 app.add_typer(benchmark_app, name="benchmark")
 
-from .bench_config import DEFAULT_BENCH  # noqa: E402
-from .procedures import DEFAULT_PLAN  # noqa: E402
+from calib.config.bench import DEFAULT_BENCH  # noqa: E402
+from calib.config.plan import DEFAULT_PLAN  # noqa: E402
 
 console = Console(stderr=True)
 out = Console()
@@ -48,10 +48,10 @@ def _user_errors(fn):
         from pirnet.network import GridError
         from pirnet.pirnet_model import CheckpointError
 
-        from .dataset import DatasetError
-        from .diagnosis.files import PhysicsFileError
-        from .procedures import ProcedureError
-        from .subsets import SubsetError
+        from calib.data.dataset import DatasetError
+        from calib.diagnosis.files import PhysicsFileError
+        from calib.config.loader import ProcedureError
+        from calib.data.subsets import SubsetError
 
         try:
             return fn(*a, **kw)
@@ -87,9 +87,9 @@ def simulate(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ):
     """Read a collection run straight from the simulated plant (no serial link or robot loop)."""
-    from .bench_config import load_bench
-    from .procedures import load_plan
-    from .simulate import simulate_dataset
+    from calib.config.bench import load_bench
+    from calib.config.plan import load_plan
+    from calib.sim.simulate import simulate_dataset
 
     cfg = load_bench(bench)
     if cfg.kind != "sim":
@@ -108,7 +108,7 @@ def simulate(
 @_user_errors
 def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check.")]):
     """Check a dataset against the pirnet-calib/1 rules and list every problem."""
-    from .dataset import validate_file
+    from calib.data.dataset import validate_file
 
     problems = validate_file(str(dataset))
     for p in problems:
@@ -156,15 +156,15 @@ def localize(
     """Localize every configuration and print its errors against the ground truth."""
     from pirnet import lm
 
-    from .dataset import read_dataset
-    from .localize import localize as run, write_poses
+    from calib.data.dataset import read_dataset
+    from calib.localize import localize as run, write_poses
 
     if method != "lm":
         raise UserError(f"unknown method {method!r}; available: lm (add --physics for the augmented model)")
     ds = read_dataset(str(dataset))
     phys = None
     if physics is not None:
-        from .diagnosis.files import load_physics
+        from calib.diagnosis.files import load_physics
 
         phys = load_physics(physics, ds.array, ds.magnet)
         method = f"lm+physics ({', '.join(phys.effects) or 'dipole'})"
@@ -192,10 +192,10 @@ def collect(
 ):
     """Move, settle, record a burst with the tracker pose, check it, and write it — for every
     configuration of the plan. Ctrl-C or a fault stops cleanly and keeps what was collected."""
-    from .bench_config import load_bench
-    from .collect import collect as run
-    from .devices.robot import EnvelopeError
-    from .procedures import load_plan
+    from calib.config.bench import load_bench
+    from calib.bench.collect import collect as run
+    from calib.bench.devices.robot import EnvelopeError
+    from calib.config.plan import load_plan
 
     cfg = load_bench(bench)
     p = load_plan(plan)
@@ -254,7 +254,7 @@ def diagnose(
     """Where the sim-to-real gap lies, which unmodelled effect causes it, and how far it
     shrinks once that effect is modelled."""
     if self_test:
-        from .diagnosis.selftest import print_table, run_self_test
+        from calib.diagnosis.selftest import print_table, run_self_test
 
         with progress_bar() as bar:
             task = bar.add_task("self-test", total=None)
@@ -268,13 +268,13 @@ def diagnose(
         return
     if dataset is None:
         raise UserError("give a DATASET to diagnose (or --self-test)")
-    from .dataset import read_dataset
-    from .diagnosis.engine import diagnose as run
-    from .diagnosis.files import write_outputs
+    from calib.data.dataset import read_dataset
+    from calib.diagnosis.engine import diagnose as run
+    from calib.diagnosis.files import write_outputs
 
     ds = read_dataset(str(dataset))
     if subset is not None:
-        from .subsets import check_subset_matches, read_subset
+        from calib.data.subsets import check_subset_matches, read_subset
 
         sub = read_subset(subset)
         check_subset_matches(sub, dataset, ds.n_configs, where=str(subset))
@@ -322,9 +322,9 @@ def bench_check(
 ):
     """Connect to each device and report rates, noise per sensor, the background field, the
     saturation margin at the plan's closest pose, and whether the plan fits the envelope."""
-    from .bench_check import check_bench
-    from .bench_config import load_bench
-    from .procedures import load_plan
+    from calib.bench.check import check_bench
+    from calib.config.bench import load_bench
+    from calib.config.plan import load_plan
 
     cfg = load_bench(bench)
     with console.status(f"checking bench {cfg.name}…"):
@@ -358,9 +358,9 @@ def bench_effects(
 ):
     """How much each simulated effect contributes to the point-dipole LM error: every effect,
     none, each alone, and all but each one."""
-    from .bench_config import load_bench
-    from .procedures import load_plan
-    from .sim_study import effect_contributions, markdown_table
+    from calib.config.bench import load_bench
+    from calib.config.plan import load_plan
+    from calib.sim.effects_study import effect_contributions, markdown_table
 
     cfg = load_bench(bench)
     if cfg.kind != "sim":
@@ -393,7 +393,7 @@ def benchmark_solver(
     single: Annotated[int, typer.Option(help="Frames timed one by one (ours and scipy).")] = 300,
 ):
     """Our LM vs scipy.optimize.least_squares(method='lm') on the same noise-only frames."""
-    from .benchmark import benchmark_solver as bench
+    from calib.studies.solver_benchmark import benchmark_solver as bench
 
     with console.status("benchmarking the solver…"):
         res = bench(n_single=single, n_batch=frames)
@@ -444,7 +444,7 @@ def pretrain(
 
     from pirnet.network import VARIANTS
 
-    from .pretrain import CORPORA, PRETRAIN_DEFAULTS, pretrain as run, save_pretrained, source_from_bench, \
+    from calib.learning.pretrain import CORPORA, PRETRAIN_DEFAULTS, pretrain as run, save_pretrained, source_from_bench, \
         source_from_dataset
 
     if bench is not None and like is not None:
@@ -487,7 +487,7 @@ def select_cmd(
 ):
     """Choose a few-shot subset by configuration (a configuration's readings never split between
     training and validation) and write it as JSON with the dataset's sha256."""
-    from .subsets import select_dataset, write_subset
+    from calib.data.subsets import select_dataset, write_subset
 
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
     write_subset(out_path, sub)
@@ -519,10 +519,10 @@ def finetune(
 
     from pirnet.pirnet_model import check_compatible, load_checkpoint
 
-    from .dataset import read_dataset
-    from .finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune as run, pirnet_model, prepare, \
+    from calib.data.dataset import read_dataset
+    from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune as run, pirnet_model, prepare, \
         save_finetuned
-    from .subsets import check_subset_matches, read_subset, select_dataset, sha256_file
+    from calib.data.subsets import check_subset_matches, read_subset, select_dataset, sha256_file
 
     if (fraction is None) == (subset is None):
         raise UserError("give exactly one of --fraction or --subset")
@@ -545,7 +545,7 @@ def finetune(
                                                        ("lambda_pdiv", lambda_pdiv)) if v is not None})
     phys, fitted_on_val = None, False
     if physics is not None:
-        from .diagnosis.files import fitted_on_configs, load_physics
+        from calib.diagnosis.files import fitted_on_configs, load_physics
 
         phys = load_physics(physics, ds.array, ds.magnet)
         fitted = fitted_on_configs(physics)
@@ -608,7 +608,7 @@ def study_few_shot(
     the same bench. About 20 minutes on 2 cores."""
     import os
 
-    from .study import StudySettings, markdown, plot, run_study, write_section
+    from calib.studies.few_shot import StudySettings, markdown, plot, run_study, write_section
 
     kw = {"bench": str(bench), "seed": seed, "kernel_channels": kernel_channels, "threads": threads}
     st = StudySettings.quick_settings(**kw) if quick else StudySettings(**kw)

@@ -21,7 +21,7 @@ from pirnet import lm
 from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 
-from .dataset import Dataset
+from calib.data.dataset import Dataset
 
 POSES_SCHEMA = "pirnet-poses/1"
 SATURATION_MARGIN = 0.999  # a reading at ≥ 99.9 % of full scale is treated as clipped

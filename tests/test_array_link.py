@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import serial
 
-from calib.devices.array_link import ArrayLink, ArrayLinkError, Burst
-from calib.devices.firmware_emulator import FirmwareEmulator
-from calib.devices.frame_protocol import (
+from calib.bench.devices.array_link import ArrayLink, ArrayLinkError, Burst
+from calib.bench.devices.firmware_emulator import FirmwareEmulator
+from calib.bench.devices.frame_protocol import (
     RANGES,
     FrameError,
     crc16_ccitt_false,

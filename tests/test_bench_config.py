@@ -4,8 +4,9 @@ import re
 
 import pytest
 
-from calib.bench_config import DEFAULT_BENCH, load_bench
-from calib.procedures import DEFAULT_PLAN, ProcedureError, load_plan
+from calib.config.bench import DEFAULT_BENCH, load_bench
+from calib.config.loader import ProcedureError
+from calib.config.plan import DEFAULT_PLAN, load_plan
 
 TEMPLATE = DEFAULT_BENCH.parent / "real-template.toml"
 

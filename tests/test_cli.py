@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from calib.cli import app
-from calib.dataset import read_dataset
+from calib.data.dataset import read_dataset
 
 runner = CliRunner()
 

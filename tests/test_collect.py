@@ -1,4 +1,4 @@
-"""calib.collect on the simulated bench: a complete run, every fault, resume, a noisy link,
+"""calib.bench.collect on the simulated bench: a complete run, every fault, resume, a noisy link,
 the safety envelope, plan checks on resume, and the `calib collect` command.
 
 Every run uses a small 8-configuration plan (about 0.2-2 s each on the simulated bench).
@@ -17,15 +17,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import calib.collect as collect_mod
-from calib.bench import SimFaults
-from calib.bench_config import DEFAULT_BENCH, load_bench
+import calib.bench.collect as collect_mod
+from calib.bench.connect import SimFaults
+from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.cli import app
-from calib.collect import EXTRA_DATASETS, collect, plan_digest
-from calib.dataset import DatasetError, read_dataset
-from calib.devices.robot import EnvelopeError
+from calib.bench.collect import EXTRA_DATASETS, collect, plan_digest
+from calib.data.dataset import DatasetError, read_dataset
+from calib.bench.devices.robot import EnvelopeError
 from calib.localize import localize
-from calib.procedures import Plan, grid_plan_poses
+from calib.config.plan import Plan, grid_plan_poses
 
 runner = CliRunner()
 
@@ -541,7 +541,7 @@ def error_line(output: str) -> str:
 
 
 def test_cli_plan_file_matches_the_python_plan(tmp_path):
-    from calib.procedures import load_plan
+    from calib.config.plan import load_plan
 
     p = load_plan(write_plan_toml(tmp_path / "plan.toml"))
     assert plan_digest(p) == plan_digest(small_plan())

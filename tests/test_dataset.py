@@ -1,4 +1,4 @@
-"""Tests for calib.dataset: the pirnet-calib/1 reader, validator and writers."""
+"""Tests for calib.data.dataset: the pirnet-calib/1 reader, validator and writers."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from calib.dataset import (
+from calib.data.dataset import (
     SCHEMA,
     Dataset,
     DatasetError,

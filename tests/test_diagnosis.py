@@ -114,9 +114,9 @@ def bench_run(tmp_path_factory):
     bench (same hidden truth) with another plan."""
     from dataclasses import replace
 
-    from calib.bench_config import load_bench
-    from calib.procedures import grid_plan_poses, load_plan
-    from calib.simulate import simulate_dataset
+    from calib.config.bench import load_bench
+    from calib.config.plan import grid_plan_poses, load_plan
+    from calib.sim.simulate import simulate_dataset
 
     tmp = tmp_path_factory.mktemp("diag")
     cfg = load_bench()

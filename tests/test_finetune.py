@@ -9,15 +9,15 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from calib.bench_config import load_bench
+from calib.config.bench import load_bench
 from calib.cli import app
-from calib.dataset import Dataset
-from calib.finetune import (FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare)
-from calib.pretrain import (CORPUS_GRID, RANDOMIZED_EFFECTS, corpus_poses, make_corpus, plant_readings,
+from calib.data.dataset import Dataset
+from calib.learning.finetune import (FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare)
+from calib.learning.pretrain import (CORPUS_GRID, RANDOMIZED_EFFECTS, corpus_poses, make_corpus, plant_readings,
                             random_plant, source_from_bench)
-from calib.procedures import DEFAULT_PLAN, Plan, grid_plan_poses, load_plan
-from calib.simulate import simulate_dataset
-from calib.subsets import SubsetError, read_subset, select, select_dataset, write_subset
+from calib.config.plan import DEFAULT_PLAN, Plan, grid_plan_poses, load_plan
+from calib.sim.simulate import simulate_dataset
+from calib.data.subsets import SubsetError, read_subset, select, select_dataset, write_subset
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
@@ -111,7 +111,7 @@ def test_select_is_by_configuration_honours_the_fraction_and_is_deterministic():
 
 
 def test_spread_is_more_uniform_than_random():
-    from calib.subsets import normalized_poses
+    from calib.data.subsets import normalized_poses
 
     poses = load_plan(DEFAULT_PLAN).poses
     X = normalized_poses(poses)
@@ -216,7 +216,7 @@ def gain_dataset(n_configs=36, samples=4, gain=1.03, seed=0) -> Dataset:
 
 
 def test_tiny_finetune_learns_a_gain_and_improves_the_loop():
-    from calib.subsets import Subset
+    from calib.data.subsets import Subset
 
     prep = prepare(gain_dataset())
     test = np.arange(28, 36)  # held out entirely
@@ -235,8 +235,8 @@ def test_tiny_finetune_learns_a_gain_and_improves_the_loop():
 
 def test_resnet_reading_split_trains_and_scores_disjoint_readings():
     """The seen-pose protocol: the first readings train, the last ones are scored."""
-    from calib.finetune import reading_means, resnet_scaling, train_resnet
-    from calib.subsets import Subset
+    from calib.learning.finetune import reading_means, resnet_scaling, train_resnet
+    from calib.data.subsets import Subset
     from pirnet.training import TrainConfig
 
     prep = prepare(gain_dataset(n_configs=6, samples=5))
@@ -251,7 +251,7 @@ def test_resnet_reading_split_trains_and_scores_disjoint_readings():
 
 
 def test_per_reading_rows_give_the_same_gradient_as_weighted_means():
-    from calib.finetune import mean_rows, sample_rows
+    from calib.learning.finetune import mean_rows, sample_rows
     from pirnet.training import pirnet_loss
 
     prep = prepare(gain_dataset(n_configs=6, samples=5))

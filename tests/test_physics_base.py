@@ -8,14 +8,15 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from calib.bench_config import load_bench
+from calib.config.bench import load_bench
 from calib.cli import app
-from calib.dataset import read_dataset
-from calib.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
-from calib.procedures import Plan, ProcedureError, grid_plan_poses, load_toml_extending
-from calib.simulate import simulate_dataset
-from calib.study import UNMODELLED_BENCH
-from calib.subsets import Subset
+from calib.data.dataset import read_dataset
+from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
+from calib.config.loader import ProcedureError, load_toml_extending
+from calib.config.plan import Plan, grid_plan_poses
+from calib.sim.simulate import simulate_dataset
+from calib.studies.few_shot import UNMODELLED_BENCH
+from calib.data.subsets import Subset
 from pirnet.augmented import Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet

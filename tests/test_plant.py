@@ -6,8 +6,8 @@ import magpylib as magpy
 import numpy as np
 import pytest
 
-from calib.bench_config import load_bench
-from calib.plant import EFFECTS, EffectConfig, Plant
+from calib.config.bench import load_bench
+from calib.sim.plant import EFFECTS, EffectConfig, Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 

@@ -1,4 +1,4 @@
-"""Tests of calib.devices.robot: registration, magnet->TCP mapping, envelope, UR driver, sim."""
+"""Tests of calib.bench.devices.robot: registration, magnet->TCP mapping, envelope, UR driver, sim."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib.devices.robot import (
+from calib.bench.devices.robot import (
     ConnectionLost,
     EmergencyStop,
     EnvelopeError,

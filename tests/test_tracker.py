@@ -1,4 +1,4 @@
-"""Tests for calib.devices.tracker: registration, vendor normalisation, sim, replay, averaging."""
+"""Tests for calib.bench.devices.tracker: registration, vendor normalisation, sim, replay, averaging."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib.devices import tracker as T
-from calib.devices.tracker import (
+from calib.bench.devices import tracker as T
+from calib.bench.devices.tracker import (
     CSV_COLUMNS,
     NokovTracker,
     QualisysTracker,

@@ -22,8 +22,8 @@ import numpy as np
 from pirnet.augmented import Context
 from pirnet.dipole import dipole_field_and_jacobian
 
-from ..dataset import Dataset
-from ..localize import SATURATION_MARGIN, within_burst_sigma
+from calib.data.dataset import Dataset
+from calib.localize import SATURATION_MARGIN, within_burst_sigma
 
 #: typical RMS noise of one reading, when it cannot be measured (per axis, tesla)
 TYPICAL_NOISE_T = {"QMC5883L": 2.5e-7}

@@ -33,9 +33,9 @@ from pirnet.augmented import EFFECTS, REGISTRATION_EFFECTS, Physics
 from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 
-from ..dataset import Dataset
-from .data import DiagnosisData, prepare
-from .fit import applicable, column_space, fit, max_canonical_correlation, residual
+from calib.data.dataset import Dataset
+from calib.diagnosis.data import DiagnosisData, prepare
+from calib.diagnosis.fit import applicable, column_space, fit, max_canonical_correlation, residual
 
 SCHEMA = "pirnet-diagnosis/1"
 T_SIGNIFICANT = 3.5

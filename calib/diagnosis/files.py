@@ -12,8 +12,8 @@ import numpy as np
 from pirnet.augmented import REGISTRATION_EFFECTS, Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 
-from .engine import DiagnosisResult
-from .report import render
+from calib.diagnosis.engine import DiagnosisResult
+from calib.diagnosis.report import render
 
 PHYSICS_SCHEMA = "pirnet-physics/1"
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from pirnet.augmented import PER_SENSOR, Physics, n_params
 
-from .data import DiagnosisData
+from calib.diagnosis.data import DiagnosisData
 
 #: central-difference step per effect (parameter units)
 FD_STEP = {

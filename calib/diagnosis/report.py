@@ -8,7 +8,7 @@ import io
 
 import numpy as np
 
-from .engine import DiagnosisResult
+from calib.diagnosis.engine import DiagnosisResult
 
 
 def _png(fig) -> str:

@@ -17,11 +17,11 @@ import numpy as np
 
 from pirnet.geometry import MagnetSpec
 
-from ..bench_config import BenchConfig, load_bench
-from ..plant import EffectConfig
-from ..procedures import Plan, grid_plan_poses
-from ..simulate import simulate_dataset
-from .engine import diagnose
+from calib.config.bench import BenchConfig, load_bench
+from calib.sim.plant import EffectConfig
+from calib.config.plan import Plan, grid_plan_poses
+from calib.sim.simulate import simulate_dataset
+from calib.diagnosis.engine import diagnose
 
 BASE = {"sensor_noise", "adc", "ambient"}
 PASS_FLOOR_RATIO = 1.5
@@ -114,12 +114,12 @@ def run_case(case: Case, tmp_dir, *, seed: int, quick: bool = False) -> dict:
     plan = _plan(case, quick)
     path = os.path.join(tmp_dir, f"case-{seed}.h5")
     simulate_dataset(path, cfg, plan, seed=seed, overwrite=True)
-    from ..dataset import read_dataset
+    from calib.data.dataset import read_dataset
 
     res = diagnose(read_dataset(path), seed=seed)
     r = res.report
     sel = r["selected"]
-    from .engine import SEPARATE
+    from calib.diagnosis.engine import SEPARATE
 
     conf = {e["name"]: set(e["confounded_with"]) for e in r["effects"]}
     for pair in SEPARATE:  # the declared confounds count as well
@@ -153,7 +153,7 @@ def run_self_test(*, seed: int = 0, quick: bool = False, only: list[str] | None 
                   progress=None) -> list[dict]:
     import tempfile
 
-    from ..simulate import CADENCE_S
+    from calib.sim.simulate import CADENCE_S
 
     n_cfg = _plan(Case("", (), {}), quick).n_configs
     # each case's seed is its place in the full list, so a case alone reproduces itself

@@ -16,10 +16,10 @@ import numpy as np
 
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
-from .devices.robot import RobotGeometry, SafetyEnvelope
-from .devices.tracker import Registration
-from .plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, EffectConfig
-from .procedures import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
+from calib.bench.devices.robot import RobotGeometry, SafetyEnvelope
+from calib.bench.devices.tracker import Registration
+from calib.sim.plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, EffectConfig
+from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
 
 DEFAULT_BENCH = PROCEDURES_DIR / "bench" / "sim.toml"
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .bench_config import BenchConfig
-from .dataset import DatasetWriter
-from .plant import EffectConfig, Plant
-from .procedures import Plan
+from calib.config.bench import BenchConfig
+from calib.data.dataset import DatasetWriter
+from calib.sim.plant import EffectConfig, Plant
+from calib.config.plan import Plan
 
 CADENCE_S = 3.0  # move + settle + burst per configuration on the real bench
 IDEAL = frozenset({"sensor_noise", "adc"})

@@ -23,7 +23,7 @@ from pirnet.geometry import MagnetSpec
 from pirnet.pose import axis_to_angles
 from pirnet.seed import SeedGrid
 
-from .bench_config import load_bench
+from calib.config.bench import load_bench
 
 
 def workspace_frames(model: DipoleModel, n: int, sigma_T: float, seed: int):

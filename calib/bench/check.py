@@ -14,10 +14,10 @@ import numpy as np
 
 from pirnet.forward import DipoleModel
 
-from .bench import open_bench
-from .bench_config import BenchConfig
-from .devices.robot import EnvelopeError, plan_tcp_targets
-from .procedures import Plan
+from calib.bench.connect import open_bench
+from calib.config.bench import BenchConfig
+from calib.bench.devices.robot import EnvelopeError, plan_tcp_targets
+from calib.config.plan import Plan
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 :class:`ArrayLink` opens the port (any pyserial URL: a device path, a pty, ``loop://``),
 finds frames in the byte stream (``docs/serial-protocol.md``), and returns them as
-:class:`~calib.devices.frame_protocol.Frame` or stacked in a :class:`Burst`.
+:class:`~calib.bench.devices.frame_protocol.Frame` or stacked in a :class:`Burst`.
 
 Resynchronisation: the reader keeps a byte buffer. It scans for the sync word, checks the
 fixed header (version/type, sensor count, range code), waits for the whole frame, checks the
@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import serial
 
-from calib.devices.frame_protocol import (
+from calib.bench.devices.frame_protocol import (
     FIXED_HEADER_LEN,
     MAX_SENSORS,
     SYNC,

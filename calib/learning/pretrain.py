@@ -14,7 +14,7 @@ Two corpora, both computed through :mod:`pirnet.dipole` only:
   its targets carry): the bench's ``sensor_noise`` combined with the ADC's quantisation
   (LSB/√12), or, with ``--like DATASET``, the pooled within-burst σ of that dataset.
 * ``randomized`` (domain randomisation): the corpus is dealt out in blocks, each block
-  from its own randomly drawn plant truth (:class:`calib.plant.Plant`, ``n_plants`` draws)
+  from its own randomly drawn plant truth (:class:`calib.sim.plant.Plant`, ``n_plants`` draws)
   with random effect sizes — each effect's size is its reference size (the bench's, or the
   catalog's defaults) times a factor drawn uniformly in [0.25, 1.75]. Only effects that
   survive background subtraction and are static are drawn: sensor gain, misalignment and
@@ -53,8 +53,8 @@ from pirnet.network import NetConfig, PIRNet, require_grid
 from pirnet.pose import axis_to_quat, quat_to_matrix
 from pirnet.training import Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
 
-from .plant import EFFECTS, EffectConfig, Plant
-from .procedures import fibonacci_directions
+from calib.sim.plant import EFFECTS, EffectConfig, Plant
+from calib.config.plan import fibonacci_directions
 
 CORPUS_GRID = {"n_xy": 9, "n_z": 5, "n_axes": 144, "x_m": (-0.08, 0.08), "z_m": (0.06, 0.14)}
 RANDOMIZED_EFFECTS = ("sensor_gain", "sensor_misalignment", "sensor_position", "array_pose",
@@ -91,7 +91,7 @@ def reading_sigma(effects: EffectConfig, lsb_T: float | None) -> float:
 
 
 def source_from_bench(path) -> Source:
-    from .bench_config import load_bench
+    from calib.config.bench import load_bench
 
     cfg = load_bench(path)
     effects = cfg.sim.effects if cfg.sim is not None else EffectConfig()
@@ -102,8 +102,8 @@ def source_from_bench(path) -> Source:
 
 
 def source_from_dataset(path) -> Source:
-    from .dataset import read_dataset
-    from .localize import within_burst_sigma
+    from calib.data.dataset import read_dataset
+    from calib.localize import within_burst_sigma
 
     ds = read_dataset(str(path))
     sig = within_burst_sigma(ds)

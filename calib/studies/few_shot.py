@@ -42,15 +42,16 @@ import torch
 
 from pirnet.network import NetConfig
 
-from .bench_config import DEFAULT_BENCH, load_bench
-from .dataset import read_dataset
-from .diagnosis.engine import diagnose
-from .finetune import (FINETUNE_DEFAULTS, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
+from calib.config.bench import DEFAULT_BENCH, load_bench
+from calib.data.dataset import read_dataset
+from calib.diagnosis.engine import diagnose
+from calib.learning.finetune import (FINETUNE_DEFAULTS, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
                        finetune, pirnet_model, prepare, train_resnet)
-from .pretrain import pretrain, source_from_bench
-from .procedures import DEFAULT_PLAN, PROCEDURES_DIR, load_plan
-from .simulate import simulate_dataset
-from .subsets import Subset, select
+from calib.learning.pretrain import pretrain, source_from_bench
+from calib.config.loader import PROCEDURES_DIR
+from calib.config.plan import DEFAULT_PLAN, load_plan
+from calib.sim.simulate import simulate_dataset
+from calib.data.subsets import Subset, select
 
 TEST_PLAN = PROCEDURES_DIR / "plans" / "test-120.toml"
 UNMODELLED_BENCH = PROCEDURES_DIR / "bench" / "sim-unmodelled.toml"

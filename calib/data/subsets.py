@@ -125,7 +125,7 @@ def select_dataset(path: str | os.PathLike, fraction: float, strategy: str = "sp
                    val_fraction: float = 0.2, poses: np.ndarray | None = None) -> Subset:
     """A subset of the configurations of the dataset file at ``path``."""
     if poses is None:
-        from .dataset import read_dataset
+        from calib.data.dataset import read_dataset
 
         poses = read_dataset(str(path)).pose
     train, val = select(poses, fraction, strategy, seed, val_fraction)

@@ -2,7 +2,7 @@
 
 The byte-by-byte specification, written for the firmware side, is ``docs/serial-protocol.md``;
 this module is its reference implementation (encoder used by the firmware emulator, decoder
-used by :class:`calib.devices.array_link.ArrayLink`). All multi-byte fields are little-endian.
+used by :class:`calib.bench.devices.array_link.ArrayLink`). All multi-byte fields are little-endian.
 
 Layout of one measurement frame for ``N`` sensors (``M = ceil(N / 8)``)::
 

@@ -12,12 +12,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from .bench_config import BenchConfig
-from .devices.array_link import ArrayLink
-from .devices.firmware_emulator import FirmwareEmulator
-from .devices.robot import SimRobot, URRobot
-from .devices.tracker import NokovTracker, QualisysTracker, SimTracker
-from .plant import Plant
+from calib.config.bench import BenchConfig
+from calib.bench.devices.array_link import ArrayLink
+from calib.bench.devices.firmware_emulator import FirmwareEmulator
+from calib.bench.devices.robot import SimRobot, URRobot
+from calib.bench.devices.tracker import NokovTracker, QualisysTracker, SimTracker
+from calib.sim.plant import Plant
 
 
 @dataclass

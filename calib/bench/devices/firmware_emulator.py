@@ -1,7 +1,7 @@
 """Emulator of the sensor-array firmware: serves frames of a simulated plant on a pty.
 
 :class:`FirmwareEmulator` opens a pseudo-terminal pair, exposes the slave path as ``.port``
-(open it with :class:`~calib.devices.array_link.ArrayLink` like a real USB serial port), and
+(open it with :class:`~calib.bench.devices.array_link.ArrayLink` like a real USB serial port), and
 writes frames of ``docs/serial-protocol.md`` from a background thread.
 
 The *source* is duck-typed (the simulated plant implements it)::
@@ -43,7 +43,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from calib.devices.frame_protocol import FIXED_HEADER_LEN, RANGES, SYNC, VERSION_TYPE, encode_frame
+from calib.bench.devices.frame_protocol import FIXED_HEADER_LEN, RANGES, SYNC, VERSION_TYPE, encode_frame
 
 _FAULTS = ("corrupt_prob", "drop_prob", "duplicate_prob", "garbage_prob")
 _WRITE_SLICE_S = 0.05

@@ -25,13 +25,13 @@ import numpy as np
 
 from pirnet.pose import matrix_to_quat, quat_to_matrix
 
-from .bench import Bench, SimFaults, open_bench
-from .bench_config import BenchConfig
-from .dataset import DatasetError, DatasetWriter
-from .devices.array_link import ArrayLinkError, Burst
-from .devices.robot import RobotFault, plan_tcp_targets
-from .devices.tracker import TrackerError, TrackerLost, average_pose
-from .procedures import Plan
+from calib.bench.connect import Bench, SimFaults, open_bench
+from calib.config.bench import BenchConfig
+from calib.data.dataset import DatasetError, DatasetWriter
+from calib.bench.devices.array_link import ArrayLinkError, Burst
+from calib.bench.devices.robot import RobotFault, plan_tcp_targets
+from calib.bench.devices.tracker import TrackerError, TrackerLost, average_pose
+from calib.config.plan import Plan
 
 EXTRA_DATASETS = {
     "overflow": ((None, None), np.bool_),  # (S, N): the sensor's OVL flag on that reading
@@ -159,7 +159,7 @@ def collect(
 ) -> CollectResult:
     """Run (or resume) a collection; returns what was done. Faults do not raise: they end
     the run and are reported in ``result.stopped``. A plan outside the envelope raises
-    :class:`~calib.devices.robot.EnvelopeError` before anything moves. ``operator(message)``
+    :class:`~calib.bench.devices.robot.EnvelopeError` before anything moves. ``operator(message)``
     asks the person at a real bench to do something (take the magnet off for a background
     capture) and returns when they have."""
     # the whole plan, and the park pose, are checked before anything is connected or moved

@@ -46,9 +46,9 @@ from pirnet.pirnet_model import Checkpoint, PIRNetModel, check_compatible, save_
 from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet,
                              fit_resnet, kernel_fields, pose_set, predict_pose)
 
-from .dataset import Dataset
-from .localize import prepare_frames, register_ground_truth
-from .subsets import Subset
+from calib.data.dataset import Dataset
+from calib.localize import prepare_frames, register_ground_truth
+from calib.data.subsets import Subset
 
 FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
                                 max_time_s=110.0)

@@ -2,7 +2,7 @@
 
 For a bench config and a plan, the plant is run with (a) every configured effect, (b) only
 sensor noise and the ADC, (c) each effect alone on top of (b), and (d) every effect but one.
-Each scenario is :func:`calib.simulate.plant_run` — background captures with the magnet off
+Each scenario is :func:`calib.sim.simulate.plant_run` — background captures with the magnet off
 before and after, bursts of the plan's size at a bench-like cadence, read straight from the
 plant — localized with the dipole LM after background subtraction and scored against the
 body's nominal pose (what a perfect tracker reports).
@@ -19,10 +19,10 @@ from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 
-from .bench_config import BenchConfig
-from .plant import EffectConfig
-from .procedures import Plan
-from .simulate import plant_run
+from calib.config.bench import BenchConfig
+from calib.sim.plant import EffectConfig
+from calib.config.plan import Plan
+from calib.sim.simulate import plant_run
 
 BASE = {"sensor_noise", "adc"}
 

@@ -1,0 +1,1 @@
+"""Declarative files under ``procedures/``: bench configs and collection plans, validated on load."""

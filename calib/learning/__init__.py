@@ -1,0 +1,1 @@
+"""PIRNet's learning steps: pretraining on the simulated corpus and per-magnet fine-tuning."""

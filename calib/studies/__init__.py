@@ -1,0 +1,1 @@
+"""Studies and benchmarks that measure the toolkit: the few-shot study, the solver benchmark."""
