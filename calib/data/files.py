@@ -1,0 +1,158 @@
+"""Writing output files, once for every command: atomic publication, hashes, JSON.
+
+Every file a command writes goes through :func:`atomic_path`: the content is written to a
+temporary file beside the target, flushed to disk (fsync), given the usual permissions, and
+only then moved into place, so a crash, Ctrl-C or full disk never leaves a half-written
+file under the target's name. Without ``overwrite`` an existing target is never replaced;
+the check is made again at the moment of publication (a hard link that fails if the name
+exists), so two runs racing for one name cannot clobber each other.
+
+JSON is written by :func:`write_json`: numpy values become Python values and non-finite
+floats become ``null``, so the file opens in any JSON reader (MATLAB's ``jsondecode``,
+Python's ``json``, a browser).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class OutputError(Exception):
+    """An output path that cannot be written (exists, folder missing, not a file); one line."""
+
+
+def check_output(path: str | os.PathLike, *, overwrite: bool = False, option: str = "") -> Path:
+    """Refuse, before any work starts, an output that would overwrite a file (unless
+    ``overwrite``) or that lies in a folder that does not exist. ``option`` names the CLI
+    option the path came from, so the message says what the user typed."""
+    p = Path(path)
+    said = f"{option} {path}" if option else str(path)
+    if p.is_dir():
+        raise OutputError(f"{said}: is a folder; give a file name")
+    if p.exists() and not overwrite:
+        raise OutputError(f"{said}: file exists; pass --overwrite to replace it")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(f"{said}: folder {parent} does not exist")
+    return p
+
+
+def fsync_file(path: str | os.PathLike) -> None:
+    """Flush a file's content to disk (best effort on filesystems that cannot)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _usual_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def temp_beside(path: str | os.PathLike, suffix: str = "") -> str:
+    """A new empty temporary file in the target's folder (same filesystem, so the final
+    rename is atomic). ``suffix`` keeps an extension that a writer looks at (``.png``)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp" + suffix,
+                               dir=folder)
+    os.close(fd)
+    os.chmod(tmp, _usual_mode())  # mkstemp's 0600 → the permissions a plain open() gives
+    return tmp
+
+
+def publish(tmp: str | os.PathLike, path: str | os.PathLike, *, overwrite: bool = True) -> None:
+    """Move a finished temporary file to ``path`` atomically, after flushing it to disk.
+    Without ``overwrite`` an existing ``path`` is never replaced (:class:`OutputError`)."""
+    tmp, path = os.fspath(tmp), os.fspath(path)
+    fsync_file(tmp)
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    try:
+        os.link(tmp, path)  # fails if path exists: no race with another writer
+    except FileExistsError:
+        raise OutputError(f"{path}: file exists; refusing to overwrite it") from None
+    except OSError:  # a filesystem without hard links
+        if os.path.exists(path):
+            raise OutputError(f"{path}: file exists; refusing to overwrite it") from None
+        os.replace(tmp, path)
+        return
+    os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, *, overwrite: bool = True, suffix: str = "") -> Iterator[str]:
+    """``with atomic_path(out) as tmp:`` write the whole file to ``tmp``; on a clean exit it
+    is published as ``out`` (:func:`publish`), on an exception it is removed."""
+    tmp = temp_beside(path, suffix)
+    try:
+        yield tmp
+        publish(tmp, path, overwrite=overwrite)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_text(path: str | os.PathLike, text: str, *, overwrite: bool = True) -> None:
+    """Write a text file (UTF-8) atomically."""
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+
+
+def json_safe(obj: Any) -> Any:
+    """JSON-safe: numpy to Python, tuples to lists, non-finite floats to None."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return obj
+
+
+def json_text(obj: Any, *, indent: int | None = 1) -> str:
+    """The JSON text :func:`write_json` writes (strict JSON: no NaN or Infinity)."""
+    return json.dumps(json_safe(obj), indent=indent, allow_nan=False) + ("\n" if indent is not None else "")
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, overwrite: bool = True, indent: int = 1) -> None:
+    """Write ``obj`` as strict JSON, atomically (see :func:`json_safe`)."""
+    write_text(path, json_text(obj, indent=indent), overwrite=overwrite)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (provenance: which dataset a result came from)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
