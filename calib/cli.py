@@ -48,15 +48,16 @@ def _user_errors(fn):
         from pirnet.network import GridError
         from pirnet.pirnet_model import CheckpointError
 
-        from calib.data.dataset import DatasetError
-        from calib.diagnosis.files import PhysicsFileError
         from calib.config.loader import ProcedureError
+        from calib.data.dataset import DatasetError
+        from calib.data.files import OutputError
         from calib.data.subsets import SubsetError
+        from calib.diagnosis.files import PhysicsFileError
 
         try:
             return fn(*a, **kw)
         except (DatasetError, ProcedureError, UserError, CheckpointError, SubsetError, GridError,
-                PhysicsFileError) as e:
+                PhysicsFileError, OutputError) as e:
             console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
 
