@@ -10,9 +10,9 @@ field the network reads (``pirnet.dipole.dipole_field_torch``), the field scalin
 network branches and the output scaling; the base brings its own. float64 by default.
 
 Checkpoints are a plain dict — ``{"format", "state_dict": {name: tensor}, "meta_json"}`` —
-saved with ``torch.save`` (atomically: temp file beside the target, then ``os.replace``) and
-loaded with ``torch.load(weights_only=True)``: no pickled classes, so a checkpoint cannot run
-code. ``meta_json`` holds the array geometry, the magnet, the scaling, the network config,
+saved with ``torch.save`` to the path given (the ``calib`` commands give a temporary path and
+publish it atomically, ``calib.data.files.atomic_path``) and loaded with
+``torch.load(weights_only=True)``: no pickled classes, so a checkpoint cannot run code. ``meta_json`` holds the array geometry, the magnet, the scaling, the network config,
 the training config and logs, the sha256 of the data used and the software versions.
 :func:`check_compatible` refuses (:class:`CheckpointError`, one line) a model used with
 another array (sensor positions > 1e-6 m apart, other grid shape or sensor rotations) or
@@ -25,7 +25,6 @@ import copy
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -119,7 +118,9 @@ def software_versions() -> dict:
 
 def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, *, kind: str, net_config: NetConfig,
                     scaling: Scaling, array: SensorArray, magnet: MagnetSpec, meta: dict | None = None) -> str:
-    """Write weights + metadata atomically; returns the path."""
+    """Write weights + metadata to ``path`` as given (no temporary file, no folder made: a
+    caller that must never leave a half-written checkpoint under its name writes to a
+    temporary path and publishes it); returns the path."""
     path = os.fspath(path)
     info = dict(meta or {})
     info.update({
@@ -132,20 +133,7 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, *, kind: str,
     })
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
     obj = {"format": FORMAT, "state_dict": state, "meta_json": json.dumps(info, allow_nan=True)}
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 → the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    torch.save(obj, path)
     return path
 
 

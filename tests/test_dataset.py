@@ -1,4 +1,4 @@
-"""Tests for calib.data.dataset: the pirnet-calib/1 reader, validator and writers."""
+"""Tests for the pirnet-calib/1 reader, validator and writers (calib.data: dataset, validate, writer)."""
 
 from __future__ import annotations
 
@@ -9,17 +9,13 @@ import h5py
 import numpy as np
 import pytest
 
-from calib.data.dataset import (
-    SCHEMA,
-    Dataset,
-    DatasetError,
-    DatasetWriter,
-    IncompleteDataWarning,
-    read_dataset,
-    validate_file,
-    write_dataset,
-)
+from calib.data.dataset import Dataset, DatasetError, IncompleteDataWarning, read_dataset, validate_file
+from calib.data.frames import prepare_frames
+from calib.data.schema import CONFIG, LAYOUT, SCHEMA, entry, sizes_of
+from calib.data.writer import DatasetWriter, write_dataset
 from pirnet.geometry import MagnetSpec, SensorArray
+
+from helpers import random_poses
 
 S = 4  # samples per configuration
 ROWS, COLS = 2, 3
@@ -43,15 +39,13 @@ def make_array() -> SensorArray:
 MAGNET = MagnetSpec.paper_ring()
 
 
-def unit_pose(rng: np.random.Generator) -> np.ndarray:
-    u = rng.normal(size=3)
-    return np.concatenate([rng.uniform(-0.02, 0.02, 3) + [0, 0, 0.08], u / np.linalg.norm(u)])
+WORKSPACE = {"xy": (-0.02, 0.02), "z": (0.06, 0.10)}  # poses only stored and read back
 
 
 def config_data(i: int) -> dict:
     rng = np.random.default_rng(100 + i)
     return dict(
-        pose=unit_pose(rng),
+        pose=random_poses(rng, 1, **WORKSPACE)[0],
         B=rng.normal(scale=1e-5, size=(S, N, 3)),
         t=10.0 * i + np.arange(S) * 0.01,
         valid=rng.random(S) > 0.2,
@@ -87,7 +81,7 @@ def write_run(path, n: int = 3, *, background: bool = True, stream: bool = True)
             w.write_background(np.full((5, N, 3), 3e-6), 100 + np.arange(5) * 0.1)
         if stream:
             rng = np.random.default_rng(7)
-            poses = np.stack([unit_pose(rng) for _ in range(4)])
+            poses = random_poses(rng, 4, **WORKSPACE)
             w.write_stream(rng.normal(size=(10, N, 3)) * 1e-5, np.arange(10) * 0.01,
                            pose=poses, pose_t=np.arange(4) * 0.025)
         w.set_attr("bench", "bench-2")
@@ -162,6 +156,47 @@ def test_round_trip_preserves_everything(run_file, tmp_path):
     assert ds2.magnet == ds.magnet
     with h5py.File(copy) as f:  # one configuration per chunk, resizable along C
         assert f["configs/B"].chunks == (1, S, N, 3) and f["configs/B"].maxshape[0] is None
+
+
+def test_written_file_follows_the_declared_layout(run_file):
+    """Every dataset the writer puts in a file (but the project's own extras) is a line of
+    LAYOUT, with its number of dimensions, its sizes and a type the reader accepts."""
+    sizes = {"C": 3, "S": S, "N": N, "K": 2, "F": 10, "G": 4}
+    seen = set()
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset) and name not in ("configs/coil_A", "configs/pattern"):
+            e = entry("/" + name)  # StopIteration: a dataset the table does not declare
+            seen.add(e.path)
+            here = dict(sizes, S=5) if e.group == "background" else sizes  # captures of 5
+            assert obj.shape == sizes_of(e.shape, **here) and obj.dtype.kind in e.kinds, name
+
+    with h5py.File(run_file) as f:
+        f.visititems(visit)
+    declared = {e.path for e in LAYOUT if e.kind == "dataset"}
+    assert seen == declared  # write_run records every optional dataset: all of them are there
+    assert {e.name for e in CONFIG} == {"pose", "B", "t", "valid", "pose_std", "temperature", "tcp"}
+
+
+def test_take_slices_every_per_configuration_dataset(run_file):
+    ds = read_dataset(run_file)
+    sub = ds.take([2, 0])
+    for e in CONFIG:
+        np.testing.assert_array_equal(getattr(sub, e.name), getattr(ds, e.name)[[2, 0]])
+    np.testing.assert_array_equal(sub.extras["pattern"], ds.extras["pattern"][[2, 0]])
+    assert sub.background_B is ds.background_B and sub.stream is ds.stream
+    assert sub.attrs["configs_taken"] == [2, 0] and "configs_taken" not in ds.attrs
+    with pytest.raises(IndexError):
+        ds.take([3])
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    write_run(tmp_path / "run.h5", 1)
+    write_dataset(tmp_path / "copy.h5", read_dataset(tmp_path / "run.h5"))
+    for name in ("run.h5", "copy.h5"):  # not the 0600 of a private temp file
+        assert os.stat(tmp_path / name).st_mode & 0o777 == 0o666 & ~umask
 
 
 def test_minimal_file_identity_rotations_no_optionals(tmp_path):
@@ -284,7 +319,9 @@ def test_nan_marked_invalid_is_accepted(run_file):
         f["configs/valid"][1, 2] = False
     ds = read_dataset(run_file)
     assert np.isnan(ds.B[1, 2, 0, 0])
-    assert np.isfinite(ds.burst_mean()).all()
+    fr = prepare_frames(ds)
+    assert np.isfinite(fr.B).all() and fr.valid.all()
+    assert (fr.count[1] == ds.valid[1].sum()).all()
 
 
 def test_minor_version_is_accepted(run_file):
@@ -412,25 +449,3 @@ def test_resume_refuses_mismatched_array_magnet_or_samples(run_file):
         DatasetWriter(run_file, array=make_array(), magnet=MAGNET, n_samples=S + 1, source="sim",
                       resume=True)
     assert read_dataset(run_file).n_configs == 3  # the file is left as it was
-
-
-# ---------------------------------------------------------------------------------------
-# convenience
-# ---------------------------------------------------------------------------------------
-
-
-def test_burst_mean_excludes_invalid_samples():
-    rng = np.random.default_rng(0)
-    B = rng.normal(size=(3, 5, 2, 3))
-    valid = np.ones((3, 5), dtype=bool)
-    valid[0, [1, 3]] = False
-    B[0, 1] = 1e3  # outlier excluded
-    B[0, 3] = np.nan  # NaN excluded
-    valid[2] = False  # no valid sample at all
-    ds = Dataset(path=None, attrs={}, array=SensorArray.grid(1, 2), magnet=MAGNET,
-                 pose=np.zeros((3, 6)), B=B, t=np.zeros((3, 5)), valid=valid)
-    m = ds.burst_mean()
-    assert m.shape == (3, 2, 3)
-    np.testing.assert_allclose(m[0], B[0, [0, 2, 4]].mean(axis=0))
-    np.testing.assert_allclose(m[1], B[1].mean(axis=0))
-    assert np.isnan(m[2]).all()

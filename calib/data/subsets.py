@@ -22,13 +22,14 @@ fraction, validation share and seed, and the sorted train and validation indices
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from calib.data.files import sha256_file, write_json
 
 SCHEMA = "pirnet-subset/1"
 STRATEGIES = ("random", "spread")
@@ -56,14 +57,6 @@ class Subset:
 
     def to_dict(self) -> dict:
         return {"schema": SCHEMA, **asdict(self)}
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def normalized_poses(poses: np.ndarray) -> np.ndarray:
@@ -134,11 +127,9 @@ def select_dataset(path: str | os.PathLike, fraction: float, strategy: str = "sp
 
 
 def write_subset(path: str | os.PathLike, sub: Subset) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(sub.to_dict(), indent=1) + "\n")
-    os.replace(tmp, path)
+    """Write the subset's ``pirnet-subset/1`` JSON atomically (its folder is made if needed)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, sub.to_dict())
 
 
 def read_subset(path: str | os.PathLike) -> Subset:

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
-from pirnet.augmented import REGISTRATION_EFFECTS, Physics
+from pirnet.augmented import Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 
+from calib.data.files import json_safe, write_json, write_text
 from calib.diagnosis.engine import DiagnosisResult
 from calib.diagnosis.report import render
 
@@ -20,30 +20,6 @@ PHYSICS_SCHEMA = "pirnet-physics/1"
 
 class PhysicsFileError(Exception):
     """A physics.json that cannot be used (with this dataset); one line."""
-
-
-def clean(obj):
-    """JSON-safe: numpy to Python, non-finite floats to None."""
-    if isinstance(obj, dict):
-        return {str(k): clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return clean(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _fingerprint(array: SensorArray, magnet: MagnetSpec) -> dict:
@@ -78,16 +54,16 @@ def physics_document(res: DiagnosisResult) -> dict:
         doc["tracker_body_to_magnet_correction"] = {
             **reg, "meaning": "add to [tracker.body_to_magnet] of the bench config (body frame): the "
                               "magnet's real centre offset and magnetic axis found by the diagnosis"}
-    return clean(doc)
+    return json_safe(doc)
 
 
 def write_outputs(res: DiagnosisResult, out: Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = {"diagnosis": out / "diagnosis.json", "physics": out / "physics.json",
              "report": out / "report.html"}
-    _atomic_write(paths["diagnosis"], json.dumps(clean(res.report), indent=1) + "\n")
-    _atomic_write(paths["physics"], json.dumps(physics_document(res), indent=1) + "\n")
-    _atomic_write(paths["report"], render(res))
+    write_json(paths["diagnosis"], res.report)
+    write_json(paths["physics"], physics_document(res))
+    write_text(paths["report"], render(res))
     return paths
 
 
@@ -129,4 +105,4 @@ def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec) -> Ph
         raise PhysicsFileError(f"{path}: {e}") from None
 
 
-__all__ = ["write_outputs", "load_physics", "fitted_on_configs", "PhysicsFileError", "REGISTRATION_EFFECTS"]
+__all__ = ["write_outputs", "load_physics", "fitted_on_configs", "PhysicsFileError"]

@@ -1,0 +1,581 @@
+"""Checking an open ``pirnet-calib/1`` file against the format, listing every problem.
+
+:func:`inspect_file` runs one check per part of the format (root attributes, array, magnet,
+configurations, background, stream) and returns every problem found, one line each
+(``<file>: <HDF5 path>: <what is wrong>``; an attribute is ``<object>@<name>``), the notes
+about an interrupted run whose incomplete rows were ignored, and the parts it could load.
+The datasets' shapes and types come from :data:`calib.data.schema.LAYOUT`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import h5py
+import numpy as np
+
+from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
+
+from calib.data.schema import (
+    AXIS_TOL,
+    CONFIG,
+    CONFIG_NAMES,
+    KNOWN_MAJORS,
+    MAGNET_ATTRS,
+    MAGNET_DIMS,
+    N_COMPLETE,
+    ROOT_IDS,
+    ROTATION_TOL,
+    SCHEMA,
+    SCHEMA_RE,
+    SOURCES,
+    Entry,
+    axis_errors,
+    entry,
+    shape_text,
+    sizes_of,
+    unmarked_nonfinite,
+)
+from calib.messages import one_line
+
+_MISSING = object()
+
+
+def attr_value(value: Any) -> Any:
+    """HDF5 attribute value -> plain Python (str, int, float, bool) or ndarray."""
+    if isinstance(value, (bytes, np.bytes_)):
+        return bytes(value).decode("utf-8", errors="replace")
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "SO" and value.ndim == 0:
+            return attr_value(value[()])
+        if value.dtype.kind == "O":
+            return [attr_value(v) for v in value.tolist()]
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@dataclass
+class Findings:
+    """What checking a file found: ``problems`` (empty: valid), ``notes`` on ignored rows of an
+    interrupted run, and the ``parts`` loaded (complete only when there are no problems)."""
+
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    parts: dict[str, Any] = field(default_factory=dict)
+
+
+class _File:
+    """The open file under check, with the helpers every check uses to look and to report."""
+
+    def __init__(self, name: str, f: h5py.File) -> None:
+        self.name = name
+        self.f = f
+        self.found = Findings()
+        self.where = "/"  # where a low-level read error would be
+        self.N: int | None = None  # sensors, from /array/positions
+
+    @property
+    def parts(self) -> dict[str, Any]:
+        return self.found.parts
+
+    def bad(self, where: str, what: str) -> None:
+        self.found.problems.append(one_line(f"{self.name}: {where}: {what}"))
+
+    def note(self, where: str, what: str) -> None:
+        self.found.notes.append(one_line(f"{self.name}: {where}: {what}"))
+
+    @staticmethod
+    def attr(obj: Any, key: str) -> Any:
+        return attr_value(obj.attrs[key]) if key in obj.attrs else _MISSING
+
+    def group(self, path: str) -> h5py.Group | None:
+        e = entry(path)
+        if e.group not in self.f:
+            if e.required:
+                self.bad(path, "missing (required group)")
+            return None
+        obj = self.f[e.group]
+        if not isinstance(obj, h5py.Group):
+            self.bad(path, "is a dataset, expected a group")
+            return None
+        return obj
+
+    def dataset(self, grp: h5py.Group, e: Entry, desc: str | None = None) -> h5py.Dataset | None:
+        """The dataset of table entry ``e`` when it is there with the right type and number of
+        dimensions (``desc``, the expected shape for the message: the table's, N filled in)."""
+        self.where = e.path
+        if e.name not in grp:
+            if e.required:
+                self.bad(e.path, "missing (required dataset)")
+            return None
+        obj = grp[e.name]
+        if not isinstance(obj, h5py.Dataset):
+            self.bad(e.path, "is a group, expected a dataset")
+            return None
+        if obj.dtype.kind not in e.kinds:
+            want = {"f": "floating-point", "fiu": "numeric", "biu": "bool"}[e.kinds]
+            self.bad(e.path, f"dtype {obj.dtype} is not {want}")
+            return None
+        if obj.ndim != len(e.shape):
+            desc = shape_text(e.shape, N=self.N) if desc is None else desc
+            self.bad(e.path, f"has shape {obj.shape}, expected {len(e.shape)} dimensions {desc}")
+            return None
+        return obj
+
+    def n_complete(self, obj: Any, where: str, length: int, what: str) -> int | None:
+        """The object's ``n_complete`` attribute checked against the dataset length, or None."""
+        v = self.attr(obj, N_COMPLETE)
+        if v is _MISSING:
+            return None
+        if not _is_int(v) or v < 0:
+            self.bad(f"{where}@{N_COMPLETE}", f"must be a non-negative integer, got {v!r}")
+            return None
+        if v > length:
+            self.bad(f"{where}@{N_COMPLETE}", f"is {v} but {what} has only {length} rows")
+            return None
+        return v
+
+    def axes_ok(self, pose: np.ndarray, where: str) -> bool:
+        badi = axis_errors(pose)
+        if badi.size:
+            i = int(badi[0])
+            self.bad(where, f"axis of row {i} has norm {np.linalg.norm(pose[i, 3:6]):.9g}, "
+                            f"not 1 within {AXIS_TOL:g} ({badi.size} such rows)")
+            return False
+        return True
+
+
+def read_as(e: Entry, values: Any) -> np.ndarray:
+    """Values of a dataset (already checked against ``e``) as the reader returns them."""
+    if e.type == "float":
+        return np.asarray(values)
+    return np.asarray(values, dtype=bool if e.type == "bool" else np.float64)
+
+
+# --------------------------------------------------------------------------------------
+# root and array
+# --------------------------------------------------------------------------------------
+
+
+def check_root(c: _File) -> bool:
+    """The root attributes; False when the schema is not one this reader can check further."""
+    f = c.f
+    schema = c.attr(f, "schema")
+    if schema is _MISSING:
+        c.bad("/@schema", f"missing attribute 'schema' (expected {SCHEMA!r})")
+    elif not isinstance(schema, str) or not SCHEMA_RE.match(schema):
+        c.bad("/@schema", f"{schema!r} is not a pirnet-calib schema (expected {SCHEMA!r})")
+        return False
+    else:
+        major = int(SCHEMA_RE.match(schema).group(1))
+        if major not in KNOWN_MAJORS:
+            c.bad("/@schema", f"unsupported major version {major} in {schema!r} "
+                              f"(this reader knows {SCHEMA!r})")
+            return False
+    created = c.attr(f, "created")
+    if created is _MISSING:
+        c.bad("/@created", "missing attribute 'created' (ISO-8601 UTC)")
+    elif not isinstance(created, str) or not created:
+        c.bad("/@created", f"must be an ISO-8601 string, got {created!r}")
+    source = c.attr(f, "source")
+    if source is _MISSING:
+        c.bad("/@source", f"missing attribute 'source' (one of {', '.join(SOURCES)})")
+    elif source not in SOURCES:
+        c.bad("/@source", f"{source!r} is not one of {', '.join(SOURCES)}")
+    for key in ROOT_IDS:
+        v = c.attr(f, key)
+        if v is not _MISSING and not isinstance(v, str):
+            c.bad(f"/@{key}", f"must be a string, got {v!r}")
+    c.parts["attrs"] = {k: attr_value(f.attrs[k]) for k in f.attrs if k != N_COMPLETE}
+    return True
+
+
+def _positions(c: _File, g: h5py.Group) -> np.ndarray | None:
+    e = entry("/array/positions")
+    pos = c.dataset(g, e)
+    if pos is None:
+        return None
+    if pos.shape[1] != 3 or pos.shape[0] < 1:
+        c.bad(e.path, f"has shape {pos.shape}, expected (N, 3) with N >= 1")
+        return None
+    pos = read_as(e, pos[()])
+    if not np.isfinite(pos).all():
+        c.bad(e.path, "contains non-finite values")
+        return None
+    return pos
+
+
+def _rotations(c: _File, g: h5py.Group, N: int) -> tuple[bool, np.ndarray | None]:
+    e = entry("/array/rotations")
+    rot = c.dataset(g, e)
+    if rot is None:
+        return e.name not in g, None
+    if rot.shape != (N, 3, 3):
+        c.bad(e.path, f"has shape {rot.shape}, expected {shape_text(e.shape, N=N)}")
+        return False, None
+    rot = read_as(e, rot[()])
+    if not np.isfinite(rot).all():
+        c.bad(e.path, "contains non-finite values")
+        return False, rot
+    err = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    badi = np.flatnonzero((err > ROTATION_TOL) | (np.linalg.det(rot) <= 0))
+    if badi.size:
+        c.bad(e.path, f"matrix {badi[0]} is not a proper rotation ({badi.size} such matrices)")
+        return False, rot
+    return True, rot
+
+
+def _grid_shape(c: _File, g: h5py.Group, N: int) -> tuple[bool, tuple[int, int] | None]:
+    grid = c.attr(g, "grid_shape")
+    if grid is _MISSING:
+        return True, None
+    arr = np.asarray(grid)
+    if (arr.shape != (2,) or arr.dtype.kind not in "iuf" or not np.all(np.isfinite(arr))
+            or not np.all(arr == np.round(arr)) or not np.all(arr > 0)):
+        c.bad("/array@grid_shape", f"must be a pair of positive integers, got {grid!r}")
+        return False, None
+    rows, cols = int(arr[0]), int(arr[1])
+    if rows * cols != N:
+        c.bad("/array@grid_shape", f"{rows} x {cols} = {rows * cols} "
+                                   f"but /array/positions has N = {N} sensors")
+        return False, (rows, cols)
+    return True, (rows, cols)
+
+
+def check_array(c: _File) -> None:
+    g = c.group("/array")
+    if g is None:
+        return
+    pos = _positions(c, g)
+    if pos is None:
+        return
+    N = c.N = pos.shape[0]
+    ok_rot, rot = _rotations(c, g, N)
+    ok_grid, grid = _grid_shape(c, g, N)
+    ok = ok_rot and ok_grid
+    model = c.attr(g, "sensor_model")
+    if model is _MISSING:
+        model = None
+    elif not isinstance(model, str):
+        c.bad("/array@sensor_model", f"must be a string, got {model!r}")
+        ok = False
+    scales = {}
+    for key in ("full_scale_T", "lsb_T"):
+        v = c.attr(g, key)
+        if v is _MISSING:
+            scales[key] = None
+        elif not _is_real(v) or v <= 0:
+            c.bad(f"/array@{key}", f"must be a positive finite number of tesla, got {v!r}")
+            ok = False
+        else:
+            scales[key] = float(v)
+    if ok:
+        try:
+            c.parts["array"] = SensorArray(positions=pos, rotations=rot, grid_shape=grid,
+                                           sensor_model=model, **scales)
+        except ValueError as e:
+            c.bad("/array", str(e))
+
+
+# --------------------------------------------------------------------------------------
+# magnet
+# --------------------------------------------------------------------------------------
+
+
+def _magnet_dims(c: _File, g: h5py.Group, shape: Any, kw: dict) -> bool:
+    ok = True
+    needs_dims = shape in ("ring", "cylinder", "stack")
+    for key in MAGNET_DIMS:
+        v = c.attr(g, key)
+        if v is _MISSING:
+            if needs_dims:
+                c.bad(f"/magnet@{key}", f"missing attribute {key!r} (required for a {shape})")
+                ok = False
+        elif not _is_real(v) or v < 0 or (v == 0 and key != "inner_diameter_m"):
+            c.bad(f"/magnet@{key}", f"must be a positive finite length in metres, got {v!r}")
+            ok = False
+        else:
+            kw[key] = float(v)
+    if needs_dims and "inner_diameter_m" not in kw and ok:
+        kw["inner_diameter_m"] = 0.0
+    return ok
+
+
+def _positive(c: _File, g: h5py.Group, key: str, kw: dict, *, required: str = "") -> bool:
+    """A positive finite number attribute into ``kw``; ``required`` says why it must be there."""
+    v = c.attr(g, key)
+    if v is _MISSING:
+        if required:
+            c.bad(f"/magnet@{key}", f"missing attribute {key!r} ({required})")
+        return not required
+    if not _is_real(v) or v <= 0:
+        c.bad(f"/magnet@{key}", f"must be a positive finite number, got {v!r}")
+        return False
+    kw[key] = float(v)
+    return True
+
+
+def check_magnet(c: _File) -> None:
+    g = c.group("/magnet")
+    if g is None:
+        return
+    ok = True
+    shape = c.attr(g, "shape")
+    if shape is _MISSING:
+        c.bad("/magnet@shape", f"missing attribute 'shape' (one of {', '.join(MAGNET_SHAPES)})")
+        ok = False
+    elif shape not in MAGNET_SHAPES:
+        c.bad("/magnet@shape", f"{shape!r} is not one of {', '.join(MAGNET_SHAPES)}")
+        ok = False
+    kw: dict[str, Any] = {}
+    ok &= _magnet_dims(c, g, shape, kw)
+    count = c.attr(g, "count")
+    if count is not _MISSING:
+        if (not _is_int(count) and not (_is_real(count) and float(count).is_integer())) \
+                or int(count) < 1:
+            c.bad("/magnet@count", f"must be a positive integer, got {count!r}")
+            ok = False
+        else:
+            kw["count"] = int(count)
+    grade = c.attr(g, "grade")
+    if grade is _MISSING:
+        kw["grade"] = None
+    elif not isinstance(grade, str):
+        c.bad("/magnet@grade", f"must be a string, got {grade!r}")
+        ok = False
+    else:
+        kw["grade"] = grade
+    ok &= _positive(c, g, "remanence_T", kw)
+    ok &= _positive(c, g, "moment_Am2", kw, required="required, A·m²")
+    extras = {k: attr_value(g.attrs[k]) for k in g.attrs if k not in MAGNET_ATTRS}
+    if ok:
+        try:
+            c.parts["magnet"] = MagnetSpec(shape=shape, extras=extras, **kw)
+        except ValueError as e:
+            c.bad("/magnet", str(e))
+
+
+# --------------------------------------------------------------------------------------
+# configurations
+# --------------------------------------------------------------------------------------
+
+
+def _readings(c: _File, g: h5py.Group) -> h5py.Dataset | None:
+    """/configs/B when its shape is (C, S, N, 3) with S >= 1 and N from the array."""
+    e = entry("/configs/B")
+    B = c.dataset(g, e, desc=shape_text(e.shape))
+    if B is None:
+        return None
+    if B.shape[3] != 3 or (c.N is not None and B.shape[2] != c.N):
+        c.bad(e.path, f"has shape {B.shape}, expected {shape_text(e.shape, N=c.N)}"
+              + (" with N from /array/positions" if c.N is not None else ""))
+        return None
+    if B.shape[1] < 1:
+        c.bad(e.path, f"has shape {B.shape}: no samples per configuration (S = 0)")
+        return None
+    return B
+
+
+def _config_rows(c: _File, g: h5py.Group, e: Entry, C: int, S: int,
+                 nc: int | None) -> np.ndarray | None:
+    """The first C rows of per-configuration dataset ``e``, checked against the table."""
+    tail_txt = shape_text(e.shape, C=C, S=S) + (" with C, S from /configs/B" if "S" in e.shape else "")
+    ds = c.dataset(g, e, desc=tail_txt)
+    if ds is None:
+        return None
+    n = ds.shape[0]
+    if nc is None and n != C:
+        c.bad(e.path, f"{n} rows but /configs/B has {C} configurations")
+        return None
+    if nc is not None and n < C:
+        c.bad(e.path, f"{n} rows but n_complete is {C} configurations")
+        return None
+    if tuple(ds.shape[1:]) != sizes_of(e.tail, S=S):
+        c.bad(e.path, f"has shape {ds.shape}, expected {tail_txt}")
+        return None
+    arr = ds[:C]
+    if e.type == "bool" and arr.dtype.kind != "b" and arr.size and not np.isin(arr, (0, 1)).all():
+        c.bad(e.path, "must be boolean (0/1)")
+        return None
+    return read_as(e, arr)
+
+
+def _config_extras(c: _File, g: h5py.Group, C: int, longest: int,
+                   nc: int | None) -> dict[str, np.ndarray]:
+    """The project's own datasets in /configs: per configuration when they have C rows."""
+    extras: dict[str, np.ndarray] = {}
+    for key in g:
+        obj = g[key]
+        if key in CONFIG_NAMES or not isinstance(obj, h5py.Dataset):
+            continue
+        c.where = f"/configs/{key}"
+        if obj.ndim >= 1 and C <= obj.shape[0] <= longest and (nc is not None or obj.shape[0] == C):
+            extras[key] = obj[:C]
+        else:
+            extras[key] = obj[()]
+    return extras
+
+
+def check_configs(c: _File) -> None:
+    g = c.group("/configs")
+    if g is None:
+        return
+    B = _readings(c, g)
+    if B is None:
+        return
+    raw_C, S = B.shape[0], B.shape[1]
+    nc = c.n_complete(c.f, "/", raw_C, "/configs/B")
+    if nc is None and N_COMPLETE in c.f.attrs:
+        return  # n_complete itself is broken; already reported
+    C = raw_C if nc is None else nc
+    parts: dict[str, Any] = {}
+    ok = True
+    for e in CONFIG:
+        if e.name == "B":
+            continue
+        arr = _config_rows(c, g, e, C, S, nc)
+        if arr is None:
+            ok = ok and e.name not in g and not e.required
+        else:
+            parts[e.name] = arr
+    if not ok:
+        return
+    pose = parts["pose"]
+    if not np.isfinite(pose).all():
+        i = int(np.flatnonzero(~np.isfinite(pose).all(axis=1))[0])
+        c.bad("/configs/pose", f"non-finite value in configuration {i}")
+        ok = False
+    else:
+        c.axes_ok(pose, "/configs/pose")
+    c.where = "/configs/B"
+    Bv = B[:C]
+    valid = parts.get("valid")
+    unmarked = unmarked_nonfinite(Bv, valid)
+    if unmarked.any():
+        i, s = (int(x) for x in np.argwhere(unmarked)[0])
+        how = ("no /configs/valid marks it invalid" if valid is None
+               else "not marked invalid in /configs/valid")
+        c.bad("/configs/B", f"non-finite reading at configuration {i}, sample {s}: {how} "
+                            f"({int(unmarked.sum())} such readings)")
+        ok = False
+    longest = max([raw_C] + [g[e.name].shape[0] for e in CONFIG if e.name in parts])
+    extras = _config_extras(c, g, C, longest, nc)
+    if nc is not None and longest > C:
+        c.note("/configs", f"{longest - C} incomplete configuration(s) after "
+                           f"n_complete = {C} ignored (interrupted run)")
+    if ok:
+        parts["B"] = read_as(entry("/configs/B"), Bv)
+        parts["extras"] = extras
+        c.parts["configs"] = parts
+
+
+# --------------------------------------------------------------------------------------
+# background and stream
+# --------------------------------------------------------------------------------------
+
+
+def check_background(c: _File) -> None:
+    g = c.group("/background")
+    if g is None:
+        return
+    eB, et = entry("/background/B"), entry("/background/t")
+    B, t = c.dataset(g, eB), c.dataset(g, et)
+    if B is None or t is None:
+        return
+    if B.shape[3] != 3 or (c.N is not None and B.shape[2] != c.N):
+        c.bad(eB.path, f"has shape {B.shape}, expected {shape_text(eB.shape, N=c.N)}")
+        return
+    nc = c.n_complete(g, "/background", min(B.shape[0], t.shape[0]), "/background/B or t")
+    if nc is None and N_COMPLETE in g.attrs:
+        return
+    K = B.shape[0] if nc is None else nc
+    if (nc is None and t.shape[0] != K) or t.shape[1] != B.shape[1]:
+        c.bad(et.path, f"has shape {t.shape}, expected ({K}, {B.shape[1]}) from /background/B")
+        return
+    Bv, tv = read_as(eB, B[:K]), read_as(et, t[:K])
+    if not np.isfinite(Bv).all():
+        k, s = (int(x) for x in np.argwhere(~np.isfinite(Bv).all(axis=(2, 3)))[0])
+        c.bad(eB.path, f"non-finite reading at capture {k}, sample {s}")
+        return
+    if nc is not None and max(B.shape[0], t.shape[0]) > K:
+        c.note("/background", f"incomplete capture after n_complete = {K} ignored (interrupted run)")
+    c.parts["background"] = (Bv, tv)
+
+
+def _stream_readings(c: _File, g: h5py.Group, out: dict) -> bool:
+    eB, et = entry("/stream/B"), entry("/stream/t")
+    B, t = c.dataset(g, eB), c.dataset(g, et)
+    if B is None or t is None:
+        return False
+    if B.shape[2] != 3 or (c.N is not None and B.shape[1] != c.N):
+        c.bad(eB.path, f"has shape {B.shape}, expected {shape_text(eB.shape, N=c.N)}")
+        return False
+    if t.shape[0] != B.shape[0]:
+        c.bad(et.path, f"{t.shape[0]} rows but /stream/B has {B.shape[0]} frames")
+        return False
+    out["B"], out["t"] = read_as(eB, B[()]), read_as(et, t[()])
+    if not np.isfinite(out["B"]).all():
+        i = int(np.flatnonzero(~np.isfinite(out["B"]).all(axis=(1, 2)))[0])
+        c.bad(eB.path, f"non-finite reading in frame {i}")
+        return False
+    return True
+
+
+def _stream_poses(c: _File, g: h5py.Group, out: dict) -> bool:
+    ep, et = entry("/stream/pose"), entry("/stream/pose_t")
+    if (ep.name in g) != (et.name in g):
+        missing = et if ep.name in g else ep
+        c.bad(missing.path, "missing: /stream/pose and /stream/pose_t go together")
+        return False
+    if ep.name not in g:
+        return True
+    pose, pt = c.dataset(g, ep), c.dataset(g, et)
+    if pose is None or pt is None:
+        return False
+    if pose.shape[1] != 6:
+        c.bad(ep.path, f"has shape {pose.shape}, expected {shape_text(ep.shape)}")
+        return False
+    if pt.shape[0] != pose.shape[0]:
+        c.bad(et.path, f"{pt.shape[0]} rows but /stream/pose has {pose.shape[0]}")
+        return False
+    p = read_as(ep, pose[()])
+    out["pose"], out["pose_t"] = p, read_as(et, pt[()])
+    if not np.isfinite(p).all():
+        c.bad(ep.path, "contains non-finite values")
+        return False
+    return c.axes_ok(p, ep.path)
+
+
+def check_stream(c: _File) -> None:
+    g = c.group("/stream")
+    if g is None:
+        return
+    out: dict[str, np.ndarray] = {}
+    ok = _stream_readings(c, g, out)
+    ok = _stream_poses(c, g, out) and ok
+    if ok:
+        c.parts["stream"] = out
+
+
+def inspect_file(name: str, f: h5py.File) -> Findings:
+    """Every problem of the open file ``f`` (named ``name`` in the messages), and its parts."""
+    c = _File(name, f)
+    try:
+        if check_root(c):
+            for check in (check_array, check_magnet, check_configs, check_background, check_stream):
+                check(c)
+    except Exception as e:  # anything h5py/numpy raises on a damaged file
+        c.bad(c.where, f"cannot read ({type(e).__name__}: {e})")
+    return c.found

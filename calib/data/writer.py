@@ -1,0 +1,601 @@
+"""Writing calibration datasets (``pirnet-calib/1``): configuration by configuration, resumably
+(:class:`DatasetWriter`), or a whole :class:`~calib.data.dataset.Dataset` at once
+(:func:`write_dataset`). The datasets written are those of :data:`calib.data.schema.LAYOUT`.
+
+Crash safety: every per-configuration dataset is resizable along C and chunked one
+configuration per chunk. The root attribute ``n_complete`` counts configurations whose
+datasets are *all* written; it is updated and the file flushed after each configuration.
+Rows beyond ``n_complete`` (a crash in the middle of an append) are ignored by the reader
+and truncated by a resuming writer. ``/background`` carries its own ``n_complete``. A new
+file is built beside its name and published atomically (:mod:`calib.data.files`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from datetime import datetime, timezone
+from typing import Any
+
+import h5py
+import numpy as np
+
+from calib.data.dataset import (
+    Dataset,
+    DatasetError,
+    IncompleteDataWarning,
+    load_open,
+    open_checked,
+    path_name,
+)
+from calib.data.files import OutputError, atomic_path
+from calib.data.schema import (
+    AXIS_TOL,
+    CONFIG,
+    CONFIG_NAMES,
+    MAGNET_ATTRS,
+    N_COMPLETE,
+    OPTIONAL_CONFIG,
+    SCHEMA,
+    SOURCES,
+    STREAM_TMP,
+    Entry,
+    axis_errors,
+    entries,
+    entry,
+    numpy_dtype,
+    shape_text,
+    sizes_of,
+    unmarked_nonfinite,
+)
+from calib.data.validate import inspect_file
+from pirnet.geometry import MagnetSpec, SensorArray
+
+_BACKGROUND = entries("background", "dataset")
+_STREAM = {e.name: e for e in entries("stream", "dataset")}
+
+
+def _now_iso() -> str:
+    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def _refuse_existing(path: str) -> DatasetError:
+    return DatasetError(f"{path}: /: file exists; refusing to overwrite it")
+
+
+def _attr_value(name: str, where: str, key: str, value: Any) -> Any:
+    if isinstance(value, (str, bool, int, float, np.generic, np.ndarray, bytes)):
+        return value
+    if isinstance(value, (list, tuple)):
+        return np.asarray(value)
+    raise DatasetError(f"{name}: {where}@{key}: cannot store a {type(value).__name__} as an attribute")
+
+
+def _set_attrs(name: str, obj: Any, where: str, attrs: dict) -> None:
+    for k, v in attrs.items():
+        if v is not None:
+            obj.attrs[k] = _attr_value(name, where, k, v)
+
+
+def _write_array(grp: h5py.Group, array: SensorArray) -> None:
+    grp.create_dataset("positions", data=np.asarray(array.positions, dtype=np.float64))
+    if array.rotations is not None:
+        grp.create_dataset("rotations", data=np.asarray(array.rotations, dtype=np.float64))
+    if array.grid_shape is not None:
+        grp.attrs["grid_shape"] = np.asarray(array.grid_shape, dtype=np.int64)
+    if array.sensor_model is not None:
+        grp.attrs["sensor_model"] = str(array.sensor_model)
+    for key in ("full_scale_T", "lsb_T"):
+        v = getattr(array, key)
+        if v is not None:
+            grp.attrs[key] = float(v)
+
+
+def _write_magnet(name: str, grp: h5py.Group, magnet: MagnetSpec) -> None:
+    try:
+        moment = float(magnet.nominal_moment_Am2)
+    except ValueError as e:
+        raise DatasetError(f"{name}: /magnet@moment_Am2: cannot determine the moment ({e})") from None
+    grp.attrs["shape"] = magnet.shape
+    if magnet.shape != "dipole":
+        grp.attrs["outer_diameter_m"] = float(magnet.outer_diameter_m)
+        grp.attrs["inner_diameter_m"] = float(magnet.inner_diameter_m)
+        grp.attrs["length_m"] = float(magnet.length_m)
+    grp.attrs["count"] = int(magnet.count)
+    if magnet.grade is not None:
+        grp.attrs["grade"] = str(magnet.grade)
+    if magnet.remanence_T is not None:
+        grp.attrs["remanence_T"] = float(magnet.remanence_T)
+    grp.attrs["moment_Am2"] = moment
+    _set_attrs(name, grp, "/magnet", {k: v for k, v in (magnet.extras or {}).items()
+                                      if k not in MAGNET_ATTRS})
+
+
+def _start_file(name: str, f: h5py.File, array: SensorArray, magnet: MagnetSpec,
+                attrs: dict, n_complete: int) -> h5py.Group:
+    """Root attributes, /array and /magnet of a new file; returns the empty /configs."""
+    f.attrs["schema"] = SCHEMA
+    _set_attrs(name, f, "/", attrs)
+    f.attrs[N_COMPLETE] = n_complete
+    _write_array(f.create_group("array"), array)
+    _write_magnet(name, f.create_group("magnet"), magnet)
+    return f.create_group("configs")
+
+
+def _per_config(grp: h5py.Group, key: str, tail: tuple[int, ...], dtype: Any,
+                data: np.ndarray | None = None) -> h5py.Dataset:
+    """A dataset resizable along its first axis, one row (configuration) per chunk."""
+    tail = tuple(int(x) for x in tail)
+    shape = (0,) + tail if data is None else data.shape
+    chunks = (1,) + tail if all(x > 0 for x in tail) else None
+    return grp.create_dataset(key, shape=shape, maxshape=(None,) + tail, chunks=chunks or True,
+                              dtype=dtype, data=data)
+
+
+def _store_dtype(e: Entry, arr: np.ndarray) -> np.dtype:
+    """The dtype entry ``e`` is stored with: a ``float`` one keeps a floating dtype."""
+    return numpy_dtype(e, arr.dtype if arr.dtype.kind == "f" else np.float64)
+
+
+def _check_pose(name: str, where: str, pose: Any, shape: tuple[int, ...]) -> np.ndarray:
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != shape:
+        raise DatasetError(f"{name}: {where}: pose has shape {p.shape}, expected {shape}")
+    rows = p.reshape(-1, 6)
+    if not np.isfinite(rows).all():
+        raise DatasetError(f"{name}: {where}: pose contains non-finite values")
+    badi = axis_errors(rows)
+    if badi.size:
+        i = int(badi[0])
+        raise DatasetError(f"{name}: {where}: axis {rows[i, 3:6].tolist()} has norm "
+                           f"{np.linalg.norm(rows[i, 3:6]):.9g}, not 1 within {AXIS_TOL:g}")
+    return p
+
+
+def _as(name: str, where: str, value: Any, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{name}: {where}: cannot convert to {np.dtype(dtype)} ({e})") from None
+    if arr.shape != shape:
+        raise DatasetError(f"{name}: {where}: got shape {arr.shape}, expected {shape}")
+    return arr
+
+
+def _close(a: float | None, b: float | None) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
+
+
+def _array_diffs(a: SensorArray, b: SensorArray) -> list[str]:
+    d = []
+    if a.positions.shape != b.positions.shape or not np.allclose(a.positions, b.positions,
+                                                                 rtol=0, atol=1e-12):
+        d.append("positions")
+    elif not np.allclose(a.rotation_stack, b.rotation_stack, rtol=0, atol=1e-12):
+        d.append("rotations")
+    if a.grid_shape != b.grid_shape:
+        d.append("grid_shape")
+    if a.sensor_model != b.sensor_model:
+        d.append("sensor_model")
+    d += [k for k in ("full_scale_T", "lsb_T") if not _close(getattr(a, k), getattr(b, k))]
+    return d
+
+
+def _magnet_diffs(a: MagnetSpec, b: MagnetSpec) -> list[str]:
+    d = [k for k in ("shape", "count", "grade") if getattr(a, k) != getattr(b, k)]
+    if a.shape != "dipole":
+        d += [k for k in ("outer_diameter_m", "inner_diameter_m", "length_m")
+              if not _close(getattr(a, k), getattr(b, k))]
+    if not _close(a.remanence_T, b.remanence_T):
+        d.append("remanence_T")
+    try:
+        if not _close(a.nominal_moment_Am2, b.nominal_moment_Am2):
+            d.append("moment_Am2")
+    except ValueError:
+        d.append("moment_Am2")
+    return d
+
+
+class DatasetWriter:
+    """Appends configuration by configuration; each append is flushed to disk so a crash
+    loses at most the configuration in progress; a run can be resumed.
+
+    ``optional`` names the optional per-configuration datasets this run records (a subset of
+    ``valid``, ``pose_std``, ``temperature``, ``tcp``); project-specific per-configuration
+    datasets are declared with :meth:`add_config_dataset` before the first append. A declared
+    dataset must then be given to every :meth:`append` (``valid`` defaults to all True).
+
+    ``resume=True`` reopens an existing file (or creates it when absent), checks that array,
+    magnet, source and ``n_samples`` match, truncates rows of an interrupted configuration and
+    continues at :attr:`n_written`; the file's optional datasets are used whatever
+    ``optional`` says, but asking for one the file lacks is refused. ``resume=False`` on an
+    existing file is refused unless ``overwrite=True``.
+    """
+
+    def __init__(self, path: Any, *, array: SensorArray, magnet: MagnetSpec, n_samples: int,
+                 source: str, attrs: dict | None = None, resume: bool = False,
+                 dtype: Any = np.float32, optional: set[str] | frozenset = frozenset(),
+                 overwrite: bool = False) -> None:
+        self.path = path_name(path)
+        self._name = self.path
+        self._f: h5py.File | None = None
+        if not isinstance(array, SensorArray):
+            raise TypeError("array must be a SensorArray")
+        if not isinstance(magnet, MagnetSpec):
+            raise TypeError("magnet must be a MagnetSpec")
+        if source not in SOURCES:
+            raise DatasetError(f"{self._name}: /@source: {source!r} is not one of {', '.join(SOURCES)}")
+        if int(n_samples) < 1:
+            raise DatasetError(f"{self._name}: /configs/B: n_samples must be >= 1, got {n_samples}")
+        unknown = set(optional) - set(OPTIONAL_CONFIG)
+        if unknown:
+            raise DatasetError(f"{self._name}: /configs: unknown optional dataset(s) {sorted(unknown)}; "
+                               f"allowed {list(OPTIONAL_CONFIG)} (declare others with add_config_dataset)")
+        attrs = dict(attrs or {})
+        for key in ("schema", "source", N_COMPLETE):
+            if key in attrs:
+                raise DatasetError(f"{self._name}: /@{key}: set by the writer, not through attrs")
+        self.array, self.magnet, self.S = array, magnet, int(n_samples)
+        self.N = array.n
+        self._extra: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+        exists = os.path.exists(self.path)
+        if resume and exists:
+            self._resume(source, set(optional), attrs)
+        else:
+            if exists and not overwrite:
+                raise DatasetError(f"{self._name}: /: file exists; refusing to overwrite it "
+                                   "(pass resume=True to continue the run, or overwrite=True)")
+            self._create(source, set(optional), attrs, np.dtype(dtype), overwrite=exists)
+
+    # setup -----------------------------------------------------------------------------
+    def _tail(self, e: Entry) -> tuple[int, ...]:
+        return sizes_of(e.tail, S=self.S, N=self.N)
+
+    def _create(self, source: str, optional: set[str], attrs: dict, dtype: np.dtype,
+                *, overwrite: bool) -> None:
+        if dtype.kind != "f":
+            raise DatasetError(f"{self._name}: /configs/B: dtype must be floating-point, got {dtype}")
+        root = {"created": str(attrs.pop("created", None) or _now_iso()), "source": source, **attrs}
+        try:
+            with atomic_path(self.path, overwrite=overwrite) as tmp:
+                with h5py.File(tmp, "w") as f:
+                    g = _start_file(self._name, f, self.array, self.magnet, root, 0)
+                    for e in CONFIG:
+                        if e.required or e.name in optional:
+                            _per_config(g, e.name, self._tail(e), numpy_dtype(e, dtype))
+        except OutputError:
+            raise _refuse_existing(self.path) from None
+        self._f = h5py.File(self.path, "r+")
+        self._optional = set(optional)
+        self._n = 0
+
+    def _check_resumable(self, ds: Dataset, source: str) -> None:
+        name = self._name
+        diffs = _array_diffs(ds.array, self.array)
+        if diffs:
+            raise DatasetError(f"{name}: /array: does not match the array of this run "
+                               f"(differs in {', '.join(diffs)}); refusing to resume")
+        diffs = _magnet_diffs(ds.magnet, self.magnet)
+        if diffs:
+            raise DatasetError(f"{name}: /magnet: does not match the magnet of this run "
+                               f"(differs in {', '.join(diffs)}); refusing to resume")
+        if ds.n_samples != self.S:
+            raise DatasetError(f"{name}: /configs/B: file has {ds.n_samples} samples per "
+                               f"configuration, this run {self.S}; refusing to resume")
+        if ds.attrs.get("source") != source:
+            raise DatasetError(f"{name}: /@source: file says {ds.attrs.get('source')!r}, this "
+                               f"run {source!r}; refusing to resume")
+
+    def _truncate_configs(self, g: h5py.Group, C: int) -> None:
+        """Drop rows beyond the C complete configurations; learn the file's extra datasets."""
+        longest = C
+        for key in g:
+            obj = g[key]
+            if isinstance(obj, h5py.Dataset) and obj.ndim >= 1 and obj.maxshape[0] is None:
+                longest = max(longest, obj.shape[0])
+                if key not in CONFIG_NAMES:
+                    self._extra[key] = (tuple(obj.shape[1:]), obj.dtype)
+                if obj.shape[0] > C:
+                    obj.resize(C, axis=0)
+        if longest > C:
+            warnings.warn(f"{self._name}: /configs: discarded {longest - C} incomplete "
+                          f"configuration(s) after n_complete = {C}", IncompleteDataWarning,
+                          stacklevel=4)
+
+    def _truncate_background(self, bg: h5py.Group, K: int) -> None:
+        for e in _BACKGROUND:
+            obj = bg.get(e.name)
+            if obj is not None and obj.maxshape[0] is None and obj.shape[0] > K:
+                obj.resize(K, axis=0)
+                warnings.warn(f"{self._name}: {e.path}: discarded an incomplete "
+                              f"capture after n_complete = {K}", IncompleteDataWarning,
+                              stacklevel=4)
+        if N_COMPLETE in bg.attrs:
+            bg.attrs[N_COMPLETE] = K
+
+    def _resume(self, source: str, optional: set[str], attrs: dict) -> None:
+        f = open_checked(self.path, "r+")
+        try:
+            ds = load_open(self._name, f, warn=False)
+            self._check_resumable(ds, source)
+            g = f["configs"]
+            have = {k for k in OPTIONAL_CONFIG if k in g}
+            missing = optional - have
+            if missing:
+                raise DatasetError(f"{self._name}: /configs/{sorted(missing)[0]}: not in the file; an "
+                                   "optional dataset cannot be added to a run in progress")
+            C = ds.n_configs
+            self._truncate_configs(g, C)
+            if "background" in f:
+                K = ds.background_B.shape[0] if ds.background_B is not None else 0
+                self._truncate_background(f["background"], K)
+            if STREAM_TMP in f:
+                del f[STREAM_TMP]
+            f.attrs[N_COMPLETE] = C
+            attrs.pop("created", None)
+            _set_attrs(self._name, f, "/", attrs)
+            f.flush()
+        except BaseException:
+            f.close()
+            raise
+        self._f = f
+        self._optional = have
+        self._n = C
+
+    # API -------------------------------------------------------------------------------
+    @property
+    def n_written(self) -> int:
+        """Configurations completely written so far."""
+        return self._n
+
+    def _file(self) -> h5py.File:
+        if self._f is None:
+            raise DatasetError(f"{self._name}: /: writer is closed")
+        return self._f
+
+    @property
+    def h5(self) -> h5py.File:
+        """The open file, for reading what is already written (write through the methods)."""
+        return self._file()
+
+    def add_config_dataset(self, name: str, shape_tail: tuple[int, ...] = (),
+                           dtype: Any = np.float64) -> None:
+        """Declare a project-specific per-configuration dataset ``/configs/<name>``."""
+        f = self._file()
+        where = f"/configs/{name}"
+        if not name or "/" in name or name in CONFIG_NAMES or name in f["configs"]:
+            raise DatasetError(f"{self._name}: {where}: name is taken or not allowed")
+        if self._n:
+            raise DatasetError(f"{self._name}: {where}: declare extra datasets before the first "
+                               "configuration is appended")
+        tail = tuple(int(x) for x in shape_tail)
+        _per_config(f["configs"], name, tail, np.dtype(dtype))
+        self._extra[name] = (tail, np.dtype(dtype))
+        f.flush()
+
+    def _rows(self, given: dict[str, Any], extra: dict[str, Any]) -> dict[str, np.ndarray]:
+        """One configuration's rows, checked: the table's datasets, then the extra ones."""
+        name, g = self._name, self._file()["configs"]
+        rows: dict[str, np.ndarray] = {}
+        for e in CONFIG:
+            value = given[e.name]
+            if not e.required and e.name not in self._optional:
+                if value is not None:
+                    raise DatasetError(f"{name}: {e.path}: not declared for this run "
+                                       "(pass it in optional= when creating the writer)")
+                continue
+            tail = self._tail(e)
+            if value is None and not e.required:
+                if e.name != "valid":
+                    raise DatasetError(f"{name}: {e.path}: declared for this run but not given")
+                value = np.ones(tail, dtype=bool)
+            if e.name == "pose":
+                rows[e.name] = _check_pose(name, e.path, value, tail)
+            else:
+                rows[e.name] = _as(name, e.path, value, tail, numpy_dtype(e, g["B"].dtype))
+        for key in extra:
+            if key not in self._extra:
+                raise DatasetError(f"{name}: /configs/{key}: not declared "
+                                   "(use add_config_dataset first)")
+        for key, (tail, dt) in self._extra.items():
+            if key not in extra:
+                raise DatasetError(f"{name}: /configs/{key}: declared for this run but not given")
+            rows[key] = _as(name, f"/configs/{key}", extra[key], tail, dt)
+        return rows
+
+    def append(self, pose: Any, B: Any, t: Any, *, valid: Any = None, pose_std: Any = None,
+               temperature: Any = None, tcp: Any = None, **extra: Any) -> int:
+        """Write one configuration; returns its index. B is (S, N, 3) tesla, t is (S,) s."""
+        f = self._file()
+        rows = self._rows({"pose": pose, "B": B, "t": t, "valid": valid, "pose_std": pose_std,
+                           "temperature": temperature, "tcp": tcp}, extra)
+        unmarked = unmarked_nonfinite(rows["B"], rows.get("valid"))
+        if unmarked.any():
+            s = int(np.flatnonzero(unmarked)[0])
+            raise DatasetError(f"{self._name}: /configs/B: non-finite reading at sample {s} of "
+                               f"configuration {self._n} must be marked invalid")
+        n = self._n
+        g = f["configs"]
+        for key, row in rows.items():  # a crash in here leaves n_complete at n
+            ds = g[key]
+            if ds.shape[0] != n + 1:
+                ds.resize(n + 1, axis=0)
+            ds[n] = row
+        f.attrs[N_COMPLETE] = n + 1
+        f.flush()
+        self._n = n + 1
+        return n
+
+    def write_background(self, B: Any, t: Any) -> None:
+        """Append one background capture: B (S', N, 3) tesla, t (S',) s."""
+        f = self._file()
+        name = self._name
+        Bv = np.asarray(B)
+        if Bv.ndim != 3 or Bv.shape[1:] != (self.N, 3) or Bv.shape[0] < 1:
+            raise DatasetError(f"{name}: /background/B: capture has shape {Bv.shape}, "
+                               f"expected (S, {self.N}, 3)")
+        Sb = Bv.shape[0]
+        if "background" not in f:
+            g = f.create_group("background")
+            for e in _BACKGROUND:
+                _per_config(g, e.name, sizes_of(e.tail, S=Sb, N=self.N),
+                            numpy_dtype(e, f["configs/B"].dtype))
+            g.attrs[N_COMPLETE] = 0
+        g = f["background"]
+        if g["B"].shape[1] != Sb:
+            raise DatasetError(f"{name}: /background/B: capture has {Sb} samples, earlier "
+                               f"captures {g['B'].shape[1]}")
+        given = {"B": Bv, "t": t}
+        rows = {e.name: _as(name, e.path, given[e.name], sizes_of(e.tail, S=Sb, N=self.N),
+                            numpy_dtype(e, g["B"].dtype)) for e in _BACKGROUND}
+        if not np.isfinite(rows["B"]).all():
+            raise DatasetError(f"{name}: /background/B: capture contains non-finite readings")
+        k = int(g.attrs.get(N_COMPLETE, g["B"].shape[0]))
+        for key, row in rows.items():
+            g[key].resize(k + 1, axis=0)
+            g[key][k] = row
+        g.attrs[N_COMPLETE] = k + 1
+        f.flush()
+
+    def write_stream(self, B: Any, t: Any, pose: Any = None, pose_t: Any = None) -> None:
+        """Write (or replace) the continuous recording: B (F, N, 3), t (F,), pose (G, 6),
+        pose_t (G,). The group is built aside and moved into place, so it is never half there."""
+        f = self._file()
+        name = self._name
+        Bv = np.asarray(B)
+        if Bv.ndim != 3 or Bv.shape[1:] != (self.N, 3):
+            raise DatasetError(f"{name}: /stream/B: has shape {Bv.shape}, expected (F, {self.N}, 3)")
+        F = Bv.shape[0]
+        rows = {"B": _as(name, "/stream/B", Bv, Bv.shape, f["configs/B"].dtype),
+                "t": _as(name, "/stream/t", t, (F,), numpy_dtype(_STREAM["t"]))}
+        if not np.isfinite(rows["B"]).all():
+            raise DatasetError(f"{name}: /stream/B: contains non-finite readings")
+        if (pose is None) != (pose_t is None):
+            raise DatasetError(f"{name}: /stream/pose: pose and pose_t go together")
+        if pose is not None:
+            pv = np.asarray(pose, dtype=np.float64)
+            if pv.ndim != 2 or pv.shape[1] != 6:
+                raise DatasetError(f"{name}: /stream/pose: has shape {pv.shape}, expected (G, 6)")
+            rows["pose"] = _check_pose(name, "/stream/pose", pv, pv.shape)
+            rows["pose_t"] = _as(name, "/stream/pose_t", pose_t, (pv.shape[0],),
+                                 numpy_dtype(_STREAM["pose_t"]))
+        if STREAM_TMP in f:
+            del f[STREAM_TMP]
+        g = f.create_group(STREAM_TMP)
+        for key, row in rows.items():
+            g.create_dataset(key, data=row)
+        f.flush()
+        if "stream" in f:
+            del f["stream"]
+        f.move(STREAM_TMP, "stream")
+        f.flush()
+
+    def set_attr(self, key: str, value: Any) -> None:
+        """Set a root attribute (not ``schema`` or ``n_complete``)."""
+        f = self._file()
+        if key in ("schema", N_COMPLETE):
+            raise DatasetError(f"{self._name}: /@{key}: set by the writer")
+        if key == "source" and value not in SOURCES:
+            raise DatasetError(f"{self._name}: /@source: {value!r} is not one of {', '.join(SOURCES)}")
+        f.attrs[key] = _attr_value(self._name, "/", key, value)
+        f.flush()
+
+    def close(self) -> None:
+        if self._f is not None:
+            try:
+                self._f.flush()
+            finally:
+                self._f.close()
+                self._f = None
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def _write_whole(name: str, f: h5py.File, ds: Dataset, attrs: dict, B: np.ndarray) -> None:
+    """Every group of ``ds`` into the new file ``f`` (B already floating-point)."""
+    C = B.shape[0]
+    g = _start_file(name, f, ds.array, ds.magnet, attrs, C)
+
+    def put(grp: h5py.Group, key: str, arr: np.ndarray) -> None:
+        if arr.ndim >= 1:
+            _per_config(grp, key, arr.shape[1:], arr.dtype, data=arr)
+        else:
+            grp.create_dataset(key, data=arr)
+
+    for e in CONFIG:
+        value = B if e.name == "B" else getattr(ds, e.name)
+        if value is not None:
+            value = np.asarray(value)
+            put(g, e.name, value.astype(_store_dtype(e, value), copy=False))
+    for key, value in (ds.extras or {}).items():
+        if key in CONFIG_NAMES or "/" in key:
+            raise DatasetError(f"{name}: /configs/{key}: extra name is taken or not allowed")
+        arr = np.asarray(value)
+        if arr.ndim >= 1 and arr.shape[0] == C:
+            put(g, key, arr)
+        else:
+            g.create_dataset(key, data=arr)
+    given = {"B": ds.background_B, "t": ds.background_t}
+    if any(v is not None for v in given.values()):
+        bg = f.create_group("background")
+        for e in _BACKGROUND:
+            if given[e.name] is not None:
+                value = np.asarray(given[e.name])
+                put(bg, e.name, value.astype(_store_dtype(e, value), copy=False))
+    if ds.stream is not None:
+        st = f.create_group("stream")
+        for key, value in ds.stream.items():
+            arr = np.asarray(value)
+            dt = _store_dtype(_STREAM[key], arr) if key in _STREAM else np.float64
+            st.create_dataset(key, data=arr.astype(dt, copy=False))
+
+
+def write_dataset(path: Any, ds: Dataset, *, overwrite: bool = False) -> None:
+    """Write a whole dataset at once, atomically (temp file in the same folder, then rename).
+
+    The file is validated before it replaces anything, so an invalid dataset never lands at
+    ``path``; :class:`DatasetError` then. An existing file is refused unless ``overwrite``.
+    ``schema`` is always written as :data:`~calib.data.schema.SCHEMA`; ``created`` is kept
+    from ``ds.attrs`` or set to now; ``source`` must be in ``ds.attrs``.
+    """
+    name = path_name(path)
+    path = os.fspath(path)
+    if os.path.exists(path) and not overwrite:
+        raise DatasetError(f"{name}: /: file exists; refusing to overwrite it (overwrite=True)")
+    attrs = {k: v for k, v in (ds.attrs or {}).items() if k not in ("schema", N_COMPLETE)}
+    if attrs.get("source") not in SOURCES:
+        raise DatasetError(f"{name}: /@source: {attrs.get('source')!r} is not one of {', '.join(SOURCES)}")
+    attrs["created"] = str(attrs.get("created") or _now_iso())
+    B = np.asarray(ds.B)
+    if B.ndim != 4:
+        raise DatasetError(f"{name}: /configs/B: has shape {B.shape}, expected "
+                           f"{shape_text(entry('/configs/B').shape)}")
+    if B.dtype.kind != "f":
+        B = B.astype(np.float64)
+    try:
+        with atomic_path(path, overwrite=overwrite) as tmp:
+            with h5py.File(tmp, "w") as f:
+                _write_whole(name, f, ds, attrs, B)
+            with h5py.File(tmp, "r") as f:
+                problems = inspect_file(name, f).problems
+            if problems:
+                raise DatasetError(problems[0], problems)
+    except OutputError:
+        raise _refuse_existing(path) from None
+    except DatasetError:
+        raise
+    except Exception as e:
+        raise DatasetError(f"{name}: /: cannot write dataset ({type(e).__name__}: {e})") from e
