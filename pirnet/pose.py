@@ -6,7 +6,7 @@ Conventions (see ``docs/conventions.md``):
   frame, then the unit magnetisation axis (towards the north pole). Roll about the axis is
   unobservable, so a pose carries no roll.
 * **Quaternions** are scalar-first ``(w, x, y, z)``, Hamilton product, active rotations:
-  ``quat_rotate(q, v) == quat_to_matrix(q) @ v``. ``quat_mul(a, b)`` is the rotation
+  ``quat_to_matrix(q) @ v`` rotates ``v``. ``quat_mul(a, b)`` is the rotation
   "first ``b``, then ``a``" (``R(a b) = R(a) R(b)``). scipy's ``Rotation`` is scalar-*last*
   by default; every call to it here passes ``scalar_first=True`` explicitly.
 * The **quaternion of an axis** ``u`` is the shortest-arc rotation taking ``+z`` to ``u``.
@@ -14,9 +14,12 @@ Conventions (see ``docs/conventions.md``):
   ``atan2(uy, ux)`` in ``(-pi, pi]``; radians.
 * **Rotation vectors** (axis-angle, as the UR robot reports TCP orientation): direction is
   the rotation axis, norm is the angle in radians.
+* **Rotation angles** are never taken as ``arccos`` of a dot product or of ``(trace - 1)/2``:
+  that loses half the digits near 0 and near pi. :func:`rotation_angle`,
+  :func:`quat_angle` and :func:`axis_angle_between` use ``atan2`` forms instead.
 
-All functions work on batches: the last axis holds the 3-, 4- or 6-vector (or the last two
-the 3x3 matrix), leading axes broadcast. Functions documented with "[t]" also accept
+All functions work on batches: the last axis holds the 3- or 4-vector (or the last two the
+3x3 matrix), leading axes broadcast. Functions documented with "[t]" also accept
 ``torch.Tensor`` inputs: they dispatch on type, keep dtype and device, and are
 differentiable (autograd) away from the singular sets named in each docstring. Non-tensor
 inputs go through numpy (integer input is promoted to float64). Mixing a tensor with
@@ -34,20 +37,18 @@ import sys
 import numpy as np
 
 __all__ = [
-    "split",
-    "join",
-    "normalize_axis",
     "axis_to_angles",
     "angles_to_axis",
     "axis_to_quat",
-    "quat_to_axis",
     "quat_mul",
     "quat_conj",
-    "quat_rotate",
     "quat_to_matrix",
     "matrix_to_quat",
     "quat_slerp",
-    "quat_normalize",
+    "quat_canonical",
+    "quat_angle",
+    "quat_between",
+    "rotation_angle",
     "tangent_basis",
     "axis_angle_between",
     "rotvec_to_matrix",
@@ -74,8 +75,6 @@ class _NumpyOps:
     hypot = staticmethod(np.hypot)
     where = staticmethod(np.where)
     broadcast = staticmethod(np.broadcast_arrays)
-    broadcast_shapes = staticmethod(np.broadcast_shapes)
-    broadcast_to = staticmethod(np.broadcast_to)
     zeros_like = staticmethod(np.zeros_like)
 
     @staticmethod
@@ -126,8 +125,6 @@ class _TorchOps:
         self.hypot = torch.hypot
         self.where = torch.where
         self.broadcast = torch.broadcast_tensors
-        self.broadcast_shapes = torch.broadcast_shapes
-        self.broadcast_to = torch.broadcast_to
         self.zeros_like = torch.zeros_like
 
     def stack(self, xs, axis=-1):
@@ -188,45 +185,6 @@ def _prep(*xs):
 def _unit(ops, v):
     """v / |v| along the last axis; a zero vector stays zero (no NaN, no warning)."""
     return v / ops.clamp_min(ops.norm(v, keepdims=True), ops.tiny(v))
-
-
-# --------------------------------------------------------------------------------------
-# poses
-# --------------------------------------------------------------------------------------
-
-
-def split(pose):
-    """Split poses ``(..., 6)`` into ``(pos (..., 3), axis (..., 3))``. [t]
-
-    The parts are views/slices of the input (no copy).
-    """
-    _, pose = _prep(pose)
-    return pose[..., :3], pose[..., 3:6]
-
-
-def join(pos, axis):
-    """Join positions ``(..., 3)`` and axes ``(..., 3)`` into poses ``(..., 6)``. [t]
-
-    Leading (batch) axes broadcast against each other. The axis is not normalised.
-    """
-    ops, pos, axis = _prep(pos, axis)
-    batch = tuple(ops.broadcast_shapes(pos.shape[:-1], axis.shape[:-1]))
-    return ops.cat([ops.broadcast_to(pos, batch + (3,)), ops.broadcast_to(axis, batch + (3,))])
-
-
-def normalize_axis(pose_or_axis):
-    """Scale the axis to unit length. [t]
-
-    Accepts poses ``(..., 6)`` (only the axis part changes; a new array is returned) or
-    axes ``(..., 3)``. A zero axis stays zero rather than becoming NaN.
-    """
-    ops, x = _prep(pose_or_axis)
-    n = x.shape[-1]
-    if n == 3:
-        return _unit(ops, x)
-    if n == 6:
-        return ops.cat([x[..., :3], _unit(ops, x[..., 3:6])])
-    raise ValueError(f"expected last dimension 3 (axis) or 6 (pose), got {n}")
 
 
 # --------------------------------------------------------------------------------------
@@ -310,19 +268,6 @@ def axis_to_quat(u):
     return ops.stack([w, qx, qy, ops.zeros_like(w)])
 
 
-def quat_to_axis(q):
-    """Axis ``R(q) e_z`` ``(..., 3)`` of quaternions ``(..., 4)``. [t]
-
-    Uses the homogeneous form divided by ``|q|^2``, so ``q`` need not be normalised.
-    """
-    ops, q = _prep(q)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    n2 = w * w + x * x + y * y + z * z
-    return ops.stack([2 * (x * z + w * y), 2 * (y * z - w * x), w * w - x * x - y * y + z * z]) / n2[
-        ..., None
-    ]
-
-
 def quat_mul(a, b):
     """Hamilton product ``a b`` (scalar-first): the rotation ``b`` followed by ``a``. [t]"""
     ops, a, b = _prep(a, b)
@@ -344,21 +289,10 @@ def quat_conj(q):
     return ops.cat([q[..., :1], -q[..., 1:4]])
 
 
-def quat_normalize(q):
-    """Scale quaternions ``(..., 4)`` to unit norm (sign unchanged; zero stays zero). [t]"""
+def quat_canonical(q):
+    """The sign of ``q`` (..., 4) that has ``w >= 0`` (``q`` and ``-q`` are the same rotation). [t]"""
     ops, q = _prep(q)
-    return _unit(ops, q)
-
-
-def quat_rotate(q, v):
-    """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``: ``R(q) v``. [t]
-
-    ``v' = v + 2w (r x v) + 2 r x (r x v)`` with ``r = (x, y, z)``; assumes ``|q| = 1``.
-    """
-    ops, q, v = _prep(q, v)
-    w, r = q[..., :1], q[..., 1:4]
-    t = 2.0 * ops.cross(r, v)
-    return v + w * t + ops.cross(r, t)
+    return ops.where(q[..., :1] < 0, -q, q)
 
 
 def quat_to_matrix(q):
@@ -404,8 +338,7 @@ def matrix_to_quat(R):
     ]
     k = ops.argmax(ops.stack([tr, r00, r11, r22]))[..., None]
     v = ops.where(k == 0, cands[0], ops.where(k == 1, cands[1], ops.where(k == 2, cands[2], cands[3])))
-    q = v / ops.norm(v, keepdims=True)
-    return ops.where(q[..., :1] < 0, -q, q)
+    return quat_canonical(v / ops.norm(v, keepdims=True))
 
 
 def quat_slerp(q0, q1, t):
@@ -428,6 +361,53 @@ def quat_slerp(q0, q1, t):
     c0 = ops.where(small, 1.0 - t, ops.sin((1.0 - t) * omega) / sin_om)
     c1 = ops.where(small, t, ops.sin(t * omega) / sin_om)
     return _unit(ops, c0 * q0 + c1 * q1)
+
+
+def quat_angle(q):
+    """Rotation angle in radians, in ``[0, pi]``, of quaternions ``(..., 4)``. [t]
+
+    ``2 atan2(|(x, y, z)|, |w|)``: insensitive to the sign of ``q`` and to its norm, and
+    accurate at every angle (``2 arccos(|w|)`` loses half the digits near 0).
+    """
+    ops, q = _prep(q)
+    return 2.0 * ops.atan2(ops.norm(q[..., 1:4]), ops.abs(q[..., 0]))
+
+
+def quat_between(a, b):
+    """Shortest-arc rotation taking the direction of ``a`` to that of ``b`` ``(..., 3)``, as
+    unit quaternions ``(..., 4)`` with ``w >= 0``. numpy only.
+
+    With ``a``, ``b`` normalised and ``s = a + b``: ``q = (|s| / 2, a x s / |s|)``, i.e.
+    ``cos(theta/2) = |s| / 2`` and the axis along ``a x b``, the product of the reflections
+    through the planes normal to ``a`` and to the half-way direction ``s / |s|``. Then
+    ``R(q) a = -a + s = b`` to rounding even for nearly antiparallel vectors, where the
+    half-way direction (and so the axis) is itself ill-determined; ``(1 + a . b)`` is never
+    formed. Exactly antiparallel (no shortest arc) we take the half turn about ``a x e1``,
+    ``e1`` the first vector of :func:`tangent_basis` of ``a``. ``quat_between(+z, u)`` equals
+    :func:`axis_to_quat` ``(u)`` away from ``u = -z``.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a, b = np.broadcast_arrays(a / np.linalg.norm(a, axis=-1, keepdims=True),
+                               b / np.linalg.norm(b, axis=-1, keepdims=True))
+    s = a + b
+    n = np.linalg.norm(s, axis=-1, keepdims=True)
+    opposite = n <= np.finfo(float).tiny
+    h = np.where(opposite, tangent_basis(a)[0], s / np.where(opposite, 1.0, n))
+    q = np.concatenate([n / 2.0, np.cross(a, h)], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def rotation_angle(R):
+    """Rotation angle in radians, in ``[0, pi]``, of rotation matrices ``(..., 3, 3)``. [t]
+
+    ``atan2(|vee(R - R^T)|, trace(R) - 1)`` (that is ``atan2(2 sin, 2 cos)``): accurate to
+    rounding near 0, where ``arccos((trace - 1) / 2)`` gives 0 below ~1e-8 rad, and near pi.
+    The angle between two rotations ``Ra``, ``Rb`` is ``rotation_angle(Ra^T Rb)``.
+    """
+    ops, R = _prep(R)
+    vee = ops.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]])
+    return ops.atan2(ops.norm(vee), R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
 
 
 # --------------------------------------------------------------------------------------

@@ -4,11 +4,14 @@
 frames it connects, e.g. ``base_to_array`` (``p_array = base_to_array.apply(p_base)``) or
 ``tracker_to_array``. Conversions follow :mod:`pirnet.pose`: quaternions scalar-first,
 UR pose vectors ``[x, y, z, rx, ry, rz]`` with a rotation vector.
+
+:func:`fit_rigid` is the one point-pair registration (Kabsch): the robot's ``base_to_array``
+from touched fiducials, the tracker's ``tracker_to_array`` from probed points.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -100,3 +103,52 @@ class Transform:
     def quat_wxyz(self) -> np.ndarray:
         """The rotation as a scalar-first unit quaternion, ``w >= 0``."""
         return matrix_to_quat(self.R)
+
+
+#: :func:`fit_rigid` refuses a point set whose second singular value (after centring) is at
+#: most this fraction of the first: the points stray from their best-fit line by less than a
+#: millionth of their extent (collinear for any measurement), and the rotation about that
+#: line is not determined.
+COLLINEAR_TOL = 1e-6
+
+
+class RigidFit(NamedTuple):
+    """Result of :func:`fit_rigid`; unpacks as ``transform, rms_m, residuals_m``."""
+
+    transform: Transform  # maps points_from onto points_to
+    rms_m: float  # RMS of |R p + t - q| over the point pairs
+    residuals_m: np.ndarray  # (K,) per-pair distance |R p_k + t - q_k|
+
+
+def fit_rigid(points_from: Any, points_to: Any) -> RigidFit:
+    """Least-squares rigid transform taking ``points_from`` (K, 3) onto ``points_to`` (K, 3).
+
+    Kabsch (Umeyama without scale): the proper rotation ``R`` and translation ``t``
+    minimising ``sum_k |R p_k + t - q_k|^2``; a reflection solution is corrected through the
+    sign of the determinant. Needs ``K >= 3`` finite pairs, neither set collinear (see
+    :data:`COLLINEAR_TOL`); otherwise ``ValueError``. With isotropic noise sigma per axis the
+    expected RMS residual is ``sigma * sqrt(3 (K - 2) / K)``; one large entry of
+    ``residuals_m`` points at a pair that was measured wrongly.
+    """
+    P = np.asarray(points_from, dtype=np.float64)
+    Q = np.asarray(points_to, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or P.shape != Q.shape:
+        raise ValueError(f"fit_rigid: expected two (K, 3) arrays, got {P.shape} and {Q.shape}")
+    if P.shape[0] < 3:
+        raise ValueError(f"fit_rigid: need at least 3 point pairs, got {P.shape[0]}")
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(Q))):
+        raise ValueError("fit_rigid: points must be finite")
+    cp, cq = P.mean(axis=0), Q.mean(axis=0)
+    P0, Q0 = P - cp, Q - cq
+    for name, X in (("points_from", P0), ("points_to", Q0)):
+        sv = np.linalg.svd(X, compute_uv=False)
+        if not sv[1] > COLLINEAR_TOL * sv[0]:
+            raise ValueError(f"fit_rigid: {name} are collinear (singular values {sv[0]:.3g}, "
+                             f"{sv[1]:.3g}; need a ratio above {COLLINEAR_TOL:g}); the rotation "
+                             "is not determined: use points that span a plane")
+    U, _, Vt = np.linalg.svd(P0.T @ Q0)
+    d = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    T = Transform(R, cq - R @ cp)
+    res = np.linalg.norm(T.apply(P) - Q, axis=1)
+    return RigidFit(T, float(np.sqrt(np.mean(res**2))), res)

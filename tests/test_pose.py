@@ -10,15 +10,12 @@ from scipy.spatial.transform import Rotation
 
 from pirnet import pose as P
 
+from helpers import unit
+
 torch = pytest.importorskip("torch")
 
 EYE = np.eye(3)
 SPECIAL_AXES = np.vstack([EYE, -EYE])  # +x, +y, +z, -x, -y, -z exactly
-
-
-def unit(v):
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 @pytest.fixture
@@ -48,8 +45,7 @@ def axes(rng):
 
 @pytest.fixture
 def quats(rng):
-    q = rng.normal(size=(300, 4))
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return unit(rng.normal(size=(300, 4)))
 
 
 def rot_angle(q):
@@ -61,35 +57,6 @@ def rot_angle(q):
 def same_rotation(q1, q2, atol=1e-12):
     """q and -q are the same rotation."""
     return np.allclose(np.abs(np.sum(q1 * q2, axis=-1)), 1.0, atol=atol)
-
-
-# --------------------------------------------------------------------------------------
-# split / join / normalize
-# --------------------------------------------------------------------------------------
-
-
-def test_split_join_roundtrip_and_broadcast(rng):
-    poses = rng.normal(size=(4, 5, 6))
-    pos, ax = P.split(poses)
-    assert pos.shape == ax.shape == (4, 5, 3)
-    np.testing.assert_array_equal(P.join(pos, ax), poses)
-    # a single axis broadcasts against a batch of positions
-    j = P.join(rng.normal(size=(7, 3)), np.array([0.0, 0.0, 1.0]))
-    assert j.shape == (7, 6)
-    np.testing.assert_array_equal(j[:, 3:], np.tile([0.0, 0.0, 1.0], (7, 1)))
-
-
-def test_normalize_axis_pose_and_axis(rng):
-    poses = rng.normal(size=(10, 6))
-    out = P.normalize_axis(poses)
-    np.testing.assert_array_equal(out[:, :3], poses[:, :3])
-    np.testing.assert_allclose(np.linalg.norm(out[:, 3:], axis=1), 1.0, atol=1e-15)
-    np.testing.assert_allclose(out[:, 3:], unit(poses[:, 3:]), atol=1e-15)
-    assert not np.shares_memory(out, poses)
-    with np.errstate(all="raise"):
-        np.testing.assert_array_equal(P.normalize_axis(np.zeros(3)), np.zeros(3))
-    with pytest.raises(ValueError):
-        P.normalize_axis(np.ones(4))
 
 
 # --------------------------------------------------------------------------------------
@@ -144,10 +111,8 @@ def test_axis_quat_roundtrip(axes):
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-15)
     assert np.all(q[:, 0] >= 0)
     assert np.all(q[:, 3] == 0)  # rotation axis in the xy plane (e_z x u)
-    np.testing.assert_allclose(P.quat_to_axis(q), axes, atol=1e-15)
-    # also through the matrix and the rotate function
+    # R(q) e_z == u: the matrix's third column
     np.testing.assert_allclose(P.quat_to_matrix(q)[..., :, 2], axes, atol=1e-15)
-    np.testing.assert_allclose(P.quat_rotate(q, np.array([0.0, 0.0, 1.0])), axes, atol=1e-15)
 
 
 def test_axis_to_quat_is_shortest_arc(axes):
@@ -174,7 +139,7 @@ def test_axis_to_quat_poles_and_near_minus_z():
             q = P.axis_to_quat(u)
             np.testing.assert_allclose(q, [eps / 2, -math.sin(phi), math.cos(phi), 0.0], atol=eps)
             assert q[0] == pytest.approx(math.sin(eps / 2), rel=1e-6)  # no cancellation in 1+uz
-            np.testing.assert_allclose(P.quat_to_axis(q), u, atol=1e-15)
+            np.testing.assert_allclose(P.quat_to_matrix(q)[:, 2], u, atol=1e-15)
 
 
 def test_axis_to_quat_scale_invariant(axes):
@@ -247,20 +212,10 @@ def test_quat_mul_associative_and_matches_matrices(rng, quats):
     assert not np.allclose(P.quat_mul(a, b), P.quat_mul(b, a))
     ident = P.quat_mul(a, P.quat_conj(a))
     np.testing.assert_allclose(ident, np.tile([1.0, 0, 0, 0], (100, 1)), atol=1e-15)
-    # rotate == matrix @ v, and conj undoes it
-    v = rng.normal(size=(100, 3))
-    rv = P.quat_rotate(a, v)
-    np.testing.assert_allclose(rv, np.einsum("nij,nj->ni", P.quat_to_matrix(a), v), atol=1e-14)
-    np.testing.assert_allclose(P.quat_rotate(P.quat_conj(a), rv), v, atol=1e-14)
+    # conj is the inverse rotation
+    np.testing.assert_allclose(P.quat_to_matrix(P.quat_conj(a)), np.swapaxes(P.quat_to_matrix(a), -1, -2), atol=1e-14)
     # Hamilton convention: i * j = k
     np.testing.assert_array_equal(P.quat_mul([0, 1, 0, 0], [0, 0, 1, 0]), [0, 0, 0, 1])
-
-
-def test_quat_normalize(rng):
-    q = rng.normal(size=(20, 4)) * 5
-    n = P.quat_normalize(q)
-    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-15)
-    np.testing.assert_allclose(n * np.linalg.norm(q, axis=-1, keepdims=True), q, atol=1e-13)
 
 
 # --------------------------------------------------------------------------------------
@@ -378,27 +333,84 @@ def test_rotvec_conversions(rng):
 
 
 # --------------------------------------------------------------------------------------
+# rotation angles, shortest arcs, canonical sign
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("angle", [1e-7, 1e-3, 1.0, math.pi / 2, math.pi - 1e-3, math.pi - 1e-7, math.pi])
+def test_rotation_angle_accurate_near_zero_and_pi(angle):
+    axis = unit([0.36, -0.48, 0.8])
+    R = Rotation.from_rotvec(angle * axis).as_matrix()
+    q = Rotation.from_rotvec(angle * axis).as_quat(scalar_first=True)
+    # atol 4e-16 rad: arccos((trace - 1) / 2) is off by ~1e-9 rad at 1e-7 and at pi - 1e-7
+    assert abs(P.rotation_angle(R) - angle) < 4e-16 + 1e-15 * angle
+    assert abs(P.quat_angle(q) - angle) < 4e-16 + 1e-15 * angle
+    assert P.quat_angle(-q) == P.quat_angle(q)  # sign-insensitive
+    assert abs(P.quat_angle(7.0 * q) - angle) < 1e-15 * max(angle, 1.0)  # norm-insensitive
+    naive = math.acos(min(1.0, (np.trace(R) - 1.0) / 2.0))
+    if angle in (1e-7, math.pi - 1e-7):  # where the acos form fails, the test can tell
+        assert abs(naive - angle) > 1e-10
+
+
+def test_rotation_angle_batched_between_rotations(rng):
+    A = Rotation.random(50, random_state=1)
+    B = Rotation.random(50, random_state=2)
+    rel = A.as_matrix().transpose(0, 2, 1) @ B.as_matrix()
+    np.testing.assert_allclose(P.rotation_angle(rel), (A.inv() * B).magnitude(), atol=1e-14)
+    assert P.rotation_angle(np.eye(3)) == 0.0
+
+
+def test_quat_between_is_the_shortest_arc(rng):
+    a, b = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
+    q = P.quat_between(a, b)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-15)
+    assert np.all(q[:, 0] >= 0)
+    R = P.quat_to_matrix(q)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, unit(a)), unit(b), atol=1e-15)
+    # shortest: the rotation angle is the angle between the vectors, about an axis normal to both
+    np.testing.assert_allclose(P.quat_angle(q), P.axis_angle_between(a, b), atol=1e-14)
+    np.testing.assert_allclose(np.sum(q[:, 1:] * a, axis=1), 0.0, atol=1e-14)
+    np.testing.assert_allclose(np.sum(q[:, 1:] * b, axis=1), 0.0, atol=1e-14)
+    # from +z it is the quaternion of an axis (away from -z)
+    np.testing.assert_allclose(P.quat_between([0.0, 0.0, 1.0], b), P.axis_to_quat(b), atol=1e-15)
+
+
+@pytest.mark.parametrize("gap", [1e-3, 1e-8, 1e-13, 0.0])
+def test_quat_between_nearly_and_exactly_antiparallel(rng, gap):
+    a = unit(rng.normal(size=(100, 3)))
+    b = unit(-a + gap * np.cross(a, unit(rng.normal(size=(100, 3)))))
+    R = P.quat_to_matrix(P.quat_between(a, b))
+    # R a == b to rounding even here, where (1 + a.b) would lose everything
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, a), b, atol=2e-15)
+    np.testing.assert_allclose(R.transpose(0, 2, 1) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-15)
+
+
+def test_quat_canonical():
+    q = np.array([[-0.5, 0.5, 0.5, 0.5], [0.5, -0.5, 0.5, 0.5], [0.0, -1.0, 0.0, 0.0]])
+    c = P.quat_canonical(q)
+    np.testing.assert_array_equal(c, [[0.5, -0.5, -0.5, -0.5], q[1], q[2]])
+    np.testing.assert_allclose(P.quat_to_matrix(c), P.quat_to_matrix(q), atol=1e-15)
+
+
+# --------------------------------------------------------------------------------------
 # torch: agreement with numpy, dtype/device, gradients
 # --------------------------------------------------------------------------------------
 
 
 def test_torch_matches_numpy(axes, quats, rng):
     T = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
-    v = rng.normal(size=(300, 3))
     checks = [
         (P.axis_to_quat, (axes,)),
-        (P.quat_to_axis, (quats,)),
         (P.quat_mul, (quats, quats[::-1].copy())),
         (P.quat_conj, (quats,)),
-        (P.quat_rotate, (quats, v)),
         (P.quat_to_matrix, (quats,)),
         (P.matrix_to_quat, (P.quat_to_matrix(quats),)),
         (P.quat_slerp, (quats, quats[::-1].copy(), rng.uniform(size=300))),
-        (P.quat_normalize, (quats * 3,)),
+        (P.quat_canonical, (quats,)),
+        (P.quat_angle, (quats,)),
+        (P.rotation_angle, (P.quat_to_matrix(quats),)),
         (P.axis_angle_between, (axes, axes[::-1].copy())),
         (P.angles_to_axis, (rng.uniform(0, 3, 50), rng.uniform(-3, 3, 50))),
-        (P.normalize_axis, (rng.normal(size=(50, 6)),)),
-        (P.join, (v, axes[:300])),
     ]
     for fn, args in checks:
         ref = fn(*args)
@@ -410,13 +422,11 @@ def test_torch_matches_numpy(axes, quats, rng):
     th_np, ph_np = P.axis_to_angles(axes)
     np.testing.assert_allclose(th.numpy(), th_np, atol=1e-15)
     np.testing.assert_allclose(ph.numpy(), ph_np, atol=1e-15)
-    pos, ax = P.split(T(rng.normal(size=(5, 6))))
-    assert isinstance(pos, torch.Tensor) and pos.shape == (5, 3) and ax.shape == (5, 3)
 
 
 def test_torch_keeps_float32_and_mixed_inputs():
     u = torch.tensor([[0.3, -0.4, 0.5]], dtype=torch.float32)
-    for out in (P.axis_to_quat(u), P.normalize_axis(u), P.quat_to_axis(P.axis_to_quat(u))):
+    for out in (P.axis_to_quat(u), P.quat_to_matrix(P.axis_to_quat(u)), P.quat_angle(P.axis_to_quat(u))):
         assert out.dtype == torch.float32
     th, ph = P.axis_to_angles(u)
     assert th.dtype == ph.dtype == torch.float32
@@ -433,7 +443,10 @@ def test_torch_gradcheck(rng):
     gen = torch.tensor(unit(rng.normal(size=(6, 3))), dtype=torch.float64, requires_grad=True)
     q = torch.tensor(rng.normal(size=(6, 4)), dtype=torch.float64, requires_grad=True)
     assert gradcheck(lambda x: P.axis_to_angles(x), (gen,))
-    assert gradcheck(P.quat_to_axis, (q,))
+    assert gradcheck(P.quat_to_matrix, (q,))
+    assert gradcheck(P.quat_angle, (q,))
+    Rq = P.quat_to_matrix(q.detach()).requires_grad_(True)
+    assert gradcheck(P.rotation_angle, (Rq,))
     assert gradcheck(P.axis_to_quat, (gen,))
     # axis_to_quat is smooth through +z (a common initial guess)
     zp = torch.tensor([[0.0, 0.0, 1.0], [1e-3, -2e-3, 1.0]], dtype=torch.float64, requires_grad=True)
@@ -443,8 +456,8 @@ def test_torch_gradcheck(rng):
     R = torch.tensor(Rotation.random(4, random_state=3).as_matrix(), dtype=torch.float64, requires_grad=True)
     assert gradcheck(P.matrix_to_quat, (R,))
     q1 = torch.tensor(rng.normal(size=(6, 4)), dtype=torch.float64)
-    qn = P.quat_normalize(q.detach()).requires_grad_(True)
-    assert gradcheck(lambda x: P.quat_slerp(x, P.quat_normalize(q1), 0.3), (qn,))
+    qn = (q.detach() / q.detach().norm(dim=-1, keepdim=True)).requires_grad_(True)
+    assert gradcheck(lambda x: P.quat_slerp(x, q1 / q1.norm(dim=-1, keepdim=True), 0.3), (qn,))
 
 
 def test_torch_gradients_finite_at_singular_points():

@@ -9,31 +9,31 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib.bench.devices.robot import (
+from pirnet.pose import axis_angle_between
+from pirnet.rigid import Transform, fit_rigid
+
+from calib.bench.devices.robot.base import Robot, execute_plan
+from calib.bench.devices.robot.envelope import (
+    EnvelopeError,
+    Violation,
+    check_motion,
+    check_targets,
+    plan_tcp_targets,
+)
+from calib.bench.devices.robot.faults import (
     ConnectionLost,
     EmergencyStop,
-    EnvelopeError,
     MoveFailed,
     PoseMismatch,
     ProtectiveStop,
-    Robot,
     RobotFault,
-    RobotGeometry,
-    SafetyEnvelope,
-    SimRobot,
-    Transform,
-    URRobot,
-    Violation,
-    execute_plan,
-    fit_base_to_array,
-    magnet_pose_for_tcp,
-    plan_tcp_targets,
-    tcp_for_magnet,
-    tcp_tilt_deg,
-    to_array,
-    to_base,
 )
+from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, tcp_for_magnet, tcp_tilt_deg, to_array, to_base
+from calib.bench.devices.robot.sim import SimRobot
+from calib.bench.devices.robot.ur import URRobot
+from calib.config.devices import RobotGeometry, SafetyEnvelope
 from fake_rtde import FakeURController
+from helpers import random_rotations, unit
 
 # --------------------------------------------------------------------------------------
 # fixtures
@@ -66,15 +66,6 @@ def envelope() -> SafetyEnvelope:
     return SafetyEnvelope.from_dict(ENVELOPE_TABLE)
 
 
-def _random_rotation(rng) -> np.ndarray:
-    return Rotation.random(random_state=rng).as_matrix()
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, float)
-    return v / np.linalg.norm(v)
-
-
 def _axes_near_down(rng, n, max_deg):
     """n unit axes within max_deg of -z."""
     theta = np.radians(rng.uniform(0, max_deg, n))
@@ -101,25 +92,6 @@ def ur_robot(geometry, envelope, controller, **kw) -> URRobot:
 # --------------------------------------------------------------------------------------
 
 
-def test_transform_algebra_and_ur_pose_round_trip():
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        A = Transform(_random_rotation(rng), rng.normal(size=3))
-        B = Transform(_random_rotation(rng), rng.normal(size=3))
-        p = rng.normal(size=(7, 3))
-        np.testing.assert_allclose((A @ B).apply(p), A.apply(B.apply(p)), atol=1e-12)
-        np.testing.assert_allclose((A @ A.inverse()).matrix, np.eye(4), atol=1e-12)
-        np.testing.assert_allclose(A.inverse().apply(A.apply(p)), p, atol=1e-12)
-        np.testing.assert_allclose(A.apply_vector(p), p @ A.R.T, atol=1e-12)  # no translation
-        np.testing.assert_allclose(Transform.from_matrix(A.matrix).matrix, A.matrix, atol=0)
-        pose = A.to_pose6()
-        assert np.linalg.norm(pose[3:]) <= math.pi + 1e-12
-        np.testing.assert_allclose(Transform.from_pose6(pose).matrix, A.matrix, atol=1e-12)
-    # UR convention: [x, y, z, rx, ry, rz], rotation vector = axis * angle
-    T = Transform.from_pose6([0.1, 0.2, 0.3, 0.0, 0.0, math.pi / 2])
-    np.testing.assert_allclose(T.apply([1.0, 0.0, 0.0]), [0.1, 1.2, 0.3], atol=1e-15)
-
-
 def test_registration_round_trip(geometry):
     # array_in_base is the array frame's pose in the base frame: its origin sits at (0.45, -0.05, 0.02)
     origin_in_base = geometry.array_to_base.apply([0.0, 0.0, 0.0])
@@ -139,19 +111,15 @@ def test_registration_round_trip(geometry):
                                geometry.base_to_array.matrix, atol=0)
     # TCP base -> array -> base
     rng = np.random.default_rng(3)
-    tcp_base = Transform(_random_rotation(rng), rng.normal(size=3))
+    tcp_base = Transform(random_rotations(rng), rng.normal(size=3))
     back = to_base(to_array(tcp_base, geometry), geometry)
     np.testing.assert_allclose(back.matrix, tcp_base.matrix, atol=1e-14)
     # fit from fiducial pairs recovers base_to_array
     fid_array = rng.uniform(-0.1, 0.1, (6, 3))
     fid_base = geometry.array_to_base.apply(fid_array)
-    fitted, rms = fit_base_to_array(fid_base, fid_array)
-    np.testing.assert_allclose(fitted.matrix, geometry.base_to_array.matrix, atol=1e-12)
-    assert rms < 1e-12
-    fitted, rms = fit_base_to_array(fid_base + rng.normal(0, 1e-4, fid_base.shape), fid_array)
-    assert 1e-5 < rms < 3e-4
-    with pytest.raises(ValueError, match="collinear"):
-        fit_base_to_array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    fit = fit_rigid(fid_base, fid_array)
+    np.testing.assert_allclose(fit.transform.matrix, geometry.base_to_array.matrix, atol=1e-12)
+    assert fit.rms_m < 1e-12
 
 
 def _edited(table: dict, change: dict) -> dict:
@@ -206,7 +174,7 @@ GEOMETRIES = {
     "axis_along_tool_z": ([0.002, -0.001, 0.06], [0, 0, 1]),
     "axis_along_minus_tool_z": ([0.0, 0.0, 0.05], [0, 0, -1]),
     "axis_sideways": ([0.01, 0.0, 0.04], [1, 0, 0]),
-    "axis_generic": ([0.003, 0.02, 0.05], _unit([0.3, -0.5, 0.8])),
+    "axis_generic": ([0.003, 0.02, 0.05], unit([0.3, -0.5, 0.8])),
 }
 
 
@@ -222,7 +190,7 @@ def test_tcp_for_magnet_puts_magnet_exactly_on_target(name):
     axes = rng.normal(size=(300, 3))
     axes[:4] = [[0, 0, -1], [0, 0, 1], [1, 0, 0], g.magnet_axis_tcp]  # special cases
     for ax in axes:
-        target = np.concatenate([rng.uniform(-0.1, 0.1, 3), _unit(ax)])
+        target = np.concatenate([rng.uniform(-0.1, 0.1, 3), unit(ax)])
         T = tcp_for_magnet(target, g)
         np.testing.assert_allclose(T.R.T @ T.R, np.eye(3), atol=1e-14)
         assert np.linalg.det(T.R) == pytest.approx(1.0, abs=1e-14)
@@ -239,13 +207,13 @@ def test_tcp_for_magnet_minimises_tilt_over_the_roll_family(name):
     rng = np.random.default_rng(11)
     psis = np.linspace(-np.pi, np.pi, 3601)
     for _ in range(40):
-        u = _unit(rng.normal(size=3))
+        u = unit(rng.normal(size=3))
         target = np.concatenate([[0.0, 0.0, 0.08], u])
         T = tcp_for_magnet(target, g)
         chosen = tcp_tilt_deg(T)
         # brute force over the family: rotate the chosen TCP about the target axis through the magnet
         Rs = Rotation.from_rotvec(psis[:, None] * u).as_matrix() @ T.R
-        brute = np.degrees(np.arccos(np.clip(-Rs[:, 2, 2], -1, 1)))
+        brute = np.degrees(axis_angle_between(Rs[:, :, 2], [0.0, 0.0, -1.0]))
         assert chosen <= brute.min() + 1e-9, (chosen, brute.min())
         # every member of the family carries the magnet on target: it is the right family
         np.testing.assert_allclose(Rs @ g.magnet_axis_tcp, np.broadcast_to(u, (len(psis), 3)), atol=1e-12)
@@ -267,6 +235,15 @@ def test_tcp_for_magnet_tilt_zero_when_possible_and_roll_hint_breaks_ties():
     assert tcp_tilt_deg(T) < 1e-7
 
 
+@pytest.mark.parametrize("tilt_rad", [1e-9, 0.3, math.pi / 2, math.pi - 1e-9])
+def test_tcp_tilt_is_accurate_at_every_angle(tilt_rad):
+    down = np.diag([1.0, -1.0, -1.0])  # tool z along the array's -z
+    R = Rotation.from_rotvec([0.0, tilt_rad, 0.0]).as_matrix() @ down
+    assert tcp_tilt_deg(Transform(R)) == pytest.approx(math.degrees(tilt_rad), rel=1e-12)
+    # batched over rotations
+    np.testing.assert_allclose(tcp_tilt_deg(np.stack([R, down])), [math.degrees(tilt_rad), 0.0], rtol=1e-12)
+
+
 # --------------------------------------------------------------------------------------
 # the envelope and whole-plan refusal
 # --------------------------------------------------------------------------------------
@@ -279,14 +256,14 @@ def test_violation_display():
 
 def test_envelope_checks_tcp_clearance_and_reports_each_limit(envelope):
     T = Transform(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.01])  # TCP pointing down, 10 mm high
-    v = envelope.check([T], [[0.0, 0.0, 0.05, 0, 0, -1]])
+    v = check_targets(envelope, [T], [[0.0, 0.0, 0.05, 0, 0, -1]])
     assert [x.quantity for x in v] == ["TCP height"]
     assert v[0].value == pytest.approx(10.0) and v[0].limit == pytest.approx(20.0)
     T_ok = Transform(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.05])
-    assert envelope.check([T_ok], [[0.0, 0.0, 0.05, 0, 0, -1]]) == []
-    assert [x.quantity for x in envelope.check([T_ok], [[0.0, 0.25, 0.05, 0, 0, -1]])] == ["y"]
-    assert envelope.check([T_ok], [[np.nan, 0, 0.05, 0, 0, -1]])[0].relation == "not finite"
-    assert [x.quantity for x in envelope.check_motion(0.3, 2.0)] == ["speed", "accel"]
+    assert check_targets(envelope, [T_ok], [[0.0, 0.0, 0.05, 0, 0, -1]]) == []
+    assert [x.quantity for x in check_targets(envelope, [T_ok], [[0.0, 0.25, 0.05, 0, 0, -1]])] == ["y"]
+    assert check_targets(envelope, [T_ok], [[np.nan, 0, 0.05, 0, 0, -1]])[0].relation == "not finite"
+    assert [x.quantity for x in check_motion(envelope, 0.3, 2.0)] == ["speed", "accel"]
 
 
 def _bad_target(kind):
@@ -446,6 +423,32 @@ def test_pose_mismatch_after_move_is_a_robot_fault(geometry, envelope):
     execute_plan(ur_robot(geometry, envelope, ctrl), valid_plan(5), geometry, envelope)
 
 
+def test_pose_mismatch_measures_the_orientation_error(geometry, envelope):
+    tcp_base, _ = plan_tcp_targets(valid_plan(1), geometry, envelope)
+    target = tcp_base[0]
+    # reported rotation vector 0.012 rad off in one component: the orientation error is the
+    # angle of R_target^T R_reached, not the difference of the vectors
+    err = np.array([0.0, 0.0, 0.0, 0.012, 0.0, 0.0])
+    angle = (Rotation.from_rotvec(target[3:]).inv() * Rotation.from_rotvec(target[3:] + err[3:])).magnitude()
+    assert abs(angle - 0.012) > 1e-4
+    ctrl = FakeURController(reach_error=err)
+    with pytest.raises(PoseMismatch, match=f"0.00 mm / {math.degrees(angle):.2f}°"):
+        ur_robot(geometry, envelope, ctrl, angle_tol_deg=0.5).move_to(target)
+    ur_robot(geometry, envelope, FakeURController(reach_error=err),
+             angle_tol_deg=math.degrees(angle) * 1.001).move_to(target)
+    # a 1e-8 rad tolerance, below what acos((trace - 1) / 2) resolves (here it reads 2.1e-8 rad
+    # for an error of 3.8e-9 rad): the small error passes, one of 1.5e-8 rad does not
+    tol_deg = math.degrees(1e-8)
+    for d_rz, too_far in ((5e-9, False), (2e-8, True)):
+        robot = ur_robot(geometry, envelope, FakeURController(reach_error=[0, 0, 0, 0, 0, d_rz]),
+                         angle_tol_deg=tol_deg)
+        if too_far:
+            with pytest.raises(PoseMismatch):
+                robot.move_to(target)
+        else:
+            robot.move_to(target)
+
+
 def test_move_to_outside_envelope_is_refused_when_called_directly(geometry, envelope):
     ctrl = FakeURController()
     robot = ur_robot(geometry, envelope, ctrl)
@@ -460,6 +463,10 @@ def test_move_to_outside_envelope_is_refused_when_called_directly(geometry, enve
     assert ctrl.n_moveL == 1
     with pytest.raises(EnvelopeError):
         URRobot("h", geometry, envelope, speed=1.0)
+    for kw in ({"angle_tol_deg": 0.0}, {"pos_tol_m": -1e-3}, {"reconnect_attempts": 1.5},
+               {"reconnect_delay_s": float("inf")}):
+        with pytest.raises(ValueError, match=f"^URRobot: {next(iter(kw))}: "):
+            URRobot("h", geometry, envelope, **kw)
 
 
 def test_keyboard_interrupt_during_moveL_stops_the_arm(geometry, envelope):

@@ -12,26 +12,24 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib.bench.devices import tracker as T
-from calib.bench.devices.tracker import (
-    CSV_COLUMNS,
-    NokovTracker,
-    QualisysTracker,
-    Registration,
-    ReplayTracker,
+from pirnet.pose import quat_angle, quat_conj, quat_mul, quat_to_matrix
+from pirnet.rigid import Transform
+
+from calib.bench.devices.tracker import nokov
+from calib.bench.devices.tracker.base import (
     RigidBodySample,
-    Transform,
-    SimTracker,
     Tracker,
     TrackerError,
     TrackerLost,
-    _nokov_to_sample,
-    _qtm_to_sample,
     average_pose,
-    fit_tracker_to_array,
-    read_csv,
-    record_csv,
+    invalid_sample,
 )
+from calib.bench.devices.tracker.nokov import NokovTracker, _nokov_to_sample
+from calib.bench.devices.tracker.qualisys import QualisysTracker, _qtm_to_sample
+from calib.bench.devices.tracker.registration import average_magnet_pose, magnet_pose_array
+from calib.bench.devices.tracker.replay import CSV_COLUMNS, ReplayTracker, read_csv, record_csv
+from calib.bench.devices.tracker.sim import SimTracker
+from calib.config.devices import Registration
 
 
 def quat_about(axis, angle):
@@ -45,8 +43,8 @@ def sample(q, p=(0.0, 0.0, 0.0), valid=True, body="magnet", t=0.0):
 
 
 def angle_between_quats(a, b):
-    d = abs(float(np.dot(a, b)))
-    return 2 * math.acos(min(1.0, d))
+    """Rotation angle of a^-1 b, accurate for tiny angles (unlike 2 acos |a . b|)."""
+    return float(quat_angle(quat_mul(quat_conj(a), b)))
 
 
 # --------------------------------------------------------------------------------------
@@ -63,7 +61,7 @@ def test_registration_known_transform_and_offset():
         "body_to_magnet": {"offset_m": [0.0, 0.0, 0.01], "axis": [0, 0, 1]},
     })
     s = sample(quat_about([1, 0, 0], math.pi / 2), p=(0.1, 0.2, 0.3))
-    pose = reg.magnet_pose_array(s)
+    pose = magnet_pose_array(reg, s)
     # by hand: Rx(90) z_body = (0,-1,0); centre_tracker = (0.1, 0.19, 0.3);
     # Rz(90)(x,y,z) = (-y, x, z): centre = (-0.19, 0.1, 0.3) + t; axis = Rz(0,-1,0) = (1,0,0)
     np.testing.assert_allclose(pose[:3], [-0.18, 0.12, 0.33], atol=1e-12)
@@ -74,11 +72,11 @@ def test_registration_known_transform_and_offset():
                              "rotation_matrix": [[0, -1, 0], [1, 0, 0], [0, 0, 1]]},
         "body_to_magnet": {"offset_m": [0.0, 0.0, 0.01], "axis": [0, 0, 1]},
     })
-    np.testing.assert_allclose(reg2.magnet_pose_array(s), pose, atol=1e-12)
+    np.testing.assert_allclose(magnet_pose_array(reg2, s), pose, atol=1e-12)
     reg3 = Registration.from_dict(reg.to_dict())
-    np.testing.assert_allclose(reg3.magnet_pose_array(s), pose, atol=1e-12)
+    np.testing.assert_allclose(magnet_pose_array(reg3, s), pose, atol=1e-12)
     with pytest.raises(TrackerLost):
-        reg.magnet_pose_array(sample([np.nan] * 4, p=[np.nan] * 3, valid=False))
+        magnet_pose_array(reg, sample([np.nan] * 4, p=[np.nan] * 3, valid=False))
 
 
 def test_probe_point_uses_body_rotation():
@@ -118,42 +116,6 @@ def test_registration_validation_names_the_key(edit, key):
     Registration.from_dict(copy.deepcopy(_GOOD))  # the unedited table is fine
 
 
-def test_kabsch_recovers_random_transform_with_expected_rms():
-    rng = np.random.default_rng(1)
-    R_true = Rotation.random(random_state=3).as_matrix()
-    t_true = rng.uniform(-1, 1, 3)
-    K, sigma = 200, 1e-4
-    P = rng.uniform(-0.1, 0.1, (K, 3))
-    Q = P @ R_true.T + t_true + rng.normal(scale=sigma, size=(K, 3))
-    fit = fit_tracker_to_array(P, Q)
-    R, t = fit.transform.R, fit.transform.t
-    ang = np.linalg.norm(Rotation.from_matrix(R.T @ R_true).as_rotvec())
-    assert ang < 5e-3 and np.linalg.det(R) == pytest.approx(1.0)
-    np.testing.assert_allclose(t, t_true, atol=1e-3)
-    expected_rms = sigma * math.sqrt(3 * (K - 2) / K)  # 6 DoF absorbed by the fit
-    assert fit.rms_m == pytest.approx(expected_rms, rel=0.1)
-    np.testing.assert_allclose(
-        fit.rms_m, np.sqrt(np.mean(np.sum((fit.transform.apply(P) - Q) ** 2, axis=1))), rtol=1e-12)
-    # exact data -> exact transform; a better-than-noise fit from a wrong model is impossible
-    exact = fit_tracker_to_array(P[:4], P[:4] @ R_true.T + t_true)
-    np.testing.assert_allclose(exact.transform.R, R_true, atol=1e-10)
-    assert exact.rms_m < 1e-12
-
-
-def test_kabsch_never_returns_a_reflection_and_rejects_collinear():
-    rng = np.random.default_rng(2)
-    P = rng.uniform(-0.1, 0.1, (10, 3))
-    mirrored = P * np.array([1, 1, -1])
-    fit = fit_tracker_to_array(P, mirrored)
-    assert np.linalg.det(fit.transform.R) == pytest.approx(1.0)
-    assert fit.rms_m > 1e-3  # a reflection cannot be fitted by a rotation
-    line = np.outer(np.linspace(0, 1, 5), [1.0, 2.0, 3.0])
-    with pytest.raises(ValueError, match="collinear"):
-        fit_tracker_to_array(line, line)
-    with pytest.raises(ValueError, match="at least 3"):
-        fit_tracker_to_array(P[:2], P[:2])
-
-
 # --------------------------------------------------------------------------------------
 # NOKOV normalisation (no SDK needed)
 # --------------------------------------------------------------------------------------
@@ -171,7 +133,7 @@ def test_nokov_mm_to_m_and_scalar_last_to_first():
     assert s.valid and s.body_id == "magnet" and s.frame == 17 and s.host_time == 5.0
     np.testing.assert_allclose(s.position_m, [0.1, -0.05, 0.25], atol=1e-12)
     np.testing.assert_allclose(s.quat_wxyz, rot.as_quat(scalar_first=True, canonical=True), atol=1e-12)
-    np.testing.assert_allclose(T.quat_to_matrix(s.quat_wxyz), rot.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(s.quat_wxyz), rot.as_matrix(), atol=1e-12)
     assert s.system_time == pytest.approx(2.5)  # iTimeStamp, assumed microseconds
     assert s.residual_m == pytest.approx(0.12e-3)
 
@@ -267,7 +229,7 @@ def test_nokov_adapter_with_fake_sdk():
 
 
 def test_nokov_missing_sdk_says_how_to_install(monkeypatch):
-    monkeypatch.setattr(T, "NOKOV_SDK_MODULE", "nokov_sdk_that_does_not_exist.nokovsdk")
+    monkeypatch.setattr(nokov, "NOKOV_SDK_MODULE", "nokov_sdk_that_does_not_exist.nokovsdk")
     with pytest.raises(TrackerError) as e:
         NokovTracker()
     msg = str(e.value)
@@ -421,7 +383,7 @@ def test_sim_tracker_noise_statistics():
     np.testing.assert_allclose(P.std(axis=0), sig_p, rtol=0.06)
     np.testing.assert_allclose(P.mean(axis=0), plant.p, atol=4 * sig_p / math.sqrt(4000) * 1.5)
     Q = np.stack([s.quat_wxyz for s in win])
-    rel = T.quat_mul(T.quat_conj(plant.q), Q)  # body-frame error rotation
+    rel = quat_mul(quat_conj(plant.q), Q)  # body-frame error rotation
     rv = Rotation.from_quat(rel, scalar_first=True).as_rotvec()
     np.testing.assert_allclose(rv.std(axis=0), sig_r, rtol=0.06)
     np.testing.assert_allclose(rv.mean(axis=0), 0, atol=4 * sig_r / math.sqrt(4000) * 1.5)
@@ -453,7 +415,7 @@ def test_sim_tracker_with_registration_gives_magnet_pose():
     plant = _Plant()
     trk = SimTracker(plant, reg, noise_pos_m=0, noise_rot_rad=0)
     trk.connect()
-    pose, std = trk.registration.average_magnet_pose(trk.read_window("magnet", n=5))
+    pose, std = average_magnet_pose(trk.registration, trk.read_window("magnet", n=5))
     R = Rotation.from_quat(plant.q, scalar_first=True).as_matrix()
     np.testing.assert_allclose(pose[:3], plant.p + R @ [0, 0, 0.02], atol=1e-12)
     np.testing.assert_allclose(pose[3:], R[:, 2], atol=1e-12)
@@ -477,7 +439,7 @@ def _stream():
                 out.append(RigidBodySample(100.0 + k / 380, k * 1e-3 if body == "magnet" else None,
                                            k if k % 3 else None, body, p, q, True, 1e-4 * k))
             else:
-                out.append(T._invalid_sample(body, 100.0 + k / 380, k * 1e-3, k))
+                out.append(invalid_sample(body, 100.0 + k / 380, k * 1e-3, k))
     return out
 
 
@@ -512,7 +474,7 @@ def test_replay_round_trip_through_csv(tmp_path):
 
 def test_replay_from_records_and_loss():
     recs = [sample([1, 0, 0, 0], t=0.0)] + \
-           [T._invalid_sample("magnet", 0.1 * k, None, k) for k in range(1, 11)]
+           [invalid_sample("magnet", 0.1 * k, None, k) for k in range(1, 11)]
     rp = ReplayTracker(recs, lost_after_s=0.5)
     rp.connect()
     assert rp.latest("magnet").valid
@@ -588,3 +550,13 @@ def test_read_window_argument_checks():
     for kw in ({}, {"n": 3, "duration_s": 1.0}, {"n": 0}, {"duration_s": -1.0}):
         with pytest.raises(ValueError):
             trk.read_window("magnet", **kw)
+
+
+@pytest.mark.parametrize("kw, name", [
+    ({"rate_hz": 0.0}, "rate_hz"), ({"dropout_prob": 1.5}, "dropout_prob"),
+    ({"noise_pos_m": -1e-4}, "noise_pos_m"), ({"noise_rot_rad": float("nan")}, "noise_rot_rad"),
+    ({"lose_after_samples": -1}, "lose_after_samples"), ({"lost_after_s": 0.0}, "lost_after_s"),
+])
+def test_sim_tracker_refuses_bad_settings_naming_them(kw, name):
+    with pytest.raises(ValueError, match=f"^SimTracker: {name}: "):
+        SimTracker(_Plant(), **kw)

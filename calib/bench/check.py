@@ -16,7 +16,7 @@ from pirnet.forward import DipoleModel
 
 from calib.bench.connect import open_bench
 from calib.config.bench import BenchConfig
-from calib.bench.devices.robot import EnvelopeError, plan_tcp_targets
+from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
 from calib.config.plan import Plan
 
 

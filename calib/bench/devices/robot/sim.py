@@ -1,0 +1,148 @@
+"""A simulated arm with the :class:`~calib.bench.devices.robot.base.Robot` interface."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from pirnet.pose import matrix_to_rotvec, quat_slerp, quat_to_rotvec, rotvec_to_matrix, rotvec_to_quat
+
+from calib.bench.devices.robot.envelope import check_move, checked_motion
+from calib.bench.devices.robot.faults import ConnectionLost, ProtectiveStop, RobotFault
+from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, tcp_for_magnet, to_array, to_base
+from calib.config.devices import RobotGeometry, SafetyEnvelope, number
+
+class SimRobot:
+    """A simulated arm with the :class:`Robot` interface, for the simulated bench and tests.
+
+    Moves are instant; :attr:`sim_time_s` advances by the duration of a trapezoidal-speed
+    linear move (distance of the TCP origin, ``speed``, ``accel``). The reached pose is the
+    target plus Gaussian position noise of ``repeatability_m`` per axis (and, optionally,
+    ``angular_repeatability_rad`` per rotation-vector axis). After each move the plant, if
+    given, receives the pose actually reached: ``plant.set_body_pose_array(R, t)`` (the magnet
+    frame of :attr:`RobotGeometry.magnet_in_tcp`, in the array frame) when it has that method,
+    else ``plant.set_magnet_pose_array(pose6)``.
+
+    Fault injection (0-based move index, counting move_to calls that started a motion):
+    ``protective_stop_at_move=k`` / ``connection_lost_at_move=k`` stop the arm halfway on move
+    k and raise ProtectiveStop / ConnectionLost; the fault then stays (every call raises it)
+    until :meth:`reset_faults`, as a real arm waits for the operator.
+    """
+
+    def __init__(self, geometry: RobotGeometry, envelope: SafetyEnvelope, plant: Any = None,
+                 repeatability_m: float = 3e-5, seed: int = 0, *, speed: float = 0.05, accel: float = 0.3,
+                 angular_repeatability_rad: float = 0.0, start_tcp_base: Any = None,
+                 protective_stop_at_move: int | None = None, connection_lost_at_move: int | None = None):
+        self.geometry = geometry
+        self.envelope = envelope
+        self.plant = plant
+        self.repeatability_m = number(repeatability_m, "SimRobot: repeatability_m", lo=0.0)
+        self.angular_repeatability_rad = number(angular_repeatability_rad, "SimRobot: angular_repeatability_rad",
+                                                lo=0.0)
+        self.speed, self.accel = checked_motion(envelope, speed, accel)
+        self.protective_stop_at_move = protective_stop_at_move
+        self.connection_lost_at_move = connection_lost_at_move
+        self._rng = np.random.default_rng(seed)
+        if start_tcp_base is None:
+            start_tcp_base = self._home()
+        self._pose = np.asarray(start_tcp_base, dtype=float).reshape(6).copy()
+        self.sim_time_s = 0.0
+        self.n_moves = 0
+        self.commanded: list[np.ndarray] = []  # every target a motion was started for
+        self.connected = False
+        self._fault: RobotFault | None = None
+        self.stops = 0
+
+    def _home(self) -> np.ndarray:
+        """Magnet above the box centre at the box top, tool pointing straight down."""
+        env = self.envelope
+        down = np.diag([1.0, -1.0, -1.0])
+        target = np.concatenate([[np.mean(env.x_m), np.mean(env.y_m), env.z_m[1]],
+                                 down @ self.geometry.magnet_axis_tcp])
+        return to_base(tcp_for_magnet(target, self.geometry), self.geometry).to_pose6()
+
+    @staticmethod
+    def move_time_s(distance_m: float, speed: float, accel: float) -> float:
+        """Duration of a rest-to-rest move with a trapezoidal (or triangular) speed profile."""
+        d = abs(float(distance_m))
+        if d >= speed * speed / accel:
+            return d / speed + speed / accel
+        return 2.0 * math.sqrt(d / accel)
+
+    def connect(self) -> None:
+        if isinstance(self._fault, ConnectionLost):
+            raise self._fault
+        self.connected = True
+
+    def check_ok(self) -> None:
+        if self._fault is not None:
+            raise self._fault
+        if not self.connected:
+            raise RobotFault("SimRobot is not connected", "call connect() first")
+
+    def actual_tcp_pose(self) -> np.ndarray:
+        self.check_ok()
+        return self._pose.copy()
+
+    def magnet_pose_array(self) -> np.ndarray:
+        """The magnet pose (array frame) the arm holds now (no fault check)."""
+        return magnet_pose_for_tcp(to_array(self._pose, self.geometry), self.geometry)
+
+    def move_to(self, tcp_base_pose6: Any, speed: float | None = None, accel: float | None = None) -> np.ndarray:
+        target, speed, accel = check_move(self, tcp_base_pose6, speed, accel)
+        self.check_ok()
+        k = self.n_moves
+        self.n_moves += 1
+        self.commanded.append(target.copy())
+        start = self._pose
+        duration = self.move_time_s(np.linalg.norm(target[:3] - start[:3]), speed, accel)
+        if k == self.protective_stop_at_move or k == self.connection_lost_at_move:
+            self._pose = _halfway(start, target)
+            self.sim_time_s += duration / 2.0
+            self._inform_plant()
+            if k == self.protective_stop_at_move:
+                self._fault = ProtectiveStop(f"simulated protective stop on move {k}")
+            else:
+                self._fault = ConnectionLost(f"simulated loss of connection on move {k}")
+                self.connected = False
+            raise self._fault
+        reached = target.copy()
+        if self.repeatability_m > 0:
+            reached[:3] += self._rng.normal(0.0, self.repeatability_m, 3)
+        if self.angular_repeatability_rad > 0:
+            dR = rotvec_to_matrix(self._rng.normal(0.0, self.angular_repeatability_rad, 3))
+            reached[3:] = matrix_to_rotvec(dR @ rotvec_to_matrix(target[3:]))
+        self._pose = reached
+        self.sim_time_s += duration
+        self._inform_plant()
+        return reached.copy()
+
+    def _inform_plant(self) -> None:
+        """Tell the plant where the tool is: the full body pose (TCP ∘ magnet frame) when it
+        takes one, so the roll about the magnet axis is known too; else the magnet pose."""
+        if self.plant is None:
+            return
+        if hasattr(self.plant, "set_body_pose_array"):
+            body = to_array(self._pose, self.geometry) @ self.geometry.magnet_in_tcp
+            self.plant.set_body_pose_array(body.R, body.t)
+        else:
+            self.plant.set_magnet_pose_array(self.magnet_pose_array())
+
+    def reset_faults(self) -> None:
+        """The operator cleared the fault (and the connection is back)."""
+        self._fault = None
+        self.connected = True
+
+    def stop(self) -> None:
+        self.stops += 1
+
+    def close(self) -> None:
+        self.connected = False
+
+
+def _halfway(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The UR pose half-way between two: mid-point, and orientation half-way along the geodesic."""
+    q = quat_slerp(rotvec_to_quat(a[3:]), rotvec_to_quat(b[3:]), 0.5)
+    return np.concatenate([(a[:3] + b[:3]) / 2.0, quat_to_rotvec(q)])
