@@ -21,7 +21,7 @@ moment_scale       1      moment ← M (1 + α)
 magnet_offset      3 | 1  magnetic centre = body origin + R_body d (1: along the axis, when
                           the body's roll is unknown)
 magnetization_tilt 2      magnetic axis = R_body · normalize(a, b, 1) (needs the roll)
-finite_size        0      the magnet's real geometry through magpylib (a switch)
+finite_size        0      the magnet's real geometry (:mod:`pirnet.finite_magnet`; a switch)
 ferromagnetic      4      soft iron at q with polarisability volume v: induced dipole
                           m = v · B_magnet(q) / µ0  (q 3, log v 1)
 saturation         1      soft compression near full scale: x ← x (1 − κ (x / FS)²)
@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dipole import dipole_field
+from .finite_magnet import finite_magnet_field, has_finite_model
 from .geometry import MU0, MagnetSpec, SensorArray
 from .pose import quat_to_matrix, rotvec_to_matrix
 
@@ -248,27 +249,6 @@ class Physics:
 
 def finite_size_correction(magnet: MagnetSpec, mpose: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """magpylib's field of the real magnet minus the point dipole, (P, N, 3), array frame."""
-    if magnet.shape not in ("ring", "cylinder", "stack"):
+    if not has_finite_model(magnet):
         return np.zeros(mpose.shape[:-1] + pos.shape)
-    import magpylib as magpy
-    from scipy.spatial.transform import Rotation
-
-    from .pose import axis_to_quat
-
-    flat = mpose.reshape(-1, 6)
-    q = axis_to_quat(flat[:, 3:6])
-    rot = Rotation.from_quat(q, scalar_first=True)
-    r_in, r_out, h = magnet.inner_diameter_m / 2, magnet.outer_diameter_m / 2, magnet.length_m
-    B = np.zeros((flat.shape[0], pos.shape[0], 3))
-    for k in range(magnet.count):
-        zc = (k - (magnet.count - 1) / 2) * h
-        if r_in > 0:
-            src = magpy.magnet.CylinderSegment(polarization=(0, 0, magnet.remanence),
-                                               dimension=(r_in, r_out, h, 0, 360))
-        else:
-            src = magpy.magnet.Cylinder(polarization=(0, 0, magnet.remanence), dimension=(2 * r_out, h))
-        src.position = flat[:, :3] + rot.apply([0.0, 0.0, zc])
-        src.orientation = rot
-        B += np.asarray(src.getB(pos), float).reshape(flat.shape[0], pos.shape[0], 3)
-    B -= dipole_field(flat, pos, magnet.nominal_moment_Am2)
-    return B.reshape(mpose.shape[:-1] + pos.shape)
+    return finite_magnet_field(magnet, mpose, pos) - dipole_field(mpose, pos, magnet.nominal_moment_Am2)

@@ -34,7 +34,7 @@ def test_shipped_configs_load():
     ('magnet_axis_tcp = [1.0, 0.0, 0.0]', 'magnet_axis_tcp = [1.0, 0.5, 0.0]', "robot.magnet_axis_tcp"),
     ('max_tilt_deg = 65.0', 'max_tilt_deg = 265.0', "robot.envelope"),
     ('system = "sim"', 'system = "nokov"', "tracker.system"),
-    ('"temperature", "soft_iron"', '"temperature", "soft_irn"', "sim.effects.enabled"),
+    ('"temperature_drift", "ferromagnetic"', '"temperature_drift", "ferromagnetc"', "sim.effects.enabled"),
     ('sigma = 0.035 ', 'sigma = "big" ', "sim.effects.sensor_gain.sigma"),
     ('quat_wxyz = [0.70710678118654757, 0.0, 0.0, 0.70710678118654757]', 'quat_wxyz = [1.0, 0.0, 0.0]',
      "tracker.tracker_to_array.quat_wxyz"),
@@ -46,6 +46,26 @@ def test_bad_bench_is_refused_naming_file_and_key(tmp_path, old, new, key):
     msg = str(e.value)
     assert "\n" not in msg
     assert msg.startswith(str(p)) and key in msg, msg
+
+
+@pytest.mark.parametrize("old,new,expect", [
+    ("[sim.effects.ferromagnetic]", "[sim.effects.soft_iron]", "sim.effects.soft_iron: renamed to ferromagnetic"),
+    ("[sim.effects.moment_scale]", "[sim.effects.moment_error]", "sim.effects.moment_error: renamed to moment_scale"),
+    ('"array_pose", "background",', '"array_pose", "ambient",', "sim.effects.enabled: 'ambient' renamed to background"),
+])
+def test_former_effect_names_are_refused_with_the_new_name(tmp_path, old, new, expect):
+    p = edited(tmp_path, DEFAULT_BENCH, old, new)
+    with pytest.raises(ProcedureError) as e:
+        load_bench(p)
+    assert str(e.value) == f"{p}: {expect}"
+
+
+def test_former_effect_name_in_a_file_that_extends_the_default_is_refused(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text(f'extends = "{DEFAULT_BENCH}"\n\n[sim.effects.temperature]\nrate_C_per_h = 3.0\n')
+    with pytest.raises(ProcedureError) as e:
+        load_bench(p)
+    assert str(e.value) == f"{p}: sim.effects.temperature: renamed to temperature_drift"
 
 
 def test_missing_and_malformed_files(tmp_path):

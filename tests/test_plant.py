@@ -68,9 +68,9 @@ def test_magnetization_tilt_has_the_configured_angle():
     np.testing.assert_allclose(true[:3], POSE[:3])
 
 
-def test_moment_error_and_temperature_scale_the_field():
-    p = plant("moment_error", "temperature", moment_error={"sigma": 0.05},
-              temperature={"rate_C_per_h": 10.0})
+def test_moment_scale_and_temperature_drift_scale_the_field():
+    p = plant("moment_scale", "temperature_drift", moment_scale={"sigma": 0.05},
+              temperature_drift={"rate_C_per_h": 10.0})
     p.set_magnet_pose_array(POSE)
     ref = dipole_field(POSE, ARR.positions, RING.nominal_moment_Am2)
     np.testing.assert_allclose(p.ideal_reading(0.0), p.moment_factor * ref, rtol=1e-12)
@@ -79,9 +79,9 @@ def test_moment_error_and_temperature_scale_the_field():
     assert p.temperature_C(3600.0) == pytest.approx(23.0 + 10.0)
 
 
-def test_soft_iron_is_an_induced_dipole_proportional_to_volume():
-    a = plant("soft_iron", soft_iron={"volume_m3": 2e-6})
-    b = plant("soft_iron", soft_iron={"volume_m3": 4e-6})
+def test_ferromagnetic_is_an_induced_dipole_proportional_to_volume():
+    a = plant("ferromagnetic", ferromagnetic={"volume_m3": 2e-6})
+    b = plant("ferromagnetic", ferromagnetic={"volume_m3": 4e-6})
     base = plant()
     for p in (a, b, base):
         p.set_magnet_pose_array(POSE)
@@ -108,18 +108,18 @@ def test_adc_quantizes_saturates_and_flags_overflow():
 
 
 def test_noise_has_the_configured_sigma_and_background_needs_no_magnet():
-    p = plant("sensor_noise", "ambient")
+    p = plant("sensor_noise", "background")
     p.set_magnet_pose_array(POSE)
     p.set_magnet_present(False)
     s = np.array([p.sample_tesla(0.01 * k)[0] for k in range(400)])
     assert s.std(axis=0).mean() == pytest.approx(2.5e-7, rel=0.1)
-    np.testing.assert_allclose(s.mean(axis=0), np.broadcast_to(p.ambient_T, (25, 3)), atol=1e-7)
+    np.testing.assert_allclose(s.mean(axis=0), np.broadcast_to(p.background_T, (25, 3)), atol=1e-7)
 
 
 def test_truth_is_reproducible_and_independent_of_other_effects():
     a = plant("sensor_gain", seed=9)
     b = plant("sensor_gain", seed=9)
-    c = plant("sensor_gain", "moment_error", "array_pose", seed=9)
+    c = plant("sensor_gain", "moment_scale", "array_pose", seed=9)
     np.testing.assert_array_equal(a.gain, b.gain)
     np.testing.assert_array_equal(a.gain, c.gain)
     assert not np.array_equal(a.gain, plant("sensor_gain", seed=10).gain)
@@ -129,5 +129,58 @@ def test_default_bench_turns_on_the_realistic_effects():
     cfg = load_bench()
     on = cfg.sim.effects.enabled
     assert {"finite_size", "sensor_gain", "array_pose", "magnetization_tilt", "adc"} <= on
-    assert "moving_soft_iron" not in on
+    assert "moving_ferromagnetic" not in on
     assert set(cfg.sim.effects.params) == set(EFFECTS)
+
+
+def test_batched_readings_are_the_per_pose_readings_with_every_static_effect():
+    on = {"finite_size", "moment_scale", "magnetization_tilt", "magnet_offset", "sensor_offset", "sensor_gain",
+          "sensor_misalignment", "sensor_position", "array_pose", "background", "temperature_drift",
+          "ferromagnetic", "saturation", "cross_axis_nonlinearity"}
+    p = plant(*on, seed=3)
+    rng = np.random.default_rng(4)
+    poses = np.column_stack([rng.uniform(-0.06, 0.06, (5, 2)), rng.uniform(0.05, 0.12, 5), rng.normal(size=(5, 3))])
+    poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+    p.set_magnet_pose_array(POSE)
+    one_by_one = []
+    for q in poses:
+        p.set_magnet_pose_array(q)
+        one_by_one.append(p.ideal_reading(900.0))
+    p.set_magnet_pose_array(POSE)
+    before = p.ideal_reading(900.0)
+    batched = p.readings_at(poses, 900.0)
+    np.testing.assert_allclose(batched, np.array(one_by_one), rtol=1e-12, atol=1e-20)
+    np.testing.assert_array_equal(p.ideal_reading(900.0), before)  # the plant's own pose is untouched
+    assert np.max(np.abs(batched - dipole_field(poses, ARR.positions, RING.nominal_moment_Am2))) > 1e-6
+
+
+def test_tracker_registration_is_a_transform():
+    from pirnet.pose import quat_to_matrix
+    from pirnet.rigid import Transform
+
+    reg = Transform.from_rotvec([0.1, -0.3, 1.2], [0.2, -0.1, -0.8])
+    p = Plant(ARR, RING, EffectConfig(set()), tracker_to_array=reg)
+    p.set_magnet_pose_array(POSE)
+    pos_tr, q_tr = p.body_pose_tracker()
+    np.testing.assert_allclose(reg.apply(pos_tr), POSE[:3], atol=1e-15)
+    np.testing.assert_allclose((reg.R @ quat_to_matrix(q_tr))[:, 2], POSE[3:], atol=1e-14)
+    with pytest.raises(TypeError, match="Transform"):
+        Plant(ARR, RING, tracker_to_array=(np.eye(3), np.zeros(3)))
+
+
+def test_effects_study_scores_each_effect_under_its_catalog_name():
+    from calib.config.plan import Plan, grid_plan_poses
+    from calib.sim.effects_study import effect_contributions
+
+    cfg = load_bench()
+    plan = Plan("tiny", grid_plan_poses((-0.06, 0.06, 2), (-0.06, 0.06, 2), (0.07, 0.11, 2), 1, (30.0, 150.0), seed=2),
+                samples_per_config=4, settle_s=0.1, background=("before", "after"), background_samples=8)
+    rows = {r["scenario"]: r for r in effect_contributions(cfg, plan)}
+    others = sorted(cfg.sim.effects.enabled - {"sensor_noise", "adc"})
+    assert list(rows) == (["all effects", "noise + ADC only"] + [f"only {e}" for e in others]
+                          + [f"all but {e}" for e in others])
+    assert {"only moment_scale", "only ferromagnetic", "only background", "only temperature_drift"} <= set(rows)
+    # the tilt is what the dipole model cannot see: it reappears as the orientation error
+    assert rows["only magnetization_tilt"]["ori_err_deg"]["mean"] == pytest.approx(5.5, abs=0.3)
+    assert rows["noise + ADC only"]["pos_err_mm"]["mean"] < 0.2
+    assert rows["all but magnetization_tilt"]["ori_err_deg"]["mean"] < 0.5 * rows["all effects"]["ori_err_deg"]["mean"]

@@ -15,8 +15,11 @@ from typing import Any
 from calib.config.bench import BenchConfig
 from calib.bench.devices.array_link import ArrayLink
 from calib.bench.devices.firmware_emulator import FirmwareEmulator
-from calib.bench.devices.robot import SimRobot, URRobot
-from calib.bench.devices.tracker import NokovTracker, QualisysTracker, SimTracker
+from calib.bench.devices.robot.sim import SimRobot
+from calib.bench.devices.robot.ur import URRobot
+from calib.bench.devices.tracker.nokov import NokovTracker
+from calib.bench.devices.tracker.qualisys import QualisysTracker
+from calib.bench.devices.tracker.sim import SimTracker
 from calib.sim.plant import Plant
 
 
@@ -82,9 +85,8 @@ class Bench:
 
 
 def make_plant(cfg: BenchConfig) -> Plant:
-    reg = cfg.registration.tracker_to_array
     return Plant(cfg.array, cfg.magnet, cfg.sim.effects, seed=cfg.sim.seed,
-                 range_gauss=cfg.range_gauss, tracker_to_array=(reg.R, reg.t))
+                 range_gauss=cfg.range_gauss, tracker_to_array=cfg.registration.tracker_to_array)
 
 
 def open_bench(cfg: BenchConfig, faults: SimFaults | None = None) -> Bench:

@@ -16,9 +16,8 @@ import numpy as np
 
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
-from calib.bench.devices.robot import RobotGeometry, SafetyEnvelope
-from calib.bench.devices.tracker import Registration
-from calib.sim.plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, EffectConfig
+from calib.config.devices import Registration, RobotGeometry, SafetyEnvelope
+from calib.sim.plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
 
 DEFAULT_BENCH = PROCEDURES_DIR / "bench" / "sim.toml"
@@ -114,14 +113,16 @@ def _magnet(t: Table) -> tuple[MagnetSpec, str]:
 def _sim(t: Table) -> SimSettings:
     t.unknown({"seed", "tracker_noise_m", "tracker_noise_rad", "robot_repeatability_m", "effects"})
     e = t.table("effects", required=False)
-    allowed = set(EFFECTS) | {"enabled"}
-    e.unknown(allowed)
+    renamed = sorted(set(e.data) & set(RENAMED))
+    if renamed:
+        raise e.fail(renamed[0], f"renamed to {RENAMED[renamed[0]]}")
+    e.unknown(set(EFFECTS) | {"enabled"})
     enabled = e.data.get("enabled", sorted(DEFAULT_ON))
     if not isinstance(enabled, list) or not all(isinstance(x, str) for x in enabled):
         raise e.fail("enabled", "expected a list of effect names")
     bad = sorted(set(enabled) - set(EFFECTS))
     if bad:
-        raise e.fail("enabled", f"unknown effect {bad[0]!r} (known: {', '.join(EFFECTS)})")
+        raise e.fail("enabled", unknown_effect_message(bad[0]))
     params = {}
     for name in EFFECTS:
         if name in e.data:
@@ -162,9 +163,9 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
     r.unknown({"host", "base_to_array", "array_in_base", "magnet_offset_tcp_m", "magnet_axis_tcp",
                "speed_m_s", "accel_m_s2", "park_pose_m", "envelope"})
     try:
-        geometry = RobotGeometry.from_dict(r.data, prefix=f"{r.file}: robot")
+        geometry = RobotGeometry.from_dict(r.data, where=f"{r.file}: robot")
         env_tab = r.table("envelope")
-        envelope = SafetyEnvelope.from_dict(env_tab.data, prefix=f"{r.file}: robot.envelope")
+        envelope = SafetyEnvelope.from_dict(env_tab.data, where=f"{r.file}: robot.envelope")
     except ValueError as e:
         msg = str(e)
         raise ProcedureError(msg if msg.startswith(r.file) else f"{r.file}: {msg}") from None

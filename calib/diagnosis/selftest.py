@@ -2,11 +2,13 @@
 
 For every catalog effect and several pairs, a dataset is simulated with that effect at a
 random realistic size (and position, where it has one) and nothing else unusual — sensor
-noise, the ADC, the geomagnetic field removed by background captures. The diagnosis must
-select that effect (or a declared confound of it) and shrink the held-out residual to within
-1.5× the floor. Negative cases: noise only must select nothing; an effect outside the
-catalog (a cross-axis non-linearity of the sensors) must be reported as significant and
-unexplained. Sizes are drawn from the case's seed, so no case is tuned to one value.
+noise, the ADC, the geomagnetic field removed by background captures. The plant's effects
+carry the catalog's names, and the effects table (:mod:`calib.sim.effects`) says which
+catalog effects a case's plant effects are. The diagnosis must select those (or a declared
+confound of them) and shrink the held-out residual to within 1.5× the floor. Negative
+cases: noise only must select nothing; an effect outside the catalog (a cross-axis
+non-linearity of the sensors) must be reported as significant and unexplained. Sizes are
+drawn from the case's seed, so no case is tuned to one value.
 """
 
 from __future__ import annotations
@@ -18,24 +20,36 @@ import numpy as np
 from pirnet.geometry import MagnetSpec
 
 from calib.config.bench import BenchConfig, load_bench
-from calib.sim.plant import EffectConfig
 from calib.config.plan import Plan, grid_plan_poses
-from calib.sim.simulate import simulate_dataset
 from calib.diagnosis.engine import diagnose
+from calib.sim.effects import FLOOR, catalog_effects, outside_catalog
+from calib.sim.plant import EffectConfig
+from calib.sim.simulate import simulate_dataset
 
-BASE = {"sensor_noise", "adc", "ambient"}
+BASE = FLOOR | {"background"}  # the geomagnetic field, removed by background captures
 PASS_FLOOR_RATIO = 1.5
 
 
 @dataclass
 class Case:
+    """A simulated dataset with the plant effects ``plant`` on top of :data:`BASE`; what the
+    diagnosis must find follows from the effects table (:mod:`calib.sim.effects`)."""
+
     name: str
-    expect: tuple[str, ...]  # catalog effects that must be found ((): nothing)
     plant: dict[str, dict]  # plant effect -> parameters
     background: bool = True
     magnet: MagnetSpec | None = None
     z_range: tuple[float, float] = (0.06, 0.14)
-    unexplained: bool = False  # the case's effect is outside the catalog
+
+    @property
+    def expect(self) -> tuple[str, ...]:
+        """The catalog effects that must be found ((): nothing)."""
+        return catalog_effects(self.plant)
+
+    @property
+    def unexplained(self) -> bool:
+        """The case's effect is outside the catalog: it must be reported as unexplained."""
+        return bool(outside_catalog(self.plant))
 
 
 def _u(rng, lo, hi):
@@ -56,38 +70,32 @@ def cases(seed: int = 0, run_hours: float = 0.25) -> list[Case]:
     d = _u(rng, 0.004, 0.006)
     cyl = MagnetSpec("cylinder", d, 0.0, _u(rng, 2.8, 3.5) * d, grade="N45")
     out = [
-        Case("noise only", (), {}),
-        Case("background", ("background",), {"ambient": {"field_T": (rng.normal(size=3) * 3e-5).tolist()}},
+        Case("noise only", {}),
+        Case("background", {"background": {"field_T": (rng.normal(size=3) * 3e-5).tolist()}},
              background=False),
-        Case("sensor_offset", ("sensor_offset",), {"sensor_offset": {"sigma_T": _u(rng, 2e-6, 8e-6)}},
-             background=False),
-        Case("sensor_gain", ("sensor_gain",), {"sensor_gain": {"sigma": _u(rng, 0.015, 0.05)}}),
-        Case("sensor_misalignment", ("sensor_misalignment",),
-             {"sensor_misalignment": {"sigma_deg": _u(rng, 0.5, 2.0)}}),
-        Case("sensor_position", ("sensor_position",), {"sensor_position": {"sigma_m": _u(rng, 2e-4, 6e-4)}}),
-        Case("array_pose", ("array_pose",),
-             {"array_pose": {"sigma_m": _u(rng, 3e-4, 1e-3), "sigma_deg": _u(rng, 0.2, 0.6)}}),
-        Case("moment_scale", ("moment_scale",),
-             {"moment_error": {"sigma": 0.0, "value": sign() * _u(rng, 0.015, 0.05)}}),
-        Case("magnet_offset", ("magnet_offset",), {"magnet_offset": {"sigma_m": _u(rng, 3e-4, 1e-3)}}),
-        Case("magnetization_tilt", ("magnetization_tilt",),
-             {"magnetization_tilt": {"angle_deg": _u(rng, 1.0, 6.0)}}),
-        Case("finite_size", ("finite_size",), {"finite_size": {}}, magnet=cyl, z_range=(0.04, 0.10)),
-        Case("ferromagnetic", ("ferromagnetic",),
-             {"soft_iron": {"position_m": around, "volume_m3": _u(rng, 2e-6, 8e-6)}}),
-        Case("saturation", ("saturation",), {"saturation": {"knee": _u(rng, 0.05, 0.2)}}),
-        Case("temperature_drift", ("temperature_drift",), {"temperature": ramp()}),
-        Case("sensor_gain + magnetization_tilt", ("sensor_gain", "magnetization_tilt"),
+        Case("sensor_offset", {"sensor_offset": {"sigma_T": _u(rng, 2e-6, 8e-6)}}, background=False),
+        Case("sensor_gain", {"sensor_gain": {"sigma": _u(rng, 0.015, 0.05)}}),
+        Case("sensor_misalignment", {"sensor_misalignment": {"sigma_deg": _u(rng, 0.5, 2.0)}}),
+        Case("sensor_position", {"sensor_position": {"sigma_m": _u(rng, 2e-4, 6e-4)}}),
+        Case("array_pose", {"array_pose": {"sigma_m": _u(rng, 3e-4, 1e-3), "sigma_deg": _u(rng, 0.2, 0.6)}}),
+        Case("moment_scale", {"moment_scale": {"sigma": 0.0, "value": sign() * _u(rng, 0.015, 0.05)}}),
+        Case("magnet_offset", {"magnet_offset": {"sigma_m": _u(rng, 3e-4, 1e-3)}}),
+        Case("magnetization_tilt", {"magnetization_tilt": {"angle_deg": _u(rng, 1.0, 6.0)}}),
+        Case("finite_size", {"finite_size": {}}, magnet=cyl, z_range=(0.04, 0.10)),
+        Case("ferromagnetic", {"ferromagnetic": {"position_m": around, "volume_m3": _u(rng, 2e-6, 8e-6)}}),
+        Case("saturation", {"saturation": {"knee": _u(rng, 0.05, 0.2)}}),
+        Case("temperature_drift", {"temperature_drift": ramp()}),
+        Case("sensor_gain + magnetization_tilt",
              {"sensor_gain": {"sigma": _u(rng, 0.015, 0.05)},
               "magnetization_tilt": {"angle_deg": _u(rng, 1.0, 6.0)}}),
-        Case("moment_scale + ferromagnetic", ("moment_scale", "ferromagnetic"),
-             {"moment_error": {"sigma": 0.0, "value": sign() * _u(rng, 0.015, 0.05)},
-              "soft_iron": {"position_m": around, "volume_m3": _u(rng, 2e-6, 8e-6)}}),
-        Case("array_pose + temperature_drift", ("array_pose", "temperature_drift"),
+        Case("moment_scale + ferromagnetic",
+             {"moment_scale": {"sigma": 0.0, "value": sign() * _u(rng, 0.015, 0.05)},
+              "ferromagnetic": {"position_m": around, "volume_m3": _u(rng, 2e-6, 8e-6)}}),
+        Case("array_pose + temperature_drift",
              {"array_pose": {"sigma_m": _u(rng, 3e-4, 1e-3), "sigma_deg": _u(rng, 0.2, 0.6)},
-              "temperature": ramp()}),
-        Case("outside the catalog: cross-axis non-linearity", (),
-             {"cross_axis_nonlinearity": {"coefficient": _u(rng, 0.05, 0.15)}}, unexplained=True),
+              "temperature_drift": ramp()}),
+        Case("outside the catalog: cross-axis non-linearity",
+             {"cross_axis_nonlinearity": {"coefficient": _u(rng, 0.05, 0.15)}}),
     ]
     return out
 
@@ -155,7 +163,7 @@ def run_self_test(*, seed: int = 0, quick: bool = False, only: list[str] | None 
 
     from calib.sim.simulate import CADENCE_S
 
-    n_cfg = _plan(Case("", (), {}), quick).n_configs
+    n_cfg = _plan(Case("", {}), quick).n_configs
     # each case's seed is its place in the full list, so a case alone reproduces itself
     todo = [(i, c) for i, c in enumerate(cases(seed, n_cfg * CADENCE_S / 3600.0))
             if only is None or c.name in only]

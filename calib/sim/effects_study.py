@@ -20,11 +20,12 @@ from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 
 from calib.config.bench import BenchConfig
-from calib.sim.plant import EffectConfig
 from calib.config.plan import Plan
+from calib.sim.effects import FLOOR
+from calib.sim.plant import EffectConfig
 from calib.sim.simulate import plant_run
 
-BASE = {"sensor_noise", "adc"}
+BASE = FLOOR  # noise + ADC: on in every scenario
 
 
 def run_scenario(cfg: BenchConfig, plan: Plan, effects: EffectConfig) -> dict:

@@ -17,12 +17,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from calib.config.bench import BenchConfig
-from calib.data.dataset import DatasetWriter
-from calib.sim.plant import EffectConfig, Plant
+from calib.data.writer import DatasetWriter
 from calib.config.plan import Plan
+from calib.sim.effects import FLOOR
+from calib.sim.plant import EffectConfig, Plant
 
 CADENCE_S = 3.0  # move + settle + burst per configuration on the real bench
-IDEAL = frozenset({"sensor_noise", "adc"})
 
 
 @dataclass
@@ -39,17 +39,17 @@ class PlantRun:
 
 
 def ideal_effects(effects: EffectConfig) -> EffectConfig:
-    return replace(effects, enabled=set(effects.enabled) & IDEAL, params=effects.params)
+    """Only the effects of the noise floor (sensor noise, the ADC)."""
+    return replace(effects, enabled=set(effects.enabled) & FLOOR, params=effects.params)
 
 
 def plant_run(cfg: BenchConfig, plan: Plan, effects: EffectConfig | None = None,
               seed: int | None = None,
               progress: Callable[[int, int], None] | None = None) -> PlantRun:
     """Sample a whole plan from a fresh plant (hidden truth from ``seed``)."""
-    reg = cfg.registration.tracker_to_array
     seed = cfg.sim.seed if seed is None else seed
     plant = Plant(cfg.array, cfg.magnet, effects or cfg.sim.effects, seed=seed,
-                  range_gauss=cfg.range_gauss, tracker_to_array=(reg.R, reg.t))
+                  range_gauss=cfg.range_gauss, tracker_to_array=cfg.registration.tracker_to_array)
     rng = np.random.default_rng([seed, 7])
     dt = 1.0 / cfg.rate_hz
     N, S, C = cfg.array.n, plan.samples_per_config, plan.n_configs
