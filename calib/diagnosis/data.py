@@ -1,5 +1,7 @@
 """What the diagnosis fits: burst means, their noise floor, poses, context and the split.
 
+The readings are those of every command (:func:`calib.data.frames.prepare_readings`: the
+validity rule, background subtraction, the pooled within-burst σ, the burst means).
 The noise floor of each burst-mean reading is *measured*:
 
 * the scatter of readings within bursts (pooled per sensor and axis) over √(valid samples);
@@ -23,7 +25,7 @@ from pirnet.augmented import Context
 from pirnet.dipole import dipole_field_and_jacobian
 
 from calib.data.dataset import Dataset
-from calib.localize import SATURATION_MARGIN, within_burst_sigma
+from calib.data.frames import prepare_readings
 
 #: typical RMS noise of one reading, when it cannot be measured (per axis, tesla)
 TYPICAL_NOISE_T = {"QMC5883L": 2.5e-7}
@@ -44,6 +46,7 @@ class DiagnosisData:
     notes: list[str] = field(default_factory=list)
     noise_measured: bool = True
     temperature_kind: str | None = None  # "temperature" or "time" (the drift's variable)
+    count: np.ndarray | None = None  # (C, N, 3) readings behind each burst mean
 
     @property
     def n_configs(self) -> int:
@@ -58,31 +61,13 @@ class DiagnosisData:
 
 
 def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
-    notes: list[str] = []
-    B = np.asarray(ds.B, dtype=np.float64)
-    mask = ds.valid_mask()
-    C, S, N = B.shape[:3]
-    ok = mask[:, :, None, None] & np.isfinite(B)
-    fs = ds.array.full_scale_T
-    if fs:
-        sat = np.abs(np.nan_to_num(B)) >= SATURATION_MARGIN * fs
-        if "overflow" in ds.extras:
-            sat |= np.asarray(ds.extras["overflow"], bool)[..., None]
-        n_sat = int((sat & ok).any(axis=-1).sum())
-        if n_sat:
-            notes.append(f"{n_sat} readings at full scale were left out (saturated)")
-        ok &= ~sat
-    bg = ds.background_mean()
-    if bg is not None:
-        B = B - bg
-        notes.append(f"background subtracted: mean of {ds.background_B.shape[0]} capture(s)")
-    else:
+    r = prepare_readings(ds)
+    notes = list(r.notes)
+    if r.background_T is None:
         notes.append("no background capture: a uniform background and sensor offsets stay in "
                      "the residual (the 'background' and 'sensor_offset' effects can take them)")
-    cnt = ok.sum(axis=1)  # (C, N, 3)
-    Bm = np.where(ok, B, 0.0).sum(axis=1) / np.maximum(cnt, 1)
-    used = cnt > 0
-    sig1 = within_burst_sigma(ds)
+    C, N = ds.n_configs, ds.n_sensors
+    cnt, bg, sig1 = r.count, r.background_T, r.sigma_T
     measured = sig1 is not None
     if not measured:
         typical = TYPICAL_NOISE_T.get(ds.array.sensor_model or "", None)
@@ -119,11 +104,12 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
         sigma_bg = sig1 / np.sqrt(max(n_bg, 1))
         sig_noise = np.sqrt(sig_noise**2 + sigma_bg[None] ** 2)
     sigma = np.sqrt(sig_noise**2 + var_pose)
-    w = np.where(used, 1.0 / sigma, 0.0)
+    w = np.where(cnt > 0, 1.0 / sigma, 0.0)
 
     body = ds.extras.get("body_quat_wxyz")
     temp_kind = None
     T = None
+    mask = ds.valid_mask()  # the samples whose temperature and time count
     if ds.temperature is not None:
         T = np.nanmean(np.where(mask, ds.temperature, np.nan), axis=1)
         temp_kind = "temperature"
@@ -140,5 +126,5 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
     k = max(2, min(folds, C))
     parts = [np.sort(order[i::k]) for i in range(k)]
     split = [(np.sort(np.concatenate(parts[:i] + parts[i + 1:])), parts[i]) for i in range(k)]
-    return DiagnosisData(ds, Bm, w, sigma, sig_noise, sig_pose, np.asarray(ds.pose, float), ctx,
-                         split, sigma_bg, notes, measured, temp_kind)
+    return DiagnosisData(ds, r.B_mean, w, sigma, sig_noise, sig_pose, r.pose, ctx,
+                         split, sigma_bg, notes, measured, temp_kind, cnt)
