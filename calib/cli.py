@@ -1,4 +1,6 @@
-"""The ``calib`` command line: thin commands, one workflow function each.
+"""The ``calib`` command line: thin commands. Each parses its options, checks its output
+paths before the work starts, calls its workflow (in ``calib/``: the data, the bench, the
+simulation, the diagnosis, the learning, the studies) and prints what came of it.
 
 Errors that a user can fix (a malformed dataset, a bad procedure file, a refused plan) end
 the command with exit code 2 and one line on stderr that says what is wrong; nothing below
@@ -8,8 +10,9 @@ prints a traceback for them.
 from __future__ import annotations
 
 import functools
-import json
 import sys
+from dataclasses import replace
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -69,14 +72,6 @@ def progress_bar() -> Progress:
                     TimeRemainingColumn(), console=console, transient=False)
 
 
-def _write_json(path: Path, obj: dict) -> None:
-    import os
-
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, allow_nan=True) + "\n")
-    os.replace(tmp, path)
-
-
 @app.command()
 @_user_errors
 def simulate(
@@ -119,6 +114,55 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
     console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
 
 
+class ExportFormat(str, Enum):
+    csv = "csv"
+    mat = "mat"
+
+
+class ExportLayout(str, Enum):
+    long = "long"
+    wide = "wide"
+
+
+@app.command("import")
+@_user_errors
+def import_cmd(
+    table: Annotated[Path, typer.Argument(help="Another lab's recording: CSV/TSV or MATLAB .mat (v5 or v7.3).")],
+    mapping: Annotated[Path, typer.Option(help="What the table's columns mean (TOML; examples in procedures/import/).")],
+    out_path: Annotated[Path, typer.Option("--out", help="Dataset to write (HDF5, pirnet-calib/1).")],
+    background: Annotated[Optional[Path], typer.Option(help="A separate table of background readings (overrides the mapping's).")] = None,
+    survey: Annotated[Optional[Path], typer.Option(help="A separate sensor-survey table for this run (overrides the mapping's).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
+):
+    """Convert another lab's table into a validated pirnet-calib/1 dataset (source "imported")."""
+    from calib.data.importer import import_table
+
+    with console.status(f"importing {table}"):
+        summary = import_table(table, mapping, out_path, overwrite=overwrite,
+                               background_path=background, survey_path=survey)
+    for line in summary.lines():
+        console.print(line, highlight=False, soft_wrap=True)
+
+
+@app.command("export")
+@_user_errors
+def export_cmd(
+    dataset: Annotated[Path, typer.Argument(help="Dataset to export (HDF5, pirnet-calib/1).")],
+    out_path: Annotated[Path, typer.Option("--out", help="Table to write: .csv or .mat; its import mapping goes beside it (OUT.mapping.toml).")],
+    fmt: Annotated[ExportFormat, typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays).")] = ExportFormat.csv,
+    layout: Annotated[ExportLayout, typer.Option(help="CSV only: long (a row per sensor reading) or wide (a row per frame).")] = ExportLayout.long,
+    overwrite: Annotated[bool, typer.Option(help="Replace existing files.")] = False,
+):
+    """Write a dataset as a CSV or MATLAB table, with the mapping that imports it back unchanged."""
+    from calib.data.exporter import export_dataset
+
+    with console.status(f"exporting {dataset}"):
+        summary = export_dataset(dataset, out_path, fmt=fmt.value, layout=layout.value,
+                                 overwrite=overwrite)
+    for line in summary.lines():
+        console.print(line, highlight=False, soft_wrap=True)
+
+
 def _stats_row(name: str, s: dict, fmt: str = "{:.3f}") -> list[str]:
     f = fmt.format
     return [name, f"{f(s['mean'])} ± {f(s['std'])}", f(s["median"]), f(s["p95"]), f(s["max"])]
@@ -158,10 +202,14 @@ def localize(
     from pirnet import lm
 
     from calib.data.dataset import read_dataset
+    from calib.data.files import check_output, write_json
     from calib.localize import localize as run, write_poses
 
     if method != "lm":
         raise UserError(f"unknown method {method!r}; available: lm (add --physics for the augmented model)")
+    for path, option in ((out_path, "--out"), (json_path, "--json")):
+        if path is not None:
+            check_output(path, overwrite=True, option=option)
     ds = read_dataset(str(dataset))
     phys = None
     if physics is not None:
@@ -178,7 +226,7 @@ def localize(
         write_poses(str(out_path), loc)
         console.print(f"wrote {out_path}")
     if json_path:
-        _write_json(json_path, summary)
+        write_json(json_path, summary)
         console.print(f"wrote {json_path}")
 
 
@@ -195,7 +243,7 @@ def collect(
     configuration of the plan. Ctrl-C or a fault stops cleanly and keeps what was collected."""
     from calib.config.bench import load_bench
     from calib.bench.collect import collect as run
-    from calib.bench.devices.robot import EnvelopeError
+    from calib.bench.devices.robot.envelope import EnvelopeError
     from calib.config.plan import load_plan
 
     cfg = load_bench(bench)
@@ -254,39 +302,34 @@ def diagnose(
 ):
     """Where the sim-to-real gap lies, which unmodelled effect causes it, and how far it
     shrinks once that effect is modelled."""
-    if self_test:
-        from calib.diagnosis.selftest import print_table, run_self_test
+    from calib.diagnosis.run import diagnose_dataset, output_folder, self_test as run_self_test
 
+    if self_test:
+        from calib.diagnosis.selftest import print_table
+
+        output_folder(out_dir)
         with progress_bar() as bar:
             task = bar.add_task("self-test", total=None)
-            rows = run_self_test(quick=quick, progress=lambda i, n, name: bar.update(
+            rows, _ = run_self_test(out_dir, quick=quick, progress=lambda i, n, name: bar.update(
                 task, total=n, completed=i, description=f"self-test: {name}"))
         print_table(rows, out)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_json(out_dir / "self-test.json", {"cases": rows})
         if not all(r["passed"] for r in rows):
             raise typer.Exit(1)
         return
     if dataset is None:
         raise UserError("give a DATASET to diagnose (or --self-test)")
-    from calib.data.dataset import read_dataset
-    from calib.diagnosis.engine import diagnose as run
-    from calib.diagnosis.files import write_outputs
-
-    ds = read_dataset(str(dataset))
-    if subset is not None:
-        from calib.data.subsets import check_subset_matches, read_subset
-
-        sub = read_subset(subset)
-        check_subset_matches(sub, dataset, ds.n_configs, where=str(subset))
-        ds = ds.take(sub.configs)
-        console.print(f"diagnosing the {ds.n_configs} configurations of {subset}", highlight=False)
     with console.status("diagnosing…") as status:
-        res = run(ds, folds=folds, seed=seed, progress=lambda s: status.update(f"diagnosing: {s}"))
-    paths = write_outputs(res, out_dir)
-    r = res.report
+        res, paths = diagnose_dataset(dataset, out_dir, folds=folds, seed=seed, subset=subset,
+                                      log=lambda s: console.print(s, highlight=False),
+                                      progress=lambda s: status.update(f"diagnosing: {s}"))
+    print_diagnosis(res.report, f"diagnosis of {dataset}")
+    for p in paths.values():
+        console.print(f"wrote {p}")
+
+
+def print_diagnosis(r: dict, title: str) -> None:
     fin = r["final"]
-    t = Table(title=f"diagnosis of {dataset}")
+    t = Table(title=title)
     for col in ("effect", "significant", "t", "explained", "held-out RMS after (µT)", "confounded with"):
         t.add_column(col, justify="left" if col in ("effect", "confounded with") else "right")
     for e in r["effects"]:
@@ -305,8 +348,6 @@ def diagnose(
     un = r["unexplained"]
     out.print(f"left over: {un['ratio_to_floor']:.2f}× the floor, "
               f"{'still significant' if un['significant'] else 'not significant'}")
-    for p in paths.values():
-        console.print(f"wrote {p}")
 
 
 bench_app = typer.Typer(help="The bench: check the devices, study the simulated plant.",
@@ -361,13 +402,17 @@ def bench_effects(
     none, each alone, and all but each one."""
     from calib.config.bench import load_bench
     from calib.config.plan import load_plan
-    from calib.sim.effects_study import effect_contributions, markdown_table
+    from calib.data.files import check_output, write_json, write_text
+    from calib.sim.effects_study import BASE, effect_contributions, markdown_table
 
     cfg = load_bench(bench)
     if cfg.kind != "sim":
         raise UserError(f"{bench}: effect contributions need a simulated bench (kind = \"sim\")")
     p = load_plan(plan)
-    n = 2 + 2 * len(cfg.sim.effects.enabled - {"sensor_noise", "adc"})
+    for path, option in ((json_path, "--json"), (markdown, "--markdown")):
+        if path is not None:
+            check_output(path, overwrite=True, option=option)
+    n = 2 + 2 * len(cfg.sim.effects.enabled - BASE)
     with progress_bar() as bar:
         task = bar.add_task("scenarios", total=n)
         rows = effect_contributions(cfg, p, progress=lambda name: bar.update(
@@ -382,9 +427,9 @@ def bench_effects(
                   f"{r['residual_rms_uT']:.2f}")
     out.print(t)
     if json_path:
-        _write_json(json_path, {"bench": cfg.name, "plan": p.name, "rows": rows})
+        write_json(json_path, {"bench": cfg.name, "plan": p.name, "rows": rows})
     if markdown:
-        markdown.write_text(markdown_table(rows) + "\n")
+        write_text(markdown, markdown_table(rows) + "\n")
 
 
 @benchmark_app.command("solver")
@@ -394,14 +439,16 @@ def benchmark_solver(
     single: Annotated[int, typer.Option(help="Frames timed one by one (ours and scipy).")] = 300,
 ):
     """Our LM vs scipy.optimize.least_squares(method='lm') on the same noise-only frames."""
+    from calib.data.files import check_output, json_text, write_json
     from calib.studies.solver_benchmark import benchmark_solver as bench
 
+    if json_path is not None:
+        check_output(json_path, overwrite=True, option="--json")
     with console.status("benchmarking the solver…"):
         res = bench(n_single=single, n_batch=frames)
-    line = json.dumps(res)
-    print(line)
+    print(json_text(res, indent=None))
     if json_path:
-        _write_json(json_path, res)
+        write_json(json_path, res)
 
 
 # ----------------------------------------------------------------------------------------
@@ -445,6 +492,7 @@ def pretrain(
 
     from pirnet.network import VARIANTS
 
+    from calib.data.files import check_output
     from calib.learning.pretrain import CORPORA, PRETRAIN_DEFAULTS, pretrain as run, save_pretrained, source_from_bench, \
         source_from_dataset
 
@@ -456,6 +504,8 @@ def pretrain(
         raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     if epochs is not None and epochs < 1:
         raise UserError("--epochs must be at least 1")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    check_output(out_path, overwrite=True, option="--out")
     torch.set_num_threads(max(1, threads))
     src = source_from_dataset(like) if like is not None else source_from_bench(bench or DEFAULT_BENCH)
     n_ep = epochs if epochs is not None else PRETRAIN_DEFAULTS.epochs
@@ -514,60 +564,27 @@ def finetune(
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
     training configuration is a sample; early stopping on the validation configurations)."""
-    from dataclasses import replace
-
     import torch
 
-    from pirnet.pirnet_model import check_compatible, load_checkpoint
-
-    from calib.data.dataset import read_dataset
-    from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune as run, pirnet_model, prepare, \
-        save_finetuned
-    from calib.data.subsets import check_subset_matches, read_subset, select_dataset, sha256_file
+    from calib.learning.finetune import FINETUNE_DEFAULTS, finetune_job, run_finetune
 
     if (fraction is None) == (subset is None):
         raise UserError("give exactly one of --fraction or --subset")
     torch.set_num_threads(max(1, threads))
-    ck = load_checkpoint(pretrained)
-    if ck.kind != "pirnet":
-        raise UserError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
-    ds = read_dataset(str(data))
-    check_compatible(ck, ds.array, ds.magnet, what=str(data))
-    if subset is not None:
-        sub = read_subset(subset)
-        check_subset_matches(sub, data, ds.n_configs, where=str(subset))
-    else:
-        sub = select_dataset(data, fraction, "spread", 0, poses=ds.pose)
-    if out_path is None:
-        mid = str(ds.attrs.get("magnet_id") or ds.magnet.shape)
-        out_path = Path("models") / f"{''.join(c if c.isalnum() or c in '-_.' else '_' for c in mid)}.pt"
-    cfg = FINETUNE_DEFAULTS
-    cfg = replace(cfg, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
-                                                       ("lambda_pdiv", lambda_pdiv)) if v is not None})
-    phys, fitted_on_val = None, False
-    if physics is not None:
-        from calib.diagnosis.files import fitted_on_configs, load_physics
-
-        phys = load_physics(physics, ds.array, ds.magnet)
-        fitted = fitted_on_configs(physics)
-        fitted_on_val = fitted is None or bool(set(fitted) & set(sub.val))
-    prep = prepare(ds, phys)
-    for note in prep.notes:
+    cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
+                                                                     ("lambda_pdiv", lambda_pdiv)) if v is not None})
+    job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics)
+    for note in job.prep.notes:
         console.print(note, highlight=False)
-    console.print(f"fine-tuning {pretrained} on {len(sub.train)} configurations of {data} "
-                  f"({len(sub.val)} for validation)", highlight=False)
+    console.print(f"fine-tuning {pretrained} on {len(job.subset.train)} configurations of {data} "
+                  f"({len(job.subset.val)} for validation)", highlight=False)
     with _training_bar() as bar:
         task = bar.add_task("fine-tuning", total=cfg.epochs)
-        ft = run(ck, prep, sub, cfg, progress=_train_progress(bar, task, "fine-tuning"))
-        bar.update(task, total=ft.log.epochs[-1] if ft.log.epochs else cfg.epochs,
-                   completed=ft.log.epochs[-1] if ft.log.epochs else 0)
-    if evaluate and sub.val:
-        with console.status("scoring on the validation configurations…"):
-            ft.evaluation = {"validation": evaluate_pirnet(pirnet_model(ft.net, ck, prep, torch.float32),
-                                                           prep, sub.val),
-                             "base_validation": evaluate_pirnet(None, prep, sub.val)}
-    save_finetuned(out_path, ft, prep, str(data), sha256_file(data))
-    console.print(f"wrote {out_path} ({ft.seconds:.0f} s, best epoch {ft.log.best_epoch}, {ft.log.stopped})",
+        ft = run_finetune(job, cfg, evaluate=evaluate, progress=_train_progress(bar, task, "fine-tuning"),
+                          status=lambda s: bar.update(task, description=s))
+        last = ft.log.epochs[-1] if ft.log.epochs else 0
+        bar.update(task, total=last or cfg.epochs, completed=last)
+    console.print(f"wrote {job.out} ({ft.seconds:.0f} s, best epoch {ft.log.best_epoch}, {ft.log.stopped})",
                   highlight=False)
     if ft.log.best_epoch == 0:
         console.print("no epoch beat the pretrained weights on the validation configurations: the model "
@@ -578,13 +595,12 @@ def finetune(
         t = Table(title=f"validation configurations ({ev['n']})")
         for col in ("", "field RMS at the recorded pose (µT)", "position error (mm)", "orientation error (°)"):
             t.add_column(col, justify="left" if not col else "right")
-        base = "dipole LM" if phys is None else f"LM on {physics}"
-        for name, r, f in ((base, d, d["field_rms_uT_before"]),
+        for name, r, f in ((job.base_label, d, d["field_rms_uT_before"]),
                            ("PIRNet-in-the-Loop", ev, ev["field_rms_uT_after"])):
             t.add_row(name, f"{f:.2f}", f"{r['pos_err_mm']['mean']:.2f} ± {r['pos_err_mm']['std']:.2f}",
                       f"{r['ori_err_deg']['mean']:.2f} ± {r['ori_err_deg']['std']:.2f}")
         out.print(t)
-        if fitted_on_val:
+        if job.physics_saw_validation:
             out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
                       "its rows are not held-out scores (calib localize --physics on another run gives those)",
                       highlight=False)
@@ -607,20 +623,15 @@ def study_few_shot(
     configurations, the ablation over three seeds, and PIRNet on the physics diagnosed from the
     same few configurations (also on sim-unmodelled.toml), scored on a held-out simulated run of
     the same bench. About 20 minutes on 2 cores."""
-    import os
-
-    from calib.studies.few_shot import StudySettings, markdown, plot, run_study, write_section
+    from calib.studies.few_shot import StudySettings, few_shot_study
 
     kw = {"bench": str(bench), "seed": seed, "kernel_channels": kernel_channels, "threads": threads}
     st = StudySettings.quick_settings(**kw) if quick else StudySettings(**kw)
-    res = run_study(st, work, log=lambda s: console.print(s, highlight=False))
-    plot(res, figure)
-    console.print(f"wrote {figure} and {work / 'few-shot.json'}", highlight=False)
     target = results if results is not None else (None if quick else Path("docs/results.md"))
+    cmd = "calib study few-shot" + (" --quick" if quick else "") + ("" if kernel_channels else " --no-kernel-channels")
+    few_shot_study(st, work, figure, target, cmd, log=lambda s: console.print(s, highlight=False))
+    console.print(f"wrote {figure} and {work / 'few-shot.json'}", highlight=False)
     if target is not None:
-        cmd = "calib study few-shot" + (" --quick" if quick else "") + ("" if kernel_channels else " --no-kernel-channels")
-        rel = os.path.relpath(figure, target.parent)
-        write_section(target, markdown(res, rel, cmd))
         console.print(f"wrote the few-shot section of {target}", highlight=False)
 
 

@@ -8,28 +8,10 @@ import torch
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from pirnet.geometry import MagnetSpec, SensorArray
 
-
-def random_poses(rng, n):
-    pos = np.stack(
-        [rng.uniform(-0.08, 0.08, n), rng.uniform(-0.08, 0.08, n), rng.uniform(0.02, 0.14, n)], 1
-    )
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return np.concatenate([pos, u], 1)
+from helpers import random_poses, random_rotations
 
 
-def random_rotations(rng, n):
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+WORKSPACE = {"z": (0.02, 0.14)}  # down to 2 cm above the array: the near field too
 
 
 @pytest.fixture
@@ -39,7 +21,7 @@ def rng():
 
 def test_matches_magpylib_dipole(rng):
     arr = SensorArray.grid(5, 5, 0.04)
-    poses = random_poses(rng, 40)
+    poses = random_poses(rng, 40, **WORKSPACE)
     moment = 0.62
     B = dipole_field(poses, arr.positions, moment)
     for p, b in zip(poses, B):
@@ -68,7 +50,7 @@ def test_nominal_moment_matches_finite_ring_far_away():
 def test_sensor_rotations_give_readings_in_sensor_axes(rng):
     arr = SensorArray.grid(3, 4, 0.03)
     rot = random_rotations(rng, arr.n)
-    pose = random_poses(rng, 3)
+    pose = random_poses(rng, 3, **WORKSPACE)
     b_arr = dipole_field(pose, arr.positions, 0.3)
     b_sen = dipole_field(pose, arr.positions, 0.3, rot)
     np.testing.assert_allclose(b_sen, np.einsum("nji,pnj->pni", rot, b_arr), rtol=0, atol=1e-18)
@@ -80,7 +62,7 @@ def test_sensor_rotations_give_readings_in_sensor_axes(rng):
 def test_torch_agrees_with_numpy(rng, dtype, tol):
     arr = SensorArray.grid(5, 5, 0.04)
     rot = random_rotations(rng, arr.n)
-    poses = random_poses(rng, 64)
+    poses = random_poses(rng, 64, **WORKSPACE)
     ref = dipole_field(poses, arr.positions, 0.62, rot)
     out = dipole_field_torch(torch.tensor(poses, dtype=dtype), arr.positions, 0.62, rot)
     assert out.dtype == dtype and out.shape == ref.shape
@@ -95,7 +77,7 @@ def test_torch_agrees_with_numpy(rng, dtype, tol):
 def test_jacobian_against_finite_differences(rng):
     arr = SensorArray.grid(5, 5, 0.04)
     rot = random_rotations(rng, arr.n)
-    poses = random_poses(rng, 12)
+    poses = random_poses(rng, 12, **WORKSPACE)
     _, J = dipole_field_and_jacobian(poses, arr.positions, 0.62, rot)
     h = 1e-6
     for k in range(6):
@@ -110,7 +92,7 @@ def test_jacobian_against_finite_differences(rng):
 def test_jacobian_against_autograd(rng):
     arr = SensorArray.grid(5, 5, 0.04)
     rot = random_rotations(rng, arr.n)
-    poses = random_poses(rng, 6)
+    poses = random_poses(rng, 6, **WORKSPACE)
     _, J = dipole_field_and_jacobian(poses, arr.positions, 0.62, rot)
     for p, Jp in zip(poses, J):
         ja = torch.autograd.functional.jacobian(
@@ -141,7 +123,7 @@ def test_zero_divergence_and_curl_off_source(rng):
 
 def test_batch_shapes_and_moment_linearity(rng):
     arr = SensorArray.grid(2, 3, 0.02)
-    poses = random_poses(rng, 24).reshape(4, 6, 6)
+    poses = random_poses(rng, 24, **WORKSPACE).reshape(4, 6, 6)
     B = dipole_field(poses, arr.positions, 0.5)
     assert B.shape == (4, 6, 6, 3)
     np.testing.assert_allclose(dipole_field(poses, arr.positions, 1.5), 3 * B, rtol=1e-12, atol=1e-18)

@@ -7,17 +7,10 @@ from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
 
+from helpers import random_axes, random_poses, random_rotations
+
 MOMENT = MagnetSpec.paper_ring().nominal_moment_Am2
 SIGMA = 2e-7
-
-
-def workspace_poses(rng, n):
-    pos = np.stack(
-        [rng.uniform(-0.08, 0.08, n), rng.uniform(-0.08, 0.08, n), rng.uniform(0.06, 0.14, n)], 1
-    )
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return np.concatenate([pos, u], 1)
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +20,7 @@ def model():
 
 def test_noise_free_cold_start_recovers_exactly(model):
     rng = np.random.default_rng(0)
-    gt = workspace_poses(rng, 400)
+    gt = random_poses(rng, 400)
     # the poles and the equator exactly, where a polar/azimuth parameterisation breaks
     gt[:6, 3:] = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]
     r = lm.solve(model, model.field(gt))
@@ -39,7 +32,7 @@ def test_noise_free_cold_start_recovers_exactly(model):
 
 def test_noisy_errors_match_the_cramer_rao_bound(model):
     rng = np.random.default_rng(1)
-    gt = workspace_poses(rng, 3000)
+    gt = random_poses(rng, 3000)
     B = model.field(gt) + rng.normal(size=(3000, 25, 3)) * SIGMA
     r = lm.solve(model, B, noise_T=SIGMA)
     assert r.noise_known and r.converged.mean() >= 0.995
@@ -56,7 +49,7 @@ def test_noisy_errors_match_the_cramer_rao_bound(model):
 
 def test_unknown_noise_scales_covariance_by_residual(model):
     rng = np.random.default_rng(2)
-    gt = workspace_poses(rng, 500)
+    gt = random_poses(rng, 500)
     B = model.field(gt) + rng.normal(size=(500, 25, 3)) * SIGMA
     known = lm.solve(model, B, noise_T=SIGMA)
     unknown = lm.solve(model, B)
@@ -67,7 +60,7 @@ def test_unknown_noise_scales_covariance_by_residual(model):
 
 def test_background_and_moment_scale_are_estimated_jointly(model):
     rng = np.random.default_rng(3)
-    gt = workspace_poses(rng, 300)
+    gt = random_poses(rng, 300)
     bg = np.array([25e-6, -8e-6, 45e-6])
     B = 1.08 * model.field(gt) + bg + rng.normal(size=(300, 25, 3)) * SIGMA
     plain = lm.solve(model, B, noise_T=SIGMA)
@@ -89,7 +82,7 @@ def test_background_in_sensor_axes_with_rotated_sensors():
 
     rot = Rotation.from_rotvec(ang).as_matrix()
     model = DipoleModel(SensorArray(arr0.positions, rot), MOMENT)
-    gt = workspace_poses(rng, 100)
+    gt = random_poses(rng, 100)
     bg = np.array([10e-6, 20e-6, -30e-6])
     B = model.field(gt) + model.array.to_sensor_axes(np.broadcast_to(bg, (25, 3)))
     r = lm.solve(model, B, options=lm.LMOptions(estimate_background=True))
@@ -99,7 +92,7 @@ def test_background_in_sensor_axes_with_rotated_sensors():
 
 def test_masked_readings_are_ignored(model):
     rng = np.random.default_rng(5)
-    gt = workspace_poses(rng, 200)
+    gt = random_poses(rng, 200)
     B = model.field(gt) + rng.normal(size=(200, 25, 3)) * SIGMA
     valid = np.ones((200, 25), bool)
     bad = np.array([rng.choice(25, 3, replace=False) for _ in range(200)])
@@ -116,7 +109,7 @@ def test_masked_readings_are_ignored(model):
 
 def test_warm_start_is_used_and_cheaper(model):
     rng = np.random.default_rng(6)
-    gt = workspace_poses(rng, 100)
+    gt = random_poses(rng, 100)
     B = model.field(gt) + rng.normal(size=(100, 25, 3)) * SIGMA
     cold = lm.solve(model, B, noise_T=SIGMA)
     x0 = gt.copy()
@@ -137,7 +130,7 @@ def test_warm_start_is_used_and_cheaper(model):
 
 def test_generic_driver_takes_the_same_iterates(model):
     rng = np.random.default_rng(7)
-    gt = workspace_poses(rng, 50)
+    gt = random_poses(rng, 50)
     B = 1.03 * model.field(gt) + 5e-6 + rng.normal(size=(50, 25, 3)) * SIGMA
     opts = lm.LMOptions(estimate_background=True, estimate_scale=True)
     fast = lm.solve(model, B, noise_T=SIGMA, options=opts)
@@ -152,11 +145,9 @@ def test_any_sensor_layout():
     rng = np.random.default_rng(8)
     pos = np.column_stack([rng.uniform(-0.07, 0.07, 11), rng.uniform(-0.07, 0.07, 11),
                            rng.uniform(-0.01, 0.01, 11)])
-    from scipy.spatial.transform import Rotation
-
-    rot = Rotation.random(11, random_state=3).as_matrix()
+    rot = random_rotations(3, 11)
     model = DipoleModel(SensorArray(pos, rot), 0.3)
-    gt = workspace_poses(rng, 200)
+    gt = random_poses(rng, 200)
     B = model.field(gt) + rng.normal(size=(200, 11, 3)) * SIGMA
     r = lm.solve(model, B, noise_T=SIGMA)
     e = np.linalg.norm(r.pose[:, :3] - gt[:, :3], axis=1)
@@ -165,14 +156,14 @@ def test_any_sensor_layout():
 
 
 def test_compiled_tangent_basis_is_the_pose_convention():
+    from pirnet.lm_kernels import tangent_basis_1
     from pirnet.pose import tangent_basis
 
     rng = np.random.default_rng(9)
-    u = rng.normal(size=(500, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u = random_axes(rng, 500)
     u[:6] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]]
     e1, e2 = tangent_basis(u)
     for i in range(len(u)):
-        b = lm.tangent_basis_1(*u[i])
+        b = tangent_basis_1(*u[i])
         np.testing.assert_allclose(b[:3], e1[i], atol=1e-15)
         np.testing.assert_allclose(b[3:], e2[i], atol=1e-15)

@@ -12,15 +12,12 @@ import pytest
 
 from pirnet import metrics as M
 
+from helpers import unit
+
 
 @pytest.fixture
 def rng():
     return np.random.default_rng(2024)
-
-
-def unit(v):
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 # --------------------------------------------------------------------------------------

@@ -12,14 +12,13 @@ from pirnet.network import (VARIANTS, GridError, NetConfig, PIRNet, ResNetBaseli
 from pirnet.pirnet_model import PIRNetModel
 from pirnet.training import Scaling, kernel_fields, pdiv_penalty, pseudo_divergence, resnet_loss
 
+from helpers import random_poses, random_rotations
+
 MOMENT = MagnetSpec.paper_ring().nominal_moment_Am2
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
 
 
-def workspace_poses(rng, n):
-    pos = np.column_stack([rng.uniform(-0.07, 0.07, (n, 2)), rng.uniform(0.065, 0.135, n)])
-    u = rng.normal(size=(n, 3))
-    return np.column_stack([pos, u / np.linalg.norm(u, axis=1, keepdims=True)])
+WORKSPACE = {"xy": (-0.07, 0.07), "z": (0.065, 0.135)}  # inside the pretraining corpus' box
 
 
 def random_head(net):
@@ -152,7 +151,7 @@ def test_scaling_round_trips_and_is_relative():
     sc = Scaling()
     rng = np.random.default_rng(1)
     arr = SensorArray.grid(5, 5, 0.04)
-    poses = torch.as_tensor(workspace_poses(rng, 6))
+    poses = torch.as_tensor(random_poses(rng, 6, **WORKSPACE))
     from pirnet.dipole import dipole_field_torch
 
     B = dipole_field_torch(poses, arr.positions, MOMENT)
@@ -187,7 +186,7 @@ def test_zero_residual_model_is_the_dipole_model_and_lm_agrees():
     m = PIRNetModel(arr, MOMENT, PIRNet(NetConfig(**SMALL)), Scaling())
     d = DipoleModel(arr, MOMENT)
     rng = np.random.default_rng(2)
-    gt = workspace_poses(rng, 12)
+    gt = random_poses(rng, 12, **WORKSPACE)
     B1, J1 = m.field_and_jacobian(gt)
     B2, J2 = d.field_and_jacobian(gt)
     assert np.abs(B1 - B2).max() <= 1e-9 * np.abs(B2).max()
@@ -208,12 +207,10 @@ def test_zero_residual_model_is_the_dipole_model_and_lm_agrees():
 
 
 def test_sensor_rotations_are_honoured():
-    from scipy.spatial.transform import Rotation
-
-    rot = Rotation.random(25, random_state=4).as_matrix()
+    rot = random_rotations(4, 25)
     base = SensorArray.grid(5, 5, 0.04)
     arr = SensorArray(base.positions, rot, (5, 5))
-    gt = workspace_poses(np.random.default_rng(5), 5)
+    gt = random_poses(5, 5, **WORKSPACE)
     m = PIRNetModel(arr, MOMENT, PIRNet(NetConfig(**SMALL)), Scaling())
     np.testing.assert_allclose(m.field(gt), DipoleModel(arr, MOMENT).field(gt), rtol=1e-12, atol=1e-20)
     assert not np.allclose(m.field(gt), DipoleModel(base, MOMENT).field(gt))
@@ -224,7 +221,7 @@ def test_jacobian_matches_finite_differences(kernel):
     arr = SensorArray.grid(5, 5, 0.04)
     net = random_head(PIRNet(NetConfig(**{**SMALL, "kernel_channels": kernel})))
     m = PIRNetModel(arr, MOMENT, net, Scaling())
-    poses = workspace_poses(np.random.default_rng(6), 4)
+    poses = random_poses(6, 4, **WORKSPACE)
     dB = m.delta(poses)
     assert np.abs(dB).max() > 0.01 * np.abs(m.field(poses)).max()  # a real residual, not ~0
     _, J = m.field_and_jacobian(poses)
@@ -247,7 +244,7 @@ def test_lm_converges_with_a_nonzero_residual_model():
         net.head.bias.mul_(0.4)
     m = PIRNetModel(arr, MOMENT, net, Scaling())
     rng = np.random.default_rng(7)
-    gt = workspace_poses(rng, 20)
+    gt = random_poses(rng, 20, **WORKSPACE)
     B = m.field(gt) + rng.normal(size=(20, 25, 3)) * 5e-8
     r = lm.solve(m, B, noise_T=5e-8)
     assert r.converged.mean() >= 0.95
@@ -260,7 +257,7 @@ def test_lm_converges_with_a_nonzero_residual_model():
 
 def test_kernel_fields_sum_to_the_dipole_field():
     arr = SensorArray.grid(5, 5, 0.04)
-    poses = workspace_poses(np.random.default_rng(8), 3)
+    poses = random_poses(8, 3, **WORKSPACE)
     from pirnet.dipole import dipole_field
 
     K = kernel_fields(poses, arr.positions, MOMENT)

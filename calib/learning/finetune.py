@@ -4,7 +4,7 @@ Training rows: every reading of every selected training configuration is a sampl
 paper's "temporal resampling"): its background-subtracted field is the target B_real, and
 the model's input is B_sim at the configuration's *recorded* pose (the tracker's), so all
 50 readings of a configuration share one input and differ in their noise. Saturated or
-invalid readings are masked out of the loss (:func:`calib.localize.prepare_frames`).
+invalid readings are masked out of the loss (:func:`calib.data.frames.prepare_readings`).
 Early stopping watches the data loss on the validation configurations' burst means (the
 noise-free target the training converges to, up to its σ/√50 noise), and the best epoch's
 weights are kept.
@@ -27,7 +27,6 @@ physics branch, no L_p-div) and is scored on the same burst means.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -42,13 +41,16 @@ from pirnet.dipole import dipole_field
 from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.network import NetConfig, ResNetBaseline, require_grid
-from pirnet.pirnet_model import Checkpoint, PIRNetModel, check_compatible, save_checkpoint
+from pirnet.pirnet_model import (Checkpoint, CheckpointError, PIRNetModel, check_compatible, load_checkpoint,
+                                 save_checkpoint)
 from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet,
                              fit_resnet, kernel_fields, pose_set, predict_pose)
 
-from calib.data.dataset import Dataset
-from calib.localize import prepare_frames, register_ground_truth
-from calib.data.subsets import Subset
+from calib.data.dataset import Dataset, read_dataset
+from calib.data.files import atomic_path, check_output, sha256_file, write_json
+from calib.data.frames import prepare_readings, register_ground_truth
+from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
+from calib.diagnosis.files import fitted_on_configs, load_physics
 
 FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
                                 max_time_s=110.0)
@@ -92,9 +94,8 @@ def prepare(ds: Dataset, physics: Physics | None = None) -> Prepared:
     """``ds`` for fine-tuning and scoring; with ``physics`` (a diagnosis of this bench) as
     the base of the correction, its registration effects applied to the recorded poses."""
     require_grid(ds.array)
-    per = prepare_frames(ds, per_sample=True)
-    mean = prepare_frames(ds)
-    C, S, N = ds.n_configs, ds.n_samples, ds.n_sensors
+    r = prepare_readings(ds)
+    C = ds.n_configs
     moment = ds.magnet.nominal_moment_Am2
     pose, notes = np.array(ds.pose, dtype=np.float64), []
     base: ForwardModel = DipoleModel(ds.array, moment)
@@ -105,8 +106,8 @@ def prepare(ds: Dataset, physics: Physics | None = None) -> Prepared:
     B_sim = dipole_field(pose, ds.array.positions, moment, ds.array.rotations)
     K = kernel_fields(pose, ds.array.positions, moment, ds.array.rotations)
     B_base = B_sim if physics is None else base.field(pose)
-    return Prepared(pose, per.B.reshape(C, S, N, 3), per.valid.reshape(C, S, N, 3),
-                    mean.B, mean.valid, mean.noise_T, B_sim, K, moment, ds, base, B_base, physics, notes)
+    return Prepared(pose, r.B, r.valid, r.B_mean, r.count > 0, r.noise_mean_T, B_sim, K, moment, ds,
+                    base, B_base, physics, notes)
 
 
 def sample_rows(prep: Prepared, configs, scaling: Scaling, dtype=torch.float32, *,
@@ -322,17 +323,11 @@ def plot_log(path: str | os.PathLike, log: TrainLog, title: str = "") -> None:
     ax.set_title(title or "fine-tuning")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = Path(str(path) + f".tmp-{os.getpid()}.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def write_json(path: str | os.PathLike, obj: dict) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, allow_nan=True) + "\n")
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
 
 
 def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_path: str,
@@ -346,11 +341,85 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
             "data_sha256": data_sha256, "data_path": data_path, "subset": ft.subset.to_dict(),
             "train_config": ft.train_config.to_dict(), "train_log": ft.log.to_dict(),
             "seconds": ft.seconds, "evaluation": ft.evaluation}
-    save_checkpoint(out, ft.net, kind="pirnet", net_config=ck.net_config, scaling=ck.scaling,
-                    array=prep.ds.array, magnet=prep.ds.magnet, meta=meta)
+    with atomic_path(out) as tmp:
+        save_checkpoint(tmp, ft.net, kind="pirnet", net_config=ck.net_config, scaling=ck.scaling,
+                        array=prep.ds.array, magnet=prep.ds.magnet, meta=meta)
     js, png = log_paths(out)
     log = {"model": os.fspath(out), **meta}
     write_json(js, log)
     plot_log(png, ft.log, f"fine-tuning on {len(ft.subset.train)} + {len(ft.subset.val)} configurations "
                           f"({ft.subset.strategy}, {ft.subset.fraction:g})")
     return log
+
+
+# --------------------------------------------------------------------------------------
+# the command: calib finetune
+
+
+@dataclass
+class FinetuneJob:
+    """A checked ``calib finetune``: every input read and found consistent, the output
+    path checked, before any training starts."""
+
+    checkpoint: Checkpoint
+    data: Path
+    prep: Prepared
+    subset: Subset
+    out: Path
+    base_label: str  # what PIRNet corrects, as the score table names it
+    physics_saw_validation: bool  # the physics was fitted on validation configurations too
+
+
+def default_model_path(ds: Dataset) -> Path:
+    """``models/<magnet id>.pt`` (the magnet's shape when the dataset names no id), the
+    id reduced to characters that are safe in a file name."""
+    mid = str(ds.attrs.get("magnet_id") or ds.magnet.shape)
+    return Path("models") / f"{''.join(c if c.isalnum() or c in '-_.' else '_' for c in mid)}.pt"
+
+
+def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, fraction: float | None = None,
+                 subset: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
+                 physics: str | os.PathLike | None = None) -> FinetuneJob:
+    """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset (of
+    the same array and magnet), the configurations (exactly one of ``subset``, a file from
+    ``calib select``, or ``fraction``, a ``spread`` subset with seed 0), the diagnosed
+    ``physics`` to correct (default: the point dipole), and the checkpoint path ``out``
+    (default :func:`default_model_path`; its folder is created)."""
+    ck = load_checkpoint(pretrained)
+    if ck.kind != "pirnet":
+        raise CheckpointError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
+    data = Path(data)
+    ds = read_dataset(str(data))
+    check_compatible(ck, ds.array, ds.magnet, what=str(data))
+    if subset is not None:
+        sub = read_subset(subset)
+        check_subset_matches(sub, data, ds.n_configs, where=str(subset))
+    else:
+        sub = select_dataset(data, fraction, "spread", 0, poses=ds.pose)
+    out = Path(out) if out is not None else default_model_path(ds)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    check_output(out, overwrite=True, option="--out")
+    phys, saw_val = None, False
+    if physics is not None:
+        phys = load_physics(physics, ds.array, ds.magnet)
+        fitted = fitted_on_configs(physics)
+        saw_val = fitted is None or bool(set(fitted) & set(sub.val))
+    return FinetuneJob(ck, data, prepare(ds, phys), sub, out,
+                       "dipole LM" if physics is None else f"LM on {physics}", saw_val)
+
+
+def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
+                 progress=None, status=None) -> Finetuned:
+    """Fine-tune ``job``, score it (``evaluate``: PIRNet-in-the-Loop and the base alone on
+    the validation configurations, in ``evaluation["validation"]`` and
+    ``evaluation["base_validation"]``) and write the checkpoint, its log and loss curve.
+    ``status(text)`` says what runs after the training."""
+    ck, prep, sub = job.checkpoint, job.prep, job.subset
+    ft = finetune(ck, prep, sub, cfg, progress=progress)
+    if evaluate and sub.val:
+        if status:
+            status("scoring on the validation configurations…")
+        ft.evaluation = {"validation": evaluate_pirnet(pirnet_model(ft.net, ck, prep, torch.float32), prep, sub.val),
+                         "base_validation": evaluate_pirnet(None, prep, sub.val)}
+    save_finetuned(job.out, ft, prep, str(job.data), sha256_file(job.data))
+    return ft

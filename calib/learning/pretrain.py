@@ -18,15 +18,14 @@ Two corpora, both computed through :mod:`pirnet.dipole` only:
   with random effect sizes — each effect's size is its reference size (the bench's, or the
   catalog's defaults) times a factor drawn uniformly in [0.25, 1.75]. Only effects that
   survive background subtraction and are static are drawn: sensor gain, misalignment and
-  placement, array pose, moment error, magnetisation tilt, magnet offset. Offsets and the
-  ambient field are removed by the background capture; temperature drift and moving iron
-  are not static; the soft-iron bracket is a property of one bench, not of benches in
-  general; the ring's finite size changes the field by no more than the noise at these
+  placement, array pose, moment scale, magnetisation tilt, magnet offset. Offsets and the
+  background field are removed by the background capture; temperature drift and moving
+  iron are not static; the ferromagnetic bracket is a property of one bench, not of benches
+  in general; the ring's finite size changes the field by no more than the noise at these
   distances (``calib bench effects``: "only finite_size" = "noise + ADC only"). The
-  reading of a plant is that of :meth:`Plant.ideal_reading` with those effects:
-  ``gain ⊙ R_trueᵀ · B_dipole(true magnet pose, true sensor positions, M · moment_factor)``,
-  computed batched from the plant's drawn truth (a test holds it to the plant's own
-  per-pose reading).
+  reading of a plant is its own noise-free reading with those effects
+  (:meth:`Plant.readings_at`, batched over the block's poses):
+  ``gain ⊙ R_trueᵀ · B_dipole(true magnet pose, true sensor positions, M · moment_factor)``.
 
 Note what the randomized corpus can and cannot teach: the network's inputs (B_sim and the
 pose) do not depend on which plant made the reading, so the best it can learn is the
@@ -38,11 +37,10 @@ features are a better starting point for fine-tuning than the plain corpus' is m
 
 from __future__ import annotations
 
-import hashlib
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -50,15 +48,16 @@ import torch
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet, require_grid
-from pirnet.pose import axis_to_quat, quat_to_matrix
+from pirnet.pirnet_model import save_checkpoint
 from pirnet.training import Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
 
+from calib.data.files import atomic_path, sha256_file
 from calib.sim.plant import EFFECTS, EffectConfig, Plant
 from calib.config.plan import fibonacci_directions
 
 CORPUS_GRID = {"n_xy": 9, "n_z": 5, "n_axes": 144, "x_m": (-0.08, 0.08), "z_m": (0.06, 0.14)}
 RANDOMIZED_EFFECTS = ("sensor_gain", "sensor_misalignment", "sensor_position", "array_pose",
-                      "moment_error", "magnetization_tilt", "magnet_offset")
+                      "moment_scale", "magnetization_tilt", "magnet_offset")
 SIZE_FACTOR = (0.25, 1.75)
 CORPORA = ("plain", "randomized")
 
@@ -73,14 +72,6 @@ class Source:
     effects: EffectConfig = field(default_factory=EffectConfig)
     name: str = ""
     sha256: str | None = None  # of the bench config or dataset file it came from
-
-
-def _sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def reading_sigma(effects: EffectConfig, lsb_T: float | None) -> float:
@@ -98,17 +89,17 @@ def source_from_bench(path) -> Source:
     noise = reading_sigma(effects, cfg.array.lsb_T)
     if noise == 0.0:
         noise = EFFECTS["sensor_noise"]["sigma_T"]
-    return Source(cfg.array, cfg.magnet, noise, effects, f"bench {cfg.name} ({path})", _sha256(path))
+    return Source(cfg.array, cfg.magnet, noise, effects, f"bench {cfg.name} ({path})", sha256_file(path))
 
 
 def source_from_dataset(path) -> Source:
     from calib.data.dataset import read_dataset
-    from calib.localize import within_burst_sigma
+    from calib.data.frames import prepare_readings
 
     ds = read_dataset(str(path))
-    sig = within_burst_sigma(ds)
+    sig = prepare_readings(ds).sigma_T  # σ of one reading, as every command measures it
     noise = float(np.sqrt(np.mean(sig ** 2))) if sig is not None else EFFECTS["sensor_noise"]["sigma_T"]
-    return Source(ds.array, ds.magnet, noise, EffectConfig(), f"like dataset {path}", _sha256(path))
+    return Source(ds.array, ds.magnet, noise, EffectConfig(), f"like dataset {path}", sha256_file(path))
 
 
 def corpus_poses(n_xy: int = 9, n_z: int = 5, n_axes: int = 144, x_m=(-0.08, 0.08),
@@ -126,18 +117,6 @@ def corpus_poses(n_xy: int = 9, n_z: int = 5, n_axes: int = 144, x_m=(-0.08, 0.0
 
 def dipole_sim(array: SensorArray, magnet: MagnetSpec, poses: np.ndarray) -> np.ndarray:
     return dipole_field(poses, array.positions, magnet.nominal_moment_Am2, array.rotations)
-
-
-def plant_readings(plant: Plant, poses: np.ndarray) -> np.ndarray:
-    """Noise-free readings (P, N, 3) of ``plant`` with the magnet's body at nominal ``poses``,
-    for the static, background-surviving effects (see the module doc), batched."""
-    R = quat_to_matrix(axis_to_quat(poses[:, 3:6]))  # body → array, as the plant sets it
-    centre = poses[:, :3] + R @ plant.magnet_offset_body
-    axis = R @ plant.magnet_axis_body
-    true = np.concatenate([centre, axis], axis=1)
-    B = dipole_field(true, plant.true_positions, plant.magnet.nominal_moment_Am2 * plant.moment_factor,
-                     plant.true_rotations)
-    return plant.gain * B
 
 
 def random_plant(source: Source, rng: np.random.Generator, seed: int) -> Plant:
@@ -186,7 +165,7 @@ def make_corpus(source: Source, kind: str = "plain", *, seed: int = 0, size: int
         for k in range(n_plants):
             sel = np.flatnonzero(plant_id == k)
             plant = random_plant(source, rng, seed=int(rng.integers(2**31)))
-            clean[sel] = plant_readings(plant, poses[sel])
+            clean[sel] = plant.readings_at(poses[sel])
         info.update({"n_plants": n_plants, "effects": list(RANDOMIZED_EFFECTS),
                      "size_factor": list(SIZE_FACTOR)})
     B_real = clean + rng.normal(scale=source.noise_T, size=B_sim.shape)
@@ -254,10 +233,13 @@ def pretrain(source: Source, *, corpus: str = "plain", variant: str = "full", ep
 
 
 def save_pretrained(out, source: Source, pre: Pretrained) -> str:
-    from pirnet.pirnet_model import save_checkpoint
-
+    """Write the checkpoint atomically (its folder is made if needed); returns its path."""
     meta = {"stage": "pretrained", "variant": pre.net_config.variant, "corpus": pre.corpus_info,
             "train_config": pre.train_config.to_dict(), "train_log": pre.log.to_dict(),
             "seconds": pre.seconds, "data_sha256": source.sha256}
-    return save_checkpoint(out, pre.net, kind="pirnet", net_config=pre.net_config, scaling=pre.scaling,
-                           array=source.array, magnet=source.magnet, meta=meta)
+    out = os.fspath(out)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with atomic_path(out) as tmp:
+        save_checkpoint(tmp, pre.net, kind="pirnet", net_config=pre.net_config, scaling=pre.scaling,
+                        array=source.array, magnet=source.magnet, meta=meta)
+    return out

@@ -1,16 +1,16 @@
 """`calib study few-shot`: the paper's data-efficiency study (Fig. 6) and ablation (Table III)
 on the simulated bench.
 
-One physical bench: the training run (``paper-288``) and the test run (``test-120``, a grid
-that shares no position with the training plan) are simulated from the same bench config
-and seed, i.e. the same hidden plant truth. Every model is scored on the test run's burst
-means against the recorded (tracker) poses:
+One physical bench: the training run (by default ``paper-288``) and the test run
+(``test-120``, a grid that shares no position with the training plan) are simulated from the
+same bench config and seed, i.e. the same hidden plant truth. Every model is scored on the
+test run's burst means against the recorded (tracker) poses:
 
 * the point-dipole LM (the baseline, "0 % / no model");
 * PIRNet: pretrained on the simulation corpus (``plain``, the paper's, and ``randomized``),
-  fine-tuned on 5 / 20 / 50 / 100 % of the 288 configurations (``spread`` subsets, of
-  which 20 % validate), and used in the loop: ``lm.solve(PIRNetModel, B)``; field residual
-  RMS at the recorded poses before and after correction;
+  fine-tuned on the settings' fractions of the training configurations (``spread`` subsets,
+  part of each held out to validate), and used in the loop: ``lm.solve(PIRNetModel, B)``;
+  field residual RMS at the recorded poses before and after correction;
 * the data-driven ResNet baseline trained from scratch on the same subsets (direct pose
   regression);
 * the ablation variants (no physics branch, no gated fusion, no L_p-div), each pretrained
@@ -22,14 +22,14 @@ means against the recorded (tracker) poses:
   These rows are scored against the poses re-registered with the subset's diagnosed
   registration (magnet offset, magnetic axis), as ``calib localize --physics`` scores.
 
-Writes ``<work>/few-shot.json`` (every number, the settings and the timings), the figure,
-and the Markdown section of ``docs/results.md`` between ``<!-- few-shot study -->`` and
-``<!-- /few-shot study -->`` (the rest of the file is left as it is).
+Writes ``<work>/few-shot.json`` (every number, the settings, the runs' sizes and the
+timings), the figure, and the Markdown section of ``docs/results.md`` between
+``<!-- few-shot study -->`` and ``<!-- /few-shot study -->`` (the rest of the file is left as
+it is). The figure's and the section's prose take every number from the run.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -43,15 +43,16 @@ import torch
 from pirnet.network import NetConfig
 
 from calib.config.bench import DEFAULT_BENCH, load_bench
+from calib.config.loader import PROCEDURES_DIR
+from calib.config.plan import DEFAULT_PLAN, Plan, load_plan
 from calib.data.dataset import read_dataset
+from calib.data.files import atomic_path, check_output, write_json, write_text
+from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
 from calib.learning.finetune import (FINETUNE_DEFAULTS, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
-                       finetune, pirnet_model, prepare, train_resnet)
+                                     finetune, pirnet_model, prepare, train_resnet)
 from calib.learning.pretrain import pretrain, source_from_bench
-from calib.config.loader import PROCEDURES_DIR
-from calib.config.plan import DEFAULT_PLAN, load_plan
 from calib.sim.simulate import simulate_dataset
-from calib.data.subsets import Subset, select
 
 TEST_PLAN = PROCEDURES_DIR / "plans" / "test-120.toml"
 UNMODELLED_BENCH = PROCEDURES_DIR / "bench" / "sim-unmodelled.toml"
@@ -118,7 +119,31 @@ def _row(ev: dict) -> dict:
     return out
 
 
+def few_shot_study(st: StudySettings, work: str | os.PathLike, figure: str | os.PathLike,
+                   results_md: str | os.PathLike | None = None, command: str = "calib study few-shot", *,
+                   log: Log = print) -> dict:
+    """``calib study few-shot``: the study (:func:`run_study`) into ``work``, its figure, and
+    (``results_md``) the Markdown section of that file, headed by ``command``. The outputs
+    are checked before the study starts."""
+    figure = Path(figure)
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    check_output(figure, overwrite=True, option="--figure")
+    if results_md is not None:
+        check_output(results_md, overwrite=True, option="--results")
+    res = run_study(st, work, log=log)
+    plot(res, figure)
+    if results_md is not None:
+        write_section(results_md, markdown(res, os.path.relpath(figure, Path(results_md).parent), command))
+    return res
+
+
+def _run_size(plan: Plan) -> dict:
+    return {"plan": plan.name, "n_configs": plan.n_configs, "samples_per_config": plan.samples_per_config}
+
+
 def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -> dict:
+    """Every model of the study, scored on the test run; the result is also written to
+    ``<work>/few-shot.json``."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, st.threads))
@@ -128,14 +153,19 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
         raise ValueError(f"{st.bench}: the study needs a simulated bench")
     seed = cfg.sim.seed if st.seed is None else st.seed
     train_path, test_path = work / "train.h5", work / "test.h5"
+    train_plan, test_plan = load_plan(st.train_plan), load_plan(st.test_plan)
     log(f"simulating {st.train_plan} and {st.test_plan} (plant seed {seed})")
-    simulate_dataset(str(train_path), cfg, load_plan(st.train_plan), seed=seed, overwrite=True)
-    simulate_dataset(str(test_path), cfg, load_plan(st.test_plan), seed=seed, overwrite=True)
+    simulate_dataset(str(train_path), cfg, train_plan, seed=seed, overwrite=True)
+    simulate_dataset(str(test_path), cfg, test_plan, seed=seed, overwrite=True)
     tr_ds, te_ds = read_dataset(str(train_path)), read_dataset(str(test_path))
     tr: Prepared = prepare(tr_ds)
     te: Prepared = prepare(te_ds)
     dtype = torch.float64 if st.loop_dtype == "float64" else torch.float32
-    res: dict = {"settings": asdict(st), "seed": seed, "machine": _machine(), "timings_s": {}}
+    effects = cfg.sim.effects
+    res: dict = {"settings": asdict(st), "seed": seed, "machine": _machine(), "timings_s": {},
+                 "train_run": _run_size(train_plan), "test_run": _run_size(test_plan),
+                 "magnetization_tilt_deg": (effects["magnetization_tilt"]["angle_deg"]
+                                            if effects.on("magnetization_tilt") else None)}
     base = evaluate_pirnet(None, te)
     res["dipole"] = _row(base)
     log(f"dipole LM on the test run: {base['pos_err_mm']['mean']:.2f} ± {base['pos_err_mm']['std']:.2f} mm, "
@@ -270,8 +300,8 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
         ucfg = load_bench(st.unmodelled_bench)
         u_tr, u_te = work / "train-unmodelled.h5", work / "test-unmodelled.h5"
         log(f"simulating {Path(st.unmodelled_bench).name} (plant seed {seed})")
-        simulate_dataset(str(u_tr), ucfg, load_plan(st.train_plan), seed=seed, overwrite=True)
-        simulate_dataset(str(u_te), ucfg, load_plan(st.test_plan), seed=seed, overwrite=True)
+        simulate_dataset(str(u_tr), ucfg, train_plan, seed=seed, overwrite=True)
+        simulate_dataset(str(u_te), ucfg, test_plan, seed=seed, overwrite=True)
         utr_ds, ute_ds = read_dataset(str(u_tr)), read_dataset(str(u_te))
         u_train, u_test = prepare(utr_ds), prepare(ute_ds)  # PIRNet on the dipole, recorded poses
         dip = _row(evaluate_pirnet(None, u_test))
@@ -285,7 +315,7 @@ def run_study(st: StudySettings, work: str | os.PathLike, *, log: Log = print) -
             "bench": st.unmodelled_bench, "dipole": dip, "pirnet": pir,
             "rows": physics_rows(utr_ds, ute_ds, st.unmodelled_fractions, "unmodelled bench")}
     res["timings_s"]["total"] = time.perf_counter() - t_all
-    (work / "few-shot.json").write_text(json.dumps(res, indent=1, allow_nan=True) + "\n")
+    write_json(work / "few-shot.json", res)
     return res
 
 
@@ -342,21 +372,20 @@ def plot(res: dict, path: str | os.PathLike) -> None:
         ax.plot(px, py, ls=":", marker="o", mfc="none", color="tab:blue", label="paper: PIRNet (real bench)")
         rx, ry = PAPER_FIG6["resnet"][key]
         ax.plot([rx], [ry], ls="none", marker="^", mfc="none", color="tab:red", label="paper: ResNet, 100 %")
-        ax.set_xlabel("real configurations used (% of 288)")
+        ax.set_xlabel(f"real configurations used (% of {res['train_run']['n_configs']})")
         ax.set_ylabel(unit)
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)
     fig.suptitle(f"few-shot study on the simulated bench{' (--quick)' if res['settings']['quick'] else ''}: "
-                 "mean ± 1 std over the 120 test configurations", fontsize=10)
+                 f"mean ± 1 std over the {res['test_run']['n_configs']} test configurations", fontsize=10)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + f".tmp-{os.getpid()}.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
 
 
 def _pm(s: dict) -> str:
@@ -364,16 +393,33 @@ def _pm(s: dict) -> str:
     return f"{s['mean']:.{d}f} ± {s['std']:.{d}f}"
 
 
+def _errors(row: dict) -> str:
+    """A row's pose errors in prose: ``a ± b mm, c ± d°``."""
+    return f"{_pm(row['pos_err_mm'])} mm, {_pm(row['ori_err_deg'])}°"
+
+
+def _configs(row: dict) -> str:
+    """A row's share of the training configurations: ``20 % (46 + 12)``."""
+    return f"{row['fraction'] * 100:g} % ({row['n_train']} + {row['n_val']})"
+
+
+def _run(res: dict, which: str, note: str = "") -> str:
+    """A run in prose: its plan's name and size (configurations × readings each), e.g.
+    paper-288 (288 × 50), with ``note`` added inside the brackets."""
+    r, plan = res[f"{which}_run"], res["settings"][f"{which}_plan"]
+    return f"`{Path(plan).stem}` ({r['n_configs']} × {r['samples_per_config']}{note})"
+
+
 def markdown(res: dict, figure: str, command: str) -> str:
     st = res["settings"]
     d = res["dipole"]
+    n_test = res["test_run"]["n_configs"]
     lines = [MARK_BEGIN, "## Few-shot study and ablation (issue: PIRNet)", "",
              "```bash", command, "```", "",
              f"Simulated bench `{Path(st['bench']).name}` (plant seed {res['seed']}); training run "
-             f"`{Path(st['train_plan']).stem}` (288 × 50), test run `{Path(st['test_plan']).stem}` "
-             "(120 × 50, positions not in the training plan, the same hidden truth); burst means, errors "
-             "against the recorded poses. Subsets: `" + st["strategy"] + "`, "
-             f"{int(st['val_fraction'] * 100)} % of each for early stopping. "
+             f"{_run(res, 'train')}, test run "
+             f"{_run(res, 'test', ', positions not in the training plan, the same hidden truth')}; burst means, errors against the recorded poses. Subsets: `" + st["strategy"] + "`, "
+             f"{st['val_fraction'] * 100:g} % of each for early stopping. "
              f"{'**Reduced run (--quick).** ' if st['quick'] else ''}"
              f"Machine: {res['machine']['cpus']} CPUs, torch {res['machine']['torch']}, "
              f"{st['threads']} torch thread(s); total {res['timings_s']['total'] / 60:.1f} min.", "",
@@ -389,25 +435,26 @@ def markdown(res: dict, figure: str, command: str) -> str:
         pt = res["timings_s"].get(f"pretrain full {key.split('-', 1)[1]}", float("nan"))
         for r in rows:
             tt = f"{pt:.0f} pretrain" + (f" + {r['finetune_s']:.0f}" if r["fraction"] else "")
-            lines.append(f"| {names.get(key, key)} | {r['fraction'] * 100:g} % ({r['n_train']} + {r['n_val']}) | "
+            lines.append(f"| {names.get(key, key)} | {_configs(r)} | "
                          f"{r['field_rms_uT_after']:.2f} | {_pm(r['pos_err_mm'])} | {_pm(r['ori_err_deg'])} | {tt} |")
     for r in res["resnet"]:
-        lines.append(f"| data-driven ResNet | {r['fraction'] * 100:g} % ({r['n_train']} + {r['n_val']}) | — | "
+        lines.append(f"| data-driven ResNet | {_configs(r)} | — | "
                      f"{_pm(r['pos_err_mm'])} | {_pm(r['ori_err_deg'])} | {r['train_s']:.0f} |")
     rs = res.get("resnet_seen_poses")
     if rs:
-        lines += ["", f"The ResNet on poses it has seen (the split by reading the paper's 1.45 mm suggests): "
+        paper_mm = PAPER_FIG6["resnet"]["pos_err_mm"][1]
+        lines += ["", f"The ResNet on poses it has seen (the split by reading the paper's {paper_mm:g} mm suggests): "
                       f"trained on readings {rs['train_readings'][0]}–{rs['train_readings'][1] - 1} of all "
-                      f"{res['settings']['fractions'][-1] * 100:g} % of the configurations, scored on the burst means "
+                      f"{rs['fraction'] * 100:g} % of the configurations, scored on the burst means "
                       f"of readings {rs['scored_readings'][0]}–{rs['scored_readings'][1] - 1} of {rs['n_scored']} "
-                      f"of them: {_pm(rs['pos_err_mm'])} mm, {_pm(rs['ori_err_deg'])}° — against "
+                      f"of them: {_errors(rs)} — against "
                       f"{_pm(res['resnet'][-1]['pos_err_mm'])} mm on the test run's new positions."]
     ab = res["ablation"]
     n_seeds = len(next(iter(ab.values())))
     lines += ["", f"Ablation (Table III analogue), every variant pretrained on the plain corpus and "
                   f"fine-tuned on {st['ablation_fraction'] * 100:g} % of the configurations, {n_seeds} seed(s) "
                   "each (initialisation and minibatch order): the mean over the seeds of each run's mean "
-                  "error over the 120 test configurations, and in brackets the lowest and highest run:", "",
+                  f"error over the {n_test} test configurations, and in brackets the lowest and highest run:", "",
               "| configuration | field RMS after (µT) | position error (mm) | orientation error (°) |",
               "|---|---|---|---|"]
 
@@ -424,8 +471,7 @@ def markdown(res: dict, figure: str, command: str) -> str:
     fc = res.get("float64_check")
     if fc:
         lines += ["", f"The network runs in float32 inside LM (B_sim and the sum in float64); the same "
-                      f"{fc['fraction'] * 100:g} % model in float64: {_pm(fc['float64']['pos_err_mm'])} mm, "
-                      f"{_pm(fc['float64']['ori_err_deg'])}°."]
+                      f"{fc['fraction'] * 100:g} % model in float64: {_errors(fc['float64'])}."]
     lines += _physics_markdown(res)
     lines += ["", "One run and one seed per row outside the ablation; training times are wall-clock on a shared machine (other "
                   "jobs ran at the same time). What the rows mean, and how much they move between seeds: "
@@ -448,35 +494,31 @@ def _physics_markdown(res: dict) -> list[str]:
                "|---|---|---|---|---|---|" + ("---|" if extra else "")]
         for i, r in enumerate(rows):
             pp = r["physics_pirnet"]
-            cells = [f"{r['fraction'] * 100:g} % ({r['n_train']} + {r['n_val']})",
-                     ", ".join(short.get(e, e) for e in r["selected"]) or "nothing significant",
-                     f"{_pm(r['dipole']['pos_err_mm'])} mm, {_pm(r['dipole']['ori_err_deg'])}°" if r["dipole"]
-                     else "—",
-                     f"{_pm(r['physics']['pos_err_mm'])} mm, {_pm(r['physics']['ori_err_deg'])}°",
-                     f"{_pm(pp['pos_err_mm'])} mm, {_pm(pp['ori_err_deg'])}°",
+            cells = [_configs(r), ", ".join(short.get(e, e) for e in r["selected"]) or "nothing significant",
+                     _errors(r["dipole"]) if r["dipole"] else "—", _errors(r["physics"]), _errors(pp),
                      f"{pp['field_rms_uT_before']:.3f} → {pp['field_rms_uT_after']:.3f}"]
             if extra:
-                e = extra[i]
-                cells.append(f"{_pm(e['pos_err_mm'])} mm, {_pm(e['ori_err_deg'])}°")
+                cells.append(_errors(extra[i]))
             out.append("| " + " | ".join(cells) + " |")
         return out
 
+    tilt = res.get("magnetization_tilt_deg")
     lines = ["", "### The diagnosed physics as PIRNet's base", "",
              "At each fraction `calib diagnose` runs on the subset's configurations only; LM on the diagnosed "
              "physics, and PIRNet (the plain prior) fine-tuned on the same subset to learn what the diagnosis "
              "left unexplained (`calib finetune --physics`). These rows are scored against the test poses "
              "re-registered with the subset's diagnosed registration (magnet offset, magnetic axis vs the "
              "tracked body), as `calib localize --physics` scores; the dipole LM column is scored against the "
-             "same poses. The bench's 5.5° magnetisation tilt is a registration error, not a field-model "
-             "error: with the roll unknown no forward model can localize the geometric axis better than the "
-             "tilt, and the PIRNet rows above learn it only through the plan's fixed roll convention.", ""]
+             "same poses." + (f" The bench's {tilt:g}° magnetisation tilt is a registration error, not a "
+                              "field-model error: with the roll unknown no forward model can localize the geometric "
+                              "axis better than the tilt, and the PIRNet rows above learn it only through the plan's "
+                              "fixed roll convention." if tilt else ""), ""]
     lines += table(pb["rows"])
     pu = res.get("physics_base_unmodelled")
     if pu:
-        d = pu["dipole"]
         lines += ["", f"The same on `{Path(pu['bench']).name}`, the bench plus a per-sensor cross-axis "
                       "nonlinearity that the diagnosis has no model for (dipole LM against the recorded poses: "
-                      f"{_pm(d['pos_err_mm'])} mm, {_pm(d['ori_err_deg'])}°; the last column is PIRNet on the "
+                      f"{_errors(pu['dipole'])}; the last column is PIRNet on the "
                       "dipole, fine-tuned and scored against the recorded poses as in the tables above):", ""]
         lines += table(pu["rows"], pu["pirnet"])
     return lines
@@ -494,6 +536,4 @@ def write_section(results_md: str | os.PathLike, text: str) -> None:
         new = old[:i] + body + old[j + len(MARK_END):]
     else:
         new = old.rstrip("\n") + "\n\n" + body + "\n"
-    tmp = p.with_name(p.name + f".tmp-{os.getpid()}")
-    tmp.write_text(new)
-    os.replace(tmp, p)
+    write_text(p, new)

@@ -1,0 +1,52 @@
+"""`calib diagnose`: a dataset (or the few configurations of a subset) in, the diagnosis'
+files out; and the self-test, whose table goes to ``self-test.json``."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+from calib.data.dataset import read_dataset
+from calib.data.files import OutputError, write_json
+from calib.data.subsets import check_subset_matches, read_subset
+from calib.diagnosis.engine import DiagnosisResult, diagnose
+from calib.diagnosis.files import write_outputs
+from calib.diagnosis.selftest import run_self_test
+
+
+def output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
+    """The folder the outputs go to, created; refused (one line) where a file has its name."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{option} {path}: is a file; give a folder")
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def diagnose_dataset(dataset: str | os.PathLike, out_dir: str | os.PathLike, *, folds: int = 3, seed: int = 0,
+                     subset: str | os.PathLike | None = None, log: Callable[[str], None] | None = None,
+                     progress: Callable[[str], None] | None = None) -> tuple[DiagnosisResult, dict[str, Path]]:
+    """Diagnose ``dataset`` (only the configurations of ``subset``, a file from ``calib
+    select``, when given) and write diagnosis.json, physics.json and report.html into
+    ``out_dir``; returns the result and the paths written."""
+    out = output_folder(out_dir)
+    ds = read_dataset(str(dataset))
+    if subset is not None:
+        sub = read_subset(subset)
+        check_subset_matches(sub, dataset, ds.n_configs, where=str(subset))
+        ds = ds.take(sub.configs)
+        if log:
+            log(f"diagnosing the {ds.n_configs} configurations of {subset}")
+    res = diagnose(ds, folds=folds, seed=seed, progress=progress)
+    return res, write_outputs(res, out)
+
+
+def self_test(out_dir: str | os.PathLike, *, quick: bool = False, progress=None) -> tuple[list[dict], Path]:
+    """Run the diagnosis' self-test (:func:`calib.diagnosis.selftest.run_self_test`) and
+    write its rows to ``out_dir/self-test.json``; returns the rows and that path."""
+    out = output_folder(out_dir)
+    rows = run_self_test(quick=quick, progress=progress)
+    path = out / "self-test.json"
+    write_json(path, {"cases": rows})
+    return rows, path

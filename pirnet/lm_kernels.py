@@ -1,0 +1,392 @@
+"""The compiled (numba) kernels of :mod:`pirnet.lm`.
+
+One frame's LM step functions — :func:`_build` (whitened residual → normal matrix and
+gradient), :func:`_propose` (a damped step, retracted onto the sphere for the axis),
+:func:`_update` (Nielsen's gain-ratio rule) — are shared by both drivers:
+
+* :func:`solve_dipole_par` / :func:`solve_dipole_seq`: the dipole model entirely compiled,
+  cold-start seeds and LM for one frame per thread;
+* the batched kernels (:func:`build_batch`, :func:`propose_batch`, :func:`update_batch`,
+  :func:`invert_batch`) that :func:`pirnet.lm.solve` drives from Python for any other
+  forward model, whose fields and Jacobians come batched once per iteration.
+
+State of one frame: position (3), unit axis (3), optionally a uniform background (3) and a
+moment scale (1); SI units throughout.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from .dipole import dipole_frame
+from .seed import fill_missing, frame_seeds
+
+_nb = nb.njit(cache=True, nogil=True)
+
+
+# --------------------------------------------------------------------------------------
+# compiled step functions shared by both drivers
+
+
+@_nb
+def tangent_basis_1(u0, u1, u2):
+    """(e1, e2) with e1 × e2 = u, as 6 scalars; the same convention as
+    :func:`pirnet.pose.tangent_basis` (helper axis = smallest |component| of u)."""
+    a0, a1, a2 = abs(u0), abs(u1), abs(u2)
+    if a0 <= a1 and a0 <= a2:
+        d = u0
+        x0, x1, x2 = 1.0 - d * u0, -d * u1, -d * u2
+    elif a1 <= a2:
+        d = u1
+        x0, x1, x2 = -d * u0, 1.0 - d * u1, -d * u2
+    else:
+        d = u2
+        x0, x1, x2 = -d * u0, -d * u1, 1.0 - d * u2
+    nrm = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 / nrm, x1 / nrm, x2 / nrm
+    return x0, x1, x2, u1 * x2 - u2 * x1, u2 * x0 - u0 * x2, u0 * x1 - u1 * x0
+
+
+@_nb
+def _build(F, Jp, x, bm, w, rot, has_rot, use_bg, use_scale, r, A, g):
+    """Whitened residual → normal matrix A, gradient g; returns (cost, Σ r², n_valid).
+
+    ``r`` is a scratch row of length n."""
+    n_s = F.shape[0]
+    n = A.shape[0]
+    e10, e11, e12, e20, e21, e22 = tangent_basis_1(x[3], x[4], x[5])
+    si = 6 + 3 * use_bg
+    scale = x[si] if use_scale else 1.0
+    cost = 0.0
+    ss = 0.0
+    nv = 0
+    A[:, :] = 0.0
+    g[:] = 0.0
+    for i in range(n_s):
+        for a in range(3):
+            wm = w[3 * i + a]
+            if wm == 0.0:
+                continue
+            pred = scale * F[i, a]
+            if use_bg:
+                if has_rot:
+                    pred += rot[i, 0, a] * x[6] + rot[i, 1, a] * x[7] + rot[i, 2, a] * x[8]
+                else:
+                    pred += x[6 + a]
+            res = pred - bm[3 * i + a]
+            nv += 1
+            ss += res * res
+            rw = wm * res
+            cost += 0.5 * rw * rw
+            ws = wm * scale
+            r[0] = ws * Jp[i, a, 0]
+            r[1] = ws * Jp[i, a, 1]
+            r[2] = ws * Jp[i, a, 2]
+            j3, j4, j5 = Jp[i, a, 3], Jp[i, a, 4], Jp[i, a, 5]
+            r[3] = ws * (j3 * e10 + j4 * e11 + j5 * e12)
+            r[4] = ws * (j3 * e20 + j4 * e21 + j5 * e22)
+            if use_bg:
+                for b in range(3):
+                    if has_rot:
+                        r[5 + b] = wm * rot[i, b, a]
+                    else:
+                        r[5 + b] = wm if a == b else 0.0
+            if use_scale:
+                r[n - 1] = wm * F[i, a]
+            for k in range(n):
+                rk = r[k]
+                g[k] += rk * rw
+                for j in range(k + 1):
+                    A[k, j] += rk * r[j]
+    for k in range(n):
+        for j in range(k + 1, n):
+            A[k, j] = A[j, k]
+    return cost, ss, nv
+
+
+@_nb
+def _retract(x, delta, xc):
+    """xc = x ⊕ δ: position and nuisance add, the axis moves in its tangent plane."""
+    e10, e11, e12, e20, e21, e22 = tangent_basis_1(x[3], x[4], x[5])
+    xc[0] = x[0] + delta[0]
+    xc[1] = x[1] + delta[1]
+    xc[2] = x[2] + delta[2]
+    v0 = x[3] + delta[3] * e10 + delta[4] * e20
+    v1 = x[4] + delta[3] * e11 + delta[4] * e21
+    v2 = x[5] + delta[3] * e12 + delta[4] * e22
+    nrm = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    xc[3] = v0 / nrm
+    xc[4] = v1 / nrm
+    xc[5] = v2 / nrm
+    for k in range(6, x.shape[0]):
+        xc[k] = x[k] + delta[k - 1]
+
+
+@_nb
+def _cholesky(M, L):
+    """Lower Cholesky factor of SPD ``M`` into ``L``; False if M is not positive definite."""
+    n = M.shape[0]
+    for k in range(n):
+        s = M[k, k]
+        for j in range(k):
+            s -= L[k, j] * L[k, j]
+        if not s > 0.0:
+            return False
+        L[k, k] = np.sqrt(s)
+        for i in range(k + 1, n):
+            t = M[i, k]
+            for j in range(k):
+                t -= L[i, j] * L[k, j]
+            L[i, k] = t / L[k, k]
+    return True
+
+
+@_nb
+def _chol_solve(L, b, x):
+    """Solve L Lᵀ x = b in place of ``x``."""
+    n = L.shape[0]
+    for k in range(n):
+        t = b[k]
+        for j in range(k):
+            t -= L[k, j] * x[j]
+        x[k] = t / L[k, k]
+    for k in range(n - 1, -1, -1):
+        t = x[k]
+        for j in range(k + 1, n):
+            t -= L[j, k] * x[j]
+        x[k] = t / L[k, k]
+
+
+@_nb
+def _propose(x, A, g, lam, xc, M, L, delta, rhs):
+    """Damped step from x into xc; returns the predicted cost reduction (< 0: no step).
+
+    (A + λ·diag(A)) δ = −g  (Marquardt's scaling: the step does not depend on units)."""
+    n = A.shape[0]
+    for k in range(n):
+        for j in range(n):
+            M[k, j] = A[k, j]
+        d = A[k, k] if A[k, k] > 1e-30 else 1e-30
+        M[k, k] = A[k, k] + lam * d
+        rhs[k] = -g[k]
+    if not _cholesky(M, L):
+        return -1.0
+    _chol_solve(L, rhs, delta)
+    _retract(x, delta, xc)
+    pred = 0.0  # −(gᵀδ + ½ δᵀAδ)
+    for k in range(n):
+        ad = 0.0
+        for j in range(n):
+            ad += A[k, j] * delta[j]
+        pred -= g[k] * delta[k] + 0.5 * delta[k] * ad
+    return pred
+
+
+@_nb
+def _update(st, cost_c, pred, ftol):
+    """Accept or reject a candidate (Nielsen's damping). ``st`` = [cost, λ, ν, done,
+    converged, iterations]. Returns True when the candidate is accepted."""
+    st[5] += 1.0
+    cost = st[0]
+    if pred > 0.0 and cost_c < cost:
+        rho = (cost - cost_c) / pred
+        st[1] *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        st[2] = 2.0
+        if cost - cost_c <= ftol * cost or cost_c < 1e-300:
+            st[3] = 1.0
+            st[4] = 1.0
+        st[0] = cost_c
+        return True
+    if pred >= 0.0 and pred <= ftol * cost:
+        # the local model predicts no further progress: this is the minimum
+        st[3] = 1.0
+        st[4] = 1.0
+    st[1] *= st[2]
+    st[2] *= 2.0
+    if st[1] > 1e16:
+        st[3] = 1.0
+    return False
+
+
+@_nb
+def _invert_spd(A, out):
+    """Covariance (JᵀWJ)⁻¹; NaN where the normal matrix is singular (unobservable)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    if not _cholesky(A, L):
+        out[:, :] = np.nan
+        return
+    e = np.zeros(n)
+    col = np.empty(n)
+    for k in range(n):
+        e[:] = 0.0
+        e[k] = 1.0
+        _chol_solve(L, e, col)
+        out[:, k] = col
+
+
+# --------------------------------------------------------------------------------------
+# compiled driver for the dipole model: seeds and LM for one frame per thread
+
+
+@_nb
+def _lm_frame(bm, w, seeds, n_seeds, sens_pos, sens_rot, has_rot, moment, use_bg, use_scale,
+              max_iter, lambda0, ftol, chi2_accept, x_out, st_out, cov_out, aux_out):
+    """LM on one frame of the dipole model, from each start state in turn until one
+    converges with an acceptable χ²; the lowest-cost end state is kept."""
+    nx = seeds.shape[1]
+    n = nx - 1
+    N = sens_pos.shape[0]
+    F = np.empty((N, 3))
+    Jp = np.empty((N, 3, 6))
+    A = np.empty((n, n))
+    g = np.empty(n)
+    Ac = np.empty((n, n))
+    gc = np.empty(n)
+    Ms = np.empty((n, n))
+    Ls = np.zeros((n, n))
+    delta = np.empty(n)
+    rhs = np.empty(n)
+    r = np.empty(n)
+    x = np.empty(nx)
+    xc = np.empty(nx)
+    st = np.empty(6)
+    best_cost = np.inf
+    total_it = 0.0
+    for s in range(n_seeds):
+        x[:] = seeds[s]
+        dipole_frame(x, sens_pos, sens_rot, has_rot, moment, F, Jp, True)
+        cost, ss, nv = _build(F, Jp, x, bm, w, sens_rot, has_rot, use_bg, use_scale, r, A, g)
+        st[0] = cost
+        st[1] = lambda0
+        st[2] = 2.0
+        st[3] = 1.0 if nv <= n else 0.0
+        st[4] = 0.0
+        st[5] = 0.0
+        while st[3] == 0.0 and st[5] < max_iter:
+            pred = _propose(x, A, g, st[1], xc, Ms, Ls, delta, rhs)
+            cost_c = np.inf
+            ss_c = 0.0
+            if pred > 0.0:
+                dipole_frame(xc, sens_pos, sens_rot, has_rot, moment, F, Jp, True)
+                cost_c, ss_c, nv_c = _build(F, Jp, xc, bm, w, sens_rot, has_rot, use_bg,
+                                            use_scale, r, Ac, gc)
+            if _update(st, cost_c, pred, ftol):
+                x[:] = xc
+                A[:, :] = Ac
+                g[:] = gc
+                ss = ss_c
+        total_it += st[5]
+        if st[0] < best_cost:
+            best_cost = st[0]
+            x_out[:] = x
+            st_out[0] = st[0]
+            st_out[1] = st[4]
+            aux_out[0] = ss
+            aux_out[1] = nv
+            _invert_spd(A, cov_out)
+        if st[4] == 1.0 and 2.0 * st[0] / max(nv - n, 1) < chi2_accept:
+            break
+    st_out[2] = total_it
+
+
+@_nb
+def _solve_one(p, bm, w, Y, uniform, Q, warm, has_warm, G, Rinv, centers, n_grid, sens_pos,
+               sens_rot, has_rot, moment, use_bg, use_scale, max_iter, lambda0, ftol,
+               chi2_accept, x_out, st_out, cov_out, aux_out):
+    nx = x_out.shape[1]
+    if Y.shape[0] == 0:  # projections not precomputed: this frame's row of B·Q here
+        uni = True
+        for m in range(bm.shape[1]):
+            if not w[p, m] > 0.0:
+                uni = False
+                break
+        y = np.zeros(Q.shape[1])
+        if uni:
+            for m in range(bm.shape[1]):
+                b = bm[p, m]
+                for j in range(Q.shape[1]):
+                    y[j] += b * Q[m, j]
+    else:
+        uni = uniform[p]
+        y = Y[p]
+    seeds = np.empty((n_grid + 1, nx))
+    k0 = 0
+    if has_warm:
+        seeds[0] = warm[p]
+        nrm = np.sqrt(seeds[0, 3] ** 2 + seeds[0, 4] ** 2 + seeds[0, 5] ** 2)
+        seeds[0, 3:6] /= nrm
+        k0 = 1
+    got = frame_seeds(y, uni, bm[p], w[p], G, Rinv, centers, moment, use_bg,
+                      use_scale, seeds[k0:k0 + n_grid])
+    if got == 0 and k0 == 0:
+        fill_missing(seeds[:1], 0, centers)
+        got = 1
+    _lm_frame(bm[p], w[p], seeds, k0 + got, sens_pos, sens_rot, has_rot, moment, use_bg,
+              use_scale, max_iter, lambda0, ftol, chi2_accept, x_out[p], st_out[p],
+              cov_out[p], aux_out[p])
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def solve_dipole_par(bm, w, Y, uniform, Q, warm, has_warm, G, Rinv, centers, n_grid, sens_pos,
+                      sens_rot, has_rot, moment, use_bg, use_scale, max_iter, lambda0, ftol,
+                      chi2_accept, x_out, st_out, cov_out, aux_out):
+    for p in nb.prange(bm.shape[0]):
+        _solve_one(p, bm, w, Y, uniform, Q, warm, has_warm, G, Rinv, centers, n_grid, sens_pos,
+                   sens_rot, has_rot, moment, use_bg, use_scale, max_iter, lambda0, ftol,
+                   chi2_accept, x_out, st_out, cov_out, aux_out)
+
+
+@_nb
+def solve_dipole_seq(bm, w, Y, uniform, Q, warm, has_warm, G, Rinv, centers, n_grid, sens_pos,
+                      sens_rot, has_rot, moment, use_bg, use_scale, max_iter, lambda0, ftol,
+                      chi2_accept, x_out, st_out, cov_out, aux_out):
+    for p in range(bm.shape[0]):
+        _solve_one(p, bm, w, Y, uniform, Q, warm, has_warm, G, Rinv, centers, n_grid, sens_pos,
+                   sens_rot, has_rot, moment, use_bg, use_scale, max_iter, lambda0, ftol,
+                   chi2_accept, x_out, st_out, cov_out, aux_out)
+
+
+# --------------------------------------------------------------------------------------
+# batched step kernels for the generic driver
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def build_batch(F, Jp, X, bm, w, rot, has_rot, use_bg, use_scale, A, g, cost, ss, nv):
+    for p in nb.prange(X.shape[0]):
+        r = np.empty(A.shape[1])
+        c, s, v = _build(F[p], Jp[p], X[p], bm[p], w[p], rot, has_rot, use_bg, use_scale, r,
+                         A[p], g[p])
+        cost[p] = c
+        ss[p] = s
+        nv[p] = v
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def propose_batch(X, A, g, lam, Xc, pred):
+    n = A.shape[1]
+    for p in nb.prange(X.shape[0]):
+        pred[p] = _propose(X[p], A[p], g[p], lam[p], Xc[p], np.empty((n, n)), np.zeros((n, n)),
+                           np.empty(n), np.empty(n))
+
+
+@nb.njit(cache=True, nogil=True)
+def update_batch(st, cost_c, pred, ftol, accepted):
+    for p in range(st.shape[0]):
+        accepted[p] = _update(st[p], cost_c[p], pred[p], ftol)
+
+
+@_nb
+def basis_batch(X, out):
+    for p in range(X.shape[0]):
+        b = tangent_basis_1(X[p, 3], X[p, 4], X[p, 5])
+        for k in range(3):
+            out[p, 0, k] = b[k]
+            out[p, 1, k] = b[3 + k]
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def invert_batch(A, out):
+    for p in nb.prange(A.shape[0]):
+        _invert_spd(A[p], out[p])

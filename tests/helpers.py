@@ -1,0 +1,36 @@
+"""Test data written once: unit vectors, random axes, poses and rotations.
+
+Imported as ``from helpers import ...`` (pytest puts this folder on ``sys.path``, as for
+``fake_rtde``). ``rng`` is a ``numpy.random.Generator`` or a seed for one. Poses are
+(x, y, z, ux, uy, uz) in the array frame, metres; each test module states the workspace its
+poses are drawn from.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def unit(v) -> np.ndarray:
+    """``v`` scaled to unit length along its last axis."""
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def random_axes(rng, n: int) -> np.ndarray:
+    """(n, 3) unit axes, uniform on the sphere."""
+    return unit(np.random.default_rng(rng).normal(size=(n, 3)))
+
+
+def random_poses(rng, n: int, *, xy=(-0.08, 0.08), z=(0.06, 0.14)) -> np.ndarray:
+    """(n, 6) poses: x and y uniform in ``xy``, z uniform in ``z`` (m), axes uniform on the
+    sphere. Drawn in that order (all x, all y, all z, then the axes)."""
+    rng = np.random.default_rng(rng)
+    pos = np.column_stack([rng.uniform(*xy, n), rng.uniform(*xy, n), rng.uniform(*z, n)])
+    return np.column_stack([pos, random_axes(rng, n)])
+
+
+def random_rotations(rng, n: int | None = None) -> np.ndarray:
+    """(n, 3, 3) rotation matrices uniform over SO(3); one (3, 3) matrix when ``n`` is None."""
+    return Rotation.random(n, random_state=np.random.default_rng(rng)).as_matrix()
