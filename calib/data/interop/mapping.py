@@ -1,0 +1,618 @@
+"""The import mapping (``procedures/import/*.toml``): which columns of another lab's table hold
+what, in which units and conventions. Parsed into a validated :class:`Mapping`; every problem
+is one :class:`~calib.config.loader.ProcedureError` line naming the file and the key, e.g.
+``lab.toml: pose.magnetic_axis: only for a rotation convention (orientation = "axis" gives
+the magnetization axis itself)``. ``docs/import-export.md`` documents every key.
+
+A mapping may ``extends = "base.toml"`` another (tables merged key by key), so a per-run
+mapping can amend a lab's base mapping. Column keys name table columns in the ``long`` and
+``wide`` layouts and MATLAB variables (whole arrays) in the ``arrays`` layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from decimal import Decimal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.config.loader import ProcedureError, Table, load_toml_extending
+from calib.data.interop.orient import CONVENTIONS, ROTATIONS, axes_matrix, signed_axis
+from calib.data.interop.orient import OrientationError, rotations as to_rotations
+from calib.data.interop.tables import FORMATS
+from calib.data.interop.units import (ANGLE_UNITS, FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS,
+                                      TIME_UNITS, scale_values)
+from pirnet.geometry import MAGNET_SHAPES, MagnetSpec
+
+LAYOUTS = ("long", "wide", "arrays")
+GROUPINGS = ("column", "every", "frame")
+CAPTURES = ("same", "all", "every")
+RESERVED_ATTRS = ("schema", "source", "n_complete")
+DEFAULT_BACKGROUND_VALUES = (1.0, "true", "yes")
+SENSOR_ROTATION_TOL = 1e-6  # what the format demands of /array/rotations
+
+_TOP = {"description", "table", "attrs", "field", "sensors", "pose", "configs", "background",
+        "readings", "frame", "magnet"}
+
+
+@dataclass(frozen=True)
+class Orientation:
+    """An orientation convention and its columns (see :mod:`calib.data.interop.orient`)."""
+
+    key: str  # the mapping table it came from, for messages ("pose", "sensors.survey")
+    convention: str
+    columns: tuple[str, ...] | None
+    magnetic_axis: np.ndarray | None
+    angle_unit: str = "rad"
+    matrix_order: str = "row"
+    unit_tol: float = 1e-3
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    layout: str
+    format: str | None = None
+    delimiter: str | None = None
+    struct: str | None = None
+    frame: str | None = None
+    comment: str = ""
+    skip_rows: int = 0
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    exp10: int
+    unit: str
+    dtype: str = "float64"
+    columns: tuple[str, str, str] | None = None
+    pattern: str | None = None
+    axes: tuple[str, str, str] = ("x", "y", "z")
+    variable: str | None = None
+
+
+@dataclass(frozen=True)
+class SurveySpec:
+    table: str | None = None  # path template; None: the columns are in the main table
+    index: str | None = None
+    position: tuple[str, str, str] | None = None
+    position_pattern: str | None = None
+    orientation: Orientation | None = None
+    tol_m: float = 1e-6
+    tol_deg: float = 0.01
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    count: int | None = None
+    index: str | None = None
+    index_base: int = 0
+    exp10: int = 0
+    positions: np.ndarray | None = None  # (N, 3) m, inline
+    grid_shape: tuple[int, int] | None = None
+    pitch_m: tuple[float, float] | None = None
+    rotations: np.ndarray | None = None  # (N, 3, 3) or (3, 3) for every sensor
+    positions_variable: str | None = None
+    rotations_variable: str | None = None
+    survey: SurveySpec | None = None
+    sensor_model: str | None = None
+    full_scale_T: float | None = None
+    lsb_T: float | None = None
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    exp10: int
+    orientation: Orientation
+    position: tuple[str, str, str] | None = None
+    variable: str | None = None
+    std: tuple[str, ...] | str | None = None
+    agree_tol_m: float = 1e-3
+    agree_tol_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class ConfigSpec:
+    by: str = "column"
+    column: str | None = None
+    frames: int | None = None
+    sample: str | None = None
+    pad_short: bool = False
+    tcp: tuple[str, ...] | str | None = None
+    extras: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BackgroundSpec:
+    column: str | None = None
+    values: tuple = DEFAULT_BACKGROUND_VALUES
+    table: str | None = None
+    capture: str = "same"
+    frames: int | None = None
+    variable: str | None = None
+    time_variable: str | None = None
+    dtype: str | None = None  # None: field.dtype
+
+
+@dataclass(frozen=True)
+class ReadingSpec:
+    time: str | None = None
+    time_exp10: int = 0
+    period_s: float | None = None
+    time_origin: str = "table"
+    valid: str | None = None
+    temperature: str | None = None
+    temperature_offset: Decimal | None = None
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """A validated import mapping (SI values; column names as written)."""
+
+    file: str
+    table: TableSpec
+    field: FieldSpec
+    sensors: SensorSpec
+    pose: PoseSpec
+    configs: ConfigSpec
+    background: BackgroundSpec
+    readings: ReadingSpec
+    magnet: MagnetSpec
+    frame_build: str = "given"
+    x_from: tuple[int, int] | None = None
+    attrs: dict = field(default_factory=dict)
+    description: str = ""
+
+    def fail(self, key: str, what: str) -> ProcedureError:
+        return ProcedureError(f"{self.file}: {key}: {what}")
+
+
+# --------------------------------------------------------------------------------------
+# small readers on top of loader.Table
+# --------------------------------------------------------------------------------------
+
+
+def _names(t: Table, key: str, n: int | None = None) -> tuple[str, ...] | None:
+    if key not in t.data:
+        return None
+    v = t.data[key]
+    if not isinstance(v, list) or not v or not all(isinstance(x, str) and x.strip() for x in v):
+        raise t.fail(key, f"expected a list of column names, got {v!r}")
+    if n is not None and len(v) != n:
+        raise t.fail(key, f"expected {n} column names, got {len(v)}: {v!r}")
+    return tuple(x.strip() for x in v)
+
+
+def _cols(t: Table, key: str, n: int, layout: str) -> tuple[str, ...] | str | None:
+    """n column names (long, wide) or one variable name (arrays)."""
+    if key not in t.data:
+        return None
+    if layout == "arrays":
+        v = t.get(key, str)
+        if not v.strip():
+            raise t.fail(key, "expected a MATLAB variable name")
+        return v.strip()
+    return _names(t, key, n)
+
+
+def _opt_str(t: Table, key: str) -> str | None:
+    v = t.get(key, str, None)
+    if v is not None and not v.strip():
+        raise t.fail(key, "must not be empty")
+    return None if v is None else v.strip()
+
+
+def _unit(t: Table, key: str, units: dict, default: Any = ...) -> tuple[int, str]:
+    if key not in t.data and default is not ...:
+        return units[default], default
+    u = t.get(key, str)
+    if u not in units:
+        raise t.fail(key, f"unknown unit {u!r} (one of {', '.join(units)})")
+    return units[u], u
+
+
+def _pos_float(t: Table, key: str, default: Any = None) -> float | None:
+    v = t.get(key, float, default)
+    if v is not None and not v > 0:
+        raise t.fail(key, f"must be positive, got {v!r}")
+    return v
+
+
+def _template(t: Table, key: str) -> str | None:
+    v = _opt_str(t, key)
+    if v is not None:
+        try:
+            v.format(stem="run")
+        except (KeyError, IndexError, ValueError):
+            raise t.fail(key, f"{v!r}: the only placeholder is {{stem}} (the table's file "
+                              "name without extension)") from None
+    return v
+
+
+def _only(t: Table, layouts: tuple[str, ...], layout: str, *keys: str) -> None:
+    for k in keys:
+        if k in t.data and layout not in layouts:
+            raise t.fail(k, f"only for layout = {' or '.join(layouts)} (this mapping: {layout})")
+
+
+def _exclusive(t: Table, *keys: str) -> None:
+    given = [k for k in keys if k in t.data]
+    if len(given) > 1:
+        raise t.fail(given[1], f"ambiguous: {t.where(given[0])} and {t.where(given[1])} "
+                               "both say it; keep one")
+
+
+def _pattern(t: Table, key: str) -> str | None:
+    v = _opt_str(t, key)
+    if v is not None and ("{i}" not in v or "{axis}" not in v):
+        raise t.fail(key, f"{v!r} must contain {{i}} (sensor index) and {{axis}}")
+    return v
+
+
+def _orientation(t: Table, layout: str, *, need_full: bool = False) -> Orientation:
+    conv = t.get("orientation", str, choices=tuple(CONVENTIONS))
+    if need_full and conv not in ROTATIONS:
+        raise t.fail("orientation", f"{conv!r} gives no full rotation (one of {', '.join(ROTATIONS)})")
+    cols = _names(t, "columns", CONVENTIONS[conv]) if layout != "arrays" else None
+    axis = None
+    if conv == "axis":
+        if "magnetic_axis" in t.data:
+            raise t.fail("magnetic_axis", 'only for a rotation convention (orientation = "axis" '
+                                          "gives the magnetization axis itself)")
+    elif not need_full:
+        text = t.get("magnetic_axis", str)
+        axis = signed_axis(text)
+        if axis is None:
+            raise t.fail("magnetic_axis", f"{text!r} is not a signed body axis such as \"+z\" or \"-x\"")
+    elif "magnetic_axis" in t.data:
+        raise t.fail("magnetic_axis", "a sensor has no magnetic axis")
+    if "angle_unit" in t.data and conv != "rotvec":
+        raise t.fail("angle_unit", "only for orientation = \"rotvec\"")
+    if "matrix_order" in t.data and conv != "matrix":
+        raise t.fail("matrix_order", "only for orientation = \"matrix\"")
+    tol = _pos_float(t, "unit_tol", 1e-3)
+    return Orientation(t.prefix, conv, cols, axis, t.get("angle_unit", str, "rad", choices=ANGLE_UNITS),
+                       t.get("matrix_order", str, "row", choices=("row", "column")), tol)
+
+
+# --------------------------------------------------------------------------------------
+# the tables of a mapping
+# --------------------------------------------------------------------------------------
+
+
+def _table(t: Table) -> TableSpec:
+    t.unknown({"layout", "format", "delimiter", "struct", "frame", "comment", "skip_rows"})
+    layout = t.get("layout", str, choices=LAYOUTS)
+    fmt = t.get("format", str, None, choices=FORMATS)
+    delim = t.get("delimiter", str, None)
+    if delim is not None:
+        delim = {"tab": "\t", "\\t": "\t", "space": " "}.get(delim, delim)
+        if len(delim) != 1:
+            raise t.fail("delimiter", f"expected one character (or \"tab\"), got {delim!r}")
+        if fmt == "mat":
+            raise t.fail("delimiter", "a .mat file has no delimiter")
+    _only(t, ("long",), layout, "frame")
+    return TableSpec(layout, fmt, delim, _opt_str(t, "struct"), _opt_str(t, "frame"),
+                     t.get("comment", str, ""), t.get("skip_rows", int, 0, lo=0))
+
+
+def _field(t: Table, layout: str) -> FieldSpec:
+    t.unknown({"columns", "pattern", "axes", "variable", "unit", "dtype"})
+    exp10, unit = _unit(t, "unit", FIELD_UNITS)
+    dtype = t.get("dtype", str, "float64", choices=("float64", "float32"))
+    _only(t, ("long",), layout, "columns")
+    _only(t, ("wide",), layout, "pattern", "axes")
+    _only(t, ("arrays",), layout, "variable")
+    need = {"long": "columns", "wide": "pattern", "arrays": "variable"}[layout]
+    if need not in t.data:
+        raise t.fail(need, f"missing (layout = {layout} needs field.{need})")
+    axes = _names(t, "axes", 3) or ("x", "y", "z")
+    if len(set(axes)) != 3:
+        raise t.fail("axes", f"the three axis names must differ, got {list(axes)!r}")
+    return FieldSpec(exp10, unit, dtype, _names(t, "columns", 3), _pattern(t, "pattern"), axes,
+                     _opt_str(t, "variable"))
+
+
+def _survey(t: Table, layout: str) -> SurveySpec:
+    t.unknown({"table", "index", "position", "position_pattern", "orientation", "columns",
+               "matrix_order", "angle_unit", "unit_tol", "tol_m", "tol_deg"})
+    if layout == "arrays":
+        raise t.fail("table", "layout = arrays takes sensors.positions_variable, not a survey")
+    table = _template(t, "table")
+    if table is None:
+        _only(t, ("long",), layout, "position", "index")
+        _only(t, ("wide",), layout, "position_pattern")
+    elif "position_pattern" in t.data:
+        raise t.fail("position_pattern", "a survey table is long (a row per sensor): use position")
+    _exclusive(t, "position", "position_pattern")
+    pos = _names(t, "position", 3)
+    pattern = _pattern(t, "position_pattern")
+    if pos is None and pattern is None:
+        raise t.fail("position", "missing (the columns of the surveyed sensor positions)")
+    if table is not None and "index" not in t.data:
+        raise t.fail("index", "missing (the survey table's sensor index column)")
+    orient = None
+    if "orientation" in t.data:
+        if table is None and layout == "wide":
+            raise t.fail("orientation", "per-frame sensor orientations need layout = long or a "
+                                        "survey table")
+        orient = _orientation(t, "long", need_full=True)
+    return SurveySpec(table, _opt_str(t, "index"), pos, pattern, orient,
+                      t.get("tol_m", float, 1e-6, lo=0.0), t.get("tol_deg", float, 0.01, lo=0.0))
+
+
+def _sensors(t: Table, layout: str) -> SensorSpec:
+    t.unknown({"count", "index", "index_base", "unit", "positions", "grid_shape", "pitch", "axes",
+               "rotations", "positions_variable", "rotations_variable", "survey", "sensor_model",
+               "full_scale_T", "lsb_T"})
+    count = t.get("count", int, None, lo=1)
+    _only(t, ("long",), layout, "index")
+    if layout == "long" and "index" not in t.data and count != 1:
+        raise t.fail("index", "missing (layout = long needs the column holding the sensor index)")
+    _exclusive(t, "positions", "survey", "positions_variable", "pitch")
+    _exclusive(t, "axes", "rotations", "rotations_variable")
+    survey = _survey(t.table("survey"), layout) if "survey" in t.data else None
+    if survey is not None and survey.orientation is not None:
+        for k in ("axes", "rotations", "rotations_variable"):
+            if k in t.data:
+                raise t.fail(k, "ambiguous: sensors.survey.orientation also gives the sensor "
+                                "orientations; keep one")
+    needs_unit = any(k in t.data for k in ("positions", "pitch", "survey", "positions_variable"))
+    exp10 = _unit(t, "unit", LENGTH_UNITS)[0] if needs_unit or "unit" in t.data else 0
+    grid = None
+    if "grid_shape" in t.data:
+        g = t.data["grid_shape"]
+        if not (isinstance(g, list) and len(g) == 2 and all(isinstance(x, int) and not
+                                                            isinstance(x, bool) and x > 0 for x in g)):
+            raise t.fail("grid_shape", f"expected [rows, cols] positive integers, got {g!r}")
+        grid = (g[0], g[1])
+    pitch = None
+    if "pitch" in t.data:
+        if grid is None:
+            raise t.fail("pitch", "needs sensors.grid_shape (the sensors form a regular grid)")
+        p = t.data["pitch"]
+        p = [p, p] if isinstance(p, (int, float)) and not isinstance(p, bool) else p
+        try:
+            arr = np.asarray(p, dtype=float)
+        except (TypeError, ValueError):
+            raise t.fail("pitch", f"expected a number or [pitch_x, pitch_y], got {p!r}") from None
+        if arr.shape != (2,) or not np.all(np.isfinite(arr) & (arr > 0)):
+            raise t.fail("pitch", f"expected a positive number or [pitch_x, pitch_y], got {p!r}")
+        sx, sy = scale_values(arr, exp10)
+        pitch = (float(sx), float(sy))
+    positions = None
+    if "positions" in t.data:
+        try:
+            arr = np.asarray(t.data["positions"], dtype=float)
+        except (TypeError, ValueError):
+            arr = np.zeros((0,))
+        if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 1 or not np.isfinite(arr).all():
+            raise t.fail("positions", "expected a list of [x, y, z] (one per sensor, finite)")
+        positions = scale_values(arr, exp10)
+    rot = None
+    if "axes" in t.data:
+        a = t.data["axes"]
+        per = a if isinstance(a, list) and a and all(isinstance(x, list) for x in a) else [a]
+        mats = []
+        for k, names in enumerate(per):
+            R, why = axes_matrix(names if isinstance(names, list) else [names])
+            if R is None:
+                raise t.fail("axes", why + (f" (sensor {k + t.data.get('index_base', 0)})"
+                                            if len(per) > 1 else ""))
+            mats.append(R)
+        rot = mats[0] if len(per) == 1 and not isinstance(a[0], list) else np.stack(mats)
+    if "rotations" in t.data:
+        try:
+            arr = np.asarray(t.data["rotations"], dtype=float)
+        except (TypeError, ValueError):
+            arr = np.zeros((0,))
+        if arr.ndim != 2 or arr.shape[1] != 9 or not np.isfinite(arr).all():
+            raise t.fail("rotations", "expected a list of 9-number rows (row-major R, one per sensor)")
+        try:
+            rot = to_rotations("matrix", arr, tol=SENSOR_ROTATION_TOL)
+        except OrientationError as e:
+            raise t.fail("rotations", f"sensor {e.row + t.data.get('index_base', 0)}: {e.what}") from None
+    return SensorSpec(count, _opt_str(t, "index"), t.get("index_base", int, 0), exp10, positions,
+                      grid, pitch, rot, _opt_str(t, "positions_variable"),
+                      _opt_str(t, "rotations_variable"), survey, _opt_str(t, "sensor_model"),
+                      _pos_float(t, "full_scale_T"), _pos_float(t, "lsb_T"))
+
+
+def _pose(t: Table, layout: str) -> PoseSpec:
+    t.unknown({"position", "unit", "orientation", "columns", "magnetic_axis", "angle_unit",
+               "matrix_order", "unit_tol", "variable", "std", "agree_tol_m", "agree_tol_deg"})
+    exp10 = _unit(t, "unit", LENGTH_UNITS)[0]
+    _only(t, ("long", "wide"), layout, "position", "columns")
+    _only(t, ("arrays",), layout, "variable")
+    orient = _orientation(t, layout)
+    if layout == "arrays":
+        if "variable" not in t.data:
+            raise t.fail("variable", f"missing (layout = arrays: the (C, {3 + CONVENTIONS[orient.convention]}) "
+                                     "pose variable, position then orientation)")
+    elif "position" not in t.data:
+        raise t.fail("position", "missing (the three magnet position columns)")
+    elif "columns" not in t.data:
+        raise t.fail("columns", f"missing (the {CONVENTIONS[orient.convention]} "
+                                f"{orient.convention} columns)")
+    return PoseSpec(exp10, orient, _names(t, "position", 3), _opt_str(t, "variable"),
+                    _cols(t, "std", 6, layout), _pos_float(t, "agree_tol_m", 1e-3),
+                    _pos_float(t, "agree_tol_deg", 1.0))
+
+
+def _configs(t: Table, layout: str) -> ConfigSpec:
+    t.unknown({"by", "column", "frames", "sample", "pad_short", "tcp", "extras"})
+    if layout == "arrays":
+        for k in ("by", "column", "frames", "sample", "pad_short"):
+            if k in t.data:
+                raise t.fail(k, "layout = arrays: configurations are the first axis of field.variable")
+        extras = t.table("extras", required=False)
+        for k, v in extras.data.items():
+            if not isinstance(v, str) or not v.strip():
+                raise extras.fail(k, f"expected the MATLAB variable holding /configs/{k}, got {v!r}")
+        return ConfigSpec("frame", tcp=_cols(t, "tcp", 6, layout), extras=dict(extras.data))
+    if "extras" in t.data:
+        raise t.fail("extras", "only for layout = arrays")
+    by = t.get("by", str, choices=GROUPINGS)
+    if by == "column" and "column" not in t.data:
+        raise t.fail("column", 'missing (by = "column" needs the configuration id column)')
+    if by != "column" and "column" in t.data:
+        raise t.fail("column", f'only with by = "column" (this mapping: by = "{by}")')
+    if by == "every" and "frames" not in t.data:
+        raise t.fail("frames", 'missing (by = "every" needs the number of frames per configuration)')
+    if by != "every" and "frames" in t.data:
+        raise t.fail("frames", f'only with by = "every" (this mapping: by = "{by}")')
+    return ConfigSpec(by, _opt_str(t, "column"), t.get("frames", int, None, lo=1),
+                      _opt_str(t, "sample"), t.get("pad_short", bool, False),
+                      _cols(t, "tcp", 6, layout))
+
+
+def _flag_values(t: Table) -> tuple:
+    if "values" not in t.data:
+        return DEFAULT_BACKGROUND_VALUES
+    v = t.data["values"]
+    v = v if isinstance(v, list) else [v]
+    out = []
+    for x in v:
+        if isinstance(x, bool):
+            out.append(1.0 if x else 0.0)
+        elif isinstance(x, (int, float)):
+            out.append(float(x))
+        elif isinstance(x, str) and x.strip():
+            out.append(x.strip())
+        else:
+            raise t.fail("values", f"expected numbers or strings marking background rows, got {x!r}")
+    return tuple(out)
+
+
+def _background(t: Table, layout: str) -> BackgroundSpec:
+    t.unknown({"column", "values", "table", "capture", "frames", "variable", "time_variable", "dtype"})
+    _only(t, ("long", "wide"), layout, "column", "values", "table", "capture", "frames")
+    _only(t, ("arrays",), layout, "variable", "time_variable")
+    _exclusive(t, "column", "table")
+    if "values" in t.data and "column" not in t.data:
+        raise t.fail("values", "only with background.column")
+    capture = t.get("capture", str, "same", choices=CAPTURES)
+    if capture == "every" and "frames" not in t.data:
+        raise t.fail("frames", 'missing (capture = "every" needs the frames per capture)')
+    if capture != "every" and "frames" in t.data:
+        raise t.fail("frames", 'only with capture = "every"')
+    if layout == "arrays" and ("variable" in t.data) != ("time_variable" in t.data):
+        k = "time_variable" if "variable" in t.data else "variable"
+        raise t.fail(k, "missing (background.variable and background.time_variable go together)")
+    if layout != "arrays" and not t.data.keys() & {"column", "table"} and t.data:
+        raise t.fail("column", "missing (background rows need a flag column or a table)")
+    return BackgroundSpec(_opt_str(t, "column"), _flag_values(t), _template(t, "table"), capture,
+                          t.get("frames", int, None, lo=1), _opt_str(t, "variable"),
+                          _opt_str(t, "time_variable"),
+                          t.get("dtype", str, None, choices=("float64", "float32")))
+
+
+def _readings(t: Table) -> ReadingSpec:
+    t.unknown({"time", "time_unit", "period_s", "time_origin", "valid", "temperature",
+               "temperature_unit"})
+    _exclusive(t, "time", "period_s")
+    if "time" not in t.data and "period_s" not in t.data:
+        raise t.fail("time", "missing: name the time column, or give period_s (t = frame "
+                             "index × period)")
+    if "time_unit" in t.data and "time" not in t.data:
+        raise t.fail("time_unit", "only with readings.time")
+    exp10 = _unit(t, "time_unit", TIME_UNITS, "s")[0]
+    tunit = t.get("temperature_unit", str, "C", choices=tuple(TEMPERATURE_UNITS))
+    return ReadingSpec(_opt_str(t, "time"), exp10, _pos_float(t, "period_s"),
+                       t.get("time_origin", str, "table", choices=("table", "first")),
+                       _opt_str(t, "valid"), _opt_str(t, "temperature"), TEMPERATURE_UNITS[tunit])
+
+
+def _magnet(t: Table) -> MagnetSpec:
+    t.unknown({"shape", "unit", "outer_diameter", "inner_diameter", "length", "count", "grade",
+               "remanence_T", "moment_Am2", "extras"})
+    shape = t.get("shape", str, choices=MAGNET_SHAPES)
+    dims = {"ring": ("outer_diameter", "length"), "cylinder": ("outer_diameter", "length"),
+            "stack": ("outer_diameter", "length"), "sphere": ("outer_diameter",),
+            "cuboid": ("outer_diameter", "length"), "dipole": ()}[shape]
+    for k in ("outer_diameter", "inner_diameter", "length"):
+        if shape == "dipole" and k in t.data:
+            raise t.fail(k, "a dipole has no dimensions")
+    for k in dims:
+        if k not in t.data:
+            raise t.fail(k, f"missing (a {shape} needs {', '.join(dims)})")
+    exp10 = _unit(t, "unit", LENGTH_UNITS)[0] if dims else 0
+    kw: dict[str, Any] = {}
+    for k in ("outer_diameter", "inner_diameter", "length"):
+        if k in t.data:
+            v = t.get(k, float, lo=0.0)
+            if v == 0 and k != "inner_diameter":
+                raise t.fail(k, "must be positive")
+            kw[k + "_m"] = float(scale_values(np.float64(v), exp10))
+    if shape != "dipole":
+        kw.setdefault("inner_diameter_m", 0.0)
+        kw.setdefault("length_m", kw["outer_diameter_m"])
+    grade = _opt_str(t, "grade")
+    rem = _pos_float(t, "remanence_T")
+    moment = _pos_float(t, "moment_Am2")
+    extras = t.table("extras", required=False)
+    for k, v in extras.data.items():
+        if not isinstance(v, (str, int, float, bool)):
+            raise extras.fail(k, f"expected a string or a number, got {v!r}")
+    try:
+        spec = MagnetSpec(shape=shape, count=t.get("count", int, 1, lo=1), grade=grade,
+                          remanence_T=rem, moment_Am2=moment, extras=dict(extras.data), **kw)
+    except ValueError as e:
+        key = "moment_Am2" if shape == "dipole" else "inner_diameter"
+        raise t.fail(key, str(e)) from None
+    if moment is None:
+        try:
+            spec.nominal_moment_Am2
+        except ValueError:
+            raise t.fail("moment_Am2", "missing: give moment_Am2, remanence_T or a known grade "
+                                       "(moment = Br·V/µ0)") from None
+    return spec
+
+
+def _attrs(t: Table) -> dict:
+    out = {}
+    for k, v in t.data.items():
+        if k in RESERVED_ATTRS:
+            raise t.fail(k, "set by the import itself" + (" (source = \"imported\")" if k == "source" else ""))
+        ok = isinstance(v, (str, int, float, bool)) or (
+            isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v))
+        if not ok:
+            raise t.fail(k, f"expected a string, a number, a boolean or a list of numbers, got {v!r}")
+        if k == "created" and not isinstance(v, str):
+            raise t.fail(k, "expected an ISO-8601 string")
+        out[k] = v
+    return out
+
+
+def load_mapping(path: str | Path) -> Mapping:
+    """Parse and check an import mapping; :class:`ProcedureError` (one line) when unusable."""
+    root = load_toml_extending(path)
+    root.unknown(_TOP)
+    table = _table(root.table("table"))
+    layout = table.layout
+    sensors = _sensors(root.table("sensors", required=False), layout)
+    frame = root.table("frame", required=False)
+    frame.unknown({"build", "x_from"})
+    build = frame.get("build", str, "given", choices=("given", "from_sensors"))
+    x_from = None
+    if "x_from" in frame.data:
+        if build != "from_sensors":
+            raise frame.fail("x_from", 'only with build = "from_sensors"')
+        v = frame.data["x_from"]
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                            for x in v) and v[0] != v[1]):
+            raise frame.fail("x_from", f"expected two different sensor indices [i, j], got {v!r}")
+        x_from = (v[0], v[1])
+    if build == "from_sensors" and sensors.grid_shape is None and x_from is None:
+        raise frame.fail("x_from", "missing: with no sensors.grid_shape, name the two sensors "
+                                   "[i, j] whose direction i → j is the array's x axis")
+    cfg = root.table("configs", required=layout != "arrays")
+    return Mapping(
+        file=root.file, table=table, field=_field(root.table("field"), layout), sensors=sensors,
+        pose=_pose(root.table("pose"), layout), configs=_configs(cfg, layout),
+        background=_background(root.table("background", required=False), layout),
+        readings=_readings(root.table("readings")), magnet=_magnet(root.table("magnet")),
+        frame_build=build, x_from=x_from, attrs=_attrs(root.table("attrs", required=False)),
+        description=root.get("description", str, ""),
+    )

@@ -1,0 +1,298 @@
+"""Reading other labs' tables: CSV/TSV and MATLAB ``.mat`` (v5 through scipy, v7.3 through h5py).
+
+A *table* is a set of named columns of equal length (:class:`DataTable`): the header of a
+CSV/TSV file, or the vector variables of a ``.mat`` file (or the fields of one struct in it).
+A MATLAB matrix variable ``pos`` of R × k gives the columns ``pos(:,1)`` ... ``pos(:,k)``.
+:func:`read_variables` gives a ``.mat`` file's variables whole, with MATLAB's shapes (the
+``arrays`` layout): MATLAB v7.3 stores arrays column-major, so an R × k array lies in the
+HDF5 file as k × R and is transposed back here.
+
+CSV cells are kept as text, so numbers are converted once, exactly, with their unit
+(:mod:`calib.data.interop.units`). Problems raise :class:`~calib.data.dataset.DatasetError`
+with one line naming the file (and the line or row).
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import os
+from decimal import Decimal
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from calib.config.loader import ProcedureError
+from calib.data.dataset import DatasetError
+from calib.data.interop.units import scale_text, scale_values
+
+FORMATS = ("csv", "tsv", "mat")
+SNIFF_DELIMITERS = ",;\t|"
+_EXTENSIONS = {".csv": "csv", ".txt": "csv", ".tsv": "tsv", ".tab": "tsv", ".mat": "mat"}
+
+
+def format_of(path: str | os.PathLike, declared: str | None) -> str | None:
+    """The declared format, or the one the file name says (None when it says none)."""
+    return declared or _EXTENSIONS.get(Path(path).suffix.lower())
+
+
+class Column:
+    """One named column: CSV text cells, or values read from a ``.mat`` file."""
+
+    def __init__(self, name: str, *, text: list[str] | None = None, values: Any = None) -> None:
+        self.name = name
+        self.text = text
+        self.values = None if values is None else np.asarray(values)
+        self.n = len(text) if text is not None else int(self.values.shape[0])
+
+    @property
+    def numeric(self) -> bool:
+        if self.values is not None and self.values.dtype.kind in "biuf":
+            return True
+        if not hasattr(self, "_numeric"):
+            try:
+                self.numbers()
+                self._numeric = True
+            except ValueError:
+                self._numeric = False
+        return self._numeric
+
+    def numbers(self, exp10: int = 0, offset: Decimal | None = None) -> np.ndarray:
+        """float64 values × 10**exp10 (+ offset); ``ValueError(i, text)`` for a non-number."""
+        if self.text is not None:
+            return scale_text(self.text, exp10, offset)
+        if self.values.dtype.kind not in "biuf":
+            return scale_text([str(v) for v in self.values.tolist()], exp10, offset)
+        return scale_values(self.values.astype(np.float64), exp10, offset)
+
+    def labels(self) -> list:
+        """Hashable values for grouping and flags: numbers where the column is numeric
+        (``1`` and ``1.0`` are the same configuration), stripped text otherwise."""
+        if self.numeric:  # an empty cell (NaN) is the label "" (NaN never equals itself)
+            return [float(x) if x == x else "" for x in self.numbers()]
+        if self.text is not None:
+            return [c.strip() for c in self.text]
+        return [str(v).strip() for v in self.values.tolist()]
+
+
+class DataTable:
+    """Named columns of one table file; ``row_label(i)`` says where row ``i`` is."""
+
+    def __init__(self, path: str, columns: dict[str, Column], lines: list[int] | None = None) -> None:
+        self.path = path
+        self.columns = columns
+        self.lines = lines  # file line of each data row (CSV), None for a .mat file
+        self.n_rows: int | None = len(lines) if lines is not None else None
+
+    def row_label(self, i: int) -> str:
+        if self.lines is not None:
+            return f"line {self.lines[i]}"
+        return f"row {i + 1}"
+
+    def close_matches(self, name: str) -> str:
+        near = difflib.get_close_matches(name, list(self.columns), n=3, cutoff=0.5)
+        if near:
+            return "close matches: " + ", ".join(repr(n) for n in near)
+        some = list(self.columns)[:8]
+        return "columns: " + ", ".join(repr(n) for n in some) + (" ..." if len(self.columns) > 8 else "")
+
+    def get(self, name: str, mapping_file: str, key: str) -> Column:
+        """The column ``name`` that mapping key ``key`` names; a missing column is a mapping
+        problem (:class:`ProcedureError` listing the close matches)."""
+        col = self.columns.get(name)
+        if col is None:
+            raise ProcedureError(f"{mapping_file}: {key}: no column {name!r} in "
+                                 f"{self.path} ({self.close_matches(name)})")
+        if self.n_rows is None:
+            self.n_rows = col.n
+        elif col.n != self.n_rows:
+            raise DatasetError(f"{self.path}: {name}: {col.n} rows, but the other columns used "
+                               f"have {self.n_rows} ({key})")
+        return col
+
+
+# --------------------------------------------------------------------------------------
+# CSV / TSV
+# --------------------------------------------------------------------------------------
+
+
+def read_csv(path: str | os.PathLike, *, delimiter: str | None = None, comment: str = "",
+             skip_rows: int = 0, mapping_file: str = "", tsv: bool = False) -> DataTable:
+    """A delimited text table with a header row. The delimiter is sniffed among
+    ``, ; TAB |`` unless declared (TSV: tab). Lines before ``skip_rows``, blank lines and lines
+    starting with ``comment`` are skipped; an empty cell is a missing value."""
+    name = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            raw = fh.read().splitlines()
+    except FileNotFoundError:
+        raise DatasetError(f"{name}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{name}: cannot read the table ({type(e).__name__}: {e})") from None
+    kept = [(i + 1, s) for i, s in enumerate(raw)
+            if i >= skip_rows and s.strip() and not (comment and s.lstrip().startswith(comment))]
+    if not kept:
+        raise DatasetError(f"{name}: no header line (the table is empty)")
+    if delimiter is None and tsv:
+        delimiter = "\t"
+    if delimiter is None:
+        sample = "\n".join(s for _, s in kept[:20])
+        try:
+            delimiter = csv.Sniffer().sniff(sample, delimiters=SNIFF_DELIMITERS).delimiter
+        except csv.Error:
+            if len(kept) == 1 or not any(d in kept[0][1] for d in SNIFF_DELIMITERS):
+                delimiter = ","
+            else:
+                where = f"{mapping_file}: table.delimiter" if mapping_file else name
+                raise ProcedureError(f"{where}: cannot tell the delimiter of {name}; "
+                                     "declare it (e.g. delimiter = \",\")") from None
+    rows = list(csv.reader([s for _, s in kept], delimiter=delimiter))
+    lines = [n for n, _ in kept]
+    header = [h.strip() for h in rows[0]]
+    seen: dict[str, int] = {}
+    for j, h in enumerate(header):
+        if not h:
+            raise DatasetError(f"{name}: line {lines[0]}: column {j + 1} has no name")
+        if h in seen:
+            raise DatasetError(f"{name}: line {lines[0]}: duplicate column name {h!r} "
+                               f"(columns {seen[h] + 1} and {j + 1})")
+        seen[h] = j
+    body, body_lines = rows[1:], lines[1:]
+    width = len(header)
+    for r, n in zip(body, body_lines):
+        if len(r) != width:
+            raise DatasetError(f"{name}: line {n}: {len(r)} cells, the header has {width} "
+                               f"(delimiter {delimiter!r})")
+    cols = list(zip(*body)) if body else [() for _ in header]
+    columns = {h: Column(h, text=list(c)) for h, c in zip(header, cols)}
+    return DataTable(name, columns, body_lines)
+
+
+# --------------------------------------------------------------------------------------
+# MATLAB
+# --------------------------------------------------------------------------------------
+
+
+def _from_scipy(v: Any) -> Any:
+    """A scipy.io.loadmat value to ndarray (MATLAB shape), dict (struct) or object array (cell)."""
+    if isinstance(v, np.ndarray) and v.dtype.names:
+        if v.size != 1:
+            raise ValueError("struct arrays (more than one element) are not supported")
+        return {k: _from_scipy(v[k].reshape(-1)[0]) for k in v.dtype.names}
+    if isinstance(v, np.ndarray) and v.dtype.kind == "O":
+        out = np.empty(v.shape, dtype=object)
+        for idx, x in np.ndenumerate(v):
+            out[idx] = _from_scipy(x)
+        return out
+    return v
+
+
+def _h5_string(d: np.ndarray) -> np.ndarray:
+    """A MATLAB char array (uint16, stored transposed) to an array of row strings."""
+    a = np.asarray(d).T
+    if a.ndim == 1:
+        a = a[None, :]
+    return np.array(["".join(map(chr, row)).rstrip("\x00") for row in a.reshape(a.shape[0], -1)])
+
+
+def _from_h5(f: h5py.File, obj: Any) -> Any:
+    cls = obj.attrs.get("MATLAB_class", b"")
+    cls = cls.decode() if isinstance(cls, bytes) else str(cls)
+    if isinstance(obj, h5py.Group):
+        return {k: _from_h5(f, obj[k]) for k in obj if not k.startswith("#")}
+    if obj.attrs.get("MATLAB_empty", 0):
+        dims = tuple(int(x) for x in np.asarray(obj[()]).reshape(-1)[::-1]) or (0, 0)
+        return np.zeros(dims)
+    data = obj[()]
+    if cls == "char":
+        return _h5_string(data)
+    if cls == "cell" or (isinstance(data, np.ndarray) and data.dtype == h5py.ref_dtype):
+        a = np.asarray(data).T
+        out = np.empty(a.shape, dtype=object)
+        for idx, ref in np.ndenumerate(a):
+            out[idx] = _from_h5(f, f[ref])
+        return out
+    if isinstance(data, np.ndarray) and data.dtype.names and set(data.dtype.names) >= {"real", "imag"}:
+        raise ValueError("complex arrays are not supported")
+    a = np.asarray(data).T  # column-major on disk: MATLAB's R × k lies as k × R
+    if cls == "logical":
+        a = a.astype(bool)
+    return a
+
+
+def read_variables(path: str | os.PathLike) -> dict[str, Any]:
+    """The variables of a ``.mat`` file, with MATLAB's shapes; structs become dicts."""
+    name = os.fspath(path)
+    if not os.path.exists(path):
+        raise DatasetError(f"{name}: no such file")
+    try:
+        if h5py.is_hdf5(path):  # MATLAB v7.3
+            with h5py.File(path, "r") as f:
+                return {k: _from_h5(f, f[k]) for k in f if not k.startswith("#")}
+        from scipy.io import loadmat, whosmat
+
+        raw = loadmat(path, squeeze_me=False, struct_as_record=True, chars_as_strings=True)
+        out = {k: _from_scipy(v) for k, v in raw.items() if not k.startswith("__")}
+        for name, _, cls in whosmat(path):  # loadmat reads MATLAB logical as uint8
+            if cls == "logical" and isinstance(out.get(name), np.ndarray):
+                out[name] = out[name].astype(bool)
+        return out
+    except DatasetError:
+        raise
+    except Exception as e:  # scipy and h5py raise many kinds on a damaged or foreign file
+        raise DatasetError(f"{name}: cannot read the MATLAB file ({type(e).__name__}: {e})") from None
+
+
+def _as_column(v: Any) -> np.ndarray | None:
+    """A vector variable as a 1-D array (numbers or strings), or None."""
+    if isinstance(v, np.ndarray) and v.dtype.kind == "O":
+        flat = v.reshape(-1)
+        if all(isinstance(x, np.ndarray) and x.dtype.kind == "U" and x.size <= 1 for x in flat):
+            return np.array([str(x.reshape(-1)[0]) if x.size else "" for x in flat])
+        return None
+    if not isinstance(v, np.ndarray) or v.dtype.kind not in "biufU":
+        return None
+    if v.dtype.kind == "U":
+        return v.reshape(-1) if v.ndim <= 1 or min(v.shape) == 1 else None
+    if v.ndim <= 1:
+        return v.reshape(-1)
+    if v.ndim == 2 and min(v.shape) == 1:
+        return v.reshape(-1)
+    return None
+
+
+def mat_table(path: str | os.PathLike, variables: dict[str, Any], struct: str | None = None,
+              mapping_file: str = "") -> DataTable:
+    """The columns of a ``.mat`` file: its vector variables (and a struct's fields, which win
+    over a variable of the same name), and ``name(:,j)`` for each column j (1-based) of a 2-D
+    numeric matrix ``name``."""
+    name = os.fspath(path)
+    if struct is not None:
+        v = variables.get(struct)
+        if not isinstance(v, dict):
+            what = "not in the file" if v is None else "not a struct"
+            near = difflib.get_close_matches(struct, list(variables), n=3, cutoff=0.5)
+            raise ProcedureError(f"{mapping_file}: table.struct: {struct!r} is {what} {name}"
+                                 + (f" (close matches: {', '.join(map(repr, near))})" if near else ""))
+        variables = {**{k: x for k, x in variables.items() if k != struct}, **v}  # fields win
+    columns: dict[str, Column] = {}
+    for key, v in variables.items():
+        col = _as_column(v)
+        if col is not None:
+            columns[key] = Column(key, values=col)
+        elif isinstance(v, np.ndarray) and v.ndim == 2 and v.dtype.kind in "biuf":
+            for j in range(v.shape[1]):
+                columns[f"{key}(:,{j + 1})"] = Column(f"{key}(:,{j + 1})", values=v[:, j])
+    return DataTable(name, columns)
+
+
+def read_table(path: str | os.PathLike, fmt: str, *, delimiter: str | None = None,
+               comment: str = "", skip_rows: int = 0, struct: str | None = None,
+               mapping_file: str = "") -> DataTable:
+    """A CSV/TSV or ``.mat`` file as named columns (see the module doc)."""
+    if fmt == "mat":
+        return mat_table(path, read_variables(path), struct, mapping_file)
+    return read_csv(path, delimiter=delimiter, comment=comment, skip_rows=skip_rows,
+                    mapping_file=mapping_file, tsv=(fmt == "tsv"))
