@@ -23,7 +23,8 @@ from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.cli import app
 from calib.bench.collect import EXTRA_DATASETS, collect, plan_digest
 from calib.data.dataset import DatasetError, read_dataset
-from calib.bench.devices.robot import EnvelopeError
+from calib.data.frames import prepare_frames
+from calib.bench.devices.robot.envelope import EnvelopeError
 from calib.localize import localize
 from calib.config.plan import Plan, grid_plan_poses
 
@@ -197,8 +198,8 @@ def test_uninterrupted_run_is_complete_and_consistent(cfg, baseline):
 
     assert_t_monotonic(ds)
     # the readings follow the magnet: the nearest sensor sees a strong field, the background not
-    bg = ds.background_mean()
-    assert np.median(np.linalg.norm(ds.burst_mean() - bg, axis=2).max(axis=1)) > 5e-5
+    # (the burst means are background subtracted)
+    assert np.median(np.linalg.norm(prepare_frames(ds).B, axis=2).max(axis=1)) > 5e-5
     assert np.linalg.norm(ds.background_B[0].mean(0) - ds.background_B[1].mean(0), axis=1).max() < 5e-6
 
     ov = ds.extras["overflow"]

@@ -16,21 +16,18 @@ from pirnet.augmented import Context, Physics
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian
 from pirnet.geometry import MagnetSpec, SensorArray
 
+from helpers import random_poses
+
 ARR = SensorArray.grid(3, 3, 0.05, full_scale_T=8e-4)
 RING = MagnetSpec.paper_ring()
 runner = CliRunner()
 
 
-def poses(n, seed=0):
-    rng = np.random.default_rng(seed)
-    p = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n),
-                         rng.uniform(0.06, 0.12, n)])
-    u = rng.normal(size=(n, 3))
-    return np.concatenate([p, u / np.linalg.norm(u, axis=1, keepdims=True)], 1)
+WORKSPACE = {"xy": (-0.05, 0.05), "z": (0.06, 0.12)}  # over the 3 × 3 array, 5 cm pitch
 
 
 def test_no_effects_is_the_dipole_and_effects_do_what_they_say():
-    P = poses(20)
+    P = random_poses(0, 20, **WORKSPACE)
     ref = dipole_field(P, ARR.positions, RING.nominal_moment_Am2)
     phys = Physics(ARR, RING, {})
     np.testing.assert_allclose(phys.predict(P), ref, rtol=1e-13)
@@ -51,7 +48,7 @@ def test_no_effects_is_the_dipole_and_effects_do_what_they_say():
 
 
 def test_tilt_needs_the_roll_and_rotates_the_axis_in_the_body_frame():
-    P = poses(5)
+    P = random_poses(0, 5, **WORKSPACE)
     from pirnet.pose import axis_to_quat
 
     ctx = Context.from_quats(axis_to_quat(P[:, 3:]))
@@ -63,7 +60,7 @@ def test_tilt_needs_the_roll_and_rotates_the_axis_in_the_body_frame():
 
 
 def test_pose_jacobian_of_the_augmented_model_matches_the_dipole():
-    P = poses(6)
+    P = random_poses(0, 6, **WORKSPACE)
     _, J = dipole_field_and_jacobian(P, ARR.positions, RING.nominal_moment_Am2)
     _, Ja = Physics(ARR, RING, {}).field_and_jacobian(P)
     assert np.max(np.abs(Ja - J)) < 1e-6 * np.max(np.abs(J))
@@ -81,7 +78,7 @@ class _DS:
 
 
 def test_structured_jacobian_equals_plain_finite_differences():
-    P = poses(8)
+    P = random_poses(0, 8, **WORKSPACE)
     d = _data(P, dipole_field(P, ARR.positions, RING.nominal_moment_Am2))
     d.ds = _DS()
     phys = Physics(ARR, RING, {"sensor_position": np.zeros(27)})
@@ -96,7 +93,7 @@ def test_structured_jacobian_equals_plain_finite_differences():
 
 
 def test_declared_confounds_are_collinear():
-    P = poses(40)
+    P = random_poses(0, 40, **WORKSPACE)
     d = _data(P, dipole_field(P, ARR.positions, RING.nominal_moment_Am2))
     d.ds = _DS()
     base = Physics(ARR, RING, {})

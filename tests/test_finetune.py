@@ -13,8 +13,8 @@ from calib.config.bench import load_bench
 from calib.cli import app
 from calib.data.dataset import Dataset
 from calib.learning.finetune import (FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare)
-from calib.learning.pretrain import (CORPUS_GRID, RANDOMIZED_EFFECTS, corpus_poses, make_corpus, plant_readings,
-                            random_plant, source_from_bench)
+from calib.learning.pretrain import (CORPUS_GRID, RANDOMIZED_EFFECTS, Pretrained, Source, corpus_poses,
+                                     make_corpus, random_plant, save_pretrained, source_from_bench)
 from calib.config.plan import DEFAULT_PLAN, Plan, grid_plan_poses, load_plan
 from calib.sim.simulate import simulate_dataset
 from calib.data.subsets import SubsetError, read_subset, select, select_dataset, write_subset
@@ -23,7 +23,7 @@ from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import (FORMAT, Checkpoint, CheckpointError, PIRNetModel, check_compatible,
                                  load_checkpoint, save_checkpoint)
-from pirnet.training import Scaling
+from pirnet.training import Scaling, TrainConfig, TrainLog
 
 runner = CliRunner()
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
@@ -80,7 +80,7 @@ def test_randomized_corpus_matches_the_plant_and_varies_between_plants():
     plant = random_plant(src, rng, seed=5)
     assert plant.effects.enabled == set(RANDOMIZED_EFFECTS)
     poses = corpus_poses(**CORPUS_GRID)[::2917]
-    batched = plant_readings(plant, poses)
+    batched = plant.readings_at(poses)
     one_by_one = []
     for p in poses:
         plant.set_magnet_pose_array(p)
@@ -154,7 +154,7 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     path = save_checkpoint(tmp_path / "m.pt", ck.net, kind="pirnet", net_config=ck.net_config,
                            scaling=ck.scaling, array=ARRAY, magnet=MAGNET,
                            meta={"data_sha256": "ab" * 32, "train_config": FINETUNE_DEFAULTS.to_dict()})
-    assert os.listdir(tmp_path) == ["m.pt"]  # written atomically, no temp file left
+    assert os.listdir(tmp_path) == ["m.pt"]  # written where it was told, nothing beside it
     back = load_checkpoint(path)
     a, b = ck.net.state_dict(), back.net.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -164,6 +164,28 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     assert {"pirnet_calib", "torch"} <= set(back.meta["software"])
     x, p = torch.randn(3, 3, 5, 5), torch.randn(3, 6)
     assert torch.equal(ck.net(x, p), back.net(x, p))
+
+
+def test_pretrained_checkpoint_is_published_atomically(tmp_path, monkeypatch):
+    ck = small_ck()
+    pre = Pretrained(ck.net, ck.net_config, ck.scaling, TrainLog(), {"n_samples": 1}, TrainConfig(), 1.0)
+    src = Source(ARRAY, MAGNET, 1e-7, name="test", sha256="cd" * 32)
+    out = tmp_path / "models" / "pre.pt"
+    assert save_pretrained(out, src, pre) == str(out)
+    assert os.listdir(out.parent) == ["pre.pt"]  # folder made, no temp file left
+    back = load_checkpoint(out)  # weights-only load
+    assert back.meta["stage"] == "pretrained" and back.meta["data_sha256"] == "cd" * 32
+    before = out.read_bytes()
+
+    def crash(obj, path):  # a save that dies half-way: a partial file, then an error
+        with open(path, "wb") as f:
+            f.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError, match="disk full"):
+        save_pretrained(out, src, pre)
+    assert out.read_bytes() == before and os.listdir(out.parent) == ["pre.pt"]  # old one intact
 
 
 def test_checkpoint_refuses_another_array_or_magnet(tmp_path):

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from calib.config.bench import load_bench
 from calib.cli import app
 from calib.data.dataset import read_dataset
+from calib.data.frames import prepare_frames
 from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
 from calib.config.loader import ProcedureError, load_toml_extending
 from calib.config.plan import Plan, grid_plan_poses
@@ -22,6 +23,8 @@ from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import Checkpoint, PIRNetModel, load_checkpoint
 from pirnet.training import Scaling, TrainConfig, fit_pirnet
+
+from helpers import random_poses
 
 runner = CliRunner()
 ARRAY = SensorArray.grid(5, 5, 0.04)
@@ -37,11 +40,7 @@ def one_torch_thread():
     torch.set_num_threads(n)
 
 
-def poses(n, seed=0):
-    rng = np.random.default_rng(seed)
-    p = np.column_stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-0.06, 0.06, n), rng.uniform(0.07, 0.12, n)])
-    u = rng.normal(size=(n, 3))
-    return np.concatenate([p, u / np.linalg.norm(u, axis=1, keepdims=True)], 1)
+WORKSPACE = {"xy": (-0.06, 0.06), "z": (0.07, 0.12)}  # the run's plan box
 
 
 def a_physics(seed=3) -> Physics:
@@ -73,7 +72,9 @@ def test_take_slices_every_per_configuration_array_and_keeps_the_background(run)
     np.testing.assert_array_equal(sub.pose, ds.pose[idx])
     np.testing.assert_array_equal(sub.B, ds.B[idx])
     np.testing.assert_array_equal(sub.extras["body_quat_wxyz"], ds.extras["body_quat_wxyz"][idx])
-    np.testing.assert_array_equal(sub.burst_mean(), ds.burst_mean()[idx])
+    sub_fr, fr = prepare_frames(sub), prepare_frames(ds)
+    np.testing.assert_array_equal(sub_fr.B, fr.B[idx])
+    np.testing.assert_array_equal(sub_fr.count, fr.count[idx])
     assert sub.attrs["configs_taken"] == idx and "configs_taken" not in ds.attrs
     assert sub.background_B is ds.background_B and sub.array is ds.array
     with pytest.raises(IndexError):
@@ -110,7 +111,7 @@ def test_an_untrained_pirnet_on_a_physics_base_is_that_physics():
     phys = a_physics()
     torch.manual_seed(0)
     m = PIRNetModel(ARRAY, MAGNET.nominal_moment_Am2, PIRNet(NetConfig(**SMALL)), Scaling(), base=phys)
-    P = poses(6)
+    P = random_poses(0, 6, **WORKSPACE)
     B, J = m.field_and_jacobian(P)
     Bp, Jp = phys.field_and_jacobian(P)
     np.testing.assert_allclose(B, Bp, rtol=0, atol=1e-15)
@@ -121,7 +122,7 @@ def test_jacobian_on_a_physics_base_matches_finite_differences():
     torch.manual_seed(1)
     net = PIRNet(NetConfig(**{**SMALL, "zero_head": False}))
     m = PIRNetModel(ARRAY, MAGNET.nominal_moment_Am2, net, Scaling(), base=a_physics())
-    P = poses(3, seed=5)
+    P = random_poses(5, 3, **WORKSPACE)
     B, J = m.field_and_jacobian(P)
     assert np.abs(B - a_physics().field(P)).max() > 1e-7  # the residual is not zero
     for k in range(6):
@@ -160,7 +161,7 @@ def test_training_that_cannot_improve_returns_the_starting_weights():
     start = {k: v.clone() for k, v in net.state_dict().items()}
     from pirnet.training import field_set
 
-    P = poses(32, seed=2)
+    P = random_poses(2, 32, **WORKSPACE)
     from pirnet.dipole import dipole_field
 
     Bs = dipole_field(P, ARRAY.positions, MAGNET.nominal_moment_Am2)

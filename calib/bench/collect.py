@@ -27,10 +27,14 @@ from pirnet.pose import matrix_to_quat, quat_to_matrix
 
 from calib.bench.connect import Bench, SimFaults, open_bench
 from calib.config.bench import BenchConfig
-from calib.data.dataset import DatasetError, DatasetWriter
+from calib.data.dataset import DatasetError
+from calib.data.writer import DatasetWriter
 from calib.bench.devices.array_link import ArrayLinkError, Burst
-from calib.bench.devices.robot import RobotFault, plan_tcp_targets
-from calib.bench.devices.tracker import TrackerError, TrackerLost, average_pose
+from calib.messages import one_line
+from calib.bench.devices.robot.envelope import plan_tcp_targets
+from calib.bench.devices.robot.faults import RobotFault
+from calib.bench.devices.tracker.base import TrackerError, TrackerLost, average_pose
+from calib.bench.devices.tracker.registration import average_magnet_pose
 from calib.config.plan import Plan
 
 EXTRA_DATASETS = {
@@ -119,14 +123,14 @@ class _Session:
         burst = self.bench.link.read_burst(n, timeout_s=max(c.burst_timeout_s, 3.0 * n / self.cfg.rate_hz))
         post = self._tracker_window()
         reg = self.cfg.registration
-        p_pre = reg.average_magnet_pose(pre)[0]
-        p_post = reg.average_magnet_pose(post)[0]
+        p_pre = average_magnet_pose(reg, pre)[0]
+        p_post = average_magnet_pose(reg, post)[0]
         moved = float(np.linalg.norm(p_post[:3] - p_pre[:3]))
         if moved > c.tracker_motion_tol_m:
             raise BurstRejected(f"tracker moved {moved * 1e3:.2f} mm during the burst")
         if burst.lost > c.max_lost_frames:
             raise BurstRejected(f"{burst.lost} frames lost in the burst")
-        pose, std = reg.average_magnet_pose(pre + post)
+        pose, std = average_magnet_pose(reg, pre + post)
         q = average_pose(pre + post).quat_wxyz
         body_q = matrix_to_quat(reg.tracker_to_array.R @ quat_to_matrix(q))
         return burst, pose, std, body_q
@@ -159,7 +163,7 @@ def collect(
 ) -> CollectResult:
     """Run (or resume) a collection; returns what was done. Faults do not raise: they end
     the run and are reported in ``result.stopped``. A plan outside the envelope raises
-    :class:`~calib.bench.devices.robot.EnvelopeError` before anything moves. ``operator(message)``
+    :class:`~calib.bench.devices.robot.envelope.EnvelopeError` before anything moves. ``operator(message)``
     asks the person at a real bench to do something (take the magnet off for a background
     capture) and returns when they have."""
     # the whole plan, and the park pose, are checked before anything is connected or moved
@@ -243,7 +247,7 @@ def _run(cfg, plan, out, writer, tcp_base, tcp_park, digest, faults, progress, o
                 writer.set_attr("background_after_done", True)
         except (RobotFault, TrackerError, ArrayLinkError, RuntimeError) as e:
             bench.robot.stop()
-            res.stopped = _one_line(e)
+            res.stopped = one_line(e)
         except KeyboardInterrupt:
             bench.robot.stop()
             res.stopped = "interrupted (Ctrl-C)"
@@ -269,6 +273,3 @@ def _check_same_plan(out: str, digest: str) -> None:
         raise DatasetError(f"{out}: /@plan_sha256: this run was collected with another plan "
                            f"({name}); resume it with the same plan file")
 
-
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split())
