@@ -16,6 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import tomlkit
 from scipy.io import loadmat, whosmat
 
 from calib.config.loader import PROCEDURES_DIR, ProcedureError
@@ -35,31 +36,9 @@ IMPORT_DIR = PROCEDURES_DIR / "import"
 # ----------------------------------------------------------------------------- helpers
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-
-
 def toml_text(d: dict) -> str:
-    """A mapping dict of tables (one level of sub-tables) as TOML."""
-    out = []
-    for name, table in d.items():
-        if not isinstance(table, dict):
-            out.append(f"{name} = {_toml_value(table)}")
-    for name, table in d.items():
-        if isinstance(table, dict):
-            out.append(f"[{name}]")
-            subs = {k: v for k, v in table.items() if isinstance(v, dict)}
-            out += [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
-            for k, v in subs.items():
-                out.append(f"[{name}.{k}]")
-                out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-    return "\n".join(out) + "\n"
+    """A mapping given as a dict of tables, as TOML (tomlkit, as the exporter writes it)."""
+    return tomlkit.dumps(d)
 
 
 def write_csv(path: Path, header: list[str], rows: list[list], delimiter: str = ",") -> Path:
@@ -128,12 +107,25 @@ def runs(tmp_path_factory):
     B[1, 2, 3, 0] = np.nan
     valid = np.ones(ds.B.shape[:2], bool)
     valid[1, 2] = valid[3, 0] = False
+    C, S = ds.B.shape[:2]
+    extras = {"overflow": rng.random((C, S, N)) < 0.3,  # per reading and sensor
+              "gain_code": rng.integers(-2**40, 2**40, (C, S)),  # per reading, int64
+              "drift": rng.normal(size=(C, S, N, 2)).astype(np.float32),  # per sensor, a tail
+              "sensor": np.arange(C, dtype=np.uint8) + 250,  # per configuration; a taken name
+              "block": rng.normal(size=(C, 2, 3))}  # per configuration, flattened row-major
+    extras["block"][1, 0, 2] = np.nan
     rich = replace(ds, B=B, valid=valid, array=replace(ds.array, rotations=rot),
-                   tcp=rng.normal(size=(ds.n_configs, 6)), extras={})
+                   tcp=rng.normal(size=(ds.n_configs, 6)), extras=extras)
     rich.pose[0, 0] = -0.0  # a negative zero survives too
     rich_path = d / "rich.h5"
     write_dataset(rich_path, rich)
-    return d, {"sim": sim, "rich": rich_path}
+    from calib.bench.collect import collect
+
+    col = d / "collect.h5"
+    res = collect(load_bench(), Plan("tiny-4", poses, samples_per_config=3, settle_s=0.05,
+                                     background_samples=2), str(col))
+    assert res.complete
+    return d, {"sim": sim, "rich": rich_path, "collect": col}
 
 
 def write_v73(path: Path, mat_v5: Path) -> None:
@@ -173,7 +165,7 @@ def write_v73(path: Path, mat_v5: Path) -> None:
 # ----------------------------------------------------------------------------- round trips
 
 
-@pytest.mark.parametrize("which", ["sim", "rich"])
+@pytest.mark.parametrize("which", ["sim", "rich", "collect"])
 @pytest.mark.parametrize("fmt,layout", [("csv", "long"), ("csv", "wide"), ("mat", "long"), ("v73", "long")])
 def test_export_import_round_trip_is_bitwise(runs, which, fmt, layout):
     d, paths = runs
@@ -194,11 +186,17 @@ def test_export_import_round_trip_is_bitwise(runs, which, fmt, layout):
     got = import_table(table, mapping, stem.with_suffix(".h5"))
     assert (got.C, got.S, got.N, got.K, got.background_samples) == (4, 3, 25, 2, 2)
     b = read_dataset(stem.with_suffix(".h5"))
-    assert_same_dataset(a, b, extras=fmt != "csv")
+    assert_same_dataset(a, b, extras=True)
     if which == "rich":
         assert np.isnan(b.B[1, 2, 3, 0]) and not b.valid[1, 2] and b.B.dtype == np.float64
-    if fmt == "csv":
-        assert any("not exported" in n for n in summary.notes) == bool(a.extras)
+    else:  # the project's own datasets: per sensor (bool), per configuration (float, int)
+        want = {"overflow": ((4, 3, 25), bool), "target_pose": ((4, 6), np.float64),
+                "body_quat_wxyz": ((4, 4), np.float64)}
+        if which == "collect":
+            want.update(retakes=((4,), np.int64), lost_frames=((4,), np.int64))
+        assert {k: (v.shape, v.dtype) for k, v in b.extras.items()} == want
+        assert b.extras["body_quat_wxyz"].any() and b.extras["target_pose"][:, 2].min() > 0
+    assert not any("not exported" in n for n in summary.notes)
 
 
 def test_csv_numbers_are_written_exactly(runs):
@@ -227,6 +225,9 @@ def test_shipped_mappings_read_the_exports(runs):
             assert same(getattr(a, key), getattr(b, key)), (mapping, key)
         assert same(a.array.positions, b.array.positions)  # 5 × 5 at 40 mm, exactly
         assert b.magnet.nominal_moment_Am2 == a.magnet.nominal_moment_Am2  # N45 Br·V/µ0
+        if fmt == "csv":  # long-csv.toml names the simulator's own datasets too
+            assert set(b.extras) == set(a.extras) == {"overflow", "target_pose", "body_quat_wxyz"}
+            assert all(same(a.extras[k], b.extras[k]) for k in a.extras)
 
 
 # ----------------------------------------------------------------------------- conventions
@@ -477,6 +478,18 @@ REFUSALS = {
                               lambda m: m.__setitem__("magnet", {"shape": "dipole"}), None),
     "not a number": (DatasetError, ["field.columns", "'0.04x'", "line 6"], None,
                      lambda t: t.replace("0.0417", "0.04x")),
+    "extra: a pattern in the long layout": (ProcedureError, ["configs.extras.flag.pattern", "wide"],
+                                            _set("configs", "extras", {"flag": {"per": "sensor",
+                                                                                "pattern": "f{i}"}}), None),
+    "extra: shape disagrees with its columns": (ProcedureError, ["configs.extras.q.shape", "2 column"],
+                                                _set("configs", "extras", {"q": {"columns": ["qx", "qy"],
+                                                                                 "shape": [3]}}), None),
+    "extra: a name of the format": (ProcedureError, ["configs.extras.pose", "not a name"],
+                                    _set("configs", "extras", {"pose": ["px"]}), None),
+    "extra: rows of a configuration disagree": (DatasetError, ["configs.extras.gain", "disagree", "line 7"],
+                                                _set("configs", "extras", {"gain": "bx"}), None),
+    "extra: not an integer": (DatasetError, ["configs.extras.code", "'12.5'", "line 6"],
+                              _set("configs", "extras", {"code": {"column": "px", "dtype": "int64"}}), None),
 }
 
 
@@ -498,6 +511,62 @@ def test_the_unmodified_lab_table_is_accepted(tmp_path):
     """The refusals above are edits of a table that imports (so each fails for its edit)."""
     table, mapping = _lab_with(tmp_path)
     assert import_table(table, mapping, tmp_path / "ok.h5").C == 2
+
+
+def test_a_labs_own_columns_import_as_extras_per_configuration_reading_and_sensor(tmp_path):
+    """``[configs.extras]`` on the lab table: the quaternion (per configuration, the short
+    list form), the time stamp in ms as an integer (per reading) and bx (per reading and
+    sensor, by the sensor column, not the row order) come out with the values of the table."""
+    extras = {"quat_xyzw": ["qx", "qy", "qz", "qw"],
+              "t_ms": {"column": "t_ms", "per": "reading", "dtype": "int64"},
+              "bx_mT": {"column": "bx", "per": "sensor"}}
+    table, mapping = _lab_with(tmp_path, _set("configs", "extras", extras))
+    import_table(table, mapping, tmp_path / "x.h5")
+    b = read_dataset(tmp_path / "x.h5")
+    assert b.extras["quat_xyzw"].tolist() == [[0.0, 0.0, 0.0, 1.0], [0.70710678, 0.0, 0.0, 0.70710678]]
+    assert b.extras["t_ms"].dtype == np.int64 and b.extras["t_ms"].tolist() == [[100], [200]]
+    assert b.extras["bx_mT"].shape == (2, 1, 2)  # C × S × N
+    assert b.extras["bx_mT"][:, 0].tolist() == [[0.0417, 0.0399], [-0.25, -0.3]]
+
+
+def test_mapping_is_tomlkit_text_whose_floats_read_back_exactly(runs, tmp_path):
+    """The exporter writes the mapping through tomlkit: a comment on every table, and every
+    float (17-digit positions, a subnormal, -0.0, a huge moment) reads back through tomllib as
+    the same double; lists of numbers and nested extras tables too."""
+    import tomllib
+
+    _, paths = runs
+    a = read_dataset(paths["rich"])
+    rng = np.random.default_rng(9)
+    pos = a.array.positions * (1 + rng.normal(0, 1e-9, a.array.positions.shape))  # 17 digits
+    odd = {"subnormal": 5e-324, "neg_zero": -0.0, "third": 1 / 3, "huge": 1.7976931348623157e308,
+           "gains": [0.1 + 0.2, 1e-300, -2.5e-7], "text": 'µT "quoted" \\ back'}
+    ds = replace(a, array=replace(a.array, positions=pos, lsb_T=1 / 3e7), attrs=dict(a.attrs, **odd))
+    src = tmp_path / "odd.h5"
+    write_dataset(src, ds)
+    for fmt in ("csv", "mat"):
+        out = tmp_path / f"odd.{fmt}"
+        export_dataset(src, out)
+        text = mapping_path_for(out).read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
+        got = doc["attrs"]
+        for k, v in odd.items():
+            assert got[k] == v and math.copysign(1, got[k]) == math.copysign(1, v) \
+                if isinstance(v, float) else got[k] == v, k
+        assert doc["sensors"]["lsb_T"] == 1 / 3e7
+        assert doc["magnet"]["moment_Am2"] == a.magnet.nominal_moment_Am2
+        if fmt == "csv":
+            assert same(np.array(doc["sensors"]["positions"]), pos)
+            assert same(np.array(doc["sensors"]["rotations"]).reshape(-1, 3, 3), a.array.rotations)
+            assert doc["configs"]["extras"]["drift"] == {"per": "sensor", "columns": ["drift_0", "drift_1"],
+                                                        "dtype": "float32", "shape": [2]}
+        else:
+            assert doc["configs"]["extras"]["sensor"] == {"variable": "extra_sensor", "dtype": "uint8",
+                                                         "shape": []}
+        for table in ("table", "field", "sensors", "pose", "readings", "attrs", "magnet"):
+            head = text.index(f"\n[{table}]")
+            assert text[:head].rstrip().rsplit("\n", 1)[-1].startswith("# "), table  # commented
+        assert tomlkit.parse(text) == doc  # tomlkit reads its own text the same
 
 
 def test_a_wide_table_missing_one_component_is_refused(tmp_path):
@@ -655,13 +724,19 @@ def test_wide_example_mapping_groups_frames_and_averages_poses(tmp_path):
 
 
 def test_short_configurations_are_padded_as_invalid_when_asked(tmp_path):
-    table, mapping = _lab_with(tmp_path, _set("configs", "pad_short", True),
+    extras = {"t_ms": {"column": "t_ms", "per": "reading", "dtype": "int64"},
+              "bz_mT": {"column": "bz", "per": "sensor"}}
+    table, mapping = _lab_with(tmp_path, lambda m: m["configs"].update(pad_short=True, extras=extras),
                                lambda t: t + "1;1;0.04;-1.1;2.5;12.5;-3.2;80.0;0;0;0;1;0;150\n"
                                              "1;2;0.04;-1.1;2.5;12.5;-3.2;80.0;0;0;0;1;0;150\n")
     s = import_table(table, mapping, tmp_path / "p.h5")
     b = read_dataset(tmp_path / "p.h5")
     assert (s.C, s.S) == (2, 2) and b.valid.tolist() == [[True, True], [True, False]]
     assert np.isnan(b.B[1, 1]).all() and b.B[0, 1, 0, 0] == 4e-05
+    # the padded reading's own values: 0 for an integer, NaN for a float
+    assert b.extras["t_ms"].tolist() == [[100, 150], [200, 0]]
+    assert b.extras["bz_mT"][0].tolist() == [[2.5, 2.4], [2.5, 2.5]]
+    assert b.extras["bz_mT"][1, 0].tolist() == [0.85, 0.9] and np.isnan(b.extras["bz_mT"][1, 1]).all()
 
 
 def test_matlab_struct_table_with_background_and_oriented_survey_tables(tmp_path):
@@ -697,7 +772,10 @@ def test_matlab_struct_table_with_background_and_oriented_survey_tables(tmp_path
                                "orientation": "matrix", "columns": [f"r{i}" for i in range(9)]}},
         "pose": {"position": ["pos(:,1)", "pos(:,2)", "pos(:,3)"], "unit": "mm", "orientation": "axis",
                  "columns": ["ux", "uy", "uz"]},
-        "configs": {"by": "every", "frames": S},
+        "configs": {"by": "every", "frames": S,
+                    "extras": {"ok": {"column": "valid", "per": "sensor", "dtype": "bool"},
+                               "frame_no": {"column": "frame", "per": "reading", "dtype": "int16"},
+                               "z_mm": "pos(:,3)"}},
         "background": {"table": "{stem}-bg.csv", "capture": "every", "frames": 2},
         "readings": {"period_s": 0.25, "valid": "valid"},
         "magnet": {"shape": "stack", "unit": "mm", "outer_diameter": 3.0, "length": 1.0, "count": 4,
@@ -718,6 +796,11 @@ def test_matlab_struct_table_with_background_and_oriented_survey_tables(tmp_path
         assert b.t.tolist() == [[0.0, 0.25], [0.5, 0.75]] and b.background_t[1].tolist() == [0.5, 0.75]
         assert same(b.array.rotations, R) and b.array.positions[:, 0].tolist() == [0.0, 0.01, 0.02]
         assert b.magnet.count == 4 and b.magnet.length_m == 0.001
+        # extras from MATLAB columns: logical per row, a frame id as int16, a matrix column
+        assert b.extras["ok"].dtype == bool and b.extras["ok"].tolist() == [
+            [[True] * N, [False] * N], [[True] * N, [True] * N]]
+        assert b.extras["frame_no"].dtype == np.int16 and b.extras["frame_no"].tolist() == [[100, 101], [102, 103]]
+        assert b.extras["z_mm"].tolist() == [60.0, 70.0]
 
 
 # ----------------------------------------------------------------------------- the commands
@@ -750,3 +833,103 @@ def test_calib_export_then_import_round_trips_and_refuses_existing_outputs(runs,
                             "--out", str(tmp_path / "n.h5")])
     assert r.exit_code == 2 and "nope.toml: no such file" in r.output
     assert not (tmp_path / "n.h5").exists()
+
+
+def _newcomer_cases(d: Path, h5: Path) -> dict:
+    """(argv, words in the one line, files set up beforehand) for `calib export` / `calib import`
+    used the wrong way; ``d`` holds a good export (good.csv and its mapping)."""
+    good_csv, good_map = d / "good.csv", mapping_path_for(d / "good.csv")
+    no_format = d / "no-format.toml"
+    no_format.write_text(good_map.read_text().replace('format = "csv"\n', ""))
+    return {
+        "export: no such folder": (["export", str(h5), "--out", str(d / "nodir" / "x.csv")],
+                                   ["folder", "does not exist"], {}),
+        "export: the table exists": (["export", str(h5), "--out", str(d / "t.csv")],
+                                     ["t.csv", "file exists; pass --overwrite"], {"t.csv": "keep me\n"}),
+        "export: its mapping exists": (["export", str(h5), "--out", str(d / "m.csv")],
+                                       ["m.csv.mapping.toml", "file exists"], {"m.csv.mapping.toml": "x = 1\n"}),
+        "export: a name that says no format": (["export", str(h5), "--out", str(d / "x.xlsx")],
+                                               ["cannot tell the format", "--format"], {}),
+        "export: name and --format disagree": (["export", str(h5), "--out", str(d / "x.mat"), "--format", "csv"],
+                                               ["x.mat", "--format mat"], {}),
+        "export: not a dataset": (["export", str(good_csv), "--out", str(d / "x.csv")],
+                                  ["good.csv", "not an HDF5 file"], {}),
+        "import: mapping not TOML": (["import", str(good_csv), "--mapping", str(d / "bad.toml"), "--out",
+                                      str(d / "o.h5")], ["bad.toml", "not valid TOML"],
+                                     {"bad.toml": "[table\nlayout = long\n"}),
+        "import: mapping with a typo": (["import", str(good_csv), "--mapping", str(d / "typo.toml"), "--out",
+                                         str(d / "o.h5")], ["typo.toml", "table.layuot"],
+                                        {"typo.toml": good_map.read_text().replace("layout =", "layuot =", 1)}),
+        "import: a binary file named .csv": (["import", str(d / "bin.csv"), "--mapping", str(good_map), "--out",
+                                              str(d / "o.h5")], ["bin.csv", "not a UTF-8 text table"],
+                                             {"bin.csv": b"PK\x03\x04\xff\xfe\x00garbage"}),
+        "import: a spreadsheet": (["import", str(d / "run.xlsx"), "--mapping", str(no_format), "--out",
+                                   str(d / "o.h5")], ["run.xlsx", "cannot tell the format", "table.format"],
+                                  {"run.xlsx": b"PK\x03\x04\x14\x00"}),
+        "import: not a MATLAB file": (["import", str(d / "fake.mat"), "--mapping", str(good_map), "--out",
+                                       str(d / "o.h5")], ["fake.mat"], {"fake.mat": "just text\n"}),
+        "import: no such table": (["import", str(d / "missing.csv"), "--mapping", str(good_map), "--out",
+                                   str(d / "o.h5")], ["missing.csv", "no such file"], {}),
+        "import: no such folder": (["import", str(good_csv), "--mapping", str(good_map), "--out",
+                                    str(d / "nodir" / "o.h5")], ["folder", "does not exist"], {}),
+        "import: the output exists": (["import", str(good_csv), "--mapping", str(good_map), "--out",
+                                       str(d / "o.h5")], ["o.h5", "file exists; pass --overwrite"],
+                                      {"o.h5": "not yours to replace\n"}),
+    }
+
+
+NEWCOMER_CASES = ["export: no such folder", "export: the table exists", "export: its mapping exists",
+                  "export: a name that says no format", "export: name and --format disagree",
+                  "export: not a dataset", "import: mapping not TOML", "import: mapping with a typo",
+                  "import: a binary file named .csv", "import: a spreadsheet", "import: not a MATLAB file",
+                  "import: no such table", "import: no such folder", "import: the output exists"]
+
+
+@pytest.mark.parametrize("case", NEWCOMER_CASES)
+def test_cli_misuse_ends_in_one_line_and_writes_nothing(runs, tmp_path, case):
+    """Each wrong use of `calib export` / `calib import` exits 2 with one `error:` line that
+    names the file and the fix, and leaves the folder as it was: nothing half-written (no
+    temporary files either), nothing overwritten."""
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+
+    _, paths = runs
+    export_dataset(paths["sim"], tmp_path / "good.csv")
+    argv, words, setup = _newcomer_cases(tmp_path, paths["sim"])[case]
+    for name, content in setup.items():
+        (tmp_path / name).write_bytes(content if isinstance(content, bytes) else content.encode())
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    r = CliRunner().invoke(app, argv)
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 2, r.output
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.output, r.output
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_datasets_that_are_not_per_configuration_are_named_in_the_notes(runs, tmp_path):
+    """A /configs dataset without a row per configuration (a lookup table of 7 values) cannot
+    be a column: both exports say so and the rest still round-trips; a hand mapping may name
+    an exported variable in the short form (dtype and shape as stored)."""
+    _, paths = runs
+    a = read_dataset(paths["rich"])
+    src = tmp_path / "lut.h5"
+    write_dataset(src, replace(a, extras=dict(a.extras, lut=np.arange(7.0))))
+    for fmt in ("csv", "mat"):
+        out = tmp_path / f"lut.{fmt}"
+        s = export_dataset(src, out)
+        assert [n for n in s.notes if "lut" in n] == [
+            f"/configs/lut not exported (not a numeric per-configuration array"
+            + (")" if fmt == "csv" else " with a MATLAB-legal name)")]
+        import_table(out, mapping_path_for(out), tmp_path / f"lut-{fmt}.h5")
+        b = read_dataset(tmp_path / f"lut-{fmt}.h5")
+        assert "lut" not in b.extras and set(b.extras) == set(a.extras)
+    doc = tomlkit.parse(mapping_path_for(tmp_path / "lut.mat").read_text())
+    doc["configs"]["extras"] = {"ovl": "extra_overflow"}
+    (tmp_path / "short.toml").write_text(tomlkit.dumps(doc))
+    import_table(tmp_path / "lut.mat", tmp_path / "short.toml", tmp_path / "short.h5")
+    b = read_dataset(tmp_path / "short.h5")
+    assert list(b.extras) == ["ovl"] and same(b.extras["ovl"], a.extras["overflow"])

@@ -3,27 +3,34 @@ it back.
 
 * CSV ``long``: a row per (configuration, reading, sensor), columns ``background, config,
   sample, t_s, valid, sensor, Bx_T, By_T, Bz_T, x_m, y_m, z_m, ux, uy, uz`` and, when the file
-  has them, ``temperature_C``, ``pose_std_*``, ``tcp_*``. Background readings come first,
-  flagged ``background = 1`` with ``config`` the capture index and no pose.
+  has them, ``temperature_C``, ``pose_std_*``, ``tcp_*`` and the project's own datasets
+  (``/configs/<name>``, below). Background readings come first, flagged ``background = 1``
+  with ``config`` the capture index and no pose.
 * CSV ``wide``: a row per reading (frame), the field of sensor i in ``B{i}_x, B{i}_y, B{i}_z``.
 * MATLAB (``fmt = "mat"``, v5 through :func:`scipy.io.savemat`): the format's arrays with
   its shapes (``B`` C×S×N×3, ``t`` C×S, ``pose`` C×6, ``positions`` N×3, ``rotations``
   N×3×3, ``background_B`` K×S'×N×3, ...), the project's per-configuration datasets as
   ``extra_<name>``, and a ``meta`` struct holding the attributes, the magnet and the array.
 
+The project's own per-configuration datasets go into a CSV as columns: one whose shape starts
+with (C, S, N) is per reading and sensor (a column per row in the long layout, one per sensor
+``<name>{i}`` in the wide layout), one starting with (C, S) per reading (on every row of the
+reading), any other (C, ...) per configuration (its values repeated on every row of the
+configuration). Further axes are flattened row-major into ``<name>_<j>`` columns.
+``[configs.extras]`` of the mapping says which columns hold which dataset, its dtype and shape.
+
 Beside the export, ``<out>.mapping.toml`` is the import mapping that reads it back
 (:func:`calib.data.importer.import_table`): sensor positions, magnet and attributes are
-written into it. Numbers are written with ``repr`` (the shortest text that reads back as the
-same double; float32 readings as their exact float64 value), so export → import gives the
-dataset back bit for bit: B, t, valid, pose, pose_std, temperature, tcp, background, array
-positions, rotations and attributes, magnet. Not exported: ``/stream``, and (CSV only) the
-project's own per-configuration datasets; the summary's notes say so.
+written into it, through :mod:`tomlkit` with a comment on what each table holds. Numbers are
+written with ``repr`` (the shortest text that reads back as the same double; float32 values as
+their exact float64 value), so export → import gives the dataset back bit for bit: B, t,
+valid, pose, pose_std, temperature, tcp, background, array positions, rotations and
+attributes, magnet and the project's per-configuration datasets. Not exported: ``/stream``
+and datasets in ``/configs`` that are not per configuration; the summary's notes say so.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -31,14 +38,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomlkit
 
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import OutputError, atomic_path, check_output, write_text
+from calib.data.interop.specs import EXTRA_DTYPES
 
 FORMATS = ("csv", "mat")
 LAYOUTS = ("long", "wide")
+_SUFFIX_FORMATS = {".csv": "csv", ".txt": "csv", ".mat": "mat"}
 _MATLAB_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 POSE_COLUMNS = ("x_m", "y_m", "z_m", "ux", "uy", "uz")
 STD_COLUMNS = tuple("pose_std_" + c for c in POSE_COLUMNS)
 TCP_COLUMNS = ("tcp_x_m", "tcp_y_m", "tcp_z_m", "tcp_rx_rad", "tcp_ry_rad", "tcp_rz_rad")
@@ -71,48 +80,41 @@ def mapping_path_for(out_path: str | os.PathLike) -> Path:
 
 
 # --------------------------------------------------------------------------------------
-# TOML text (tomllib reads; nothing in the standard library writes)
+# the mapping, through tomlkit
 # --------------------------------------------------------------------------------------
 
 
-def _toml_value(v: Any) -> str:
+def _plain(v: Any) -> Any:
+    """numpy values → the Python values tomlkit writes (floats as repr, exactly)."""
     if isinstance(v, np.ndarray):
         v = v.tolist()
     if isinstance(v, np.generic):
         v = v.item()
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+        return [_plain(x) for x in v]
+    return v
 
 
-def _toml_key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else json.dumps(k, ensure_ascii=False)
-
-
-def _toml_table(name: str, items: dict, comment: str = "") -> str:
-    out = [f"# {comment}"] if comment else []
-    out.append(f"[{name}]")
+def _toml_table(items: dict, notes: dict | None = None) -> Any:
+    """A tomlkit table of ``items`` (None values left out; 2-D arrays one row a line),
+    ``notes`` a comment after a key."""
+    t = tomlkit.table()
     for k, v in items.items():
         if v is None:
             continue
+        if isinstance(v, dict):
+            t.add(k, v)
+            continue
         if isinstance(v, np.ndarray) and v.ndim == 2:
-            rows = ",\n".join("  " + _toml_value(r) for r in v.tolist())
-            out.append(f"{_toml_key(k)} = [\n{rows},\n]")
+            value = tomlkit.array()
+            value.extend(_plain(v))
+            value.multiline(True)
         else:
-            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
-    return "\n".join(out) + "\n"
+            value = tomlkit.item(_plain(v))
+        if notes and k in notes:
+            value.comment(notes[k])
+        t.add(k, value)
+    return t
 
 
 def _exportable_attr(v: Any) -> Any:
@@ -155,27 +157,112 @@ def _common_tables(ds: Dataset, notes: list[str]) -> tuple[dict, dict, dict]:
     return attrs, magnet, sensors
 
 
-def _mapping_text(ds: Dataset, out: Path, parts: list[tuple[str, dict, str]], notes: list[str]) -> str:
+Part = tuple[str, dict, str, dict]  # table name, its keys, a comment on it, comments on keys
+
+
+def _mapping_text(ds: Dataset, out: Path, parts: list[Part], notes: list[str]) -> str:
     attrs, magnet, _ = _common_tables(ds, notes)
-    head = (f"# Import mapping for {out.name}, written by `calib export` together with it.\n"
-            f"# calib import {out.name} --mapping {mapping_path_for(out).name} --out RUN.h5\n"
-            "# reads it back into the dataset it was exported from (source = \"imported\").\n"
-            "# Every value is SI (m, T, s); numbers are exact (repr).\n\n")
-    body = [_toml_table(name, items, comment) for name, items, comment in parts]
-    if attrs:
-        body.append(_toml_table("attrs", attrs, "root attributes of the exported dataset"))
+    doc = tomlkit.document()
+    for line in (f"Import mapping for {out.name}, written by `calib export` together with it.",
+                 f"calib import {out.name} --mapping {mapping_path_for(out).name} --out RUN.h5",
+                 "reads it back into the dataset it was exported from (source = \"imported\").",
+                 "Every value is SI (m, T, s); numbers are exact (repr)."):
+        doc.add(tomlkit.comment(line))
     extras = {k: v for k, v in (ds.magnet.extras or {}).items() if _exportable_attr(v) is not None
               and not isinstance(v, list)}
-    body.append(_toml_table("magnet", magnet, "the magnet (m, T, A·m²)"))
-    if extras:
-        body.append(_toml_table("magnet.extras", extras))
-    return head + "\n".join(body)
+    if attrs:
+        parts = parts + [("attrs", attrs, "root attributes of the exported dataset", {})]
+    magnet_t = dict(magnet, extras=_toml_table(extras)) if extras else magnet
+    parts = parts + [("magnet", magnet_t, "the magnet (m, T, A·m²)" +
+                      ("; [magnet.extras]: further /magnet attributes" if extras else ""), {})]
+    for name, items, comment, key_notes in parts:
+        doc.add(tomlkit.nl())
+        for line in comment.splitlines():
+            doc.add(tomlkit.comment(line))
+        doc.add(name, _toml_table(items, key_notes))
+    return tomlkit.dumps(doc)
 
 
 def _sensor_table(ds: Dataset, notes: list[str], **layout_keys: Any) -> dict:
     _, _, s = _common_tables(ds, notes)
     s.update(layout_keys)
     return s
+
+
+def _dtype_name(a: np.ndarray) -> str:
+    return "bool" if a.dtype == bool else a.dtype.name
+
+
+# --------------------------------------------------------------------------------------
+# the project's own per-configuration datasets as CSV columns
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Extra:
+    name: str
+    per: str  # configuration, reading, sensor
+    shape: tuple[int, ...]  # after (C[, S[, N]])
+    dtype: str
+    columns: list[str]  # header names (wide, per sensor: every sensor's, sensor-major)
+    text: list[str]  # the flattened values as CSV cells
+    pattern: str | None = None
+
+    @property
+    def k(self) -> int:
+        return int(np.prod(self.shape)) if self.shape else 1
+
+
+def _cells(a: np.ndarray) -> list[str]:
+    """Exact CSV text of an array, flattened: integers and booleans as written, floats repr."""
+    if a.dtype == bool:
+        return np.where(a.reshape(-1), "1", "0").tolist()
+    if a.dtype.kind in "iu":
+        return [str(x) for x in a.reshape(-1).tolist()]
+    return [repr(x) for x in np.asarray(a, dtype=np.float64).reshape(-1).tolist()]
+
+
+def _csv_extras(ds: Dataset, layout: str, taken: set[str], notes: list[str]) -> list[_Extra]:
+    C, S, N = ds.n_configs, ds.n_samples, ds.n_sensors
+    out = []
+    for name, value in (ds.extras or {}).items():
+        a = np.asarray(value)
+        if a.ndim < 1 or a.shape[0] != C or _dtype_name(a) not in EXTRA_DTYPES:
+            notes.append(f"/configs/{name} not exported (not a numeric per-configuration array)")
+            continue
+        if a.shape[1:3] == (S, N):
+            per, shape = "sensor", a.shape[3:]
+        elif a.shape[1:2] == (S,):
+            per, shape = "reading", a.shape[2:]
+        else:
+            per, shape = "configuration", a.shape[1:]
+        k = int(np.prod(shape)) if shape else 1
+        stem = name if name not in taken else f"extra_{name}"
+        pattern = None
+        if per == "sensor" and layout == "wide":
+            pattern = stem + "{i}" + ("_{j}" if k > 1 else "")
+            cols = [pattern.format(i=i, j=j) for i in range(N) for j in range(k)]
+        else:
+            cols = [stem] if not shape else [f"{stem}_{j}" for j in range(k)]
+        if taken & set(cols):
+            notes.append(f"/configs/{name} not exported (its columns would clash with others)")
+            continue
+        taken.update(cols)
+        out.append(_Extra(name, per, tuple(shape), _dtype_name(a), cols, _cells(a), pattern))
+    return out
+
+
+def _extras_mapping(extras: list[_Extra]) -> dict:
+    t = {}
+    for e in extras:
+        keys: dict[str, Any] = {"per": e.per}
+        if e.pattern is not None:
+            keys["pattern"] = e.pattern
+        else:
+            keys["columns"] = e.columns
+        keys.update(dtype=e.dtype, shape=list(e.shape))
+        t[e.name] = _toml_table(keys)
+    return t
 
 
 # --------------------------------------------------------------------------------------
@@ -187,56 +274,88 @@ def _txt(a: Any) -> list[str]:
     return [repr(x) for x in np.asarray(a, dtype=np.float64).reshape(-1).tolist()]
 
 
-def _csv_columns(ds: Dataset, layout: str) -> tuple[list[str], bool, bool, bool]:
-    has_T, has_std, has_tcp = ds.temperature is not None, ds.pose_std is not None, ds.tcp is not None
+def _csv_columns(ds: Dataset, layout: str, notes: list[str]) -> tuple[list[str], list[_Extra]]:
     head = ["background", "config", "sample", "t_s", "valid"]
     if layout == "long":
         head += ["sensor", "Bx_T", "By_T", "Bz_T"]
     head += list(POSE_COLUMNS)
-    head += ["temperature_C"] if has_T else []
-    head += list(STD_COLUMNS) if has_std else []
-    head += list(TCP_COLUMNS) if has_tcp else []
+    head += list(STD_COLUMNS) if ds.pose_std is not None else []
+    head += list(TCP_COLUMNS) if ds.tcp is not None else []
+    field_cols = [f"B{i}_{a}" for i in range(ds.n_sensors) for a in "xyz"] if layout == "wide" else []
+    temp = ["temperature_C"] if ds.temperature is not None else []
+    extras = _csv_extras(ds, layout, set(head) | set(field_cols) | set(temp), notes)
+    order = {"configuration": 0, "reading": 1, "sensor": 2}
+    extras.sort(key=lambda e: order[e.per])
+    # a row: the reading, the configuration's values, the reading's, then the sensors'
+    head += [c for e in extras if e.per == "configuration" for c in e.columns] + temp
+    head += [c for e in extras if e.per == "reading" for c in e.columns]
+    if layout == "long":
+        head += [c for e in extras if e.per == "sensor" for c in e.columns]
+    head += field_cols
     if layout == "wide":
-        head += [f"B{i}_{a}" for i in range(ds.n_sensors) for a in "xyz"]
-    return head, has_T, has_std, has_tcp
+        head += [c for e in extras if e.per == "sensor" for c in e.columns]
+    return head, extras
 
 
-def _write_csv(ds: Dataset, path: str, layout: str) -> int:
-    head, has_T, has_std, has_tcp = _csv_columns(ds, layout)
-    N = ds.n_sensors
+def _write_csv(ds: Dataset, path: str, layout: str, head: list[str], extras: list[_Extra]) -> int:
+    has_T, has_std, has_tcp = ds.temperature is not None, ds.pose_std is not None, ds.tcp is not None
+    C, S, N = ds.n_configs, ds.n_samples, ds.n_sensors
     valid = ds.valid_mask()
+    conf = [e for e in extras if e.per == "configuration"]
+    read = [e for e in extras if e.per == "reading"]
+    sens = [e for e in extras if e.per == "sensor"]
+    blank_conf = [""] * (6 + 6 * has_std + 6 * has_tcp + sum(e.k for e in conf))
+    blank_read = [""] * (has_T + sum(e.k for e in read))
+    blank_sens = [""] * sum(e.k for e in sens) * (N if layout == "wide" else 1)
     n_rows = 0
     with open(path, "w", encoding="utf-8", newline="") as fh:
         fh.write(",".join(head) + "\n")
 
         def block(flag: str, c: int, B: np.ndarray, t: np.ndarray, ok: np.ndarray | None,
-                  pose: list[str], extra: list[str], temp: list[str] | None) -> int:
-            S = B.shape[0]
+                  conf_cells: list[str], temp: list[str] | None, extra_c: int | None) -> int:
             tt = _txt(t)
             Bt = _txt(B)  # S*N*3
             lines = []
-            for s in range(S):
+            for s in range(B.shape[0]):
                 front = [flag, str(c), str(s), tt[s], "1" if ok is None or ok[s] else "0"]
-                tail = pose + ([temp[s]] if temp is not None else (["" ] if has_T else [])) + extra
+                if extra_c is None:
+                    per_read, per_sens = blank_read, None
+                else:
+                    i = extra_c * S + s
+                    per_read = ([temp[s]] if has_T else []) + [x for e in read
+                                                                 for x in e.text[i * e.k:(i + 1) * e.k]]
+                    per_sens = i
                 if layout == "long":
                     for n in range(N):
                         k = (s * N + n) * 3
-                        lines.append(",".join(front + [str(n)] + Bt[k:k + 3] + tail))
+                        if per_sens is None:
+                            tail = blank_sens
+                        else:
+                            j = per_sens * N + n
+                            tail = [x for e in sens for x in e.text[j * e.k:(j + 1) * e.k]]
+                        lines.append(",".join(front + [str(n)] + Bt[k:k + 3] + conf_cells +
+                                              per_read + tail))
                 else:
-                    lines.append(",".join(front + tail + Bt[s * N * 3:(s + 1) * N * 3]))
+                    if per_sens is None:
+                        tail = blank_sens
+                    else:
+                        j = per_sens * N
+                        tail = [x for e in sens for x in e.text[j * e.k:(j + N) * e.k]]
+                    lines.append(",".join(front + conf_cells + per_read +
+                                          Bt[s * N * 3:(s + 1) * N * 3] + tail))
             fh.write("\n".join(lines) + "\n")
             return len(lines)
 
-        none_pose = [""] * 6
-        none_extra = [""] * (6 * has_std + 6 * has_tcp)
         if ds.background_B is not None:
             for k in range(ds.background_B.shape[0]):
-                n_rows += block("1", k, ds.background_B[k], ds.background_t[k], None, none_pose,
-                                none_extra, None)
-        for c in range(ds.n_configs):
-            extra = (_txt(ds.pose_std[c]) if has_std else []) + (_txt(ds.tcp[c]) if has_tcp else [])
+                n_rows += block("1", k, ds.background_B[k], ds.background_t[k], None, blank_conf,
+                                None, None)
+        for c in range(C):
+            cells = _txt(ds.pose[c]) + (_txt(ds.pose_std[c]) if has_std else []) + \
+                (_txt(ds.tcp[c]) if has_tcp else []) + \
+                [x for e in conf for x in e.text[c * e.k:(c + 1) * e.k]]
             temp = _txt(ds.temperature[c]) if has_T else None
-            n_rows += block("0", c, ds.B[c], ds.t[c], valid[c], _txt(ds.pose[c]), extra, temp)
+            n_rows += block("0", c, ds.B[c], ds.t[c], valid[c], cells, temp, c)
     return n_rows
 
 
@@ -247,8 +366,8 @@ def _bg_dtype(ds: Dataset) -> str | None:
     return "float32" if ds.background_B.dtype == np.float32 else "float64"
 
 
-def _csv_mapping(ds: Dataset, out: Path, layout: str, notes: list[str]) -> str:
-    _, has_T, has_std, has_tcp = _csv_columns(ds, layout)
+def _csv_mapping(ds: Dataset, out: Path, layout: str, extras: list[_Extra], notes: list[str]) -> str:
+    has_T, has_std, has_tcp = ds.temperature is not None, ds.pose_std is not None, ds.tcp is not None
     a = ds.array
     sensors = {"positions": a.positions, "unit": "m"}
     if a.rotations is not None:
@@ -264,19 +383,26 @@ def _csv_mapping(ds: Dataset, out: Path, layout: str, notes: list[str]) -> str:
             "columns": list(POSE_COLUMNS[3:]), "std": list(STD_COLUMNS) if has_std else None}
     configs = {"by": "column", "column": "config", "sample": "sample",
                "tcp": list(TCP_COLUMNS) if has_tcp else None}
+    if extras:
+        configs["extras"] = _extras_mapping(extras)
     readings = {"time": "t_s", "time_unit": "s", "valid": "valid" if ds.valid is not None else None,
                 "temperature": "temperature_C" if has_T else None}
-    parts = [("table", {"layout": layout, "format": "csv", "delimiter": ","}, "the exported table"),
-             ("field", field_t, "readings in each sensor's axes, tesla"),
-             ("sensors", _sensor_table(ds, notes, **sensors), "sensor positions (array frame, m) "
-                                                              "and rotations (row-major)"),
-             ("pose", pose, "magnet pose: centre (m) and unit magnetization axis"),
-             ("configs", configs, "a configuration per config id; sample orders its readings")]
+    parts: list[Part] = [
+        ("table", {"layout": layout, "format": "csv", "delimiter": ","}, "the exported table", {}),
+        ("field", field_t, "readings in each sensor's axes, tesla",
+         {"dtype": "the readings' float type in the dataset"}),
+        ("sensors", _sensor_table(ds, notes, **sensors),
+         "sensor positions (array frame, m) and rotations (row-major)",
+         {"index_base": "sensors are numbered from 0"}),
+        ("pose", pose, "magnet pose: centre (m) and unit magnetization axis", {}),
+        ("configs", configs, "a configuration per config id; sample orders its readings" +
+         ("\n[configs.extras.*]: the project's own datasets (per configuration, reading or "
+          "sensor):\ntheir columns, dtype and shape after the configuration axes" if extras else ""),
+         {})]
     if ds.background_B is not None:
-        parts.append(("background", {"column": "background", "values": [1],
-                                     "dtype": _bg_dtype(ds)},
-                      "background readings: background = 1, config = capture index"))
-    parts.append(("readings", readings, "time (s), validity"))
+        parts.append(("background", {"column": "background", "values": [1], "dtype": _bg_dtype(ds)},
+                      "background readings: background = 1, config = capture index", {}))
+    parts.append(("readings", readings, "time (s), validity", {}))
     return _mapping_text(ds, out, parts, notes)
 
 
@@ -319,12 +445,13 @@ def _mat_arrays(ds: Dataset, notes: list[str]) -> tuple[dict, dict]:
         arr = np.asarray(value)
         var = f"extra_{name}"
         if not _MATLAB_NAME.match(var) or arr.ndim < 1 or arr.shape[0] != ds.n_configs or \
-                arr.dtype.kind not in "biuf":
+                _dtype_name(arr) not in EXTRA_DTYPES:
             notes.append(f"/configs/{name} not exported (not a numeric per-configuration array "
                          "with a MATLAB-legal name)")
             continue
         v[var] = arr
-        keys[name] = var
+        keys[name] = _toml_table({"variable": var, "dtype": _dtype_name(arr),
+                                  "shape": list(arr.shape[1:])})
     attrs, magnet, sensors = _common_tables(ds, [])
     v["meta"] = {
         "schema": "pirnet-calib/1", "units": "SI: m, T, s, degC; pose = [x y z ux uy uz]",
@@ -340,24 +467,27 @@ def _mat_mapping(ds: Dataset, out: Path, extras: dict, notes: list[str]) -> str:
                "rotations_variable": "rotations" if ds.array.rotations is not None else None}
     pose = {"variable": "pose", "unit": "m", "orientation": "axis",
             "std": "pose_std" if ds.pose_std is not None else None}
-    parts = [("table", {"layout": "arrays", "format": "mat"}, "MATLAB arrays with the format's shapes"),
-             ("field", {"variable": "B", "unit": "T",
-                        "dtype": "float32" if ds.B.dtype == np.float32 else "float64"},
-              "B: C × S × N × 3, tesla, sensor axes"),
-             ("sensors", _sensor_table(ds, notes, **sensors), "positions: N × 3 (m), rotations: N × 3 × 3"),
-             ("pose", pose, "pose: C × 6 = centre (m) and unit magnetization axis")]
-    cfg = {"tcp": "tcp" if ds.tcp is not None else None}
-    if any(v is not None for v in cfg.values()):
-        parts.append(("configs", cfg, "robot TCP pose: C × 6"))
+    parts: list[Part] = [
+        ("table", {"layout": "arrays", "format": "mat"}, "MATLAB arrays with the format's shapes", {}),
+        ("field", {"variable": "B", "unit": "T",
+                   "dtype": "float32" if ds.B.dtype == np.float32 else "float64"},
+         "B: C × S × N × 3, tesla, sensor axes", {"dtype": "the readings' float type in the dataset"}),
+        ("sensors", _sensor_table(ds, notes, **sensors), "positions: N × 3 (m), rotations: N × 3 × 3", {}),
+        ("pose", pose, "pose: C × 6 = centre (m) and unit magnetization axis", {})]
+    cfg: dict[str, Any] = {"tcp": "tcp" if ds.tcp is not None else None}
     if extras:
-        parts.append(("configs.extras", extras, "the project's per-configuration datasets"))
+        cfg["extras"] = extras
+    if any(v is not None for v in cfg.values()):
+        parts.append(("configs", cfg, "; ".join(
+            (["tcp: the robot TCP pose, C × 6"] if ds.tcp is not None else []) +
+            (["[configs.extras.*]: the project's own datasets, C × shape"] if extras else [])), {}))
     if ds.background_B is not None:
         parts.append(("background", {"variable": "background_B", "time_variable": "background_t",
                                      "dtype": _bg_dtype(ds)},
-                      "background_B: K × S' × N × 3, background_t: K × S'"))
+                      "background_B: K × S' × N × 3, background_t: K × S'", {}))
     parts.append(("readings", {"time": "t", "valid": "valid" if ds.valid is not None else None,
                                "temperature": "temperature" if ds.temperature is not None else None},
-                  "t, valid, temperature: C × S"))
+                  "t, valid, temperature: C × S", {}))
     return _mapping_text(ds, out, parts, notes)
 
 
@@ -366,14 +496,33 @@ def _mat_mapping(ds: Dataset, out: Path, extras: dict, notes: list[str]) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def export_dataset(h5_path: str | os.PathLike, out_path: str | os.PathLike, *, fmt: str = "csv",
-                   layout: str = "long", overwrite: bool = False,
-                   mapping_path: str | os.PathLike | None = None) -> ExportSummary:
-    """Export a dataset to ``out_path`` (``fmt`` csv or mat; ``layout`` long or wide for CSV)
-    and its import mapping to ``mapping_path`` (default :func:`mapping_path_for`). Both are
-    refused up front if they exist (unless ``overwrite``) and written atomically."""
+def export_format(out_path: str | os.PathLike, fmt: str | None) -> str:
+    """The format of an export: ``fmt``, or the one the file name says (``.csv``/``.txt``: csv,
+    ``.mat``: mat); :class:`OutputError` when neither says, or when they disagree."""
+    out = Path(out_path)
+    said = _SUFFIX_FORMATS.get(out.suffix.lower())
+    if fmt is None:
+        if said is None:
+            raise OutputError(f"{out}: cannot tell the format from the name; end it in .csv or "
+                              ".mat, or pass --format csv|mat")
+        return said
     if fmt not in FORMATS:
         raise ValueError(f"fmt must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if said is not None and said != fmt:
+        raise OutputError(f"{out}: a {fmt} export would be named .{fmt}, not {out.suffix}; "
+                          f"rename it or pass --format {said}")
+    return fmt
+
+
+def export_dataset(h5_path: str | os.PathLike, out_path: str | os.PathLike, *,
+                   fmt: str | None = None, layout: str = "long", overwrite: bool = False,
+                   mapping_path: str | os.PathLike | None = None) -> ExportSummary:
+    """Export a dataset to ``out_path`` (``fmt`` csv or mat, None: from the file name, see
+    :func:`export_format`; ``layout`` long or wide for CSV) and its import mapping to
+    ``mapping_path`` (default :func:`mapping_path_for`). Both are refused up front if they
+    exist (unless ``overwrite``) and written atomically, the mapping before the table is
+    published, so a refused or failed export leaves neither behind."""
+    fmt = export_format(out_path, fmt)
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     out = Path(out_path)
@@ -387,23 +536,22 @@ def export_dataset(h5_path: str | os.PathLike, out_path: str | os.PathLike, *, f
     if ds.stream is not None:
         notes.append("/stream not exported")
     if fmt == "csv":
-        if ds.extras:
-            notes.append(f"not exported to CSV: {', '.join('/configs/' + k for k in ds.extras)} "
-                         "(use fmt = \"mat\" to keep them)")
+        head, extras = _csv_columns(ds, layout, notes)
+        text = _csv_mapping(ds, out, layout, extras, notes)
         with atomic_path(out, overwrite=overwrite) as tmp:
-            rows = _write_csv(ds, tmp, layout)
-        text = _csv_mapping(ds, out, layout, notes)
+            rows = _write_csv(ds, tmp, layout, head, extras)
+            write_text(mp, text, overwrite=overwrite)
     else:
         from scipy.io import savemat
 
         variables, extras = _mat_arrays(ds, notes)
+        text = _mat_mapping(ds, out, extras, notes)
         with atomic_path(out, overwrite=overwrite, suffix=".mat") as tmp:
             with open(tmp, "wb") as fh:
                 savemat(fh, variables, format="5", do_compression=False, oned_as="column")
+            write_text(mp, text, overwrite=overwrite)
         rows = 0
         layout = "arrays"
-        text = _mat_mapping(ds, out, extras, notes)
-    write_text(mp, text, overwrite=overwrite)
     K = 0 if ds.background_B is None else int(ds.background_B.shape[0])
     return ExportSummary(out=str(out), mapping=str(mp), fmt=fmt, layout=layout, C=ds.n_configs,
                          S=ds.n_samples, N=ds.n_sensors, K=K, rows=rows, notes=notes)

@@ -3,12 +3,17 @@
 * :mod:`calib.data.interop.units` — unit names and exact power-of-ten conversion;
 * :mod:`calib.data.interop.tables` — CSV/TSV and MATLAB ``.mat`` (v5, v7.3) into named columns
   or whole arrays;
+* :mod:`calib.data.interop.specs` — the parts of a validated mapping
+  (:class:`~calib.data.interop.specs.Mapping` and its tables, one dataclass each);
 * :mod:`calib.data.interop.mapping` — the mapping TOML (``procedures/import/*.toml``) parsed
-  into a validated :class:`~calib.data.interop.mapping.Mapping`;
+  into a :class:`~calib.data.interop.specs.Mapping` (:func:`~calib.data.interop.mapping.load_mapping`);
 * :mod:`calib.data.interop.orient` — orientation conventions (axis, rotation vector,
   quaternions, rotation matrices) to magnetization axes and sensor rotations;
 * :mod:`calib.data.interop.grouping` — long and wide rows into frames, frames into
   configurations and background captures;
+* :mod:`calib.data.interop.runs` — a table (or a ``.mat`` file's arrays) into a run;
+* :mod:`calib.data.interop.extras` — the project's own per-configuration datasets
+  (``[configs.extras]``) from table columns or variables;
 * :mod:`calib.data.interop.build` — units, frames and checks into a
   :class:`~calib.data.dataset.Dataset`.
 

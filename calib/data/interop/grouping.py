@@ -64,6 +64,7 @@ class Frames:
     t: np.ndarray | None = None  # (F,)
     valid: np.ndarray | None = None  # (F,) bool
     temperature: np.ndarray | None = None
+    row_sensor: np.ndarray | None = None  # (R,) the sensor of each row (long layout)
 
 
 class _Reader:
@@ -295,7 +296,8 @@ def frames_of(m: Mapping, tab: DataTable, N_hint: int | None, *, background_tabl
         rev = np.arange(R)[::-1]
         first[row_frame[rev]] = rev
     fr = Frames(B=B, first_row=first, row_frame=row_frame,
-                background=np.ones(F, bool) if background_table else np.zeros(F, bool))
+                background=np.ones(F, bool) if background_table else np.zeros(F, bool),
+                row_sensor=None if m.table.layout == "wide" else sensor)
     if "background" in rows and not background_table:
         bgr = rows["background"]
         fr.background = _reduce(bgr, row_frame, F, "all")

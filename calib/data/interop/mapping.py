@@ -2,7 +2,8 @@
 what, in which units and conventions. Parsed into a validated :class:`Mapping`; every problem
 is one :class:`~calib.config.loader.ProcedureError` line naming the file and the key, e.g.
 ``lab.toml: pose.magnetic_axis: only for a rotation convention (orientation = "axis" gives
-the magnetization axis itself)``. ``docs/import-export.md`` documents every key.
+the magnetization axis itself)``. ``docs/import-export.md`` documents every key; the
+dataclasses it is parsed into are in :mod:`calib.data.interop.specs`.
 
 A mapping may ``extends = "base.toml"`` another (tables merged key by key), so a per-run
 mapping can amend a lab's base mapping. Column keys name table columns in the ``long`` and
@@ -11,162 +12,30 @@ mapping can amend a lab's base mapping. Column keys name table columns in the ``
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from decimal import Decimal
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calib.config.loader import ProcedureError, Table, load_toml_extending
+from calib.config.loader import Table, load_toml_extending
 from calib.data.interop.orient import CONVENTIONS, ROTATIONS, axes_matrix, signed_axis
 from calib.data.interop.orient import OrientationError, rotations as to_rotations
+from calib.data.interop.specs import (CAPTURES, DEFAULT_BACKGROUND_VALUES, EXTRA_DTYPES, EXTRA_PER,
+                                      GROUPINGS, LAYOUTS, RESERVED_ATTRS, SENSOR_ROTATION_TOL,
+                                      BackgroundSpec, ConfigSpec, ExtraSpec, FieldSpec, Mapping,
+                                      Orientation, PoseSpec, ReadingSpec, SensorSpec, SurveySpec,
+                                      TableSpec)
 from calib.data.interop.tables import FORMATS
 from calib.data.interop.units import (ANGLE_UNITS, FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS,
                                       TIME_UNITS, scale_values)
+from calib.data.schema import CONFIG_NAMES
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec
 
-LAYOUTS = ("long", "wide", "arrays")
-GROUPINGS = ("column", "every", "frame")
-CAPTURES = ("same", "all", "every")
-RESERVED_ATTRS = ("schema", "source", "n_complete")
-DEFAULT_BACKGROUND_VALUES = (1.0, "true", "yes")
-SENSOR_ROTATION_TOL = 1e-6  # what the format demands of /array/rotations
+__all__ = ["Mapping", "Orientation", "ExtraSpec", "load_mapping"]
 
 _TOP = {"description", "table", "attrs", "field", "sensors", "pose", "configs", "background",
         "readings", "frame", "magnet"}
-
-
-@dataclass(frozen=True)
-class Orientation:
-    """An orientation convention and its columns (see :mod:`calib.data.interop.orient`)."""
-
-    key: str  # the mapping table it came from, for messages ("pose", "sensors.survey")
-    convention: str
-    columns: tuple[str, ...] | None
-    magnetic_axis: np.ndarray | None
-    angle_unit: str = "rad"
-    matrix_order: str = "row"
-    unit_tol: float = 1e-3
-
-
-@dataclass(frozen=True)
-class TableSpec:
-    layout: str
-    format: str | None = None
-    delimiter: str | None = None
-    struct: str | None = None
-    frame: str | None = None
-    comment: str = ""
-    skip_rows: int = 0
-
-
-@dataclass(frozen=True)
-class FieldSpec:
-    exp10: int
-    unit: str
-    dtype: str = "float64"
-    columns: tuple[str, str, str] | None = None
-    pattern: str | None = None
-    axes: tuple[str, str, str] = ("x", "y", "z")
-    variable: str | None = None
-
-
-@dataclass(frozen=True)
-class SurveySpec:
-    table: str | None = None  # path template; None: the columns are in the main table
-    index: str | None = None
-    position: tuple[str, str, str] | None = None
-    position_pattern: str | None = None
-    orientation: Orientation | None = None
-    tol_m: float = 1e-6
-    tol_deg: float = 0.01
-
-
-@dataclass(frozen=True)
-class SensorSpec:
-    count: int | None = None
-    index: str | None = None
-    index_base: int = 0
-    exp10: int = 0
-    positions: np.ndarray | None = None  # (N, 3) m, inline
-    grid_shape: tuple[int, int] | None = None
-    pitch_m: tuple[float, float] | None = None
-    rotations: np.ndarray | None = None  # (N, 3, 3) or (3, 3) for every sensor
-    positions_variable: str | None = None
-    rotations_variable: str | None = None
-    survey: SurveySpec | None = None
-    sensor_model: str | None = None
-    full_scale_T: float | None = None
-    lsb_T: float | None = None
-
-
-@dataclass(frozen=True)
-class PoseSpec:
-    exp10: int
-    orientation: Orientation
-    position: tuple[str, str, str] | None = None
-    variable: str | None = None
-    std: tuple[str, ...] | str | None = None
-    agree_tol_m: float = 1e-3
-    agree_tol_deg: float = 1.0
-
-
-@dataclass(frozen=True)
-class ConfigSpec:
-    by: str = "column"
-    column: str | None = None
-    frames: int | None = None
-    sample: str | None = None
-    pad_short: bool = False
-    tcp: tuple[str, ...] | str | None = None
-    extras: dict = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class BackgroundSpec:
-    column: str | None = None
-    values: tuple = DEFAULT_BACKGROUND_VALUES
-    table: str | None = None
-    capture: str = "same"
-    frames: int | None = None
-    variable: str | None = None
-    time_variable: str | None = None
-    dtype: str | None = None  # None: field.dtype
-
-
-@dataclass(frozen=True)
-class ReadingSpec:
-    time: str | None = None
-    time_exp10: int = 0
-    period_s: float | None = None
-    time_origin: str = "table"
-    valid: str | None = None
-    temperature: str | None = None
-    temperature_offset: Decimal | None = None
-
-
-@dataclass(frozen=True)
-class Mapping:
-    """A validated import mapping (SI values; column names as written)."""
-
-    file: str
-    table: TableSpec
-    field: FieldSpec
-    sensors: SensorSpec
-    pose: PoseSpec
-    configs: ConfigSpec
-    background: BackgroundSpec
-    readings: ReadingSpec
-    magnet: MagnetSpec
-    frame_build: str = "given"
-    x_from: tuple[int, int] | None = None
-    attrs: dict = field(default_factory=dict)
-    description: str = ""
-
-    def fail(self, key: str, what: str) -> ProcedureError:
-        return ProcedureError(f"{self.file}: {key}: {what}")
-
 
 # --------------------------------------------------------------------------------------
 # small readers on top of loader.Table
@@ -440,19 +309,90 @@ def _pose(t: Table, layout: str) -> PoseSpec:
                     _pos_float(t, "agree_tol_deg", 1.0))
 
 
+def _extra_shape(t: Table, n_columns: int | None) -> tuple[int, ...] | None:
+    if "shape" not in t.data:
+        return None if n_columns is None else (() if n_columns == 1 and "column" in t.data
+                                               else (n_columns,))
+    v = t.data["shape"]
+    if not (isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
+                                        for x in v)):
+        raise t.fail("shape", f"expected a list of positive sizes (after the configuration "
+                              f"axes; [] for one value), got {v!r}")
+    shape = tuple(v)
+    if n_columns is not None and math.prod(shape) != n_columns:
+        key = "column" if "column" in t.data else "columns"
+        raise t.fail("shape", f"{list(shape)} holds {math.prod(shape)} values, but {t.where(key)} "
+                              f"names {n_columns} column(s)")
+    return shape
+
+
+def _extra(parent: Table, name: str, layout: str) -> ExtraSpec:
+    """One ``[configs.extras]`` entry: ``name = "column"`` / ``["c0", "c1", ...]`` (per
+    configuration; a MATLAB variable in the arrays layout) or a table (module doc of
+    :mod:`calib.data.interop.specs`)."""
+    if name in CONFIG_NAMES or "/" in name or not name.strip():
+        raise parent.fail(name, f"/configs/{name} is not a name the project's own datasets may "
+                                f"take (the format's: {', '.join(CONFIG_NAMES)})")
+    v = parent.data[name]
+    if isinstance(v, str):
+        v = {"variable": v} if layout == "arrays" else {"column": v}
+    elif isinstance(v, list):
+        if layout == "arrays":
+            raise parent.fail(name, f"expected the MATLAB variable holding /configs/{name}, got {v!r}")
+        v = {"columns": v}
+    if not isinstance(v, dict):
+        raise parent.fail(name, f"expected a column, a list of columns or a table, got {v!r}")
+    t = Table(v, parent.file, parent.where(name))
+    t.unknown({"per", "column", "columns", "pattern", "variable", "dtype", "shape"})
+    dtype = t.get("dtype", str, None, choices=EXTRA_DTYPES)
+    if layout == "arrays":
+        for k in ("per", "column", "columns", "pattern"):
+            if k in t.data:
+                raise t.fail(k, "layout = arrays: the variable holds the whole array "
+                                "(configurations first)")
+        var = _opt_str(t, "variable")
+        if var is None:
+            raise t.fail("variable", f"missing (the MATLAB variable holding /configs/{name})")
+        return ExtraSpec(name, variable=var, shape=_extra_shape(t, None), dtype=dtype)
+    if "variable" in t.data:
+        raise t.fail("variable", "only for layout = arrays (a table names columns)")
+    per = t.get("per", str, "configuration", choices=EXTRA_PER)
+    _exclusive(t, "column", "columns", "pattern")
+    if "pattern" in t.data:
+        if layout != "wide" or per != "sensor":
+            raise t.fail("pattern", 'only for per = "sensor" in layout = wide (a column per sensor)')
+        pattern = _opt_str(t, "pattern")
+        if "{i}" not in pattern:
+            raise t.fail("pattern", f"{pattern!r} must contain {{i}} (sensor index)")
+        shape = _extra_shape(t, None) or ()
+        if math.prod(shape) > 1 and "{j}" not in pattern:
+            raise t.fail("pattern", f"{pattern!r} must contain {{j}} (the element of shape "
+                                    f"{list(shape)}, row-major)")
+        return ExtraSpec(name, per, pattern=pattern, shape=shape, dtype=dtype or "float64")
+    if layout == "wide" and per == "sensor":
+        raise t.fail("pattern", 'missing (per = "sensor" in layout = wide: a column per sensor, '
+                                "e.g. \"overflow{i}\")")
+    if "column" in t.data:
+        cols = (_opt_str(t, "column") or "",)
+        if not cols[0]:
+            raise t.fail("column", "must not be empty")
+    else:
+        cols = _names(t, "columns")
+        if cols is None:
+            raise t.fail("columns", f"missing (the column(s) holding /configs/{name})")
+    return ExtraSpec(name, per, columns=cols, shape=_extra_shape(t, len(cols)),
+                     dtype=dtype or "float64")
+
+
 def _configs(t: Table, layout: str) -> ConfigSpec:
     t.unknown({"by", "column", "frames", "sample", "pad_short", "tcp", "extras"})
+    ex = t.table("extras", required=False)
+    extras = {k: _extra(ex, k, layout) for k in ex.data}
     if layout == "arrays":
         for k in ("by", "column", "frames", "sample", "pad_short"):
             if k in t.data:
                 raise t.fail(k, "layout = arrays: configurations are the first axis of field.variable")
-        extras = t.table("extras", required=False)
-        for k, v in extras.data.items():
-            if not isinstance(v, str) or not v.strip():
-                raise extras.fail(k, f"expected the MATLAB variable holding /configs/{k}, got {v!r}")
-        return ConfigSpec("frame", tcp=_cols(t, "tcp", 6, layout), extras=dict(extras.data))
-    if "extras" in t.data:
-        raise t.fail("extras", "only for layout = arrays")
+        return ConfigSpec("frame", tcp=_cols(t, "tcp", 6, layout), extras=extras)
     by = t.get("by", str, choices=GROUPINGS)
     if by == "column" and "column" not in t.data:
         raise t.fail("column", 'missing (by = "column" needs the configuration id column)')
@@ -464,7 +404,7 @@ def _configs(t: Table, layout: str) -> ConfigSpec:
         raise t.fail("frames", f'only with by = "every" (this mapping: by = "{by}")')
     return ConfigSpec(by, _opt_str(t, "column"), t.get("frames", int, None, lo=1),
                       _opt_str(t, "sample"), t.get("pad_short", bool, False),
-                      _cols(t, "tcp", 6, layout))
+                      _cols(t, "tcp", 6, layout), extras=extras)
 
 
 def _flag_values(t: Table) -> tuple:

@@ -18,6 +18,7 @@ import difflib
 import numpy as np
 
 from calib.data.dataset import DatasetError
+from calib.data.interop.extras import array_extras, table_extras
 from calib.data.interop.grouping import Frames, Raw, _angle, frames_of, row_poses, survey
 from calib.data.interop.mapping import Mapping
 from calib.data.interop.orient import OrientationError, magnet_axes
@@ -167,6 +168,7 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
     tcp = None
     if cf.tcp is not None:
         tcp = r.stack(cf.tcp, "configs.tcp")[ref_row]
+    extras = table_extras(m, r, fr, take, present, N)
 
     # background captures
     bg_B = bg_t = None
@@ -203,8 +205,8 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
                        "(the table has no time column)")
     t, bg_t, time_source = _time_origin(m, t, bg_t, time_source)
     raw = Raw(B=B, t=t, pose=pose, valid=valid, temperature=temperature, pose_std=pose_std, tcp=tcp,
-              bg_B=bg_B, bg_t=bg_t, n_rows=ctx["rows"], n_frames=F, time_source=time_source,
-              notes=notes)
+              bg_B=bg_B, bg_t=bg_t, extras=extras, n_rows=ctx["rows"], n_frames=F,
+              time_source=time_source, notes=notes)
     sv = m.sensors.survey
     if sv is not None:
         stab = survey_tab if sv.table is not None else tab
@@ -283,14 +285,7 @@ def raw_from_arrays(m: Mapping, variables: dict, path: str, N_hint: int | None) 
         raw.bg_B = scale_values(bB, f.exp10) if f.exp10 else bB.astype(np.float64)
         raw.bg_t = array_variable(m, variables, b.time_variable, "background.time_variable", path,
                                   bB.shape[:2]).astype(np.float64)
-    for name, var in m.configs.extras.items():
-        if var not in variables:
-            raise m.fail(f"configs.extras.{name}", f"no variable {var!r} in {path}")
-        v = np.asarray(variables[var])
-        if v.ndim < 1 or v.shape[0] != C:
-            raise DatasetError(f"{path}: {var}: has shape {v.shape}, expected {C} rows "
-                               f"(configs.extras.{name})")
-        raw.extras[name] = v
+    raw.extras = array_extras(m, variables, path, C)
     raw.t, raw.bg_t, raw.time_source = _time_origin(m, raw.t, raw.bg_t, raw.time_source)
     s = m.sensors
     if s.positions_variable is not None:

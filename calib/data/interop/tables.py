@@ -14,9 +14,12 @@ with one line naming the file (and the line or row).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import difflib
+import gc
 import os
+from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -129,7 +132,10 @@ def read_csv(path: str | os.PathLike, *, delimiter: str | None = None, comment: 
             raw = fh.read().splitlines()
     except FileNotFoundError:
         raise DatasetError(f"{name}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{name}: not a UTF-8 text table (byte {e.start} is {e.object[e.start]:#04x}); "
+                           "a CSV/TSV file is text (a spreadsheet must be saved as CSV first)") from None
+    except OSError as e:
         raise DatasetError(f"{name}: cannot read the table ({type(e).__name__}: {e})") from None
     kept = [(i + 1, s) for i, s in enumerate(raw)
             if i >= skip_rows and s.strip() and not (comment and s.lstrip().startswith(comment))]
@@ -148,7 +154,8 @@ def read_csv(path: str | os.PathLike, *, delimiter: str | None = None, comment: 
                 where = f"{mapping_file}: table.delimiter" if mapping_file else name
                 raise ProcedureError(f"{where}: cannot tell the delimiter of {name}; "
                                      "declare it (e.g. delimiter = \",\")") from None
-    rows = list(csv.reader([s for _, s in kept], delimiter=delimiter))
+    with _gc_paused():
+        rows = list(csv.reader([s for _, s in kept], delimiter=delimiter))
     lines = [n for n, _ in kept]
     header = [h.strip() for h in rows[0]]
     seen: dict[str, int] = {}
@@ -165,9 +172,23 @@ def read_csv(path: str | os.PathLike, *, delimiter: str | None = None, comment: 
         if len(r) != width:
             raise DatasetError(f"{name}: line {n}: {len(r)} cells, the header has {width} "
                                f"(delimiter {delimiter!r})")
-    cols = list(zip(*body)) if body else [() for _ in header]
-    columns = {h: Column(h, text=list(c)) for h, c in zip(header, cols)}
+    with _gc_paused():
+        cols = list(zip(*body)) if body else [() for _ in header]
+        columns = {h: Column(h, text=list(c)) for h, c in zip(header, cols)}
     return DataTable(name, columns, body_lines)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Millions of cells are millions of small objects, none of them cyclic: the cycle
+    collector's passes over them would double the time a bench-size table takes to read."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 # --------------------------------------------------------------------------------------
