@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import h5py
@@ -79,11 +80,15 @@ def localize(
     options: lm.LMOptions = lm.LMOptions(),
     latency_frames: int = 200,
     physics=None,
+    physics_notes: Sequence[str] = (),
 ) -> Localization:
     """Localize ``ds`` with ``model`` (default: the point dipole), or with the augmented
     ``physics`` of a diagnosis (:class:`pirnet.augmented.Physics`); its registration effects
-    then correct the ground truth the errors are scored against."""
+    then correct the ground truth the errors are scored against. ``physics_notes`` (what of
+    a physics.json did not apply to this run, :func:`calib.diagnosis.files.physics_for_dataset`)
+    join the summary's notes."""
     fr = prepare_frames(ds, per_sample=per_sample)
+    fr.notes.extend(physics_notes)
     if physics is not None:
         model = physics.for_localization()
         _correct_ground_truth(ds, fr, physics)

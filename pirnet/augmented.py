@@ -54,6 +54,18 @@ EFFECTS = (
 #: field model: they cannot be used to localize a magnet whose roll is unknown
 REGISTRATION_EFFECTS = ("magnet_offset", "magnetization_tilt")
 PER_SENSOR = ("sensor_offset", "sensor_gain", "sensor_misalignment", "sensor_position")
+#: what each effect is a property of, which decides whether it carries to another run of the
+#: same hardware: "intrinsic" — of each sensor, in its own axes (carried by sensor index);
+#: "geometry" — a correction to the survey of the sensors' places; "environment" — a field
+#: source fixed in the array frame of that survey (both belong to the survey they were
+#: fitted on); "magnet" — of the magnet and its mounting on the tracked body
+EFFECT_KINDS = {
+    "sensor_offset": "intrinsic", "sensor_gain": "intrinsic", "sensor_misalignment": "intrinsic",
+    "saturation": "intrinsic", "sensor_position": "geometry", "array_pose": "geometry",
+    "background": "environment", "ferromagnetic": "environment", "moment_scale": "magnet",
+    "magnet_offset": "magnet", "magnetization_tilt": "magnet", "finite_size": "magnet",
+    "temperature_drift": "magnet",
+}
 
 
 @dataclass

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pirnet.augmented import Physics
+from pirnet.augmented import EFFECT_KINDS, Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 
-from calib.data.files import json_safe, write_json, write_text
+from calib.data.dataset import Dataset
+from calib.data.files import json_safe, sha256_file, write_json, write_text
 from calib.diagnosis.engine import DiagnosisResult
 from calib.diagnosis.report import render
 
@@ -26,19 +29,35 @@ def _fingerprint(array: SensorArray, magnet: MagnetSpec) -> dict:
     return {"positions_m": array.positions.tolist(),
             "rotations": None if array.rotations is None else array.rotations.tolist(),
             "grid_shape": list(array.grid_shape) if array.grid_shape else None,
-            "magnet": {"shape": magnet.shape, "outer_diameter_m": magnet.outer_diameter_m,
-                       "inner_diameter_m": magnet.inner_diameter_m, "length_m": magnet.length_m,
-                       "count": magnet.count, "moment_Am2": magnet.nominal_moment_Am2}}
+            "magnet": _magnet_fingerprint(magnet)}
+
+
+def _magnet_fingerprint(magnet: MagnetSpec) -> dict:
+    return {"shape": magnet.shape, "outer_diameter_m": magnet.outer_diameter_m,
+            "inner_diameter_m": magnet.inner_diameter_m, "length_m": magnet.length_m,
+            "count": magnet.count, "moment_Am2": magnet.nominal_moment_Am2}
 
 
 def physics_document(res: DiagnosisResult) -> dict:
-    phys = res.physics
-    ds = res.data.ds
+    doc = physics_file_document(res.physics, res.data.ds)
+    if res.report.get("runs"):  # several runs fitted jointly; the survey above is the first run's
+        doc["fitted_on"] = f"every configuration of {len(res.report['runs'])} runs"
+        doc["fitted_on_runs"] = [r["dataset"] for r in res.report["runs"]]
+    return doc
+
+
+def physics_file_document(phys: Physics, ds: Dataset) -> dict:
+    """physics.json of ``phys`` fitted on ``ds``: the effects and what is needed to apply them
+    to another run (the hardware's ids, the survey, each effect's kind — "Physics across
+    runs" in docs/diagnosis.md)."""
     taken = ds.attrs.get("configs_taken")
     doc = {"schema": PHYSICS_SCHEMA, "dataset": ds.path,
            "fitted_on": "every configuration" if taken is None else f"configurations {list(taken)}",
            "fitted_on_configs": None if taken is None else [int(i) for i in taken],
-           **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet)}
+           **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet),
+           "array_id": _ident(ds.attrs.get("array_id")), "magnet_id": _ident(ds.attrs.get("magnet_id")),
+           "n_sensors": ds.array.n, "effect_kinds": {e: EFFECT_KINDS[e] for e in phys.effects},
+           "dataset_sha256": sha256_file(ds.path) if ds.path and os.path.isfile(ds.path) else None}
     reg = {}
     if "magnet_offset" in phys.params:
         d = phys.params["magnet_offset"]
@@ -76,8 +95,90 @@ def fitted_on_configs(path: str | Path) -> list[int] | None:
     return None if v is None else [int(i) for i in v]
 
 
-def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec) -> Physics:
-    """physics.json → the augmented model; refuses a file fitted on another array or magnet."""
+def fitted_on_file(path: str | Path, data: str | Path) -> bool:
+    """Whether the physics.json at ``path`` was fitted on the dataset file ``data`` (its
+    configurations then are not held out from it); True where it cannot be told."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        sha, fitted = doc.get("dataset_sha256"), doc.get("dataset")
+        runs = doc.get("fitted_on_runs")
+        if runs:  # fitted jointly on several runs: any of them may be ``data``
+            return any(not (isinstance(r, str) and os.path.isfile(r) and not os.path.samefile(r, data))
+                       for r in runs)
+        if sha:
+            return sha == sha256_file(data)
+        return not (fitted and os.path.isfile(fitted) and not os.path.samefile(fitted, data))
+    except (OSError, ValueError, AttributeError):
+        return True
+
+
+#: a survey this close to the one a physics was fitted on is that survey (float noise of a file)
+SAME_SURVEY_M, SAME_SURVEY_RAD = 1e-6, 1e-6
+#: a re-survey of one array moves no sensor by more than this fraction of the smallest
+#: distance between two of its sensors (so sensor i stays nearest its old place and the
+#: indices still name the same sensors), nor turns one by more than this angle
+RESURVEY_FRACTION_OF_SPACING, RESURVEY_MAX_TURN_DEG = 0.25, 10.0
+RESURVEY_SINGLE_SENSOR_M = 0.005  # an array of one sensor has no spacing
+
+
+@dataclass
+class PhysicsTransfer:
+    """A physics.json read for one dataset: the physics rebuilt on that dataset's array and
+    magnet from the effects that apply to it, and one-line notes on what did not."""
+
+    physics: Physics
+    notes: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)  # effects of the file not applied here
+
+
+def _ident(v) -> str | None:
+    return None if v is None or str(v).strip() == "" else str(v)
+
+
+def _names(effects) -> str:
+    return ", ".join(effects)
+
+
+def _survey_change(fp: dict, array: SensorArray) -> tuple[float, float]:
+    """Largest sensor displacement (m) and turn (rad) between the survey of ``fp`` and ``array``."""
+    pos = np.asarray(fp["positions_m"], float)
+    move = float(np.max(np.linalg.norm(pos - array.positions, axis=1)))
+    rot = fp.get("rotations")
+    old = np.broadcast_to(np.eye(3), (array.n, 3, 3)) if rot is None else np.asarray(rot, float)
+    rel = np.einsum("nji,njk->nik", old, array.rotation_stack)  # R_oldᵀ R_new
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return move, float(np.max(np.arccos(cos)))
+
+
+def _resurvey_bound_m(positions: np.ndarray) -> float:
+    if positions.shape[0] < 2:
+        return RESURVEY_SINGLE_SENSOR_M
+    d = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    return RESURVEY_FRACTION_OF_SPACING * float(np.min(d[~np.eye(len(d), dtype=bool)]))
+
+
+def _magnet_summary(m: dict) -> str:
+    moment = m.get("moment_Am2")
+    return f"{m.get('shape')}, {moment:.4g} A·m²" if isinstance(moment, (int, float)) else f"{m.get('shape')}"
+
+
+def _same_magnet_spec(m: dict, magnet: MagnetSpec) -> bool:
+    here = _magnet_fingerprint(magnet)
+    if m.get("shape") != here["shape"] or m.get("count") != here["count"]:
+        return False
+    return all(isinstance(m.get(k), (int, float)) and np.isclose(m[k], here[k], rtol=1e-6, atol=0.0)
+               for k in ("outer_diameter_m", "inner_diameter_m", "length_m", "moment_Am2"))
+
+
+def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, array_id: str | None = None,
+                 magnet_id: str | None = None, background_reading: np.ndarray | None = None) -> PhysicsTransfer:
+    """physics.json → the augmented model of the run whose ``array`` (its survey), ``magnet``
+    and ids are given. The rules ("Physics across runs" in docs/diagnosis.md): another array
+    — other sensor count, other array id, or, where a file names no array id, sensors moved
+    further than a re-survey moves them — is refused; intrinsic effects carry by sensor index;
+    geometry and environment effects are kept on the same survey and dropped, with a note, on
+    another; magnet effects are dropped with a note for another magnet (refused when nothing
+    else is left). ``background_reading`` (this run's, N×3) replaces the fitted run's."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -88,21 +189,76 @@ def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec) -> Ph
     if not isinstance(doc, dict) or doc.get("schema") != PHYSICS_SCHEMA:
         raise PhysicsFileError(f"{path}: schema is {doc.get('schema') if isinstance(doc, dict) else None!r}, "
                                f"expected {PHYSICS_SCHEMA!r}")
-    fp = doc.get("fingerprint", {})
+    fp = doc.get("fingerprint") if isinstance(doc.get("fingerprint"), dict) else {}
     pos = np.asarray(fp.get("positions_m", []), float)
-    if pos.shape != array.positions.shape or np.max(np.abs(pos - array.positions)) > 1e-6:
-        raise PhysicsFileError(f"{path}: fitted on another sensor array ({pos.shape[0] if pos.ndim == 2 else '?'} "
-                               f"sensors at other positions); diagnose this bench's data instead")
-    m = fp.get("magnet", {})
-    if m.get("shape") != magnet.shape or not np.isclose(m.get("moment_Am2", -1), magnet.nominal_moment_Am2,
-                                                        rtol=1e-6):
-        raise PhysicsFileError(f"{path}: fitted for another magnet ({m.get('shape')}, "
-                               f"{m.get('moment_Am2')} A·m²); this dataset's is {magnet.shape}, "
-                               f"{magnet.nominal_moment_Am2:.4g} A·m²")
+    n_file = int(doc.get("n_sensors", pos.shape[0] if pos.ndim == 2 else 0))
+    if n_file == array.n and pos.shape != array.positions.shape:
+        raise PhysicsFileError(f"{path}: records no survey of its {n_file} sensors (fingerprint.positions_m), so "
+                               "it cannot be matched to this dataset's array; diagnose this bench's data instead")
+    if n_file != array.n:
+        raise PhysicsFileError(f"{path}: fitted on another sensor array ({n_file} sensors, this dataset has "
+                               f"{array.n}); diagnose this bench's data instead")
+    id_file, id_here = _ident(doc.get("array_id")), _ident(array_id)
+    if id_file and id_here and id_file != id_here:
+        raise PhysicsFileError(f"{path}: fitted on another sensor array (array_id {id_file!r}, this dataset's "
+                               f"is {id_here!r}); diagnose this bench's data instead")
+    params = dict(doc.get("params") or {})
+    notes, dropped = [], []
+    move, turn = _survey_change(fp, array)
+    if move > SAME_SURVEY_M or turn > SAME_SURVEY_RAD:
+        bound = _resurvey_bound_m(pos)
+        beyond = move > bound or math.degrees(turn) > RESURVEY_MAX_TURN_DEG
+        moved = (f"sensors moved by up to {move * 1e3:.3g} mm and turned by up to "
+                 f"{math.degrees(turn):.2g}°")
+        if beyond and not (id_file and id_here):
+            raise PhysicsFileError(
+                f"{path}: fitted on another sensor array ({moved}, more than a re-survey of one array: "
+                f"{bound * 1e3:.3g} mm, {RESURVEY_MAX_TURN_DEG:g}°; name the array_id in both files if it is "
+                f"the same one); diagnose this bench's data instead")
+        survey = [e for e in params if EFFECT_KINDS.get(e) in ("geometry", "environment")]
+        kept = [e for e in params if EFFECT_KINDS.get(e) == "intrinsic"]
+        if survey:
+            dropped += survey
+            notes.append(f"{path.name}: {_names(survey)} not applied: fitted on another survey of this array "
+                         f"({moved}), which this file's own survey replaces"
+                         + (f"; {_names(kept)} carried by sensor index" if kept else ""))
+        if beyond:
+            notes.append(f"{path.name}: array_id {id_here!r} matches but its {moved}, more than a re-survey "
+                         f"usually does ({bound * 1e3:.3g} mm): check that the id names one array")
+    m = fp.get("magnet") if isinstance(fp.get("magnet"), dict) else {}
+    mid_file, mid_here = _ident(doc.get("magnet_id")), _ident(magnet_id)
+    other_id = bool(mid_file and mid_here and mid_file != mid_here)
+    if other_id or not _same_magnet_spec(m, magnet):
+        mag = [e for e in params if EFFECT_KINDS.get(e) == "magnet"]
+        which = (f"magnet {mid_file!r}" if mid_file else "magnet") + f" ({_magnet_summary(m)})"
+        this = (f"{mid_here!r}" if mid_here else "another") + f" ({magnet.shape}, {magnet.nominal_moment_Am2:.4g} A·m²)"
+        if mag and len(mag) == len([e for e in params if e not in dropped]):
+            raise PhysicsFileError(f"{path}: fitted for another magnet: its effects ({_names(mag)}) are of "
+                                   f"{which}, this dataset's is {this}; diagnose this magnet's data instead")
+        if mag:
+            dropped += mag
+            notes.append(f"{path.name}: {_names(mag)} not applied: fitted for {which}, this dataset's is {this}")
+    doc = {**doc, "params": {k: v for k, v in params.items() if k not in dropped}}
     try:
-        return Physics.from_json(doc, array, magnet)
+        phys = Physics.from_json(doc, array, magnet)
     except (ValueError, KeyError) as e:
         raise PhysicsFileError(f"{path}: {e}") from None
+    if background_reading is not None and "saturation" in phys.params:
+        phys.background_reading = np.asarray(background_reading, dtype=np.float64)
+    return PhysicsTransfer(phys, notes, dropped)
 
 
-__all__ = ["write_outputs", "load_physics", "fitted_on_configs", "PhysicsFileError"]
+def physics_for_dataset(path: str | Path, ds: Dataset) -> PhysicsTransfer:
+    """:func:`read_physics` for ``ds``: its array, magnet, ids and background capture."""
+    return read_physics(path, ds.array, ds.magnet, array_id=ds.attrs.get("array_id"),
+                        magnet_id=ds.attrs.get("magnet_id"), background_reading=ds.background_mean())
+
+
+def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, **ids) -> Physics:
+    """The physics of :func:`read_physics` alone (its notes dropped: use that, or
+    :func:`physics_for_dataset`, to tell the user)."""
+    return read_physics(path, array, magnet, **ids).physics
+
+
+__all__ = ["write_outputs", "load_physics", "read_physics", "physics_for_dataset", "physics_file_document",
+           "fitted_on_configs", "fitted_on_file", "PhysicsFileError", "PhysicsTransfer"]

@@ -50,7 +50,7 @@ from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json
 from calib.data.frames import prepare_readings, register_ground_truth
 from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
-from calib.diagnosis.files import fitted_on_configs, load_physics
+from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for_dataset
 
 FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
                                 max_time_s=110.0)
@@ -401,10 +401,14 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
     check_output(out, overwrite=True, option="--out")
     phys, saw_val = None, False
     if physics is not None:
-        phys = load_physics(physics, ds.array, ds.magnet)
+        transfer = physics_for_dataset(physics, ds)
+        phys = transfer.physics
         fitted = fitted_on_configs(physics)
-        saw_val = fitted is None or bool(set(fitted) & set(sub.val))
-    return FinetuneJob(ck, data, prepare(ds, phys), sub, out,
+        saw_val = fitted_on_file(physics, data) and (fitted is None or bool(set(fitted) & set(sub.val)))
+    prep = prepare(ds, phys)
+    if physics is not None:
+        prep.notes[:0] = transfer.notes
+    return FinetuneJob(ck, data, prep, sub, out,
                        "dipole LM" if physics is None else f"LM on {physics}", saw_val)
 
 
