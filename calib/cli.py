@@ -22,6 +22,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from calib.result_tables import print_diagnosis, print_runs, print_summary
+
 app = typer.Typer(
     help="Magnetic capsule tracking calibration: simulate, collect, localize, diagnose, fine-tune.",
     no_args_is_help=True,
@@ -149,7 +151,7 @@ def import_cmd(
 def export_cmd(
     dataset: Annotated[Path, typer.Argument(help="Dataset to export (HDF5, pirnet-calib/1).")],
     out_path: Annotated[Path, typer.Option("--out", help="Table to write: .csv or .mat; its import mapping goes beside it (OUT.mapping.toml).")],
-    fmt: Annotated[ExportFormat, typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays).")] = ExportFormat.csv,
+    fmt: Annotated[Optional[ExportFormat], typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays); default: from the --out name (.csv, .mat).")] = None,
     layout: Annotated[ExportLayout, typer.Option(help="CSV only: long (a row per sensor reading) or wide (a row per frame).")] = ExportLayout.long,
     overwrite: Annotated[bool, typer.Option(help="Replace existing files.")] = False,
 ):
@@ -157,33 +159,10 @@ def export_cmd(
     from calib.data.exporter import export_dataset
 
     with console.status(f"exporting {dataset}"):
-        summary = export_dataset(dataset, out_path, fmt=fmt.value, layout=layout.value,
-                                 overwrite=overwrite)
+        summary = export_dataset(dataset, out_path, fmt=None if fmt is None else fmt.value,
+                                 layout=layout.value, overwrite=overwrite)
     for line in summary.lines():
         console.print(line, highlight=False, soft_wrap=True)
-
-
-def _stats_row(name: str, s: dict, fmt: str = "{:.3f}") -> list[str]:
-    f = fmt.format
-    return [name, f"{f(s['mean'])} ± {f(s['std'])}", f(s["median"]), f(s["p95"]), f(s["max"])]
-
-
-def print_summary(summary: dict) -> None:
-    t = Table(title=f"{summary['method']} on {summary['n']} "
-                    f"{'readings' if summary['per_sample'] else 'configurations'}")
-    for col in ("", "mean ± std", "median", "p95", "max"):
-        t.add_column(col, justify="right" if col else "left")
-    t.add_row(*_stats_row("position error (mm)", summary["pos_err_mm"]))
-    t.add_row(*_stats_row("orientation error (°)", summary["ori_err_deg"]))
-    if "crlb_pos_mm" in summary:
-        t.add_row(*_stats_row("position CRLB (mm)", summary["crlb_pos_mm"]))
-    t.add_row(*_stats_row("residual RMS (µT)", summary["residual_rms_uT"]))
-    t.add_row(*_stats_row("latency per frame (ms)", summary["latency_ms"]))
-    out.print(t)
-    out.print(f"converged: {summary['converged_fraction'] * 100:.1f} %   "
-              f"median iterations: {summary['iterations']['median']:.0f}")
-    for note in summary.get("notes", []):
-        out.print(f"note: {note}", highlight=False)
 
 
 @app.command()
@@ -213,15 +192,17 @@ def localize(
     ds = read_dataset(str(dataset))
     phys = None
     if physics is not None:
-        from calib.diagnosis.files import load_physics
+        from calib.diagnosis.files import physics_for_dataset
 
-        phys = load_physics(physics, ds.array, ds.magnet)
+        transfer = physics_for_dataset(physics, ds)
+        phys = transfer.physics
         method = f"lm+physics ({', '.join(phys.effects) or 'dipole'})"
     opts = lm.LMOptions(estimate_background=estimate_background, estimate_scale=estimate_scale)
     with console.status(f"localizing {ds.n_configs} configurations…"):
-        loc = run(ds, method=method, per_sample=per_sample, options=opts, physics=phys)
+        loc = run(ds, method=method, per_sample=per_sample, options=opts, physics=phys,
+                  physics_notes=transfer.notes if physics is not None else ())
     summary = loc.summary()
-    print_summary(summary)
+    print_summary(out, summary)
     if out_path:
         write_poses(str(out_path), loc)
         console.print(f"wrote {out_path}")
@@ -292,11 +273,13 @@ def collect(
 @app.command()
 @_user_errors
 def diagnose(
-    dataset: Annotated[Optional[Path], typer.Argument(help="Dataset to diagnose (pirnet-calib/1).")] = None,
+    datasets: Annotated[Optional[list[Path]], typer.Argument(metavar="DATASET", help="Dataset(s) to diagnose (pirnet-calib/1); several runs of one bench are fitted jointly and validated by leaving one run out.")] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for diagnosis.json, physics.json, report.html.")] = Path("out/diagnosis"),
-    folds: Annotated[int, typer.Option(help="Cross-validation folds (by configuration).")] = 3,
+    folds: Annotated[int, typer.Option(help="Cross-validation folds (by configuration; several runs: one fold per run).")] = 3,
     seed: Annotated[int, typer.Option(help="Seed of the split into folds.")] = 0,
     subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
+    tracker_sigma_mm: Annotated[Optional[float], typer.Option("--tracker-sigma-mm", min=0.0, max=10.0, help="The tracker's position error per axis (mm) of a recorded pose, where the file has no /configs/pose_std (default: from --bench, else estimated from the data).")] = None,
+    bench: Annotated[Optional[Path], typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
     self_test: Annotated[bool, typer.Option("--self-test", help="Check the diagnosis on simulated data whose effect is withheld.")] = False,
     quick: Annotated[bool, typer.Option(help="With --self-test: fewer, smaller cases.")] = False,
 ):
@@ -316,38 +299,32 @@ def diagnose(
         if not all(r["passed"] for r in rows):
             raise typer.Exit(1)
         return
-    if dataset is None:
+    if not datasets:
         raise UserError("give a DATASET to diagnose (or --self-test)")
+    sigma_m = None if tracker_sigma_mm is None else tracker_sigma_mm * 1e-3
+    if len(datasets) > 1:
+        from calib.diagnosis.run import diagnose_runs, tracker_error
+
+        if subset is not None:
+            raise UserError("--subset names the configurations of one run; give one DATASET with it")
+        with console.status("diagnosing the runs jointly…") as status:
+            res, paths = diagnose_runs(datasets, out_dir, seed=seed, **tracker_error(sigma_m, bench),
+                                       progress=lambda s: status.update(f"diagnosing: {s}"))
+        print_diagnosis(out, res.report, f"joint diagnosis of {len(datasets)} runs (leave one run out)")
+        print_runs(out, res.report["runs"])
+        for p in paths.values():
+            console.print(f"wrote {p}")
+        return
+    dataset = datasets[0]
     with console.status("diagnosing…") as status:
         res, paths = diagnose_dataset(dataset, out_dir, folds=folds, seed=seed, subset=subset,
+                                      tracker_sigma_m=sigma_m,
+                                      bench=bench,
                                       log=lambda s: console.print(s, highlight=False),
                                       progress=lambda s: status.update(f"diagnosing: {s}"))
-    print_diagnosis(res.report, f"diagnosis of {dataset}")
+    print_diagnosis(out, res.report, f"diagnosis of {dataset}")
     for p in paths.values():
         console.print(f"wrote {p}")
-
-
-def print_diagnosis(r: dict, title: str) -> None:
-    fin = r["final"]
-    t = Table(title=title)
-    for col in ("effect", "significant", "t", "explained", "held-out RMS after (µT)", "confounded with"):
-        t.add_column(col, justify="left" if col in ("effect", "confounded with") else "right")
-    for e in r["effects"]:
-        if not e["applicable"]:
-            t.add_row(e["name"], "n/a", "", "", "", e["why_not"])
-            continue
-        mark = "[green]selected[/]" if e["selected"] else ("yes" if e["significant"] else "no")
-        t.add_row(e["name"], mark, f"{e['t']:.1f}", f"{e['explained_fraction'] * 100:.1f} %",
-                  f"{e['heldout_rms_after_T'] * 1e6:.3g}", ", ".join(e["confounded_with"]))
-    out.print(t)
-    out.print(f"noise floor {r['noise_floor_T'] * 1e6:.3g} µT; selected: {', '.join(r['selected']) or 'nothing'}")
-    out.print(f"held-out residual {fin['heldout_rms_before_T'] * 1e6:.3g} → {fin['heldout_rms_after_T'] * 1e6:.3g} µT; "
-              f"position error {fin['pose_error_before_mm']['mean']:.3f} → {fin['pose_error_after_mm']['mean']:.3f} mm; "
-              f"orientation {fin['orientation_error_before_deg']['mean']:.2f} → "
-              f"{fin['orientation_error_after_deg']['mean']:.2f}°")
-    un = r["unexplained"]
-    out.print(f"left over: {un['ratio_to_floor']:.2f}× the floor, "
-              f"{'still significant' if un['significant'] else 'not significant'}")
 
 
 bench_app = typer.Typer(help="The bench: check the devices, study the simulated plant.",
@@ -575,7 +552,7 @@ def finetune(
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
     job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics)
     for note in job.prep.notes:
-        console.print(note, highlight=False)
+        console.print(f"note: {note}", highlight=False)
     console.print(f"fine-tuning {pretrained} on {len(job.subset.train)} configurations of {data} "
                   f"({len(job.subset.val)} for validation)", highlight=False)
     with _training_bar() as bar:

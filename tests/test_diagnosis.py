@@ -146,7 +146,11 @@ def test_diagnose_writes_the_documented_files(bench_run):
         assert d["final"][k] > 0
     for k in ("pose_error_before_mm", "pose_error_after_mm"):
         assert {"mean", "std"} <= set(d["final"][k])
-    assert {"significant", "ratio_to_floor", "where"} <= set(d["unexplained"])
+    assert {"significant", "ratio_to_floor", "where", "p", "attributed_T"} <= set(d["unexplained"])
+    # the file records the tracker's scatter: the floor takes it from there, per configuration
+    assert d["tracker_sigma_m"]["source"] == "file" and d["tracker_sigma_m"]["value"] is None
+    assert d["floor_parts_T"]["tracker_pose"] > 0
+    assert all(0.0 <= e["p"] <= 1.0 for e in d["effects"] if e["applicable"])
     assert {"per_sensor_rms_T", "per_axis_rms_T", "by_height"} <= set(d["where"])
     assert len(d["where"]["per_sensor_rms_T"]) == 25
     # the default bench's dominant effects are found, and the gap closes to near the floor
@@ -171,12 +175,25 @@ def test_physics_localizes_held_out_data_better(bench_run, tmp_path):
 
 
 def test_physics_from_another_array_is_refused(bench_run, tmp_path):
-    _, _, out = bench_run
+    run, _, out = bench_run
     other = SensorArray.grid(4, 4, 0.04)
     with pytest.raises(PhysicsFileError, match="another sensor array"):
         load_physics(out / "physics.json", other, RING)
-    with pytest.raises(PhysicsFileError, match="another magnet"):
-        load_physics(out / "physics.json", SensorArray.grid(5, 5, 0.04), MagnetSpec.paper_capsule())
+    # the diagnosis records what a transfer to another run needs (tests/test_physics_transfer.py)
+    from calib.data.dataset import read_dataset
+    from calib.diagnosis.files import physics_for_dataset
+    from pirnet.augmented import EFFECT_KINDS
+
+    doc = json.loads((out / "physics.json").read_text())
+    ds = read_dataset(str(run))
+    assert (doc["array_id"], doc["magnet_id"], doc["n_sensors"]) == (ds.attrs["array_id"], ds.attrs["magnet_id"], 25)
+    assert doc["effect_kinds"] == {e: EFFECT_KINDS[e] for e in doc["effects"]}
+    assert physics_for_dataset(out / "physics.json", ds).dropped == []
+    # another magnet: its effects are not applied (a note says so), the sensors' still are
+    ds.attrs["magnet_id"] = "capsule-1"
+    tr = physics_for_dataset(out / "physics.json", ds)
+    assert "magnetization_tilt" in tr.dropped and len(tr.notes) == 1
+    assert set(tr.physics.params) == {e for e in doc["effects"] if EFFECT_KINDS[e] != "magnet"} != set()
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(PhysicsFileError, match="not valid JSON"):
@@ -184,7 +201,8 @@ def test_physics_from_another_array_is_refused(bench_run, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["noise only", "sensor_gain", "magnetization_tilt",
-                                  "outside the catalog: cross-axis non-linearity"])
+                                  "outside the catalog: cross-axis non-linearity",
+                                  "patch: noise only", "patch: sensor_gain"])
 def test_self_test_cases(case):
     (row,) = run_self_test(quick=True, only=[case])
     assert row["passed"], row

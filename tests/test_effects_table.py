@@ -77,7 +77,10 @@ def test_every_plant_effect_has_a_row_and_every_named_catalog_effect_exists():
     assert outside_catalog(TABLE) == ("moving_ferromagnetic", "cross_axis_nonlinearity")
     from calib.config.bench import SimSettings
 
-    assert set(OUTSIDE_PLANT) == set(SimSettings.__dataclass_fields__) - {"seed", "effects"}
+    # every physical setting of the simulated bench outside the plant has a row; the seed, the
+    # effects and what the simulated tracker writes to the file are not physics
+    not_physics = {"seed", "effects", "record_pose_std"}
+    assert set(OUTSIDE_PLANT) == set(SimSettings.__dataclass_fields__) - not_physics
     # no former name is still an effect, and each points at one
     assert not set(RENAMED) & set(EFFECTS) and set(RENAMED.values()) <= set(EFFECTS)
 
@@ -141,7 +144,8 @@ def test_the_catalog_reproduces_the_plant_with_its_effects_combined():
 
 def test_the_self_test_takes_its_expectations_from_the_table():
     cs = cases(seed=4)
-    single = {c.expect[0]: c for c in cs if len(c.expect) == 1}
+    ours = [c for c in cs if c.kind == "bench"]
+    single = {c.expect[0]: c for c in ours if len(c.expect) == 1}
     assert set(single) == set(augmented.EFFECTS)  # every catalog effect is checked on its own
     for effect, c in single.items():
         assert list(c.plant) == [effect]
@@ -151,4 +155,6 @@ def test_the_self_test_takes_its_expectations_from_the_table():
     unexplained = [c for c in cs if c.unexplained]
     assert [list(c.plant) for c in unexplained] == [["cross_axis_nonlinearity"]]
     assert unexplained[0].expect == ()
-    assert [c.name for c in cs if not c.plant] == ["noise only"]
+    # noise only, on each kind of bench
+    assert sorted((c.kind, c.name) for c in cs if not c.plant) == [("bench", "noise only"),
+                                                                   ("patch", "patch: noise only")]

@@ -39,6 +39,7 @@ class SimSettings:
     tracker_noise_m: float = 1e-4
     tracker_noise_rad: float = 8.7e-4
     robot_repeatability_m: float = 3e-5
+    record_pose_std: bool = True  # False: the simulated tracker does not record its scatter
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ class BenchConfig:
     tracker_body: str
     tracker_rate_hz: float
     registration: Registration
+    # the tracker's position error per axis (m) of a recorded pose, where the tracker does
+    # not record its scatter ([tracker] sigma_m; None: not stated)
+    tracker_sigma_m: float | None
     collect: CollectSettings
     sim: SimSettings | None
 
@@ -111,7 +115,8 @@ def _magnet(t: Table) -> tuple[MagnetSpec, str]:
 
 
 def _sim(t: Table) -> SimSettings:
-    t.unknown({"seed", "tracker_noise_m", "tracker_noise_rad", "robot_repeatability_m", "effects"})
+    t.unknown({"seed", "tracker_noise_m", "tracker_noise_rad", "robot_repeatability_m", "effects",
+               "record_pose_std"})
     e = t.table("effects", required=False)
     renamed = sorted(set(e.data) & set(RENAMED))
     if renamed:
@@ -141,6 +146,7 @@ def _sim(t: Table) -> SimSettings:
         tracker_noise_m=t.get("tracker_noise_m", float, 1e-4, lo=0.0),
         tracker_noise_rad=t.get("tracker_noise_rad", float, 8.7e-4, lo=0.0),
         robot_repeatability_m=t.get("robot_repeatability_m", float, 3e-5, lo=0.0),
+        record_pose_std=t.get("record_pose_std", bool, True),
     )
 
 
@@ -174,7 +180,7 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
         raise r.fail("park_pose_m", "the axis (last 3 numbers) must be a unit vector")
 
     tr = root.table("tracker")
-    tr.unknown({"system", "address", "body_id", "rate_hz", "tracker_to_array", "body_to_magnet"})
+    tr.unknown({"system", "address", "body_id", "rate_hz", "tracker_to_array", "body_to_magnet", "sigma_m"})
     system = tr.get("system", str, "sim" if kind == "sim" else ..., choices=("sim", "nokov", "qualisys"))
     if (system == "sim") != (kind == "sim"):
         raise tr.fail("system", f"a {kind} bench cannot use tracker system {system!r}")
@@ -207,5 +213,7 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
         speed_m_s=r.get("speed_m_s", float, 0.1, lo=1e-4), accel_m_s2=r.get("accel_m_s2", float, 0.5, lo=1e-4),
         park_pose=park, tracker_system=system, tracker_address=tr.get("address", str, ""),
         tracker_body=tr.get("body_id", str, "magnet"), tracker_rate_hz=tr.get("rate_hz", float, 380.0, lo=1.0),
-        registration=registration, collect=collect, sim=sim,
+        registration=registration,
+        tracker_sigma_m=tr.get("sigma_m", float, None, lo=0.0, hi=0.01) if "sigma_m" in tr.data else None,
+        collect=collect, sim=sim,
     )

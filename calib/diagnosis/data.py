@@ -13,11 +13,23 @@ The noise floor of each burst-mean reading is *measured*:
 With one reading per configuration the scatter cannot be measured; the floor then uses a
 stated estimate — the sensor model's typical noise (QMC5883L: 0.25 µT per reading, else
 2 LSB) and the quantisation step — and the report says so.
+
+Where the file has no ``/configs/pose_std`` the tracker's error per axis, σ_t, comes from
+``--tracker-sigma-mm`` (source "option"), the bench file's ``[tracker] sigma_m`` ("bench"), or
+is estimated from the data ("estimated", :func:`estimate_tracker_sigma`): the maximum-
+likelihood σ_t of the residual r_c of each configuration under the covariance
+C_c = D_c + σ_t² J_c J_cᵀ, D_c the sensor-noise variances, J_c the position Jacobian of the
+field (3 columns per configuration: the pose error is shared by all readings of one
+configuration). A field-model effect leaves a residual mostly outside the three pose
+directions of each configuration, where a larger σ_t only costs likelihood (log det C), so it
+is not taken for tracker error; the engine re-estimates σ_t from the held-out residual after
+the selected effects, so that what they explain is not absorbed either.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -47,6 +59,12 @@ class DiagnosisData:
     noise_measured: bool = True
     temperature_kind: str | None = None  # "temperature" or "time" (the drift's variable)
     count: np.ndarray | None = None  # (C, N, 3) readings behind each burst mean
+    # the tracker's error: G (C, N, 3, K) = ∂B/∂p · σ_p per pose component, so that the pose
+    # part of the covariance of configuration c is G_c G_cᵀ (its diagonal is sigma_pose²)
+    pose_G: np.ndarray | None = None
+    J_pos: np.ndarray | None = None  # (C, N, 3, 3) ∂B/∂position at the recorded poses
+    tracker_sigma_m: float | None = None  # per axis; None where the file's pose_std is used per configuration
+    tracker_source: str = "file"  # file, option, bench or estimated
 
     @property
     def n_configs(self) -> int:
@@ -59,8 +77,91 @@ class DiagnosisData:
         w = self.w if idx is None else self.w[idx]
         return float(np.sqrt(np.mean(s[w > 0] ** 2)))
 
+    def noise_floor_rms(self) -> float:
+        """RMS of the sensor-noise part of the floor (no tracker term)."""
+        return float(np.sqrt(np.mean(self.sigma_noise[self.w > 0] ** 2)))
 
-def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
+    def with_tracker_sigma(self, sigma_m: float, source: str | None = None) -> DiagnosisData:
+        """The same data with the tracker's position error σ_t per axis in the floor and the
+        weights of every configuration: σ² = σ²_noise + σ_t² Σ_k (∂B/∂p_k)²."""
+        G = float(sigma_m) * self.J_pos
+        var_pose = np.sum(G**2, axis=-1)
+        sigma = np.sqrt(self.sigma_noise**2 + var_pose)
+        used = self.w > 0 if self.count is None else self.count > 0
+        return replace(self, sigma=sigma, w=np.where(used, 1.0 / sigma, 0.0), sigma_pose=np.sqrt(var_pose),
+                       pose_G=G, tracker_sigma_m=float(sigma_m), tracker_source=source or self.tracker_source)
+
+    def chi2_full(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """χ² of each configuration's residual r (C, N, 3) under its full covariance
+        D_c + G_c G_cᵀ (the pose error shared by its readings), and the number of readings
+        used: under the floor χ²_c / k_c has mean 1, whatever the tracker's share."""
+        C = self.n_configs
+        used = (self.w > 0).reshape(C, -1)
+        dinv = np.where(used, 1.0 / self.sigma_noise.reshape(C, -1) ** 2, 0.0)
+        rr = np.where(used, r.reshape(C, -1), 0.0)
+        chi = np.sum(rr**2 * dinv, axis=1)
+        if self.pose_G is not None:
+            G = self.pose_G.reshape(C, used.shape[1], -1)
+            A = np.einsum("cmk,cm,cml->ckl", G, dinv, G)
+            b = np.einsum("cmk,cm,cm->ck", G, dinv, rr)
+            eye = np.eye(A.shape[-1])[None]
+            chi = chi - np.einsum("ck,ck->c", b, np.linalg.solve(A + eye, b[..., None])[..., 0])
+        return chi, used.sum(axis=1)
+
+    def localize(self, model, idx: np.ndarray) -> np.ndarray:
+        """Poses (len(idx), 6) by LM on the burst means of configurations ``idx``: on the
+        point dipole (``model`` None) or on ``model`` (a :class:`Physics`, registration
+        effects left out). Several runs (:mod:`calib.diagnosis.runs`) use each run's array."""
+        from pirnet import lm
+        from pirnet.forward import DipoleModel
+
+        fm = (DipoleModel.for_magnet(self.ds.array, self.ds.magnet) if model is None
+              else model.for_localization())
+        return lm.solve(fm, self.B[idx], valid=self.w[idx] > 0).pose
+
+
+#: the range searched for the tracker's error (m per axis)
+TRACKER_SIGMA_RANGE_M = (1e-7, 5e-3)
+
+
+def estimate_tracker_sigma(r: np.ndarray, d: DiagnosisData) -> float:
+    """Maximum-likelihood σ_t (m, per axis) of the residual r (C, N, 3) under
+    C_c = D_c + σ_t² J_c J_cᵀ (module docstring). With A_c = J_cᵀ D_c⁻¹ J_c = U Λ Uᵀ and
+    β_c = Uᵀ J_cᵀ D_c⁻¹ r_c, −2 log L = Σ_c Σ_k [log(1 + σ_t² λ_ck) − β_ck² σ_t² / (1 + σ_t² λ_ck)]
+    + const: a one-dimensional search in log σ_t. 0 where the residual wants none."""
+    from scipy.optimize import minimize_scalar
+
+    C = d.n_configs
+    used = (d.w > 0).reshape(C, -1)
+    dinv = np.where(used, 1.0 / d.sigma_noise.reshape(C, -1) ** 2, 0.0)
+    rr = np.where(used, r.reshape(C, -1), 0.0)
+    J = d.J_pos.reshape(C, used.shape[1], 3)
+    A = np.einsum("cmk,cm,cml->ckl", J, dinv, J)
+    b = np.einsum("cmk,cm,cm->ck", J, dinv, rr)
+    lam, U = np.linalg.eigh(A)
+    lam = np.maximum(lam, 0.0)
+    beta2 = np.einsum("ckl,ck->cl", U, b) ** 2
+
+    def nll(log_s: float) -> float:
+        s2 = math.exp(2.0 * log_s)
+        q = 1.0 + s2 * lam
+        return float(np.sum(np.log(q) - beta2 * s2 / q))
+
+    lo, hi = (math.log(x) for x in TRACKER_SIGMA_RANGE_M)
+    grid = np.linspace(lo, hi, 60)  # the likelihood can have a shoulder: start from a grid
+    k = int(np.argmin([nll(g) for g in grid]))
+    a, b_ = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    res = minimize_scalar(nll, bounds=(a, b_), method="bounded", options={"xatol": 1e-4})
+    # at the lower end the likelihood is flat: no tracker error is seen
+    return 0.0 if k == 0 else float(math.exp(res.x))
+
+
+def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0, tracker_sigma_m: float | None = None,
+            tracker_source: str = "option") -> DiagnosisData:
+    """The diagnosis' data. ``tracker_sigma_m`` (from ``tracker_source``: "option" or
+    "bench") is the tracker's position error per axis; given, it replaces the file's
+    pose_std. Without it and without pose_std the floor starts with no tracker term and the
+    source is "estimated": :func:`calib.diagnosis.engine.diagnose_data` estimates it."""
     r = prepare_readings(ds)
     notes = list(r.notes)
     if r.background_T is None:
@@ -83,7 +184,15 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
     # tracker pose uncertainty through the field gradient
     _, J = dipole_field_and_jacobian(ds.pose, ds.array.positions, ds.magnet.nominal_moment_Am2,
                                      ds.array.rotations)
-    if ds.pose_std is not None:
+    G = None
+    if tracker_sigma_m is not None:
+        source = tracker_source
+        if ds.pose_std is not None:
+            notes.append(f"the tracker's error is taken from the {tracker_source} "
+                         f"({tracker_sigma_m * 1e3:.3g} mm per axis), not from the file's pose_std")
+        var_pose = np.zeros_like(sig_noise)  # set by with_tracker_sigma below
+    elif ds.pose_std is not None:
+        source = "file"
         n_trk = ds.attrs.get("pose_std_n_samples")
         sp = np.asarray(ds.pose_std, dtype=np.float64)
         if n_trk:
@@ -91,10 +200,11 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
         else:
             notes.append("pose_std does not say how many tracker samples it summarises; it is used "
                          "as the pose uncertainty itself (a conservative floor)")
+        G = J * sp[:, None, None, :]
         var_pose = np.einsum("cnak,ck->cna", J**2, sp**2)
     else:
-        var_pose = np.zeros_like(sig_noise)
-        notes.append("no pose_std: the tracker's pose uncertainty is not in the floor")
+        source = "estimated"
+        var_pose = np.zeros_like(sig_noise)  # estimated by the engine from the residual
     sig_pose = np.sqrt(var_pose)
     sigma_bg = None
     if bg is not None:
@@ -126,5 +236,7 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0) -> DiagnosisData:
     k = max(2, min(folds, C))
     parts = [np.sort(order[i::k]) for i in range(k)]
     split = [(np.sort(np.concatenate(parts[:i] + parts[i + 1:])), parts[i]) for i in range(k)]
-    return DiagnosisData(ds, r.B_mean, w, sigma, sig_noise, sig_pose, r.pose, ctx,
-                         split, sigma_bg, notes, measured, temp_kind, cnt)
+    d = DiagnosisData(ds, r.B_mean, w, sigma, sig_noise, sig_pose, r.pose, ctx,
+                      split, sigma_bg, notes, measured, temp_kind, cnt, G, J[..., :3].copy(),
+                      None, source)
+    return d.with_tracker_sigma(tracker_sigma_m, source) if tracker_sigma_m is not None else d

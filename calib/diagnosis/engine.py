@@ -6,9 +6,13 @@
 2. Which: every catalog effect (:mod:`pirnet.augmented`) is fitted on training
    configurations and scored on held-out ones (split by configuration, never within a
    burst). Significance is a cross-validated likelihood-ratio test: for each held-out
-   configuration c the χ² decrease d_c = χ²_before − χ²_after (whitened by the floor), and a
-   one-sided t-test of mean(d) > 0 over configurations (the independent units: readings of
-   one configuration share its pose error). On held-out data an effect that only fits noise
+   configuration c the χ² decrease d_c = χ²_before − χ²_after (under the configuration's
+   full covariance: sensor noise and the tracker's error through the gradient) as a
+   fraction of its own χ²_before, and a one-sided Wilcoxon signed-rank test over
+   configurations (the independent units: readings of one configuration share its pose
+   error), p < P_SIGNIFICANT: a few near-field configurations cannot swamp it. Where the file
+   does not declare the tracker's error it is estimated in passes (the selection, σ_t from
+   its held-out residual, the selection again: docs/diagnosis.md). On held-out data an effect that only fits noise
    does not lower χ², so no penalty for its parameter count is needed; a second condition,
    an explained fraction ≥ 2 % of the excess over the floor, keeps negligible effects out.
    Effects whose Jacobians span (nearly) the same directions on this data (largest
@@ -28,17 +32,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pirnet import lm
 from pirnet.augmented import EFFECTS, REGISTRATION_EFFECTS, Physics
-from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 
 from calib.data.dataset import Dataset
-from calib.diagnosis.data import DiagnosisData, prepare
+from calib.diagnosis.data import DiagnosisData, estimate_tracker_sigma, prepare
 from calib.diagnosis.fit import applicable, column_space, fit, max_canonical_correlation, residual
 
 SCHEMA = "pirnet-diagnosis/1"
-T_SIGNIFICANT = 3.5
+T_SIGNIFICANT = 3.5  # reported for comparison; significance is the rank test's P_SIGNIFICANT
+P_SIGNIFICANT = 1e-4  # one-sided signed-rank p-value (13 effects tested per step: ~0.1 % per step)
+TRACKER_PASSES = 4  # selections while the tracker's error is estimated
+TRACKER_SETTLED = 0.1  # relative change of the estimate at which it has settled
 MIN_EXPLAINED = 0.02
 CONFOUND_CORR = 0.98
 PARSIMONY = 0.9
@@ -86,10 +91,11 @@ class Score:
     t: float
     explained: float
     background_consistent: bool = False  # offsets no larger than the background's own noise
+    p: float = 1.0  # one-sided signed-rank p-value of the normalised χ² decreases
 
     @property
     def significant(self) -> bool:
-        return (self.t > T_SIGNIFICANT and self.explained >= MIN_EXPLAINED
+        return (self.p < P_SIGNIFICANT and self.explained >= MIN_EXPLAINED
                 and not self.background_consistent)
 
 
@@ -113,6 +119,11 @@ def cv_rms(models: list[Physics], d: DiagnosisData) -> float:
 
 
 def _chi_per_config(models: list[Physics], d: DiagnosisData) -> np.ndarray:
+    """Held-out χ² of each configuration: under its full covariance where the floor has a
+    tracker term (the pose error, shared by the configuration's readings, then counts in its
+    three directions only, not in every reading), else whitened by the floor."""
+    if d.pose_G is not None:
+        return d.chi2_full(_cv(models, d, lambda m, idx: _raw_residual(m, d, idx)))[0]
     return _cv(models, d, lambda m, idx: np.sum(residual(m, d, idx) ** 2, axis=(1, 2)))
 
 
@@ -136,34 +147,132 @@ def _background_consistent(effect: str, fits: list[Physics], d: DiagnosisData) -
     return float(np.mean(vals)) < chi2.ppf(0.999, dof)
 
 
+def signed_rank_p(u: np.ndarray) -> float:
+    """One-sided Wilcoxon signed-rank p-value of median(u) > 0 (zeros dropped)."""
+    from scipy.stats import wilcoxon
+
+    u = np.asarray(u, float)
+    u = u[np.isfinite(u) & (u != 0)]
+    if u.size < 2:
+        return 1.0
+    return float(wilcoxon(u, alternative="greater").pvalue)
+
+
 def score(current: list[Physics], selected: list[str], effect: str, d: DiagnosisData) -> Score:
     fits = [fit(cur, selected + [effect], d, train).physics for cur, (train, _) in zip(current, d.folds)]
-    dchi = _chi_per_config(current, d) - _chi_per_config(fits, d)
+    chi_before = _chi_per_config(current, d)
+    dchi = chi_before - _chi_per_config(fits, d)
+    # each configuration's decrease as a fraction of its own χ²: a few near-field
+    # configurations with large χ² weigh as much as any other in the rank test
+    p = signed_rank_p(dchi / np.maximum(chi_before, 1e-300))
     n = dchi.size
     sd = float(np.std(dchi, ddof=1)) if n > 1 else math.inf
     t = float(np.mean(dchi) / (sd / math.sqrt(n))) if sd > 0 else (math.inf if np.mean(dchi) > 0 else 0.0)
     rb, ra = cv_rms(current, d), cv_rms(fits, d)
-    floor = d.floor_rms()
+    # the excess over the floor; where the floor's tracker term is estimated from this very
+    # residual, over the sensor noise alone (the estimated term follows what is unexplained)
+    floor = d.noise_floor_rms() if d.tracker_source == "estimated" else d.floor_rms()
     excess = rb**2 - floor**2
     explained = float((rb**2 - ra**2) / excess) if excess > 0 else 0.0
     k = int(fits[0].params[effect].size)
     return Score(effect, fits, k, rb, ra, float(np.mean(dchi)), t, explained,
-                 _background_consistent(effect, fits, d))
+                 _background_consistent(effect, fits, d), p)
+
+
+@dataclass
+class Selection:
+    corr: dict
+    confounded: dict
+    single: dict
+    selected: list
+    current: list
+    steps: list
+
+
+def _select(d: DiagnosisData, base: Physics, usable: list[str], say, at_floor: bool = True) -> Selection:
+    """Confounding, each effect alone, and the greedy forward selection on ``d``'s floor.
+    ``at_floor``: stop when the held-out residual is within :data:`AT_FLOOR` of the floor
+    (not while the floor's tracker term is being estimated from that residual)."""
+    allc = np.arange(d.n_configs)
+    bases = [base] * len(d.folds)
+    floor = d.floor_rms()
+    say("how the effects overlap")
+    spaces = {e: column_space(base, e, d, allc) for e in usable}
+    corr = {(a, b): max_canonical_correlation(spaces[a], spaces[b])
+            for i, a in enumerate(usable) for b in usable[i + 1:]}
+
+    def c(a, b):
+        return corr.get((a, b), corr.get((b, a), 0.0))
+
+    confounded = {e: [o for o in usable if o != e and c(e, o) >= CONFOUND_CORR] for e in usable}
+
+    # each effect alone on top of the dipole
+    single: dict[str, Score] = {}
+    for e in usable:
+        say(f"fitting {e}")
+        single[e] = score(bases, [], e, d)
+
+    # greedy forward selection
+    selected: list[str] = []
+    current = bases
+    steps = []
+    rms_now = cv_rms(bases, d)
+    scores = dict(single)
+    for step in range(MAX_STEPS):
+        if at_floor and rms_now <= AT_FLOOR * floor:
+            break
+        if step:
+            scores = {}
+            for e in usable:
+                if e not in selected:
+                    say(f"step {step + 1}: fitting {e} with {', '.join(selected)}")
+                    scores[e] = score(current, selected, e, d)
+        sig = [s for s in scores.values() if s.significant]
+        if not sig:
+            break
+        best = max(sig, key=lambda s: s.mean_dchi)
+        group = [s for s in sig if (s is best or c(best.name, s.name) >= CONFOUND_CORR)
+                 and s.mean_dchi >= PARSIMONY * best.mean_dchi]
+        choice = min(group, key=lambda s: (s.n_params, -s.mean_dchi))
+        selected.append(choice.name)
+        current = choice.physics
+        rms_now = choice.rms_after_T
+        steps.append({"physics": current,  # pose errors by pose_errors_of_steps, once selection is done
+
+            "step": step + 1, "added": choice.name,
+            "chosen_over": [s.name for s in group if s is not choice],
+            "t": choice.t, "p": choice.p, "explained_fraction": choice.explained,
+            "heldout_rms_before_T": choice.rms_before_T, "heldout_rms_after_T": choice.rms_after_T,
+            "candidates": {s.name: {"t": s.t, "p": s.p, "explained_fraction": s.explained,
+                                    "heldout_rms_after_T": s.rms_after_T,
+                                    "significant": s.significant} for s in scores.values()},
+        })
+
+    return Selection(corr, confounded, single, selected, current, steps)
+
+
+def pose_errors_of_steps(steps: list[dict], d: DiagnosisData) -> list[dict]:
+    """The steps of a selection with their LM pose errors (each step's fold physics)."""
+    out = []
+    for st in steps:
+        st = dict(st)
+        pe = pose_errors(st.pop("physics"), d)
+        st["pose_error_after_mm"] = _stats(pe["pos_mm"])
+        st["orientation_error_after_deg"] = _stats(pe["ori_deg"])
+        out.append(st)
+    return out
 
 
 def pose_errors(models: list[Physics] | None, d: DiagnosisData) -> dict:
     """LM over every configuration, each with its fold's physics (None: the plain dipole),
     scored against the ground truth corrected by the fitted registration effects."""
-    ds = d.ds
     if models is None:
-        res = lm.solve(DipoleModel.for_magnet(ds.array, ds.magnet), d.B, valid=d.w > 0)
-        est, gt = res.pose, d.pose
+        est, gt = d.localize(None, np.arange(d.n_configs)), d.pose
     else:
         est = np.empty((d.n_configs, 6))
         gt = np.empty((d.n_configs, 6))
         for m, (_, idx) in zip(models, d.folds):
-            res = lm.solve(m.for_localization(), d.B[idx], valid=d.w[idx] > 0)
-            est[idx] = res.pose
+            est[idx] = d.localize(m, idx)
             gt[idx] = m.magnet_pose(d.pose[idx], d.ctx.take(idx))
     return {"pos_mm": position_error(est, gt) * 1e3, "ori_deg": orientation_error_deg(est, gt), "pose": est}
 
@@ -234,89 +343,77 @@ class DiagnosisResult:
 
 def diagnose(ds: Dataset, *, folds: int = 3, seed: int = 0,
              candidates: tuple[str, ...] = EFFECTS,
-             progress: Callable[[str], None] | None = None) -> DiagnosisResult:
-    say = progress or (lambda s: None)
-    d = prepare(ds, folds=folds, seed=seed)
-    allc = np.arange(d.n_configs)
+             progress: Callable[[str], None] | None = None, tracker_sigma_m: float | None = None,
+             tracker_source: str = "option") -> DiagnosisResult:
+    """Diagnose ``ds``; ``tracker_sigma_m`` (from ``tracker_source``, "option" or "bench"): the
+    tracker's position error per axis, else the file's pose_std, else estimated."""
+    d = prepare(ds, folds=folds, seed=seed, tracker_sigma_m=tracker_sigma_m, tracker_source=tracker_source)
     base = Physics(ds.array, ds.magnet, {}, ds.array.full_scale_T, d.ctx.body_R is not None,
                    background_reading=ds.background_mean())
+    return diagnose_data(d, base, seed=seed, candidates=candidates, progress=progress)
+
+
+def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
+                  candidates: tuple[str, ...] = EFFECTS,
+                  progress: Callable[[str], None] | None = None) -> DiagnosisResult:
+    """The diagnosis of prepared data ``d`` from the plain model ``base`` (several runs:
+    :mod:`calib.diagnosis.runs` gives both)."""
+    say = progress or (lambda s: None)
+    ds = d.ds
+    allc = np.arange(d.n_configs)
     bases = [base] * len(d.folds)
-    floor = d.floor_rms()
     say("where the gap lies")
-    gap_where = where(base, d)
     before = pose_errors(None, d)
 
     usable, skipped = [], {}
     for e in candidates:
         why = applicable(e, d)
         (skipped.__setitem__(e, why) if why else usable.append(e))
-    say("how the effects overlap")
-    spaces = {e: column_space(base, e, d, allc) for e in usable}
-    corr = {(a, b): max_canonical_correlation(spaces[a], spaces[b])
-            for i, a in enumerate(usable) for b in usable[i + 1:]}
-
-    def c(a, b):
-        return corr.get((a, b), corr.get((b, a), 0.0))
-
-    confounded = {e: [o for o in usable if o != e and c(e, o) >= CONFOUND_CORR] for e in usable}
-
-    # each effect alone on top of the dipole
-    single: dict[str, Score] = {}
-    for e in usable:
-        say(f"fitting {e}")
-        single[e] = score(bases, [], e, d)
-
-    # greedy forward selection
-    selected: list[str] = []
-    current = bases
-    steps = []
-    rms_now = cv_rms(bases, d)
-    scores = dict(single)
-    for step in range(MAX_STEPS):
-        if rms_now <= AT_FLOOR * floor:
-            break
-        if step:
-            scores = {}
-            for e in usable:
-                if e not in selected:
-                    say(f"step {step + 1}: fitting {e} with {', '.join(selected)}")
-                    scores[e] = score(current, selected, e, d)
-        sig = [s for s in scores.values() if s.significant]
-        if not sig:
-            break
-        best = max(sig, key=lambda s: s.mean_dchi)
-        group = [s for s in sig if (s is best or c(best.name, s.name) >= CONFOUND_CORR)
-                 and s.mean_dchi >= PARSIMONY * best.mean_dchi]
-        choice = min(group, key=lambda s: (s.n_params, -s.mean_dchi))
-        selected.append(choice.name)
-        current = choice.physics
-        rms_now = choice.rms_after_T
-        pe = pose_errors(current, d)
-        steps.append({
-            "step": step + 1, "added": choice.name,
-            "chosen_over": [s.name for s in group if s is not choice],
-            "t": choice.t, "explained_fraction": choice.explained,
-            "heldout_rms_before_T": choice.rms_before_T, "heldout_rms_after_T": choice.rms_after_T,
-            "pose_error_after_mm": _stats(pe["pos_mm"]), "orientation_error_after_deg": _stats(pe["ori_deg"]),
-            "candidates": {s.name: {"t": s.t, "explained_fraction": s.explained,
-                                    "heldout_rms_after_T": s.rms_after_T,
-                                    "significant": s.significant} for s in scores.values()},
-        })
+    estimates: list[float] = []
+    if d.tracker_source == "estimated":
+        # the first pass without a tracker term; then σ_t from the held-out residual of the
+        # selected physics, and the selection again with it, until σ_t settles
+        for _ in range(TRACKER_PASSES):
+            sel = _select(d, base, usable, say, at_floor=False)
+            s_t = estimate_tracker_sigma(_cv(sel.current, d, lambda m, idx: _raw_residual(m, d, idx)), d)
+            estimates.append(s_t)
+            if d.tracker_sigma_m is not None and abs(s_t - d.tracker_sigma_m) <= TRACKER_SETTLED * d.tracker_sigma_m:
+                break
+            say(f"tracker error estimated: {s_t * 1e3:.3f} mm")
+            d = d.with_tracker_sigma(s_t)
+        else:
+            sel = _select(d, base, usable, say, at_floor=False)
+        d.notes.append(f"no pose_std: the tracker's position error is estimated from the data, "
+                       f"{d.tracker_sigma_m * 1e3:.3g} mm per axis (passes: "
+                       f"{', '.join(f'{x * 1e3:.3g}' for x in estimates)} mm)")
+    else:
+        sel = _select(d, base, usable, say)
+    corr, confounded, single, selected, current = (
+        sel.corr, sel.confounded, sel.single, sel.selected, sel.current)
+    steps = pose_errors_of_steps(sel.steps, d)
+    floor = d.floor_rms()
+    gap_where = where(base, d)
 
     say("refitting the selected effects on every configuration")
     final = fit(base, selected, d, allc).physics if selected else base
     after = pose_errors(current if selected else None, d)
     rms_before = cv_rms(bases, d)
     rms_after = cv_rms(current, d)
-    # what is left: is it still above the floor? (per-configuration χ² per reading vs 1)
-    r = _cv(current, d, lambda m, idx: residual(m, d, idx))
+    # what is left: is it still above the floor? Each configuration's χ² under its full
+    # covariance (the pose error shared by its readings) per reading, against 1: a one-sided
+    # signed-rank test over configurations, and more than UNEXPLAINED_RATIO × the floor
+    r_raw = _cv(current, d, lambda m, idx: _raw_residual(m, d, idx))
     used = d.w > 0
-    per_c = np.sum(r**2, axis=(1, 2)) / np.maximum(used.sum(axis=(1, 2)), 1)
+    chi_full, k_used = d.chi2_full(r_raw)
+    per_c = chi_full / np.maximum(k_used, 1)
     n = per_c.size
     t_left = float((per_c.mean() - 1.0) / (per_c.std(ddof=1) / math.sqrt(n))) if n > 1 and per_c.std() > 0 else 0.0
+    p_left = signed_rank_p(per_c - 1.0)
     ratio = rms_after / floor if floor > 0 else math.inf
     left_where = where_cv(current, d)
-    left_sig = bool(t_left > T_SIGNIFICANT and ratio > UNEXPLAINED_RATIO)
+    left_sig = bool(p_left < P_SIGNIFICANT and ratio > UNEXPLAINED_RATIO)
+    part_noise = float(np.sqrt(np.mean(d.sigma_noise[used] ** 2)))
+    part_pose = float(np.sqrt(np.mean(d.sigma_pose[used] ** 2)))
     worst = np.argsort(left_where["per_sensor_rms_T"])[::-1][:3]
 
     effects_out = []
@@ -330,7 +427,7 @@ def diagnose(ds: Dataset, *, folds: int = 3, seed: int = 0,
         s = single[e]
         one = fit(base, [e], d, allc).physics.params[e]
         effects_out.append({
-            "name": e, "applicable": True, "significant": s.significant, "t": s.t,
+            "name": e, "applicable": True, "significant": s.significant, "t": s.t, "p": s.p,
             "n_params": s.n_params, "explained_fraction": s.explained,
             "heldout_rms_before_T": s.rms_before_T, "heldout_rms_after_T": s.rms_after_T,
             "params": _params_summary(e, one),
@@ -345,9 +442,14 @@ def diagnose(ds: Dataset, *, folds: int = 3, seed: int = 0,
         "n_configs": d.n_configs, "folds": len(d.folds), "n_heldout": d.n_configs,
         "noise_floor_T": floor,
         "noise_measured": d.noise_measured,
-        "floor_parts_T": {
-            "sensor_noise": float(np.sqrt(np.mean(d.sigma_noise[used] ** 2))),
-            "tracker_pose": float(np.sqrt(np.mean(d.sigma_pose[used] ** 2))),
+        "floor_parts_T": {"sensor_noise": part_noise, "tracker_pose": part_pose},
+        "tracker_sigma_m": {
+            "value": d.tracker_sigma_m, "source": d.tracker_source,
+            "estimates": estimates,
+            "about": {"file": "the file's /configs/pose_std, per configuration (value: null)",
+                      "option": "calib diagnose --tracker-sigma-mm", "bench": "the bench file's [tracker] sigma_m",
+                      "estimated": "maximum likelihood from the held-out residual after the selected "
+                                   "effects (docs/diagnosis.md)"}[d.tracker_source],
         },
         "selected": selected,
         "steps": steps,
@@ -361,7 +463,12 @@ def diagnose(ds: Dataset, *, folds: int = 3, seed: int = 0,
             "registration_corrected": [e for e in selected if e in REGISTRATION_EFFECTS],
         },
         "unexplained": {
-            "significant": left_sig, "ratio_to_floor": ratio, "t": t_left,
+            "significant": left_sig, "ratio_to_floor": ratio, "t": t_left, "p": p_left,
+            "chi2_per_reading": float(chi_full.sum() / max(int(k_used.sum()), 1)),
+            # the held-out residual's mean square, split into what the floor explains (the
+            # sensor noise, the tracker) and the excess over it
+            "attributed_T": {"sensor_noise": part_noise, "tracker_pose": part_pose,
+                             "excess": float(math.sqrt(max(rms_after**2 - floor**2, 0.0)))},
             "where": {"worst_sensors": [int(i) for i in worst],
                       "per_sensor_rms_T": left_where["per_sensor_rms_T"],
                       "per_axis_rms_T": left_where["per_axis_rms_T"],
@@ -371,9 +478,16 @@ def diagnose(ds: Dataset, *, folds: int = 3, seed: int = 0,
         "where": {k: v for k, v in gap_where.items() if not k.startswith("per_config")},
         "confounding": {f"{a}~{b}": v for (a, b), v in corr.items() if v >= 0.5},
         "notes": d.notes,
-        "method": {"significance": f"{len(d.folds)}-fold cross-validated likelihood ratio: one-sided "
-                                   "t-test over held-out configurations of the χ² decrease, "
-                                   f"t > {T_SIGNIFICANT}, and explained fraction ≥ {MIN_EXPLAINED}",
+        "method": {"significance": f"{len(d.folds)}-fold cross-validated likelihood ratio: each held-out "
+                                   "configuration's χ² decrease (under its full covariance: sensor noise and the tracker's "
+                                   "error through the field gradient) as a fraction of its own χ² before, "
+                                   "one-sided Wilcoxon signed-rank test over configurations, "
+                                   f"p < {P_SIGNIFICANT:g}, and explained fraction ≥ {MIN_EXPLAINED}",
+                   "unexplained": "each held-out configuration's χ² under its full covariance (sensor noise "
+                                  "and the tracker's error through the field gradient) per reading, "
+                                  f"one-sided signed-rank test of > 1 at p < {P_SIGNIFICANT:g}, and a held-out "
+                                  f"residual above {UNEXPLAINED_RATIO}× the floor",
+                   "p_significant": P_SIGNIFICANT,
                    "confounded_if_canonical_correlation_at_least": CONFOUND_CORR,
                    "folds": len(d.folds), "seed": seed},
     }

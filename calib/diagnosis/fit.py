@@ -60,12 +60,13 @@ def _ferro_seed(d: DiagnosisData, base: Physics, idx: np.ndarray) -> np.ndarray:
     xs = np.linspace(-2.0 * half, 2.0 * half, 9)
     zs = np.array([-0.5, -0.2, 0.2]) * half
     grid = np.stack(np.meshgrid(xs, xs, zs, indexing="ij"), -1).reshape(-1, 3)
-    r = base.predict(d.pose[idx], d.ctx.take(idx)) - d.B[idx]
+    b0 = base.predict(d.pose[idx], d.ctx.take(idx))
+    r = b0 - d.B[idx]
     w = d.w[idx]
     best, best_x = 0.0, np.r_[grid[0], math.log(1e-7)]
     for q in grid:
         trial = base.with_params({**base.params, "ferromagnetic": np.r_[q, 0.0]})  # v = 1 m³
-        g = trial.predict(d.pose[idx], d.ctx.take(idx)) - base.predict(d.pose[idx], d.ctx.take(idx))
+        g = trial.predict(d.pose[idx], d.ctx.take(idx)) - b0
         a = np.sum(w**2 * g * g)
         if a <= 0:
             continue
@@ -85,28 +86,33 @@ class Fit:
     iterations: int
 
 
-def jacobian(phys: Physics, effect: str, d: DiagnosisData, idx: np.ndarray) -> np.ndarray:
-    """∂ readings / ∂ block: (len(idx)·N·3, k), whitened."""
-    x0 = phys.params[effect]
-    k = x0.size
-    N = d.ds.array.n
+def sensor_columns(phys: Physics, effect: str, d: DiagnosisData, idx: np.ndarray) -> np.ndarray:
+    """A per-sensor block's whitened Jacobian, compactly: (len(idx), N, 3, 3), [c, i, b, a] =
+    ∂ reading (c, i, b) / ∂ parameter (i, a) — sensor i's parameters move only its readings."""
+    x0 = phys.params[effect].reshape(-1, 3)
     ctx = d.ctx.take(idx)
     poses = d.pose[idx]
-    h = np.broadcast_to(np.asarray(FD_STEP.get(effect, 1e-6), float), (3,) if effect in PER_SENSOR else (k,))
+    h = np.broadcast_to(np.asarray(FD_STEP.get(effect, 1e-6), float), (3,))
     w = d.w[idx]
-    rows = len(idx) * N * 3
-    J = np.zeros((rows, k))
-    if effect in PER_SENSOR:
-        for a in range(3):
-            xp, xm = x0.copy().reshape(N, 3), x0.copy().reshape(N, 3)
-            xp[:, a] += h[a]
-            xm[:, a] -= h[a]
-            dp = phys.with_params({**phys.params, effect: xp.reshape(-1)}).predict(poses, ctx)
-            dm = phys.with_params({**phys.params, effect: xm.reshape(-1)}).predict(poses, ctx)
-            col = ((dp - dm) / (2 * h[a]) * w).reshape(len(idx), N, 3)
-            for i in range(N):
-                J[:, 3 * i + a] = _place(col, i, len(idx), N)
-        return J
+    out = np.empty(w.shape + (3,))
+    for a in range(3):
+        xp, xm = x0.copy(), x0.copy()
+        xp[:, a] += h[a]
+        xm[:, a] -= h[a]
+        dp = phys.with_params({**phys.params, effect: xp.reshape(-1)}).predict(poses, ctx)
+        dm = phys.with_params({**phys.params, effect: xm.reshape(-1)}).predict(poses, ctx)
+        out[..., a] = (dp - dm) / (2 * h[a]) * w
+    return out
+
+
+def _global_columns(phys: Physics, effect: str, d: DiagnosisData, idx: np.ndarray) -> np.ndarray:
+    x0 = phys.params[effect]
+    k = x0.size
+    ctx = d.ctx.take(idx)
+    poses = d.pose[idx]
+    h = np.broadcast_to(np.asarray(FD_STEP.get(effect, 1e-6), float), (k,))
+    w = d.w[idx]
+    J = np.zeros((w.size, k))
     for j in range(k):
         xp, xm = x0.copy(), x0.copy()
         xp[j] += h[j]
@@ -117,10 +123,49 @@ def jacobian(phys: Physics, effect: str, d: DiagnosisData, idx: np.ndarray) -> n
     return J
 
 
-def _place(col: np.ndarray, i: int, C: int, N: int) -> np.ndarray:
-    out = np.zeros((C, N, 3))
-    out[:, i] = col[:, i]
-    return out.reshape(-1)
+def jacobian(phys: Physics, effect: str, d: DiagnosisData, idx: np.ndarray) -> np.ndarray:
+    """∂ readings / ∂ block: (len(idx)·N·3, k), whitened."""
+    if effect not in PER_SENSOR:
+        return _global_columns(phys, effect, d, idx)
+    N = d.ds.array.n
+    Jc = sensor_columns(phys, effect, d, idx)
+    J = np.zeros((len(idx) * N * 3, 3 * N))
+    on = np.arange(N)
+    J.reshape(len(idx), N, 3, N, 3)[:, on, :, on, :] = Jc.transpose(1, 0, 2, 3)
+    return J
+
+
+def normal_equations(phys: Physics, free: list[str], d: DiagnosisData, idx: np.ndarray,
+                     r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """JᵀJ and Jᵀr of the whitened Jacobian of the blocks ``free`` (in that order) at the
+    whitened residual r, without forming the per-sensor blocks densely: their products are
+    taken sensor by sensor (:func:`sensor_columns`), N × fewer operations than the dense
+    product, which otherwise dominates the fit on 15 000 readings and 200 parameters."""
+    C, N = len(idx), d.ds.array.n
+    sizes = [phys.params[e].size for e in free]
+    offsets = np.cumsum([0] + sizes)[:-1]
+    K = int(sum(sizes))
+    A, g = np.zeros((K, K)), np.zeros(K)
+    r = r.reshape(-1)
+    glob = [(o, k, e) for e, o, k in zip(free, offsets, sizes) if e not in PER_SENSOR]
+    per = [(o, e) for e, o in zip(free, offsets) if e in PER_SENSOR]
+    Jg = gi = None
+    if glob:
+        Jg = np.concatenate([_global_columns(phys, e, d, idx) for _, _, e in glob], axis=1)
+        gi = np.concatenate([np.arange(o, o + k) for o, k, _ in glob])
+        A[np.ix_(gi, gi)] = Jg.T @ Jg
+        g[gi] = Jg.T @ r
+    if per:
+        Jp = np.concatenate([sensor_columns(phys, e, d, idx) for _, e in per], axis=3)  # (C, N, 3, m)
+        # cols[i, j]: the dense column of the j-th per-sensor parameter of sensor i
+        cols = np.stack([np.concatenate([o + 3 * i + np.arange(3) for o, _ in per]) for i in range(N)])
+        A[cols[:, :, None], cols[:, None, :]] = np.einsum("cnbk,cnbl->nkl", Jp, Jp)
+        g[cols] = np.einsum("cnbk,cnb->nk", Jp, r.reshape(C, N, 3))
+        if glob:
+            Agp = np.einsum("cnbg,cnbk->ngk", Jg.reshape(C, N, 3, -1), Jp)  # (N, g, m)
+            A[gi[None, :, None], cols[:, None, :]] = Agp
+            A[cols[:, :, None], gi[None, None, :]] = Agp.transpose(0, 2, 1)
+    return A, g
 
 
 def residual(phys: Physics, d: DiagnosisData, idx: np.ndarray) -> np.ndarray:
@@ -144,9 +189,7 @@ def fit(base: Physics, effects: list[str], d: DiagnosisData, idx: np.ndarray,
     lam = 1e-6
     it = 0
     for it in range(1, max_iter + 1):
-        J = np.concatenate([jacobian(phys, e, d, idx) for e in free], axis=1)
-        A = J.T @ J
-        g = J.T @ r
+        A, g = normal_equations(phys, free, d, idx, r)
         D = np.maximum(np.diag(A), 1e-30)
         improved = False
         for _ in range(8):

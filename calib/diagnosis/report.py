@@ -117,6 +117,81 @@ def figures(res: DiagnosisResult) -> dict[str, str]:
     return out
 
 
+def floor_sentence(rep: dict) -> str:
+    """What the floor is made of, and which parts were measured, assumed or estimated."""
+    parts = rep["floor_parts_T"]
+    tr = rep.get("tracker_sigma_m") or {"source": "file", "value": None}
+    noise = (f"sensor noise {parts['sensor_noise'] * 1e6:.3g} µT per burst mean, measured from the scatter within bursts"
+             if rep["noise_measured"] else
+             f"sensor noise {parts['sensor_noise'] * 1e6:.3g} µT per reading, assumed from the sensor model "
+             "(one reading per configuration: the scatter cannot be measured)")
+    how = {"file": "from the file's /configs/pose_std",
+           "option": "as given by --tracker-sigma-mm",
+           "bench": "from the bench file's [tracker] sigma_m",
+           "estimated": "estimated from the data (the file does not say it)"}[tr["source"]]
+    sig = f" ({tr['value'] * 1e3:.3g} mm per axis)" if tr.get("value") is not None else ""
+    return (f"The noise floor ({rep['noise_floor_T'] * 1e6:.3g} µT RMS): {noise}; and the tracker's pose "
+            f"error{sig}, {how}, through the field gradient: {parts['tracker_pose'] * 1e6:.3g} µT RMS.")
+
+
+def verdict_lines(rep: dict) -> tuple[str, str]:
+    """The verdict and what is left, never at odds with each other."""
+    un = rep["unexplained"]
+    ratio = un["ratio_to_floor"]
+    if rep["selected"]:
+        verdict = "selected, in order: " + ", ".join(rep["selected"])
+    elif un["significant"]:
+        verdict = (f"no catalog effect is significant, but the residual is {ratio:.3g}× the noise floor and "
+                   "significantly above it")
+    else:
+        verdict = "nothing significant: the data agree with the point dipole within the noise floor"
+    if un["significant"]:
+        left = (f"<b>still significant</b> ({ratio:.3g}× the floor) — an effect outside the catalog, or "
+                "one it cannot separate")
+    else:
+        tr = rep["floor_parts_T"]["tracker_pose"]
+        share = (tr**2 / rep["noise_floor_T"] ** 2) if rep["noise_floor_T"] > 0 else 0.0
+        left = (f"not significant ({ratio:.3g}× the floor): the residual is at the floor"
+                + (f", {share * 100:.0f} % of whose variance is the tracker's pose error" if share >= 0.05 else ""))
+    return verdict, left
+
+
+def scope_paragraph(rep: dict) -> str:
+    """What was diagnosed and how it was scored: one dataset by K folds of configurations,
+    or several runs by leaving one run out."""
+    e = html.escape
+    if rep.get("runs"):
+        names = ", ".join(f"<code>{e(str(r['dataset']))}</code>" for r in rep["runs"])
+        return (f"<p>{len(rep['runs'])} runs of one bench ({names}): {rep['n_configs']} configurations in all, "
+                "fitted jointly (one set of parameters; each run on its own surveyed array) and scored by "
+                "leaving one run out: every run is predicted by the physics fitted on the others.</p>")
+    return (f"<p>Dataset <code>{e(str(rep['dataset']))}</code>: {rep['n_configs']} configurations, scored by "
+            f"{rep['folds']}-fold cross-validation (split by configuration: every configuration is held out "
+            "once, never a burst split).</p>")
+
+
+def runs_section(rep: dict) -> str:
+    """The per-run table of a joint diagnosis ('' for one dataset)."""
+    if not rep.get("runs"):
+        return ""
+    e = html.escape
+    u = lambda t: f"{t * 1e6:.3g}"  # noqa: E731 - µT display
+    moved = rep.get("survey_change_from_run_1_m") or [0.0] * len(rep["runs"])
+    rows = "".join(
+        f"<tr><td>{r['run']}</td><td><code>{e(str(r['dataset']))}</code></td><td>{r['n_configs']}</td>"
+        f"<td>{mv * 1e3:.2f}</td><td>{u(r['heldout_rms_before_T'])} → {u(r['heldout_rms_after_T'])}</td>"
+        f"<td>{u(r['noise_floor_T'])}</td>"
+        f"<td>{r['pose_error_before_mm']['mean']:.3f} → {r['pose_error_after_mm']['mean']:.3f}</td>"
+        f"<td>{r['orientation_error_before_deg']['mean']:.2f} → {r['orientation_error_after_deg']['mean']:.2f}</td></tr>"
+        for r, mv in zip(rep["runs"], moved))
+    return ("<h2>Each run withheld</h2><p>Each run predicted by the physics selected and fitted on the other "
+            "runs (before: the point dipole). Position and orientation: dipole-LM (before) and LM on that "
+            "physics (after), mean over the run's configurations.</p>"
+            "<table><tr><th>run</th><th>dataset</th><th>configurations</th><th>survey moved vs run 1 (mm)</th>"
+            "<th>held-out RMS (µT)</th><th>floor (µT)</th><th>position error (mm)</th><th>orientation (°)</th></tr>"
+            f"{rows}</table>")
+
+
 def render(res: DiagnosisResult) -> str:
     rep = res.report
     figs = figures(res)
@@ -133,11 +208,11 @@ def render(res: DiagnosisResult) -> str:
         conf = ", ".join(eff["confounded_with"]) or "—"
         rows.append(
             f"<tr class='{'sel' if eff['selected'] else ''}'><td>{e(eff['name'])}</td>"
-            f"<td>{'yes' if eff['significant'] else 'no'}</td><td>{eff['t']:.1f}</td>"
+            f"<td>{'yes' if eff['significant'] else 'no'}</td><td>{eff['p']:.1g}</td>"
             f"<td>{eff['explained_fraction'] * 100:.1f} %</td><td>{u(eff['heldout_rms_before_T'])}</td>"
             f"<td>{u(eff['heldout_rms_after_T'])}</td><td>{e(conf)}</td></tr>")
     steps = "".join(
-        f"<tr><td>{s['step']}</td><td>{e(s['added'])}</td><td>{s['t']:.1f}</td>"
+        f"<tr><td>{s['step']}</td><td>{e(s['added'])}</td><td>{s['p']:.1g}</td>"
         f"<td>{u(s['heldout_rms_after_T'])}</td><td>{s['pose_error_after_mm']['mean']:.3f}</td>"
         f"<td>{e(', '.join(s['chosen_over']) or '—')}</td></tr>" for s in rep["steps"])
     notes = "".join(f"<li>{e(n)}</li>" for n in rep["notes"])
@@ -145,10 +220,7 @@ def render(res: DiagnosisResult) -> str:
         f"<li><b>{e(eff['name'])}</b> ~ <b>{e(o)}</b>: {e(h)}</li>"
         for eff in rep["effects"] if eff.get("applicable") for o, h in eff.get("separate_by", {}).items()
         if eff["name"] < o)
-    verdict = ("nothing significant: the data agree with the point dipole within the noise floor"
-               if not rep["selected"] else "selected, in order: " + ", ".join(rep["selected"]))
-    left = ("<b>still significant</b> — an effect outside the catalog, or one it cannot separate"
-            if un["significant"] else "not significant: the residual is at the floor")
+    verdict, left = verdict_lines(rep)
     img = lambda k, alt: f"<img src='{figs[k]}' alt='{alt}'>" if k in figs else ""  # noqa: E731
     return f"""<!doctype html><html><head><meta charset="utf-8">
 <title>Sim-to-real diagnosis — {e(str(rep['dataset']))}</title>
@@ -157,9 +229,7 @@ table{{border-collapse:collapse;margin:.6em 0}}td,th{{border:1px solid #ccc;padd
 td:first-child,th:first-child{{text-align:left}}tr.sel{{background:#e8f4e8}}tr.na{{color:#888}}
 img{{max-width:100%}}.big{{font-size:1.15em}}</style></head><body>
 <h1>Sim-to-real diagnosis</h1>
-<p>Dataset <code>{e(str(rep['dataset']))}</code>: {rep['n_configs']} configurations, scored by
-{rep['folds']}-fold cross-validation (split by configuration: every configuration is held out once,
-never a burst split).</p>
+{scope_paragraph(rep)}
 <p class="big"><b>Verdict:</b> {e(verdict)}.<br>
 Held-out residual RMS {u(fin['heldout_rms_before_T'])} µT → {u(fin['heldout_rms_after_T'])} µT
 (noise floor {u(rep['noise_floor_T'])} µT, ratio {un['ratio_to_floor']:.2f});
@@ -167,22 +237,24 @@ position error {fin['pose_error_before_mm']['mean']:.3f} ± {fin['pose_error_bef
 {fin['pose_error_after_mm']['mean']:.3f} ± {fin['pose_error_after_mm']['std']:.3f} mm;
 orientation {fin['orientation_error_before_deg']['mean']:.2f}° → {fin['orientation_error_after_deg']['mean']:.2f}°.
 What is left: {left}.</p>
+{runs_section(rep)}
 <h2>1. Where the gap lies</h2>
-<p>The noise floor is measured: sensor noise of a burst mean {u(rep['floor_parts_T']['sensor_noise'])} µT and the
-tracker's pose uncertainty through the field gradient {u(rep['floor_parts_T']['tracker_pose'])} µT (RMS).</p>
+<p>{e(floor_sentence(rep))}</p>
 {img('sensors', 'residual per sensor')}
 {img('where', 'residual against height, lateral distance, axis and field')}
 <p>Point-dipole LM position error over the workspace:</p>{img('pose', 'pose error map')}
 <h2>2. Which effect causes it</h2>
 <p>Each effect fitted alone on the training configurations, scored on the held-out ones
-(t: one-sided t-statistic of the per-configuration χ² decrease; significant when t &gt; 3.5 and
-at least 2 % of the excess over the floor is explained).</p>
-<table><tr><th>effect</th><th>significant</th><th>t</th><th>explained</th><th>held-out RMS before (µT)</th>
+(t: the t-statistic of the per-configuration χ² decrease, for comparison; significant when the
+one-sided signed-rank test of each configuration's χ² decrease, as a fraction of its own χ²,
+gives p &lt; {rep['method'].get('p_significant', 1e-3):g} and at least 2 % of the excess over the
+floor is explained).</p>
+<table><tr><th>effect</th><th>significant</th><th>p</th><th>explained</th><th>held-out RMS before (µT)</th>
 <th>after (µT)</th><th>confounded with</th></tr>{''.join(rows)}</table>
 <p>Confounded effects and the measurements that would separate them:</p><ul>{hints or '<li>none</li>'}</ul>
 <h2>3. How far it shrinks</h2>
 {img('steps', 'greedy selection')}
-<table><tr><th>step</th><th>added</th><th>t</th><th>held-out RMS (µT)</th><th>position error (mm)</th>
+<table><tr><th>step</th><th>added</th><th>p</th><th>held-out RMS (µT)</th><th>position error (mm)</th>
 <th>preferred over (confounded)</th></tr>{steps or '<tr><td colspan=6>no effect selected</td></tr>'}</table>
 <p>The selected effects, refitted on every configuration, are in <code>physics.json</code>:
 <code>calib localize DATASET --physics physics.json</code> runs LM on the augmented model.

@@ -9,6 +9,13 @@ confound of them) and shrink the held-out residual to within 1.5× the floor. Ne
 cases: noise only must select nothing; an effect outside the catalog (a cross-axis
 non-linearity of the sensors) must be reported as significant and unexplained. Sizes are
 drawn from the case's seed, so no case is tuned to one value.
+
+Cases of the other kind of bench (``kind = "patch"``: procedures/bench/sim-patch16.toml and
+plans/patch-63.toml — a 4 × 4 patch, a solid cylinder 25–60 mm away, one reading per
+configuration, a tracker error of 0.21 mm per axis that the file does not declare) must
+also estimate the tracker's error within 30 %, leave a held-out residual within 1.3× of what
+the plant's true physics leaves (:func:`truth_residual_rms`), and report no unexplained
+remainder: what is left is the tracker's.
 """
 
 from __future__ import annotations
@@ -20,7 +27,8 @@ import numpy as np
 from pirnet.geometry import MagnetSpec
 
 from calib.config.bench import BenchConfig, load_bench
-from calib.config.plan import Plan, grid_plan_poses
+from calib.config.loader import PROCEDURES_DIR
+from calib.config.plan import Plan, grid_plan_poses, load_plan
 from calib.diagnosis.engine import diagnose
 from calib.sim.effects import FLOOR, catalog_effects, outside_catalog
 from calib.sim.plant import EffectConfig
@@ -28,6 +36,10 @@ from calib.sim.simulate import simulate_dataset
 
 BASE = FLOOR | {"background"}  # the geomagnetic field, removed by background captures
 PASS_FLOOR_RATIO = 1.5
+PASS_TRUTH_RATIO = 1.3  # patch cases: held-out residual / the true physics' residual
+PASS_TRACKER = 0.3  # patch cases: |σ_t estimated / σ_t true − 1|
+PATCH_BENCH = PROCEDURES_DIR / "bench" / "sim-patch16.toml"
+PATCH_PLAN = PROCEDURES_DIR / "plans" / "patch-63.toml"
 
 
 @dataclass
@@ -40,6 +52,7 @@ class Case:
     background: bool = True
     magnet: MagnetSpec | None = None
     z_range: tuple[float, float] = (0.06, 0.14)
+    kind: str = "bench"  # "bench": ours (bursts, pose_std recorded); "patch": the other kind
 
     @property
     def expect(self) -> tuple[str, ...]:
@@ -96,11 +109,22 @@ def cases(seed: int = 0, run_hours: float = 0.25) -> list[Case]:
               "temperature_drift": ramp()}),
         Case("outside the catalog: cross-axis non-linearity",
              {"cross_axis_nonlinearity": {"coefficient": _u(rng, 0.05, 0.15)}}),
+        # the other kind of bench: single readings, near field, undeclared tracker error
+        Case("patch: noise only", {}, kind="patch"),
+        Case("patch: sensor_gain", {"sensor_gain": {"sigma": _u(rng, 0.015, 0.03)}}, kind="patch"),
+        Case("patch: moment_scale", {"moment_scale": {"sigma": 0.0, "value": sign() * _u(rng, 0.02, 0.04)}},
+             kind="patch"),
     ]
     return out
 
 
 def _plan(case: Case, quick: bool) -> Plan:
+    if case.kind == "patch":
+        plan = load_plan(PATCH_PLAN)
+        if quick:  # 45 configurations: 3 × 3 positions at 5 heights
+            plan = replace(plan, poses=grid_plan_poses((-0.02, 0.02, 3), (-0.02, 0.02, 3), (0.025, 0.06, 5), 1,
+                                                       (30.0, 150.0), seed=63))
+        return plan
     n_xy = 5 if quick else 6
     poses = grid_plan_poses((-0.08, 0.08, n_xy), (-0.08, 0.08, n_xy), (*case.z_range, 4), 1 if quick else 2,
                             (30.0, 150.0), seed=11)
@@ -118,7 +142,7 @@ def _bench(case: Case, base: BenchConfig, seed: int) -> BenchConfig:
 def run_case(case: Case, tmp_dir, *, seed: int, quick: bool = False) -> dict:
     import os
 
-    cfg = _bench(case, load_bench(), seed)
+    cfg = _bench(case, load_bench(PATCH_BENCH) if case.kind == "patch" else load_bench(), seed)
     plan = _plan(case, quick)
     path = os.path.join(tmp_dir, f"case-{seed}.h5")
     simulate_dataset(path, cfg, plan, seed=seed, overwrite=True)
@@ -138,6 +162,11 @@ def run_case(case: Case, tmp_dir, *, seed: int, quick: bool = False) -> dict:
     allowed = set(case.expect) | set().union(*[conf.get(x, set()) for x in case.expect])
     spurious = [s for s in sel if s not in allowed]
     ratio = r["unexplained"]["ratio_to_floor"]
+    truth = truth_residual_rms(cfg, seed, res.data)
+    to_truth = r["final"]["heldout_rms_after_T"] / truth
+    trk_true = tracker_sigma_true(cfg)
+    trk = r["tracker_sigma_m"]["value"]
+    trk_err = abs(trk / trk_true - 1.0) if trk is not None and trk_true > 0 else None
     if case.unexplained:
         passed = bool(r["unexplained"]["significant"])
         verdict = "reported unexplained" if passed else "missed: not reported as unexplained"
@@ -150,11 +179,45 @@ def run_case(case: Case, tmp_dir, *, seed: int, quick: bool = False) -> dict:
                    "; ".join(x for x in [None if found else f"did not find {list(case.expect)}",
                                          f"spurious {spurious}" if spurious else None,
                                          f"residual {ratio:.2f}× floor" if ratio > PASS_FLOOR_RATIO else None] if x))
+    if case.kind == "patch":
+        extra = [f"tracker σ off by {trk_err * 100:.0f} %" if trk_err is None or trk_err > PASS_TRACKER else None,
+                 f"residual {to_truth:.2f}× the true physics'" if to_truth > PASS_TRUTH_RATIO else None,
+                 "remainder reported unexplained" if r["unexplained"]["significant"] else None]
+        extra = [x for x in extra if x]
+        if extra:
+            passed = False
+            verdict = "; ".join(([] if verdict in ("ok", "nothing selected") else [verdict]) + extra)
     return {"case": case.name, "expect": list(case.expect), "selected": sel, "passed": bool(passed),
             "ratio_to_floor": ratio, "unexplained_significant": r["unexplained"]["significant"],
+            "ratio_to_truth": to_truth, "kind": case.kind,
+            "tracker_sigma_m": trk, "tracker_sigma_true_m": trk_true, "tracker_source": r["tracker_sigma_m"]["source"],
             "pose_error_before_mm": r["final"]["pose_error_before_mm"]["mean"],
             "pose_error_after_mm": r["final"]["pose_error_after_mm"]["mean"],
             "sizes": case.plant, "verdict": verdict, "seed": seed}
+
+
+def tracker_sigma_true(cfg: BenchConfig) -> float:
+    """The simulated tracker's position error per axis of a recorded pose (m): its noise per
+    sample over √(the samples averaged), as :func:`calib.sim.simulate.simulate_dataset`
+    records it."""
+    return cfg.sim.tracker_noise_m / np.sqrt(2 * cfg.collect.tracker_window)
+
+
+def truth_residual_rms(cfg: BenchConfig, seed: int, d) -> float:
+    """RMS of what a perfect model leaves on the diagnosis data ``d`` of a dataset simulated
+    from ``cfg`` with ``seed``: the plant's true physics through the effects table
+    (:func:`calib.sim.effects.catalog_physics`) at the recorded poses, minus the burst
+    means — the sensor noise and the tracker's error. The background and the sensor offsets
+    are left out: the background capture removes them."""
+    from calib.sim.effects import catalog_physics
+    from calib.sim.plant import Plant
+
+    plant = Plant(cfg.array, cfg.magnet, cfg.sim.effects, seed=seed, range_gauss=cfg.range_gauss,
+                  tracker_to_array=cfg.registration.tracker_to_array)
+    truth = catalog_physics(plant)
+    truth = truth.with_params({k: v for k, v in truth.params.items() if k not in ("background", "sensor_offset")})
+    r = truth.predict(d.pose, d.ctx) - d.B
+    return float(np.sqrt(np.mean(r[d.w > 0] ** 2)))
 
 
 def run_self_test(*, seed: int = 0, quick: bool = False, only: list[str] | None = None,

@@ -107,6 +107,21 @@ def _tracked(rng, pose: np.ndarray, sigma_m: float, sigma_rad: float, n: int) ->
     return np.r_[p, u / np.linalg.norm(u)]
 
 
+def _tracked_body(quat_wxyz: np.ndarray, axis_nominal: np.ndarray, axis_tracked: np.ndarray) -> np.ndarray:
+    """The body's orientation as the same tracker sees it: turned by the rotation that takes
+    the nominal axis to the tracked one (the orientation error is one, in the pose and in
+    the body quaternion alike; a noise-free quaternion would let a model that takes its axis
+    from the body — magnetization_tilt — undo the tracker's error)."""
+    from pirnet.pose import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
+
+    c = np.cross(axis_nominal, axis_tracked)
+    s, co = np.linalg.norm(c), float(np.dot(axis_nominal, axis_tracked))
+    if s < 1e-15:
+        return np.asarray(quat_wxyz, float)
+    turn = rotvec_to_matrix(c / s * np.arctan2(s, co))
+    return np.asarray(matrix_to_quat(turn @ quat_to_matrix(np.asarray(quat_wxyz, float))), float)
+
+
 def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = False,
                      seed: int | None = None, overwrite: bool = False,
                      progress: Callable[[int, int], None] | None = None) -> str:
@@ -117,12 +132,17 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
     run = plant_run(cfg, plan, effects, seed, progress)
     rng = np.random.default_rng([seed, 8])
     n_trk = 2 * cfg.collect.tracker_window
+    # a tracker that does not record its scatter ([sim] record_pose_std = false): no
+    # /configs/pose_std, the error is in the poses all the same
+    record = cfg.sim.record_pose_std
     attrs = {"bench": f"{cfg.name} (calib simulate{', ideal' if ideal else ''})",
              "magnet_id": cfg.magnet_id, "array_id": cfg.array_id, "plan": plan.name,
-             "sim_seed": seed, "sim_effects": ",".join(sorted(effects.enabled)),
-             "pose_std_n_samples": n_trk}
+             "sim_seed": seed, "sim_effects": ",".join(sorted(effects.enabled))}
+    if record:
+        attrs["pose_std_n_samples"] = n_trk
     with DatasetWriter(out, array=cfg.array, magnet=cfg.magnet, n_samples=plan.samples_per_config,
-                       source="sim", attrs=attrs, optional={"pose_std", "temperature"},
+                       source="sim", attrs=attrs,
+                       optional={"pose_std", "temperature"} if record else {"temperature"},
                        overwrite=overwrite) as w:
         w.add_config_dataset("overflow", (plan.samples_per_config, cfg.array.n), np.bool_)
         w.add_config_dataset("target_pose", (6,), np.float64)
@@ -133,7 +153,7 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
         for i in range(plan.n_configs):
             pose = _tracked(rng, run.pose_nominal[i], cfg.sim.tracker_noise_m,
                             cfg.sim.tracker_noise_rad, n_trk)
-            w.append(pose, run.B[i], run.t[i], pose_std=std, temperature=run.temperature[i],
+            w.append(pose, run.B[i], run.t[i], pose_std=std if record else None, temperature=run.temperature[i],
                      overflow=run.overflow[i], target_pose=plan.poses[i],
-                     body_quat_wxyz=run.body_quat[i])
+                     body_quat_wxyz=_tracked_body(run.body_quat[i], run.pose_nominal[i, 3:], pose[3:]))
     return out

@@ -1,0 +1,68 @@
+"""The result tables the ``calib`` commands print (rich tables on the terminal)."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.table import Table
+
+
+def _stats_row(name: str, s: dict, fmt: str = "{:.3f}") -> list[str]:
+    f = fmt.format
+    return [name, f"{f(s['mean'])} ± {f(s['std'])}", f(s["median"]), f(s["p95"]), f(s["max"])]
+
+
+def print_summary(out: Console, summary: dict) -> None:
+    """The error table of `calib localize`."""
+    t = Table(title=f"{summary['method']} on {summary['n']} "
+                    f"{'readings' if summary['per_sample'] else 'configurations'}")
+    for col in ("", "mean ± std", "median", "p95", "max"):
+        t.add_column(col, justify="right" if col else "left")
+    t.add_row(*_stats_row("position error (mm)", summary["pos_err_mm"]))
+    t.add_row(*_stats_row("orientation error (°)", summary["ori_err_deg"]))
+    if "crlb_pos_mm" in summary:
+        t.add_row(*_stats_row("position CRLB (mm)", summary["crlb_pos_mm"]))
+    t.add_row(*_stats_row("residual RMS (µT)", summary["residual_rms_uT"]))
+    t.add_row(*_stats_row("latency per frame (ms)", summary["latency_ms"]))
+    out.print(t)
+    out.print(f"converged: {summary['converged_fraction'] * 100:.1f} %   "
+              f"median iterations: {summary['iterations']['median']:.0f}")
+    for note in summary.get("notes", []):
+        out.print(f"note: {note}", highlight=False)
+
+
+def print_runs(out: Console, rows: list[dict]) -> None:
+    """The per-run table of a joint diagnosis: each run withheld, before → after."""
+    t = Table(title="each run withheld, predicted by the physics fitted on the others")
+    for col in ("run", "dataset", "held-out RMS (µT)", "floor (µT)", "position error (mm)", "orientation (°)"):
+        t.add_column(col, justify="left" if col == "dataset" else "right")
+    for r in rows:
+        t.add_row(str(r["run"]), r["dataset"],
+                  f"{r['heldout_rms_before_T'] * 1e6:.3g} → {r['heldout_rms_after_T'] * 1e6:.3g}",
+                  f"{r['noise_floor_T'] * 1e6:.3g}",
+                  f"{r['pose_error_before_mm']['mean']:.3f} → {r['pose_error_after_mm']['mean']:.3f}",
+                  f"{r['orientation_error_before_deg']['mean']:.2f} → {r['orientation_error_after_deg']['mean']:.2f}")
+    out.print(t)
+
+
+def print_diagnosis(out: Console, r: dict, title: str) -> None:
+    """The effects table and verdict of `calib diagnose`."""
+    fin = r["final"]
+    t = Table(title=title)
+    for col in ("effect", "significant", "p", "explained", "held-out RMS after (µT)", "confounded with"):
+        t.add_column(col, justify="left" if col in ("effect", "confounded with") else "right")
+    for e in r["effects"]:
+        if not e["applicable"]:
+            t.add_row(e["name"], "n/a", "", "", "", e["why_not"])
+            continue
+        mark = "[green]selected[/]" if e["selected"] else ("yes" if e["significant"] else "no")
+        t.add_row(e["name"], mark, f"{e['p']:.1g}", f"{e['explained_fraction'] * 100:.1f} %",
+                  f"{e['heldout_rms_after_T'] * 1e6:.3g}", ", ".join(e["confounded_with"]))
+    out.print(t)
+    out.print(f"noise floor {r['noise_floor_T'] * 1e6:.3g} µT; selected: {', '.join(r['selected']) or 'nothing'}")
+    out.print(f"held-out residual {fin['heldout_rms_before_T'] * 1e6:.3g} → {fin['heldout_rms_after_T'] * 1e6:.3g} µT; "
+              f"position error {fin['pose_error_before_mm']['mean']:.3f} → {fin['pose_error_after_mm']['mean']:.3f} mm; "
+              f"orientation {fin['orientation_error_before_deg']['mean']:.2f} → "
+              f"{fin['orientation_error_after_deg']['mean']:.2f}°")
+    un = r["unexplained"]
+    out.print(f"left over: {un['ratio_to_floor']:.2f}× the floor, "
+              f"{'still significant' if un['significant'] else 'not significant'}")
