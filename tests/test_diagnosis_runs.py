@@ -127,7 +127,7 @@ def test_runs_of_another_array_or_magnet_are_refused_in_one_line(three_runs, tmp
     assert res.exit_code == 2
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and str(p) in lines[0] and "another sensor array" in lines[0]
-    assert not (out / "diagnosis.json").exists()
+    assert not out.exists()  # refused before the output folder is made
 
 
 def test_each_configuration_is_evaluated_on_its_own_runs_survey():

@@ -16,11 +16,11 @@ from calib.diagnosis.selftest import run_self_test
 
 
 def output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
-    """The folder the outputs go to, created; refused (one line) where a file has its name."""
+    """The folder the outputs will go to, checked before any work: refused (one line) where a
+    file has its name. It is created only when there is something to write."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputError(f"{option} {path}: is a file; give a folder")
-    p.mkdir(parents=True, exist_ok=True)
     return p
 
 
@@ -40,7 +40,7 @@ def diagnose_dataset(dataset: str | os.PathLike, out_dir: str | os.PathLike, *, 
         if log:
             log(f"diagnosing the {ds.n_configs} configurations of {subset}")
     res = diagnose(ds, folds=folds, seed=seed, progress=progress, **tracker_error(tracker_sigma_m, bench))
-    return res, write_outputs(res, out)
+    return res, write_outputs(res, out)  # creates the folder
 
 
 def tracker_error(sigma_m: float | None, bench: str | os.PathLike | None) -> dict:
@@ -71,7 +71,7 @@ def diagnose_runs(datasets: list[str | os.PathLike], out_dir: str | os.PathLike,
 
     out = output_folder(out_dir)
     res = diagnose_jointly([read_dataset(str(p)) for p in datasets], seed=seed, progress=progress, **prepare_kw)
-    return res, write_outputs(res, out)
+    return res, write_outputs(res, out)  # creates the folder
 
 
 def self_test(out_dir: str | os.PathLike, *, quick: bool = False, progress=None) -> tuple[list[dict], Path]:
@@ -79,6 +79,7 @@ def self_test(out_dir: str | os.PathLike, *, quick: bool = False, progress=None)
     write its rows to ``out_dir/self-test.json``; returns the rows and that path."""
     out = output_folder(out_dir)
     rows = run_self_test(quick=quick, progress=progress)
+    out.mkdir(parents=True, exist_ok=True)
     path = out / "self-test.json"
     write_json(path, {"cases": rows})
     return rows, path
