@@ -223,7 +223,7 @@ def render(res: DiagnosisResult) -> str:
     verdict, left = verdict_lines(rep)
     img = lambda k, alt: f"<img src='{figs[k]}' alt='{alt}'>" if k in figs else ""  # noqa: E731
     return f"""<!doctype html><html><head><meta charset="utf-8">
-<title>Sim-to-real diagnosis — {e(str(rep['dataset']))}</title>
+<title>Sim-to-real diagnosis — {e(rep['dataset'] if isinstance(rep['dataset'], str) else ', '.join(map(str, rep['dataset'])))}</title>
 <style>body{{font:14px/1.45 system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}}
 table{{border-collapse:collapse;margin:.6em 0}}td,th{{border:1px solid #ccc;padding:.25em .6em;text-align:right}}
 td:first-child,th:first-child{{text-align:left}}tr.sel{{background:#e8f4e8}}tr.na{{color:#888}}
@@ -245,8 +245,8 @@ What is left: {left}.</p>
 <p>Point-dipole LM position error over the workspace:</p>{img('pose', 'pose error map')}
 <h2>2. Which effect causes it</h2>
 <p>Each effect fitted alone on the training configurations, scored on the held-out ones
-(t: the t-statistic of the per-configuration χ² decrease, for comparison; significant when the
-one-sided signed-rank test of each configuration's χ² decrease, as a fraction of its own χ²,
+(p: the one-sided signed-rank test's p-value; diagnosis.json also keeps the t-statistic of the
+χ² decrease for comparison. An effect is significant when the one-sided signed-rank test of each configuration's χ² decrease, as a fraction of its own χ²,
 gives p &lt; {rep['method'].get('p_significant', 1e-3):g} and at least 2 % of the excess over the
 floor is explained).</p>
 <table><tr><th>effect</th><th>significant</th><th>p</th><th>explained</th><th>held-out RMS before (µT)</th>
