@@ -12,6 +12,7 @@ import numpy as np
 
 from pirnet.augmented import EFFECT_KINDS, Physics
 from pirnet.geometry import MagnetSpec, SensorArray
+from pirnet.pose import rotation_angle
 
 from calib.data.dataset import Dataset
 from calib.data.files import json_safe, sha256_file, write_json, write_text
@@ -29,10 +30,10 @@ def _fingerprint(array: SensorArray, magnet: MagnetSpec) -> dict:
     return {"positions_m": array.positions.tolist(),
             "rotations": None if array.rotations is None else array.rotations.tolist(),
             "grid_shape": list(array.grid_shape) if array.grid_shape else None,
-            "magnet": _magnet_fingerprint(magnet)}
+            "magnet": magnet_fingerprint(magnet)}
 
 
-def _magnet_fingerprint(magnet: MagnetSpec) -> dict:
+def magnet_fingerprint(magnet: MagnetSpec) -> dict:
     return {"shape": magnet.shape, "outer_diameter_m": magnet.outer_diameter_m,
             "inner_diameter_m": magnet.inner_diameter_m, "length_m": magnet.length_m,
             "count": magnet.count, "moment_Am2": magnet.nominal_moment_Am2}
@@ -55,7 +56,7 @@ def physics_file_document(phys: Physics, ds: Dataset) -> dict:
            "fitted_on": "every configuration" if taken is None else f"configurations {list(taken)}",
            "fitted_on_configs": None if taken is None else [int(i) for i in taken],
            **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet),
-           "array_id": _ident(ds.attrs.get("array_id")), "magnet_id": _ident(ds.attrs.get("magnet_id")),
+           "array_id": identifier(ds.attrs.get("array_id")), "magnet_id": identifier(ds.attrs.get("magnet_id")),
            "n_sensors": ds.array.n, "effect_kinds": {e: EFFECT_KINDS[e] for e in phys.effects},
            "dataset_sha256": sha256_file(ds.path) if ds.path and os.path.isfile(ds.path) else None}
     reg = {}
@@ -131,7 +132,8 @@ class PhysicsTransfer:
     dropped: list[str] = field(default_factory=list)  # effects of the file not applied here
 
 
-def _ident(v) -> str | None:
+def identifier(v) -> str | None:
+    """An array_id / magnet_id attribute as a string; None when absent or blank."""
     return None if v is None or str(v).strip() == "" else str(v)
 
 
@@ -146,8 +148,7 @@ def _survey_change(fp: dict, array: SensorArray) -> tuple[float, float]:
     rot = fp.get("rotations")
     old = np.broadcast_to(np.eye(3), (array.n, 3, 3)) if rot is None else np.asarray(rot, float)
     rel = np.einsum("nji,njk->nik", old, array.rotation_stack)  # R_oldᵀ R_new
-    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return move, float(np.max(np.arccos(cos)))
+    return move, float(np.max(rotation_angle(rel)))
 
 
 def _resurvey_bound_m(positions: np.ndarray) -> float:
@@ -162,8 +163,9 @@ def _magnet_summary(m: dict) -> str:
     return f"{m.get('shape')}, {moment:.4g} A·m²" if isinstance(moment, (int, float)) else f"{m.get('shape')}"
 
 
-def _same_magnet_spec(m: dict, magnet: MagnetSpec) -> bool:
-    here = _magnet_fingerprint(magnet)
+def same_magnet(m: dict, magnet: MagnetSpec) -> bool:
+    """Is ``magnet`` the one of fingerprint ``m`` (shape, count, sizes and moment to 1e-6)?"""
+    here = magnet_fingerprint(magnet)
     if m.get("shape") != here["shape"] or m.get("count") != here["count"]:
         return False
     return all(isinstance(m.get(k), (int, float)) and np.isclose(m[k], here[k], rtol=1e-6, atol=0.0)
@@ -198,7 +200,7 @@ def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, ar
     if n_file != array.n:
         raise PhysicsFileError(f"{path}: fitted on another sensor array ({n_file} sensors, this dataset has "
                                f"{array.n}); diagnose this bench's data instead")
-    id_file, id_here = _ident(doc.get("array_id")), _ident(array_id)
+    id_file, id_here = identifier(doc.get("array_id")), identifier(array_id)
     if id_file and id_here and id_file != id_here:
         raise PhysicsFileError(f"{path}: fitted on another sensor array (array_id {id_file!r}, this dataset's "
                                f"is {id_here!r}); diagnose this bench's data instead")
@@ -226,9 +228,9 @@ def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, ar
             notes.append(f"{path.name}: array_id {id_here!r} matches but its {moved}, more than a re-survey "
                          f"usually does ({bound * 1e3:.3g} mm): check that the id names one array")
     m = fp.get("magnet") if isinstance(fp.get("magnet"), dict) else {}
-    mid_file, mid_here = _ident(doc.get("magnet_id")), _ident(magnet_id)
+    mid_file, mid_here = identifier(doc.get("magnet_id")), identifier(magnet_id)
     other_id = bool(mid_file and mid_here and mid_file != mid_here)
-    if other_id or not _same_magnet_spec(m, magnet):
+    if other_id or not same_magnet(m, magnet):
         mag = [e for e in params if EFFECT_KINDS.get(e) == "magnet"]
         which = (f"magnet {mid_file!r}" if mid_file else "magnet") + f" ({_magnet_summary(m)})"
         this = (f"{mid_here!r}" if mid_here else "another") + f" ({magnet.shape}, {magnet.nominal_moment_Am2:.4g} A·m²)"

@@ -36,22 +36,12 @@ from pirnet.geometry import SensorArray
 from calib.data.dataset import Dataset, DatasetError
 from calib.diagnosis.data import DiagnosisData, prepare
 from calib.diagnosis.engine import DiagnosisResult, _stats, diagnose_data
+from calib.diagnosis.files import identifier, magnet_fingerprint, same_magnet
 
 #: per-configuration arrays of :class:`DiagnosisData` (first axis: configurations)
 PER_CONFIG = ("B", "w", "sigma", "sigma_noise", "sigma_pose", "pose", "count")
 #: arrays of :class:`DiagnosisData` that are per sensor, not per configuration
 PER_SENSOR_FIELDS = ("sigma_bg",)
-
-
-def _ident(ds: Dataset, key: str) -> str | None:
-    v = ds.attrs.get(key)
-    return None if v is None or str(v).strip() == "" else str(v)
-
-
-def _magnet_key(ds: Dataset) -> tuple:
-    m = ds.magnet
-    return (m.shape, round(m.outer_diameter_m, 9), round(m.inner_diameter_m, 9), round(m.length_m, 9),
-            m.count, float(f"{m.nominal_moment_Am2:.6g}"))
 
 
 def check_same_hardware(datasets: Sequence[Dataset]) -> None:
@@ -70,11 +60,11 @@ def check_same_hardware(datasets: Sequence[Dataset]) -> None:
             raise DatasetError(f"{ds.path}: another sensor array ({ds.n_sensors} sensors, {first.path} has "
                                f"{first.n_sensors}); runs diagnosed together must be of the same hardware")
         for key, what in (("array_id", "sensor array"), ("magnet_id", "magnet")):
-            a, b = _ident(first, key), _ident(ds, key)
+            a, b = identifier(first.attrs.get(key)), identifier(ds.attrs.get(key))
             if a and b and a != b:
                 raise DatasetError(f"{ds.path}: another {what} ({key} {b!r}, {first.path} has {a!r}); runs "
                                    "diagnosed together must be of the same hardware")
-        if _magnet_key(ds) != _magnet_key(first):
+        if not same_magnet(magnet_fingerprint(first.magnet), ds.magnet):
             m, f = ds.magnet, first.magnet
             raise DatasetError(f"{ds.path}: another magnet ({m.shape}, {m.nominal_moment_Am2:.4g} A·m²; "
                                f"{first.path} has {f.shape}, {f.nominal_moment_Am2:.4g} A·m²); runs diagnosed "

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from pirnet.pose import axis_angle_between, rotation_angle
+
 from calib.data.dataset import DatasetError
 from calib.data.interop.mapping import Mapping, Orientation
 from calib.data.interop.orient import OrientationError, magnet_axes, rotations
@@ -362,12 +364,13 @@ def agree(dev: np.ndarray, rows: list[int], tol: float, what: str, key: str, r: 
 
 
 def _angle(u: np.ndarray, u0: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, u0), axis=-1), np.sum(u * u0, axis=-1)))
+    """Degrees between axes ``u`` (m, 3) and ``u0`` (3,)."""
+    return np.degrees(axis_angle_between(u, u0))
 
 
 def _rot_angle(R: np.ndarray, R0: np.ndarray) -> np.ndarray:
-    c = (np.einsum("mji,ji->m", R, R0) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Degrees of the rotations taking ``R0`` (3, 3) to each of ``R`` (m, 3, 3)."""
+    return np.degrees(rotation_angle(np.einsum("ji,mjk->mik", R0, R)))
 
 
 def survey(m: Mapping, tab: DataTable, N: int, rows_frame: np.ndarray | None = None
