@@ -152,15 +152,18 @@ def export_cmd(
     dataset: Annotated[Path, typer.Argument(help="Dataset to export (HDF5, pirnet-calib/1).")],
     out_path: Annotated[Path, typer.Option("--out", help="Table to write: .csv or .mat; its import mapping goes beside it (OUT.mapping.toml).")],
     fmt: Annotated[Optional[ExportFormat], typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays); default: from the --out name (.csv, .mat).")] = None,
-    layout: Annotated[ExportLayout, typer.Option(help="CSV only: long (a row per sensor reading) or wide (a row per frame).")] = ExportLayout.long,
+    layout: Annotated[Optional[ExportLayout], typer.Option(help="CSV only: long (a row per sensor reading, the default) or wide (a row per frame).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing files.")] = False,
 ):
     """Write a dataset as a CSV or MATLAB table, with the mapping that imports it back unchanged."""
     from calib.data.exporter import export_dataset
 
+    is_mat = fmt is ExportFormat.mat or (fmt is None and out_path.suffix.lower() == ".mat")
+    if layout is not None and is_mat:
+        raise UserError("--layout: applies to CSV exports only (a .mat export keeps the arrays' shapes)")
     with console.status(f"exporting {dataset}"):
         summary = export_dataset(dataset, out_path, fmt=None if fmt is None else fmt.value,
-                                 layout=layout.value, overwrite=overwrite)
+                                 layout=(layout or ExportLayout.long).value, overwrite=overwrite)
     for line in summary.lines():
         console.print(line, highlight=False, soft_wrap=True)
 

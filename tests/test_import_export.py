@@ -933,3 +933,18 @@ def test_datasets_that_are_not_per_configuration_are_named_in_the_notes(runs, tm
     import_table(tmp_path / "lut.mat", tmp_path / "short.toml", tmp_path / "short.h5")
     b = read_dataset(tmp_path / "short.h5")
     assert list(b.extras) == ["ovl"] and same(b.extras["ovl"], a.extras["overflow"])
+
+
+def test_calib_export_refuses_a_layout_for_a_mat_file(runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+
+    _, paths = runs
+    out = tmp_path / "run.mat"
+    r = CliRunner().invoke(app, ["export", str(paths["sim"]), "--out", str(out), "--layout", "wide"])
+    assert r.exit_code == 2 and "--layout: applies to CSV exports only" in r.output
+    assert list(tmp_path.iterdir()) == []
+    r = CliRunner().invoke(app, ["export", str(paths["sim"]), "--out", str(tmp_path / "w.csv"),
+                                 "--layout", "wide"])
+    assert r.exit_code == 0, r.output
