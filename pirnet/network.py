@@ -11,7 +11,7 @@ along x). Fields (P, N, 3) become image tensors (P, 3, rows, cols) with
 PIRNet::
 
     B_sim (rows×cols×3, scaled) [+ 2 coordinate channels] ─ residual CNN ─▶ F_cnn (64 ch)
-    pose (6, scaled) ─ MLP ─▶ 64-vector, broadcast over the grid ──────────▶ F_phy (64 ch)
+    pose (6, scaled) [+ magnet descriptor] ─ MLP ─▶ 64-vector, broadcast ───▶ F_phy (64 ch)
     σ = sigmoid(conv3×3([F_cnn, F_phy]))      F = σ ⊙ F_cnn + (1 − σ) ⊙ F_phy   (eq. 2)
     ΔB (scaled) = conv1×1(F) → 3 channels
 
@@ -26,6 +26,10 @@ grid coordinates (−1…1 along rows and columns) are appended to the CNN input
 net is translation-equivariant, so per-sensor effects (gain, misalignment and placement of
 one chip — the largest residuals of a real array) could only be learned through the
 zero-padding at the borders; with the coordinates each sensor is addressable.
+
+Shared prior (``NetConfig.n_descriptor`` > 0): the pose branch also reads a small magnet
+descriptor (:class:`pirnet.training.MagnetRange`), so one pretraining serves every magnet of
+a range; 0 (the default, every checkpoint before it) is the network of one magnet.
 
 Variants (``variant``): ``full``; ``no-physics`` (no MLP branch, F = F_cnn); ``no-gate``
 (F = F_cnn + F_phy, plain sum); ``no-gate-concat`` (F = conv1×1([F_cnn, F_phy])); and
@@ -86,11 +90,25 @@ class NetConfig:
     coord_channels: bool = True
     kernel_channels: bool = True  # also feed the unit-axis dipole fields G_x, G_y, G_z
     zero_head: bool = True  # ΔB ≡ 0 at initialisation: the untrained model is the dipole
+    #: magnet-descriptor inputs of the pose branch (a shared prior, pirnet.training.MagnetRange;
+    #: 0: a network of one magnet, as every checkpoint before the shared prior)
+    n_descriptor: int = 0
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         object.__setattr__(self, "grid_shape", (int(self.grid_shape[0]), int(self.grid_shape[1])))
+        object.__setattr__(self, "n_descriptor", int(self.n_descriptor))
+        if self.n_descriptor < 0:
+            raise ValueError(f"n_descriptor must be >= 0, got {self.n_descriptor}")
+        if self.n_descriptor and self.variant == "no-physics":
+            raise ValueError("the magnet descriptor enters through the pose branch, which the no-physics "
+                             "variant does not have")
+
+    @property
+    def pose_inputs(self) -> int:
+        """Width of the pose branch's input: the scaled pose (6) and the magnet descriptor."""
+        return 6 + self.n_descriptor
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -167,7 +185,7 @@ class PIRNet(nn.Module):
         self.fusion = {"no-gate": "sum", "no-gate-concat": "concat", "no-physics": "none"}.get(
             cfg.variant, "gated")
         if self.use_physics:
-            self.phy = _mlp(6, cfg.mlp_hidden, ch, cfg.mlp_layers)
+            self.phy = _mlp(cfg.pose_inputs, cfg.mlp_hidden, ch, cfg.mlp_layers)
         if self.fusion == "gated":
             self.gate = nn.Conv2d(2 * ch, ch, 3, padding=1)
         elif self.fusion == "concat":
@@ -179,7 +197,13 @@ class PIRNet(nn.Module):
 
     def features(self, b: torch.Tensor, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         """The intermediate maps: ``cnn``, ``phy`` (when used), ``sigma`` (gated) and
-        ``fusion`` — for tests and for looking inside."""
+        ``fusion`` — for tests and for looking inside. ``pose`` (P, 6 + n_descriptor): the
+        scaled pose and, for a shared prior, the magnet descriptor
+        (:meth:`pirnet.training.Scaling.pose_in`)."""
+        if pose.shape[-1] != self.cfg.pose_inputs:
+            extra = (f"6 pose values and {self.cfg.n_descriptor} magnet-descriptor values (a shared prior: "
+                     "bind it to a magnet, Checkpoint.for_magnet)" if self.cfg.n_descriptor else "6 pose values")
+            raise ValueError(f"PIRNet's pose branch takes {extra}, got {pose.shape[-1]}")
         f_cnn = self.cnn(b)
         out = {"cnn": f_cnn}
         if not self.use_physics:

@@ -16,26 +16,35 @@ publish it atomically, ``calib.data.files.atomic_path``) and loaded with
 the training config and logs, the sha256 of the data used and the software versions.
 :func:`check_compatible` refuses (:class:`CheckpointError`, one line) a model used with
 another array (sensor positions > 1e-6 m apart, other grid shape or sensor rotations) or
-another magnet (shape, dimensions, count or moment).
+another magnet (shape, dimensions, count or moment). A *shared prior* (a pretraining over a
+range of magnets whose network reads a magnet descriptor, :class:`pirnet.training.MagnetRange`;
+``meta["shared_prior"]`` says which range) is accepted for any magnet inside its range and
+refused for one outside; :meth:`Checkpoint.for_magnet` binds it to one magnet, and a
+fine-tuning from it belongs to that magnet alone.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import torch
 
-from .dipole import dipole_field_torch
-from .forward import DipoleModel
+import torch.autograd.forward_ad as fwAD
+import torch.nn.functional as tF
+
+from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
+from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
-from .network import NetConfig, build, require_grid
-from .training import Scaling, kernel_fields
+from .network import NetConfig, PIRNet, ResBlock, build, require_grid
+from .pose import tangent_basis
+from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
 
 FORMAT = "pirnet-checkpoint/1"
 POSITION_TOL_M = 1e-6
@@ -105,6 +114,20 @@ class Checkpoint:
     def variant(self) -> str:
         return self.net_config.variant
 
+    @property
+    def shared_prior(self) -> MagnetRange | None:
+        """The range of magnets this checkpoint is a prior for (None: it belongs to one magnet)."""
+        return self.scaling.magnet_range if self.scaling.is_shared_prior else None
+
+    def for_magnet(self, magnet: MagnetSpec) -> Checkpoint:
+        """A shared prior bound to ``magnet`` (its scaling carries the magnet's descriptor, its
+        magnet is ``magnet``); any other checkpoint unchanged. Refuses a magnet outside the
+        prior's range (CheckpointError, one line)."""
+        if self.shared_prior is None:
+            return self
+        check_compatible(self, self.array, magnet)
+        return replace(self, scaling=self.scaling.for_magnet(magnet), magnet=magnet)
+
 
 def software_versions() -> dict:
     try:
@@ -122,7 +145,16 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, *, kind: str,
     caller that must never leave a half-written checkpoint under its name writes to a
     temporary path and publishes it); returns the path."""
     path = os.fspath(path)
+    if net_config.n_descriptor != (scaling.n_descriptor if kind == "pirnet" else 0):
+        raise ValueError(f"network of {net_config.n_descriptor} magnet-descriptor inputs with a scaling "
+                         f"that defines {scaling.n_descriptor}")
     info = dict(meta or {})
+    if kind == "pirnet" and scaling.is_shared_prior:
+        r = scaling.magnet_range
+        info["shared_prior"] = {"covers": r.describe(), "magnet_range": r.to_dict(),
+                                "descriptor": list(DESCRIPTOR_NAMES)}
+    else:
+        info.pop("shared_prior", None)
     info.update({
         "kind": kind,
         "net_config": net_config.to_dict(),
@@ -155,7 +187,10 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         cfg = NetConfig.from_dict(meta["net_config"])
         net = build(cfg, meta["kind"])
         net.load_state_dict(obj["state_dict"])
-        ck = Checkpoint(meta["kind"], net.eval(), cfg, Scaling.from_dict(meta["scaling"]),
+        scaling = Scaling.from_dict(meta["scaling"])
+        if meta["kind"] == "pirnet" and scaling.n_descriptor != cfg.n_descriptor:
+            raise ValueError(f"{cfg.n_descriptor} magnet-descriptor inputs, scaling for {scaling.n_descriptor}")
+        ck = Checkpoint(meta["kind"], net.eval(), cfg, scaling,
                         array_from_dict(meta["array"]), magnet_from_dict(meta["magnet"]),
                         {k: v for k, v in meta.items()
                          if k not in ("kind", "net_config", "scaling", "array", "magnet")}, p)
@@ -168,7 +203,9 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
 
 def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | None = None,
                      what: str = "this data") -> None:
-    """Refuse a model trained for another array or magnet (one-line CheckpointError)."""
+    """Refuse a model trained for another array or magnet (one-line CheckpointError). A
+    shared prior accepts any magnet inside its range; a model of one magnet (a fine-tuning,
+    from a shared prior or not) that magnet only."""
     name = ck.path or "checkpoint"
     a, b = ck.array, array
     if a.grid_shape != b.grid_shape:
@@ -185,6 +222,13 @@ def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | No
         raise CheckpointError(f"{name}: trained for another array: sensor rotations differ from "
                               f"{what}'s (by {drot:.2e})")
     if magnet is None:
+        return
+    prior = ck.shared_prior
+    if prior is not None:
+        why = prior.outside(magnet)
+        if why:
+            raise CheckpointError(f"{name}: a shared prior for {prior.describe()}; the magnet of {what} is "
+                                  f"outside that range ({'; '.join(why)})")
         return
     m, n = ck.magnet, magnet
     diffs = []
@@ -238,7 +282,9 @@ class PIRNetModel:
         self.scaling = scaling
         self.dtype = dtype
         self.chunk = int(chunk)
-        self.net = copy.deepcopy(net).to(dtype).eval()
+        # channels-last weights: oneDNN's convolutions on 5 × 5 maps run ~1.3–1.6× faster in
+        # that layout on CPU (measured for 1–7 frames, one thread); values are unchanged
+        self.net = copy.deepcopy(net).to(dtype).to(memory_format=torch.channels_last).eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
         self._pos = torch.as_tensor(array.positions, dtype=torch.float64)
@@ -261,6 +307,7 @@ class PIRNetModel:
         if array is not None:
             check_compatible(ck, array, magnet)
         arr, mag = array or ck.array, magnet or ck.magnet
+        ck = ck.for_magnet(mag)  # a shared prior used as it is: bound to this magnet
         if "base" not in kw:
             kw["base"] = base_physics(ck, arr, mag)
         return cls(arr, mag.nominal_moment_Am2, ck.net, ck.scaling, **kw)
@@ -309,6 +356,223 @@ class PIRNetModel:
                 B[i:i + self.chunk] += d.numpy()
                 J[i:i + self.chunk] += Jd.numpy()
         return B.reshape(*lead, n, 3), J.reshape(*lead, n, 3, 6)
+
+
+    # ------------------------------------------------------------ the compiled fast path
+    def compiled_core(self) -> CompiledCore | None:
+        """The base's compiled core (the dipole, or the diagnosed physics), with a remainder:
+        ΔB (and the base's own remainder, if any). None when the base has no compiled core
+        (then :func:`pirnet.lm.solve` takes the generic driver)."""
+        fn = getattr(self.base, "compiled_core", None)
+        core = fn() if fn is not None else None
+        if core is None:
+            return None
+        if not core.has_remainder:
+            core = dataclasses.replace(core, has_remainder=True)
+        return core
+
+    def remainder(self, poses: np.ndarray) -> Remainder:
+        """ΔB at ``poses`` (P, 6) with its Jacobian at the reading stage (:meth:`delta_and_jacobian`,
+        the axis columns projected on the tangent plane: the only directions LM moves the axis
+        in), plus the base's remainder (the finite magnet's correction) at the field stage."""
+        dB, J = self.delta_and_jacobian(poses, axis_tangent=True)
+        br = self._base_remainder(poses)
+        if br is None:
+            return Remainder(reading=dB, reading_jac=J)
+        return Remainder(br.field, br.field_jac, dB, J)
+
+    def remainder_value(self, poses: np.ndarray) -> Remainder:
+        """:meth:`remainder` without ΔB's Jacobian (``reading_jac`` None): one network row per
+        pose, for the chord passes of :func:`pirnet.lm._compiled`, which keep the Jacobian of
+        an earlier linearisation. The base's remainder comes whole (value and Jacobian)."""
+        dB = self.delta_value(poses)
+        br = self._base_remainder(poses)
+        if br is None:
+            return Remainder(reading=dB)
+        return Remainder(br.field, br.field_jac, dB, None)
+
+    def _base_remainder(self, poses):
+        fn = getattr(self.base, "remainder", None)
+        return fn(poses) if fn is not None else None
+
+    def delta_value(self, poses: np.ndarray) -> np.ndarray:
+        """ΔB (P, N, 3) at ``poses`` (P, 6) — :meth:`delta`'s value with the network's inputs
+        from the compiled dipole (:mod:`pirnet.dipole`) instead of its torch form, under
+        ``torch.inference_mode`` (the latency path of the chord passes; the two agree to
+        rounding)."""
+        p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
+        pos, rot = self.array.positions, self.array.rotations
+        out = np.empty((p.shape[0], self.array.n, 3))
+        with torch.inference_mode():
+            for i in range(0, p.shape[0], self.chunk):
+                q = p[i:i + self.chunk]
+                Bs = torch.from_numpy(dipole_field(q, pos, self.moment, rot))
+                K = torch.from_numpy(kernel_fields(q, pos, self.moment, rot)) if self._kernel else None
+                b, pin, s = self.scaling.pirnet_in(Bs, torch.from_numpy(q), K)
+                b = b.to(self.dtype).contiguous(memory_format=torch.channels_last)
+                y = self.net(b, pin.to(self.dtype)).to(torch.float64)
+                out[i:i + self.chunk] = self.scaling.delta_out(y, s).numpy()
+        return out
+
+    def _pose_in_jacobian(self) -> torch.Tensor:
+        """(n_in, 6): the pose branch's input is affine in the pose (the scaled position, the
+        axis, a constant magnet descriptor), so its Jacobian is one constant matrix."""
+        if getattr(self, "_pin_jac", None) is None:
+            f = lambda q: self.scaling.pose_in(q[None])[0]  # noqa: E731
+            self._pin_jac = torch.func.jacfwd(f)(torch.tensor([0.0, 0.0, 0.1, 0.0, 0.0, 1.0],
+                                                              dtype=torch.float64))
+        return self._pin_jac
+
+    def delta_and_jacobian(self, poses: np.ndarray, axis_tangent: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """ΔB (P, N, 3) and its Jacobian (P, N, 3, 6) w.r.t. the ambient pose by forward-mode
+        differentiation, exact (no finite differences), in one batched network call of
+        (1 + T)·P rows for T tangent directions.
+
+        ``axis_tangent``: the axis columns are J·(I − u uᵀ), the Jacobian along the tangent
+        plane of the axis (what LM uses: it moves the axis by e1, e2 and projects the
+        Jacobian on them), from T = 5 directions (x, y, z, e1, e2) instead of the 6 ambient
+        ones; the component along u itself (a change of |u|, which no pose has) is dropped.
+
+        The network's inputs and their pose tangents come analytically: B_sim and the kernel
+        fields from the compiled dipole and its Jacobian (:mod:`pirnet.dipole`); the scaling
+        (:meth:`Scaling.pirnet_in`, :meth:`Scaling.delta_out`) is differentiated by torch's
+        forward-mode AD with the tangents stacked along the batch. Through the network the
+        tangents are propagated by linearity (:func:`pirnet_jvp`): the primal and the tangent
+        rows go through each convolution / linear layer as one batch (the bias on the primal
+        rows only), a ReLU passes a tangent where its primal is positive, the gate's sigmoid
+        multiplies it by σ(1 − σ). This is what ``torch.func.jacfwd`` computes (tests hold the
+        two together) at the cost of ~1 network call on 1 + T frames, where the functorch
+        transform costs ~15× that on CPU for one frame. Nets other than
+        :class:`pirnet.network.PIRNet` take the ``jacfwd`` route (6 ambient directions)."""
+        p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
+        P, n = p.shape[0], self.array.n
+        if not isinstance(self.net, PIRNet):
+            B, J = np.empty((P, n, 3)), np.empty((P, n, 3, 6))
+            with torch.no_grad():
+                for i in range(0, P, self.chunk):
+                    Jd, d = self._jac(torch.as_tensor(p[i:i + self.chunk]))
+                    B[i:i + self.chunk], J[i:i + self.chunk] = d.numpy(), Jd.numpy()
+            if axis_tangent:
+                u = p[:, 3:6] / np.linalg.norm(p[:, 3:6], axis=1, keepdims=True)
+                J[..., 3:] -= np.einsum("pnak,pk,pl->pnal", J[..., 3:], u, u)
+            return B, J
+        pos, rot = self.array.positions, self.array.rotations
+        Bs, Js = dipole_field_and_jacobian(p, pos, self.moment, rot)
+        D = None  # (P, 6, T) the tangent directions in the ambient pose space
+        if axis_tangent:
+            e1, e2 = tangent_basis(p[:, 3:6])
+            D = np.zeros((P, 6, 5))
+            D[:, [0, 1, 2], [0, 1, 2]] = 1.0
+            D[:, 3:, 3], D[:, 3:, 4] = e1, e2
+            Js = Js @ D[:, None]
+        T = Js.shape[-1]
+        t = lambda a: torch.from_numpy(np.array(a, dtype=np.float64, order="C"))  # noqa: E731
+
+        def tangents(J):  # (P, ..., T) → (T·P, ...): tangent k of frame i at row k·P + i
+            return t(np.moveaxis(J, -1, 0).reshape((T * P,) + J.shape[1:-1]))
+
+        def tile(a):
+            return t(np.broadcast_to(a, (T,) + a.shape).reshape((T * P,) + a.shape[1:]))
+
+        pose = t(p)
+        with torch.no_grad(), fwAD.dual_level():
+            Bs_d = fwAD.make_dual(tile(Bs), tangents(Js))
+            K_d = None
+            if self._kernel:
+                e = np.zeros((P, 3, 6))
+                e[:, :, :3] = p[:, None, :3]
+                e[:, :, 3:] = np.eye(3)
+                K, JK = dipole_field_and_jacobian(e, pos, self.moment, rot)  # (P, 3, N, 3[, 6])
+                JK[..., 3:] = 0.0  # the kernel fields do not depend on the axis
+                if D is not None:
+                    JK = JK[..., :3]
+                    JK = np.concatenate([JK, np.zeros(JK.shape[:-1] + (T - 3,))], axis=-1)
+                K_d = fwAD.make_dual(tile(K), tangents(JK))
+            b_d, _, s_d = self.scaling.pirnet_in(Bs_d, pose.repeat(T, 1), K_d)
+            b, bt = fwAD.unpack_dual(b_d)
+            s6, st = fwAD.unpack_dual(s_d)
+            b, bt, s6, st = b[:P].contiguous(), bt.contiguous(), s6.clone(), st.clone()
+        with torch.inference_mode():
+            pin = self.scaling.pose_in(pose)
+            pj = self._pose_in_jacobian()  # (n_in, 6)
+            pj = pj[None].expand(P, -1, -1) if D is None else pj[None] @ torch.from_numpy(D)
+            pint = pj.permute(2, 0, 1).reshape(T * P, -1)  # tangent k: the (affine) pose input's Jacobian · D_k
+            dt = self.dtype
+            y, yt = pirnet_jvp(self.net, b.to(dt), bt.to(dt), pin.to(dt), pint.to(dt))
+            y, yt = y.to(torch.float64), yt.to(torch.float64)
+            d = self.scaling.delta_out(y, s6[:P])
+            # ΔB = delta_out(y, s) is bilinear in (y, s): its tangent is the sum of the two parts
+            dd = self.scaling.delta_out(yt, s6) + self.scaling.delta_out(y.repeat(T, 1, 1, 1), st)
+        dB = d.numpy().copy()
+        J = np.moveaxis(dd.numpy().reshape(T, P, n, 3), 0, -1)
+        if D is not None:  # back to ambient columns: J·D·Dᵀ (D's columns are orthonormal)
+            J = J @ np.swapaxes(D, 1, 2)[:, None]
+        return dB, np.ascontiguousarray(J)
+
+
+def pirnet_jvp(net: PIRNet, b: torch.Tensor, bt: torch.Tensor, pin: torch.Tensor, pint: torch.Tensor):
+    """PIRNet's output (P, 3, r, c) and its tangents (T·P, 3, r, c) for input tangents ``bt``
+    (T·P, C, r, c), ``pint`` (T·P, n) — forward-mode differentiation by linearity, primal and
+    tangent rows stacked in one batch (see :meth:`PIRNetModel.delta_and_jacobian`)."""
+    P = b.shape[0]
+
+    def lin(m, X):  # a conv / linear layer: the bias on the primal rows only
+        if isinstance(m, torch.nn.Conv2d):
+            out = tF.conv2d(X, m.weight, None, m.stride, m.padding, m.dilation, m.groups)
+            if m.bias is not None:
+                out[:P] += m.bias[:, None, None]
+            return out
+        out = tF.linear(X, m.weight, None)
+        if m.bias is not None:
+            out[:P] += m.bias
+        return out
+
+    def relu(X):
+        on = X[:P] > 0
+        return (X.view(-1, *on.shape) * on).view(X.shape)
+
+    def seq(mods, X):
+        for m in mods:
+            if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+                X = lin(m, X)
+            elif isinstance(m, torch.nn.ReLU):
+                X = relu(X)
+            elif isinstance(m, ResBlock):
+                sc = X if isinstance(m.shortcut, torch.nn.Identity) else lin(m.shortcut, X)
+                X = relu(sc + lin(m.conv2, relu(lin(m.conv1, X))))
+            else:
+                raise TypeError(f"no tangent rule for {type(m).__name__}")
+        return X
+
+    X = torch.cat([b, bt], dim=0)
+    enc = net.cnn
+    if enc.coord_channels:
+        co = torch.zeros((X.shape[0],) + enc.coords.shape, dtype=X.dtype)
+        co[:P] = enc.coords.to(X.dtype)
+        X = torch.cat([X, co], dim=-3)
+    X = X.contiguous(memory_format=torch.channels_last)  # oneDNN's fast layout for these small maps
+    f_cnn = seq(enc.blocks, relu(lin(enc.stem, X)))
+    if not net.use_physics:
+        F = f_cnn
+    else:
+        v = seq(net.phy, torch.cat([pin, pint], dim=0))
+        f_phy = v[..., :, None, None].expand_as(f_cnn)
+        both = torch.cat([f_cnn, f_phy], dim=-3).contiguous(memory_format=torch.channels_last)
+        if net.fusion == "gated":
+            g = lin(net.gate, both)
+            sg = torch.sigmoid(g[:P])
+            T = X.shape[0] // P - 1
+            gt = g[P:].view(T, *sg.shape) * (sg * (1.0 - sg))
+            fc, fp = f_cnn.view(T + 1, *sg.shape), f_phy.reshape(T + 1, *sg.shape)
+            prim = sg * fc[0] + (1.0 - sg) * fp[0]
+            tan = gt * (fc[0] - fp[0]) + sg * fc[1:] + (1.0 - sg) * fp[1:]
+            F = torch.cat([prim[None], tan], dim=0).view(f_cnn.shape)
+        elif net.fusion == "sum":
+            F = f_cnn + f_phy
+        else:
+            F = relu(lin(net.mix, both))
+    y = lin(net.head, F)
+    return y[:P], y[P:]
 
 
 def base_physics(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec):

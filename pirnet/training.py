@@ -26,6 +26,18 @@ tilt ≈ 10 % of the field, a moment error of 3 % — so it spans the same range
   (``b0 = resnet_b0_T``, 1 µT): a pose regressor needs the field's magnitude (it encodes the
   distance), and the log keeps the range at O(1).
 
+Magnet descriptor (a shared prior, :class:`MagnetRange`)
+--------------------------------------------------------
+A PIRNet pretrained over a range of magnets (rings and cylinders of several sizes and
+moments) reads, besides the pose, a small descriptor of the magnet: the log moment, the
+outer diameter, the inner-to-outer diameter ratio and the length, each mapped linearly to
+[−1, 1] over the range (:meth:`MagnetRange.descriptor`). It is appended to the pose branch's
+input by :meth:`Scaling.pose_in`: per sample when pretraining (``descriptor=``), or the one
+magnet a fine-tuned checkpoint belongs to (``Scaling.magnet_descriptor``, set by
+:meth:`Scaling.for_magnet`). The field is already normalised by the moment (through s), so
+the descriptor only has to carry what the moment does not: the size (the finite-size part of
+the field relative to the dipole grows as (size / distance)²).
+
 Pseudo-divergence (eq. 5)
 -------------------------
 ``∂ΔBx/∂x + ∂ΔBy/∂y`` on the grid with the array's real pitch (metres), on array-frame
@@ -51,14 +63,100 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 
+from .geometry import MagnetSpec
 from .network import grid_flat, grid_image
 
 MT = 1e-3  # 1 mT: the signed-log reference of the ResNet input
+
+DESCRIPTOR_NAMES = ("log_moment", "outer_diameter", "inner_ratio", "length")
+
+
+def _span(x: float, lo: float, hi: float) -> float:
+    """x mapped linearly from [lo, hi] to [−1, 1]."""
+    return 2.0 * (x - lo) / (hi - lo) - 1.0
+
+
+@dataclass(frozen=True)
+class MagnetRange:
+    """The magnets a shared prior covers, and the descriptor the network reads for one.
+
+    A box in (shape, moment, outer diameter, inner/outer diameter ratio, length): ``length_m``
+    is the whole magnet's length along its axis (a stack's ``count`` × element length — a stack
+    of equal uniformly polarised elements end to end has the field of one solid of the total
+    length). Defaults: the axially magnetised NdFeB rings and cylinders a capsule-tracking
+    bench carries, from the paper's capsule (four Ø3 × 1 mm discs, 0.03 A·m²) to Ø15 mm
+    magnets, up to 1.5 A·m² (at the corpus' nearest height, 60 mm, that already reads
+    ~1.4 mT under the magnet, beyond the QMC5883L's 8 G range; a bigger moment saturates most
+    of the array)."""
+
+    shapes: tuple[str, ...] = ("ring", "cylinder", "stack")
+    moment_Am2: tuple[float, float] = (0.02, 1.5)
+    outer_diameter_m: tuple[float, float] = (0.003, 0.015)
+    inner_ratio: tuple[float, float] = (0.0, 0.7)  # inner / outer diameter (0: a cylinder)
+    length_m: tuple[float, float] = (0.002, 0.015)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "shapes", tuple(str(v) for v in self.shapes))
+        for k in ("moment_Am2", "outer_diameter_m", "inner_ratio", "length_m"):
+            lo, hi = (float(v) for v in getattr(self, k))
+            if not hi > lo:
+                raise ValueError(f"MagnetRange.{k} must be (low, high) with high > low, got {(lo, hi)}")
+            object.__setattr__(self, k, (lo, hi))
+        if self.moment_Am2[0] <= 0:
+            raise ValueError("MagnetRange.moment_Am2 must be positive")
+
+    @property
+    def n(self) -> int:
+        return len(DESCRIPTOR_NAMES)
+
+    @staticmethod
+    def geometry(m: MagnetSpec) -> dict:
+        """The quantities the range and the descriptor are about (SI)."""
+        return {"moment_Am2": m.nominal_moment_Am2, "outer_diameter_m": m.outer_diameter_m,
+                "inner_ratio": m.inner_diameter_m / m.outer_diameter_m,
+                "length_m": m.length_m * m.count}
+
+    def outside(self, m: MagnetSpec) -> list[str]:
+        """Why ``m`` is outside the range (empty: inside)."""
+        if m.shape not in self.shapes:
+            return [f"shape {m.shape} (covers {', '.join(self.shapes)})"]
+        g, why = self.geometry(m), []
+        units = {"moment_Am2": (1.0, "A·m²"), "outer_diameter_m": (1e3, "mm"), "inner_ratio": (1.0, ""),
+                 "length_m": (1e3, "mm")}
+        for k, v in g.items():
+            lo, hi = getattr(self, k)
+            if not lo * (1 - 1e-9) <= v <= hi * (1 + 1e-9) + 1e-15:
+                f, u = units[k]
+                why.append(f"{k.removesuffix('_m').removesuffix('_Am2')} {v * f:.4g} {u}".rstrip()
+                           + f" not in [{lo * f:.4g}, {hi * f:.4g}]")
+        return why
+
+    def descriptor(self, m: MagnetSpec) -> np.ndarray:
+        """(4,) the network's magnet input: log moment, outer diameter, inner ratio, length,
+        each in [−1, 1] over the range."""
+        g = self.geometry(m)
+        lm = _span(math.log(g["moment_Am2"]), *(math.log(v) for v in self.moment_Am2))
+        return np.array([lm, _span(g["outer_diameter_m"], *self.outer_diameter_m),
+                         _span(g["inner_ratio"], *self.inner_ratio), _span(g["length_m"], *self.length_m)])
+
+    def describe(self) -> str:
+        return (f"{'/'.join(self.shapes)} magnets of {self.moment_Am2[0]:g}–{self.moment_Am2[1]:g} A·m², "
+                f"Ø{self.outer_diameter_m[0] * 1e3:g}–{self.outer_diameter_m[1] * 1e3:g} mm, "
+                f"inner/outer {self.inner_ratio[0]:g}–{self.inner_ratio[1]:g}, "
+                f"length {self.length_m[0] * 1e3:g}–{self.length_m[1] * 1e3:g} mm")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MagnetRange:
+        return cls(**{k: tuple(v) for k, v in d.items()})
 
 
 @dataclass(frozen=True)
@@ -73,11 +171,28 @@ class Scaling:
     noise_T: float = 2.5e-7  # single-reading σ of the data the model was trained on (info)
     resnet_b0_T: float = 1e-6
     pdiv_length_m: float = 0.04
+    #: a network with a magnet descriptor (a shared prior and its fine-tunings): the range
+    #: that defines the descriptor; None for a network of one magnet without one
+    magnet_range: MagnetRange | None = None
+    #: the descriptor of the one magnet the model belongs to (None: a shared prior, which is
+    #: given the descriptor per sample, or no descriptor at all)
+    magnet_descriptor: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.magnet_descriptor is not None:
+            if self.magnet_range is None:
+                raise ValueError("a magnet descriptor needs the magnet_range that defines it")
+            d = tuple(float(v) for v in self.magnet_descriptor)
+            if len(d) != self.magnet_range.n:
+                raise ValueError(f"magnet descriptor of {len(d)} values, the range defines {self.magnet_range.n}")
+            object.__setattr__(self, "magnet_descriptor", d)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         for k in ("grid_shape", "pos_center_m", "pos_half_range_m"):
             d[k] = list(d[k])
+        d["magnet_range"] = None if self.magnet_range is None else self.magnet_range.to_dict()
+        d["magnet_descriptor"] = None if self.magnet_descriptor is None else list(self.magnet_descriptor)
         return d
 
     @classmethod
@@ -86,29 +201,72 @@ class Scaling:
         d["grid_shape"] = tuple(int(v) for v in d["grid_shape"])
         for k in ("pos_center_m", "pos_half_range_m"):
             d[k] = tuple(float(v) for v in d[k])
+        if d.get("magnet_range") is not None:
+            d["magnet_range"] = MagnetRange.from_dict(d["magnet_range"])
+        if d.get("magnet_descriptor") is not None:
+            d["magnet_descriptor"] = tuple(float(v) for v in d["magnet_descriptor"])
         return cls(**d)
+
+    # ---------------------------------------------------------------- magnet descriptor
+    @property
+    def n_descriptor(self) -> int:
+        """How many magnet-descriptor inputs the pose branch takes (0: none)."""
+        return 0 if self.magnet_range is None else self.magnet_range.n
+
+    @property
+    def is_shared_prior(self) -> bool:
+        """A descriptor network not bound to one magnet."""
+        return self.magnet_range is not None and self.magnet_descriptor is None
+
+    def for_magnet(self, magnet: MagnetSpec) -> Scaling:
+        """This scaling bound to ``magnet`` (its descriptor fixed); itself when the network
+        has no descriptor. A magnet outside the range is refused (ValueError)."""
+        if self.magnet_range is None:
+            return self
+        why = self.magnet_range.outside(magnet)
+        if why:
+            raise ValueError(f"magnet outside the range of the prior ({'; '.join(why)})")
+        return replace(self, magnet_descriptor=tuple(self.magnet_range.descriptor(magnet)))
 
     # ---------------------------------------------------------------- PIRNet
     def field_scale(self, B: torch.Tensor) -> torch.Tensor:
         """s (...,) = sqrt(mean_i |B_i|² + s0²) of fields (..., N, 3)."""
         return torch.sqrt((B * B).sum(-1).mean(-1) + self.field_floor_T ** 2)
 
-    def pose_in(self, pose: torch.Tensor) -> torch.Tensor:
-        c = pose.new_tensor(self.pos_center_m)
-        h = pose.new_tensor(self.pos_half_range_m)
-        return torch.cat([(pose[..., :3] - c) / h, pose[..., 3:6]], dim=-1)
+    def pose_in(self, pose: torch.Tensor, descriptor: torch.Tensor | None = None) -> torch.Tensor:
+        """The pose branch's input (..., 6 [+ n_descriptor]): position ``(p − c)/h``, the
+        axis, and — for a network with a magnet descriptor — ``descriptor`` (..., n) per
+        sample, or else the bound magnet's (:meth:`for_magnet`)."""
+        c = torch.as_tensor(self.pos_center_m, dtype=pose.dtype, device=pose.device)
+        h = torch.as_tensor(self.pos_half_range_m, dtype=pose.dtype, device=pose.device)
+        x = torch.cat([(pose[..., :3] - c) / h, pose[..., 3:6]], dim=-1)
+        if self.magnet_range is None:
+            if descriptor is not None:
+                raise ValueError("a magnet descriptor for a network that takes none")
+            return x
+        if descriptor is None:
+            if self.magnet_descriptor is None:
+                raise ValueError("a shared prior needs the magnet it is used for: bind it with "
+                                 "Scaling.for_magnet(magnet) (Checkpoint.for_magnet)")
+            descriptor = torch.as_tensor(self.magnet_descriptor, dtype=pose.dtype, device=pose.device)
+        d = torch.as_tensor(descriptor, dtype=pose.dtype, device=pose.device)
+        if d.shape[-1] != self.n_descriptor:
+            raise ValueError(f"magnet descriptor of {d.shape[-1]} values, the network takes {self.n_descriptor}")
+        return torch.cat([x, d.expand(*x.shape[:-1], d.shape[-1])], dim=-1)
 
-    def pirnet_in(self, B_sim: torch.Tensor, pose: torch.Tensor, kernel: torch.Tensor | None = None):
-        """(b image (..., 3 [+9], r, c), pose (..., 6), s (...,)) for PIRNet; ``kernel``
-        (..., 3, N, 3): the fields of unit-axis dipoles along x, y, z at the magnet's
-        position (:func:`kernel_fields`), appended as 9 more channels when given."""
+    def pirnet_in(self, B_sim: torch.Tensor, pose: torch.Tensor, kernel: torch.Tensor | None = None,
+                  descriptor: torch.Tensor | None = None):
+        """(b image (..., 3 [+9], r, c), pose input (..., 6 [+ n_descriptor]), s (...,)) for
+        PIRNet; ``kernel`` (..., 3, N, 3): the fields of unit-axis dipoles along x, y, z at
+        the magnet's position (:func:`kernel_fields`), appended as 9 more channels when
+        given; ``descriptor`` (..., n): per-sample magnet descriptors (:meth:`pose_in`)."""
         s = self.field_scale(B_sim)
         b = grid_image(B_sim / s[..., None, None], self.grid_shape)
         if kernel is not None:
             k = kernel / s[..., None, None, None]
             k = torch.cat([grid_image(k[..., j, :, :], self.grid_shape) for j in range(3)], dim=-3)
             b = torch.cat([b, k], dim=-3)
-        return b, self.pose_in(pose), s
+        return b, self.pose_in(pose, descriptor), s
 
     def delta_out(self, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """Network output image (..., 3, r, c) → ΔB (..., N, 3) tesla."""
@@ -136,7 +294,8 @@ class Scaling:
 def kernel_fields(pose, positions, moment, rotations=None):
     """(..., 3, N, 3): the fields B_sim would have with the axis along x, y and z (so
     ``B_sim = Σ_k u_k G_k``), through :func:`pirnet.dipole.dipole_field_torch` (torch
-    poses) or :func:`pirnet.dipole.dipole_field` (numpy)."""
+    poses) or :func:`pirnet.dipole.dipole_field` (numpy). ``moment``: a scalar, or (numpy)
+    one per pose (...,)."""
     if isinstance(pose, torch.Tensor):
         from .dipole import dipole_field_torch
 
@@ -149,7 +308,8 @@ def kernel_fields(pose, positions, moment, rotations=None):
     pose = np.asarray(pose, float)
     p = np.concatenate([np.broadcast_to(pose[..., None, :3], (*pose.shape[:-1], 3, 3)),
                         np.broadcast_to(np.eye(3), (*pose.shape[:-1], 3, 3))], axis=-1)
-    return dipole_field(p, positions, moment, rotations)
+    mom = np.asarray(moment, float)
+    return dipole_field(p, positions, mom[..., None] if mom.ndim else mom, rotations)
 
 
 # --------------------------------------------------------------------------------------
@@ -229,17 +389,20 @@ class FieldSet:
 
 def field_set(scaling: Scaling, pose: np.ndarray, B_sim: np.ndarray, B_real: np.ndarray,
               valid: np.ndarray | None = None, group: np.ndarray | None = None,
-              dtype=torch.float32, kernel: np.ndarray | None = None) -> FieldSet:
+              dtype=torch.float32, kernel: np.ndarray | None = None,
+              descriptor: np.ndarray | None = None) -> FieldSet:
     """Rows from poses (M, 6), dipole fields (M, N, 3) and measured fields (M, N, 3), T.
 
     ``valid``: (M, N) or (M, N, 3) bool mask of the readings that count, or float weights
     (M, N, 3) — e.g. how many readings a burst mean averages. ``kernel`` (M, 3, N, 3) for
-    a network with kernel channels."""
+    a network with kernel channels; ``descriptor`` (M, n) per-row magnet descriptors for a
+    shared prior (a bound scaling supplies its own)."""
     with torch.no_grad():
         Bs = torch.as_tensor(np.asarray(B_sim), dtype=torch.float64)
         p = torch.as_tensor(np.asarray(pose), dtype=torch.float64)
         K = None if kernel is None else torch.as_tensor(np.asarray(kernel), dtype=torch.float64)
-        b, pin, s = scaling.pirnet_in(Bs, p, K)
+        D = None if descriptor is None else torch.as_tensor(np.asarray(descriptor), dtype=torch.float64)
+        b, pin, s = scaling.pirnet_in(Bs, p, K, D)
         dB = torch.as_tensor(np.nan_to_num(np.asarray(B_real, dtype=np.float64) - np.asarray(B_sim)))
         t = scaling.delta_target(dB, s)
         m = None

@@ -20,6 +20,11 @@ recorded pose before (``B − B_base``: the dipole or the physics) and after (``
 correction, and the pose
 errors of PIRNet-in-the-Loop, ``lm.solve(PIRNetModel, B)``, against the recorded (or
 re-registered) poses.
+From a shared prior (a pretraining over a range of magnets, ``calib pretrain --corpus
+inventory``) the network is first bound to the dataset's magnet
+(:meth:`pirnet.pirnet_model.Checkpoint.for_magnet`: its descriptor is fixed in the scaling);
+the fine-tuned checkpoint then belongs to that magnet alone.
+
 The data-driven ResNet baseline (:func:`train_resnet`, :func:`evaluate_resnet`) learns
 the pose directly from single readings of the same configurations (no pretraining, no
 physics branch, no L_p-div) and is scored on the same burst means.
@@ -136,7 +141,7 @@ def mean_rows(prep: Prepared, configs, scaling: Scaling, dtype=torch.float32, *,
 @dataclass
 class Finetuned:
     net: torch.nn.Module
-    checkpoint: Checkpoint  # the pretrained one it started from
+    checkpoint: Checkpoint  # the pretrained one it started from (a shared prior: bound to the magnet)
     log: TrainLog
     train_config: TrainConfig
     subset: Subset
@@ -159,6 +164,7 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
     import copy
 
     check_compatible(ck, prep.ds.array, prep.ds.magnet, what=prep.ds.path or "the dataset")
+    ck = ck.for_magnet(prep.ds.magnet)  # a shared prior: this magnet's descriptor from now on
     cfg = cfg or FINETUNE_DEFAULTS
     if ck.variant == "no-pdiv":
         cfg = replace(cfg, lambda_pdiv=0.0)
@@ -174,6 +180,9 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
 
 
 def pirnet_model(net, ck: Checkpoint, prep: Prepared, dtype=torch.float64) -> PIRNetModel:
+    """``net`` with ``ck``'s scaling as the forward model of ``prep``'s bench (a shared prior
+    bound to the dataset's magnet first)."""
+    ck = ck.for_magnet(prep.ds.magnet)
     return PIRNetModel(prep.ds.array, prep.moment, net, ck.scaling, base=prep.base, dtype=dtype)
 
 
@@ -337,7 +346,8 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
     meta = {"stage": "finetuned", "variant": ck.variant,
             "physics": None if prep.physics is None else prep.physics.to_json(),
             "pretrained": {"path": ck.path, "corpus": ck.meta.get("corpus"),
-                           "data_sha256": ck.meta.get("data_sha256")},
+                           "data_sha256": ck.meta.get("data_sha256"),
+                           "shared_prior": ck.meta.get("shared_prior")},
             "data_sha256": data_sha256, "data_path": data_path, "subset": ft.subset.to_dict(),
             "train_config": ft.train_config.to_dict(), "train_log": ft.log.to_dict(),
             "seconds": ft.seconds, "evaluation": ft.evaluation}

@@ -27,6 +27,19 @@ Two corpora, both computed through :mod:`pirnet.dipole` only:
   (:meth:`Plant.readings_at`, batched over the block's poses):
   ``gain ⊙ R_trueᵀ · B_dipole(true magnet pose, true sensor positions, M · moment_factor)``.
 
+* ``inventory`` (the shared prior, for every magnet of the array): the randomized corpus
+  with a random *magnet* per block as well — rings and cylinders drawn over a
+  :class:`pirnet.training.MagnetRange` (default: Ø3–15 mm, length 2–15 mm, inner/outer
+  diameter 0–0.7, grades N35–N52, moment 0.02–1.5 A·m²; :func:`random_magnet`) — and the
+  magnet's finite-size field (``finite_size`` on: magpylib, :mod:`pirnet.finite_magnet`) in
+  every reading. B_sim is the point dipole of that magnet's nominal moment; the network reads
+  the magnet's descriptor besides the pose (``NetConfig.n_descriptor``), so the finite-size
+  part of the residual — up to ~1 % of the field at 60 mm for a Ø15 × 5 mm disc, 30× the
+  noise, and ≪ the noise for the paper's ring — is a function of its inputs it can learn.
+  ``inventory-plain``: the same with the finite-size field and the noise only. The
+  checkpoint is a shared prior: :func:`pirnet.pirnet_model.check_compatible` accepts any
+  magnet of the range, and a fine-tuning from it belongs to the dataset's magnet.
+
 Note what the randomized corpus can and cannot teach: the network's inputs (B_sim and the
 pose) do not depend on which plant made the reading, so the best it can learn is the
 *mean* residual over plants — close to zero for zero-mean effects (gains, misalignments,
@@ -40,6 +53,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -48,8 +62,8 @@ import torch
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet, require_grid
-from pirnet.pirnet_model import save_checkpoint
-from pirnet.training import Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
+from pirnet.pirnet_model import magnet_to_dict, save_checkpoint
+from pirnet.training import MagnetRange, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
 
 from calib.data.files import atomic_path, sha256_file
 from calib.sim.plant import EFFECTS, EffectConfig, Plant
@@ -59,7 +73,10 @@ CORPUS_GRID = {"n_xy": 9, "n_z": 5, "n_axes": 144, "x_m": (-0.08, 0.08), "z_m": 
 RANDOMIZED_EFFECTS = ("sensor_gain", "sensor_misalignment", "sensor_position", "array_pose",
                       "moment_scale", "magnetization_tilt", "magnet_offset")
 SIZE_FACTOR = (0.25, 1.75)
-CORPORA = ("plain", "randomized")
+CORPORA = ("plain", "randomized", "inventory", "inventory-plain")
+INVENTORY_CORPORA = ("inventory", "inventory-plain")
+#: grades an inventory magnet is drawn from (remanence 1.19–1.45 T, pirnet.geometry)
+INVENTORY_GRADES = ("N35", "N38", "N40", "N42", "N45", "N48", "N50", "N52")
 
 
 @dataclass
@@ -119,14 +136,52 @@ def dipole_sim(array: SensorArray, magnet: MagnetSpec, poses: np.ndarray) -> np.
     return dipole_field(poses, array.positions, magnet.nominal_moment_Am2, array.rotations)
 
 
-def random_plant(source: Source, rng: np.random.Generator, seed: int) -> Plant:
+def random_effects(source: Source, rng: np.random.Generator, effects=RANDOMIZED_EFFECTS) -> EffectConfig:
+    """``effects`` (default :data:`RANDOMIZED_EFFECTS`), each at its reference size (the
+    source's) × U(0.25, 1.75)."""
     params = {}
-    for name in RANDOMIZED_EFFECTS:
+    for name in effects:
         f = rng.uniform(*SIZE_FACTOR)
         params[name] = {k: (v * f if isinstance(v, float) else v)
                         for k, v in source.effects[name].items()}
-    eff = EffectConfig(set(RANDOMIZED_EFFECTS), params)
-    return Plant(source.array, source.magnet, eff, seed=seed)
+    return EffectConfig(set(effects), params)
+
+
+def random_plant(source: Source, rng: np.random.Generator, seed: int, magnet: MagnetSpec | None = None,
+                 effects=RANDOMIZED_EFFECTS) -> Plant:
+    """A plant truth drawn from ``seed`` with :func:`random_effects`, for ``magnet`` (default
+    the source's)."""
+    return Plant(source.array, magnet or source.magnet, random_effects(source, rng, effects), seed=seed)
+
+
+def random_magnet(rng: np.random.Generator, magnet_range: MagnetRange | None = None,
+                  max_draws: int = 10_000) -> MagnetSpec:
+    """One magnet of ``magnet_range`` (default :class:`MagnetRange`): a cylinder or a ring
+    (even odds, where the range has both), outer diameter, length and inner/outer ratio
+    uniform over the range, a grade of :data:`INVENTORY_GRADES`; drawn again until its
+    moment is inside the range too."""
+    r = magnet_range or MagnetRange()
+    shapes = [s for s in ("cylinder", "ring") if s in r.shapes]
+    if "cylinder" in shapes and r.inner_ratio[0] > 0:
+        shapes.remove("cylinder")
+    if not shapes:
+        raise ValueError(f"no ring or cylinder in the range ({r.describe()})")
+    for _ in range(max_draws):
+        shape = shapes[int(rng.integers(len(shapes)))]
+        D = float(rng.uniform(*r.outer_diameter_m))
+        L = float(rng.uniform(*r.length_m))
+        rho = 0.0 if shape == "cylinder" else float(rng.uniform(max(r.inner_ratio[0], 0.05), r.inner_ratio[1]))
+        grade = INVENTORY_GRADES[int(rng.integers(len(INVENTORY_GRADES)))]
+        m = MagnetSpec(shape, D, rho * D, L, grade=grade)
+        if not r.outside(m):
+            return m
+    raise ValueError(f"no magnet of {r.describe()} drawn in {max_draws} tries")
+
+
+def magnet_label(m: MagnetSpec) -> str:
+    """``ring-N45-10x5x10`` (outer × inner × length, mm)."""
+    return (f"{m.shape}-{m.grade or 'custom'}-{m.outer_diameter_m * 1e3:.3g}x{m.inner_diameter_m * 1e3:.3g}"
+            f"x{m.length_m * m.count * 1e3:.3g}")
 
 
 @dataclass
@@ -138,38 +193,94 @@ class Corpus:
     noise_T: float
     plant_id: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    # inventory corpus: the magnets drawn (one per plant), and per sample its moment and descriptor
+    magnets: list[MagnetSpec] = field(default_factory=list)
+    moment: np.ndarray | None = None  # (M,) A·m²
+    descriptor: np.ndarray | None = None  # (M, n) MagnetRange.descriptor
+    magnet_range: MagnetRange | None = None
+    magnet_id: np.ndarray | None = None  # (M,) index into ``magnets``
 
 
 def make_corpus(source: Source, kind: str = "plain", *, seed: int = 0, size: int | None = None,
-                n_plants: int = 72) -> Corpus:
-    """The corpus for ``source`` (all 58 320 grid samples, or a random ``size`` of them)."""
+                n_plants: int = 72, magnet_range: MagnetRange | None = None,
+                magnets: Sequence[MagnetSpec] | None = None, n_magnets: int = 72) -> Corpus:
+    """The corpus for ``source`` (all 58 320 grid samples, or a random ``size`` of them).
+
+    ``randomized``: ``n_plants`` plant truths, each serving 1/n_plants of the samples.
+    ``inventory``: ``n_plants`` plant truths (the randomized corpus' effects) *crossed* with
+    ``n_magnets`` magnets of ``magnet_range`` (default :class:`MagnetRange`): every sample
+    draws its plant truth and its magnet independently, so the magnet descriptor the network
+    reads says nothing about which plant made the reading (with one plant per magnet it would
+    name the plant, and the network would learn each plant's gains and tilt as a function of
+    the magnet's size). The magnets are drawn (:func:`random_magnet`), or ``magnets`` (a lab's
+    own inventory, each inside the range). Every reading has the magnet's finite-size field.
+    ``inventory-plain``: the same magnets with the finite-size field and the noise only (the
+    plain corpus' domain)."""
     if kind not in CORPORA:
         raise ValueError(f"corpus must be one of {CORPORA}, got {kind!r}")
+    inventory = kind in INVENTORY_CORPORA
+    if not inventory and (magnets is not None or magnet_range is not None):
+        raise ValueError(f"magnets and magnet_range are for the inventory corpus, not {kind!r}")
     require_grid(source.array)
+    mr = (magnet_range or MagnetRange()) if inventory else None
+    given = list(magnets or [])
+    for m in given:
+        why = mr.outside(m)
+        if why:
+            raise ValueError(f"magnet {magnet_label(m)} is outside the prior's range ({'; '.join(why)})")
     rng = np.random.default_rng([seed, 11])
     poses = corpus_poses(**CORPUS_GRID)
     n_full = poses.shape[0]
     if size is not None and size < n_full:
         poses = poses[np.sort(rng.choice(n_full, size=size, replace=False))]
-    B_sim = dipole_sim(source.array, source.magnet, poses)
-    info = {"kind": kind, "grid": dict(CORPUS_GRID, n_full=n_full), "n_samples": int(poses.shape[0]),
+    M = poses.shape[0]
+    info = {"kind": kind, "grid": dict(CORPUS_GRID, n_full=n_full), "n_samples": int(M),
             "noise_T": source.noise_T, "seed": seed, "source": source.name,
             "source_sha256": source.sha256}
-    plant_id = None
     if kind == "plain":
-        clean = B_sim
-    else:
-        n_plants = max(1, min(n_plants, poses.shape[0]))
-        plant_id = rng.permutation(np.arange(poses.shape[0]) % n_plants)
-        clean = np.empty_like(B_sim)
+        B_sim = dipole_sim(source.array, source.magnet, poses)
+        B_real = B_sim + rng.normal(scale=source.noise_T, size=B_sim.shape)
+        return Corpus(poses, B_sim, B_real, kind, source.noise_T, None, info)
+    n_plants = max(1, min(n_plants, M))
+    plant_id = rng.permutation(np.arange(M) % n_plants)
+    B_sim = np.empty((M, source.array.n, 3))
+    clean = np.empty_like(B_sim)
+    if kind == "randomized":
         for k in range(n_plants):
             sel = np.flatnonzero(plant_id == k)
             plant = random_plant(source, rng, seed=int(rng.integers(2**31)))
+            B_sim[sel] = dipole_sim(source.array, source.magnet, poses[sel])
             clean[sel] = plant.readings_at(poses[sel])
-        info.update({"n_plants": n_plants, "effects": list(RANDOMIZED_EFFECTS),
-                     "size_factor": list(SIZE_FACTOR)})
+        info.update({"n_plants": n_plants, "effects": list(RANDOMIZED_EFFECTS), "size_factor": list(SIZE_FACTOR)})
+        B_real = clean + rng.normal(scale=source.noise_T, size=B_sim.shape)
+        return Corpus(poses, B_sim, B_real, kind, source.noise_T, plant_id, info)
+    # inventory: plant truths × magnets, drawn independently per sample
+    effects = RANDOMIZED_EFFECTS if kind == "inventory" else ()
+    truths = []  # (effect sizes, seed) of each plant: the same hidden truth whatever the magnet
+    for _ in range(n_plants):
+        s_k = int(rng.integers(2**31))
+        truths.append((random_effects(source, rng, effects), s_k))
+    drawn = given if given else [random_magnet(rng, mr) for _ in range(max(1, n_magnets))]
+    magnet_id = rng.permutation(np.arange(M) % len(drawn))
+    moment = np.array([m.nominal_moment_Am2 for m in drawn])[magnet_id]
+    desc = np.array([mr.descriptor(m) for m in drawn])[magnet_id]
+    for i, magnet in enumerate(drawn):
+        sel_i = magnet_id == i
+        if not sel_i.any():
+            continue
+        B_sim[sel_i] = dipole_sim(source.array, magnet, poses[sel_i])
+        for k in np.unique(plant_id[sel_i]):
+            sel = np.flatnonzero(sel_i & (plant_id == k))
+            eff, s_k = truths[k]
+            eff = EffectConfig(set(eff.enabled) | {"finite_size"}, eff.params)
+            clean[sel] = Plant(source.array, magnet, eff, seed=s_k).readings_at(poses[sel])
+    info.update({"n_plants": n_plants, "n_magnets": len(drawn), "effects": list(effects) + ["finite_size"],
+                 "size_factor": list(SIZE_FACTOR), "magnet_range": mr.to_dict(), "covers": mr.describe(),
+                 "magnets_given": bool(given),
+                 "magnets": [dict(magnet_to_dict(m), label=magnet_label(m)) for m in drawn]})
     B_real = clean + rng.normal(scale=source.noise_T, size=B_sim.shape)
-    return Corpus(poses, B_sim, B_real, kind, source.noise_T, plant_id, info)
+    return Corpus(poses, B_sim, B_real, kind, source.noise_T, plant_id, info, list(drawn), moment, desc, mr,
+                  magnet_id)
 
 
 def default_scaling(source: Source) -> Scaling:
@@ -199,29 +310,45 @@ class Pretrained:
 def pretrain(source: Source, *, corpus: str = "plain", variant: str = "full", epochs: int | None = None,
              seed: int = 0, corpus_size: int | None = None, train: TrainConfig | None = None,
              net_config: NetConfig | None = None, kernel_channels: bool = True, progress=None,
-             status=None) -> Pretrained:
-    """Build the corpus and train PIRNet on it (90 % of the samples; early stopping on 10 %)."""
+             status=None, magnet_range: MagnetRange | None = None, n_plants: int = 72,
+             magnets: Sequence[MagnetSpec] | None = None, n_magnets: int = 72, max_time_s: float | None = None) -> Pretrained:
+    """Build the corpus and train PIRNet on it (90 % of the samples; early stopping on 10 %).
+
+    ``corpus="inventory"`` (or ``"inventory-plain"``): a shared prior over ``magnet_range`` (default
+    :class:`MagnetRange`), ``n_plants`` plant truths crossed with ``n_magnets`` random magnets
+    (or ``magnets``, see :func:`make_corpus`); the network gets the magnet descriptor (``NetConfig.n_descriptor``).
+    ``max_time_s``: the training's wall-clock budget (default the train config's, 540 s)."""
     t0 = time.perf_counter()
     if status:
         status("building the corpus")
-    cp = make_corpus(source, corpus, seed=seed, size=corpus_size)
+    inv = ({"magnet_range": magnet_range, "magnets": magnets, "n_magnets": n_magnets}
+           if corpus in INVENTORY_CORPORA else {})
+    cp = make_corpus(source, corpus, seed=seed, size=corpus_size, n_plants=n_plants, **inv)
     scaling = default_scaling(source)
+    if cp.magnet_range is not None:
+        scaling = replace(scaling, magnet_range=cp.magnet_range)
     cfg = net_config or NetConfig(grid_shape=scaling.grid_shape, variant=variant,
-                                  kernel_channels=kernel_channels)
+                                  kernel_channels=kernel_channels, n_descriptor=scaling.n_descriptor)
+    if cfg.n_descriptor != scaling.n_descriptor:
+        raise ValueError(f"a network of {cfg.n_descriptor} descriptor inputs for the {corpus} corpus "
+                         f"({scaling.n_descriptor})")
     tc = train or PRETRAIN_DEFAULTS
     tc = replace(tc, seed=seed, epochs=epochs if epochs is not None else tc.epochs,
-                 lambda_pdiv=0.0 if cfg.variant == "no-pdiv" else tc.lambda_pdiv)
+                 lambda_pdiv=0.0 if cfg.variant == "no-pdiv" else tc.lambda_pdiv,
+                 max_time_s=max_time_s if max_time_s is not None else tc.max_time_s)
     rng = np.random.default_rng([seed, 12])
     M = cp.pose.shape[0]
     perm = rng.permutation(M)
     n_val = max(1, M // 10)
     val, tr = perm[:n_val], perm[n_val:]
-    K = (kernel_fields(cp.pose, source.array.positions, source.magnet.nominal_moment_Am2,
-                       source.array.rotations) if cfg.kernel_channels else None)
+    moment = cp.moment if cp.moment is not None else source.magnet.nominal_moment_Am2
+    K = (kernel_fields(cp.pose, source.array.positions, moment, source.array.rotations)
+         if cfg.kernel_channels else None)
+    D = cp.descriptor
     train_set = field_set(scaling, cp.pose[tr], cp.B_sim[tr], cp.B_real[tr],
-                          kernel=None if K is None else K[tr])
+                          kernel=None if K is None else K[tr], descriptor=None if D is None else D[tr])
     val_set = field_set(scaling, cp.pose[val], cp.B_sim[val], cp.B_real[val],
-                        kernel=None if K is None else K[val])
+                        kernel=None if K is None else K[val], descriptor=None if D is None else D[val])
     torch.manual_seed(seed)
     net = PIRNet(cfg)
     if status:
