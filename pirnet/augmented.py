@@ -233,6 +233,80 @@ class Physics:
             J[..., k] = (self.predict(poses + d) - self.predict(poses - d)) / (2 * h)
         return B, J
 
+    # ---------------------------------------------------------------- the compiled fast path
+    def compiled_core(self):
+        """The effective dipole of :meth:`predict` for the compiled LM kernel
+        (:class:`pirnet.forward.CompiledCore`), or None where :meth:`predict` needs what the
+        kernel has not (registration effects or per-frame context: not a localization model).
+
+        sensor_position, sensor_misalignment, array_pose → the true sensor places and axes
+        (:meth:`sensors`); moment_scale → the moment; background → a constant reading before
+        the gain; sensor_gain → a per-reading factor; saturation → the kernel's per-reading
+        chain rule; sensor_offset → a constant reading; ferromagnetic → the induced dipole,
+        analytic. finite_size is the one remainder (:meth:`remainder`)."""
+        from .forward import CompiledCore
+
+        p = self.params
+        if self.context is not None or any(e in p for e in REGISTRATION_EFFECTS):
+            return None
+        key = (tuple((k, np.asarray(v).tobytes()) for k, v in p.items()), self.full_scale_T,
+               None if self.background_reading is None else np.asarray(self.background_reading).tobytes())
+        hit = getattr(self, "_core_cache", None)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        pos, rot = self.sensors()
+        N = pos.shape[0]
+        moment = self.moment * (1.0 + (float(p["moment_scale"][0]) if "moment_scale" in p else 0.0))
+        kw = {}
+        if "sensor_gain" in p:
+            kw["gain"] = 1.0 + p["sensor_gain"].reshape(N, 3)
+        if "background" in p:
+            kw["pre"] = np.einsum("nji,j->ni", rot, p["background"])
+        if "sensor_offset" in p:
+            kw["post"] = p["sensor_offset"].reshape(N, 3).copy()
+        if "ferromagnetic" in p:
+            q, logv = p["ferromagnetic"][:3], float(p["ferromagnetic"][3])
+            D = np.empty((N, 3, 3))  # field at the sensors of a unit dipole at q along x, y, z
+            for j in range(3):
+                e = np.zeros(6)
+                e[:3], e[3 + j] = q, 1.0
+                D[:, :, j] = dipole_field(e, pos, 1.0)
+            kw.update(ferro_q=np.asarray(q, np.float64).copy(), ferro_D=D,
+                      ferro_c=math.exp(min(max(logv, -60.0), 0.0)) / MU0)
+        if "saturation" in p and self.full_scale_T:
+            kw.update(sat_kappa=float(p["saturation"][0]), sat_fs=float(self.full_scale_T),
+                      sat_bg=np.zeros((N, 3)) if self.background_reading is None
+                      else np.broadcast_to(self.background_reading, (N, 3)).astype(np.float64))
+        core = CompiledCore(np.ascontiguousarray(pos), np.ascontiguousarray(rot), moment,
+                            has_remainder="finite_size" in p and has_finite_model(self.magnet), **kw)
+        self._core_cache = (key, core)
+        return core
+
+    def remainder(self, poses: np.ndarray, h: float = 1e-6):
+        """The finite magnet's correction (:func:`finite_size_correction`, array frame, the
+        field stage of :meth:`predict`) at ``poses`` (P, 6) and its Jacobian, or None without
+        finite_size. magpylib gives no derivatives, so the Jacobian is the central difference
+        of this correction alone (step ``h``: m for the position, 1 for the axis; the
+        correction is ≪ the field and smooth, so its truncation error, O(h²) of a small term,
+        is negligible against the noise) — the only finite difference of the fast path; the
+        dipole, ferro, gain and saturation parts are analytic in the kernel."""
+        from .forward import Remainder
+
+        if "finite_size" not in self.params or not has_finite_model(self.magnet):
+            return None
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
+        pos, _ = self.sensors()
+        scale = 1.0 + (float(self.params["moment_scale"][0]) if "moment_scale" in self.params else 0.0)
+        P = poses.shape[0]
+        X = np.empty((13, P, 6))
+        X[:] = poses
+        for k in range(6):
+            X[1 + 2 * k, :, k] += h
+            X[2 + 2 * k, :, k] -= h
+        R = finite_size_correction(self.magnet, X.reshape(-1, 6), pos).reshape(13, P, -1, 3) * scale
+        J = np.stack([(R[1 + 2 * k] - R[2 + 2 * k]) / (2 * h) for k in range(6)], axis=-1)
+        return Remainder(field=R[0], field_jac=J)
+
     # ---------------------------------------------------------------- files
     def to_json(self) -> dict:
         return {"effects": self.effects,

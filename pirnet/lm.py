@@ -13,12 +13,17 @@ Nielsen's gain-ratio rule with Marquardt's diagonal scaling, which makes the ste
 independent of the parameters' units.
 
 One algorithm, two drivers over the same compiled step functions (:mod:`pirnet.lm_kernels`:
-``_build``, ``_propose``, ``_update``):
+``_build``, ``_propose``, ``_update``) and the same multi-start acceptance rule
+(:class:`LMOptions`):
 
-* the dipole model runs entirely compiled, one frame per thread (the fast path, used for
-  single-frame latency and batched throughput);
-* any other :class:`~pirnet.forward.ForwardModel` (augmented physics, PIRNet) is evaluated
-  batched from Python once per iteration, and the same step functions update every frame.
+* a model with a compiled core (the dipole, the augmented physics, PIRNet over either;
+  :class:`~pirnet.forward.CompiledCore`) runs entirely compiled, one frame per thread (the
+  fast path, used for single-frame latency and batched throughput); what the core leaves out
+  (PIRNet's ΔB, the finite magnet's correction) is linearised at the solution and the solve
+  repeated until the pose stops moving (:func:`_compiled`);
+* any other :class:`~pirnet.forward.ForwardModel` — or any model with ``force_generic`` — is
+  evaluated batched from Python once per iteration, and the same step functions update every
+  frame.
 
 Cold starts need no nearby guess: :mod:`pirnet.seed` scores a coarse grid of positions in
 closed form (the field is linear in the moment vector), and LM is started from the best
@@ -32,22 +37,61 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .forward import DipoleModel, ForwardModel
-from .lm_kernels import (basis_batch, build_batch, invert_batch, propose_batch, solve_dipole_par, solve_dipole_seq,
-                         update_batch)
+from .forward import CompiledCore, ForwardModel, Remainder, _remainder_arrays
+from .lm_kernels import (F_RIN, F_ROUT, basis_batch, build_batch, invert_batch, propose_batch, solve_core_par,
+                         solve_core_seq, start_accepted, update_batch)
 from .seed import SeedGrid
 
 NOMINAL_SIGMA_T = 1e-7  # residual scale when the noise is not given (0.1 µT)
 
 @dataclass(frozen=True)
 class LMOptions:
+    """Solver settings.
+
+    **Multi-start acceptance.** The starts (warm start, then the ``n_starts`` best seeds) are
+    tried in turn; a converged start ends the search when any of these holds
+    (:func:`pirnet.lm_kernels.start_accepted`, the same rule in both drivers):
+
+    * its reduced χ² is below ``chi2_accept`` — it fits to the noise (``chi2_accept=np.inf``:
+      the first converged start is accepted, as the LUT builder wants when it warm-starts at
+      the true pose);
+    * it leaves less than ``residual_accept`` of the frame's field energy unexplained
+      (cost ≤ residual_accept · ½‖W (B − B_no magnet)‖²). This is the rule that makes a
+      mismatched model (every real bench: model error ≫ noise, so no start reaches the χ²)
+      cost what a matched one costs: the global minimum of a model a few per cent off leaves
+      (few %)² of the energy (≤ 0.6 % on the default simulated bench, ≤ 2 % with a 10 % gain
+      error per sensor), while the wrong basins of a 5-DoF dipole fit leave ≥ 20 % (measured
+      over the whole sphere of axes and a workspace to 0.35 m, docs/solver.md);
+    * its cost agrees within ``agree_rtol`` with the best converged earlier start (two starts
+      found the same minimum).
+
+    **Passes** (models with a remainder, :class:`pirnet.forward.Remainder`; :func:`_compiled`):
+    after the core solve, the remainder is evaluated at the solution and LM re-solved from it,
+    until the position moves less than ``pass_tol`` m and the axis less than ``pass_tol`` rad,
+    at most ``max_passes`` times. Until a pass moves less than ``linearise_below`` (m and rad
+    together) the remainder enters by its value alone; then it is linearised (value and
+    Jacobian), and later passes within ``chord_radius`` of that point evaluate the value alone
+    and keep that Jacobian (chords; for PIRNet one network row instead of six).
+    ``chord_radius=0`` linearises at every pass (the exact reference the tests compare with).
+    """
+
     max_iter: int = 60
     estimate_background: bool = False
     estimate_scale: bool = False
     n_starts: int = 3
     lambda0: float = 1e-3
     ftol: float = 1e-12  # relative cost decrease under which an accepted step ends the solve
-    chi2_accept: float = 10.0  # reduced χ² below which the first start is not second-guessed
+    chi2_accept: float = 10.0  # reduced χ² below which a converged start is accepted
+    residual_accept: float = 0.05  # unexplained fraction of the field energy accepted
+    agree_rtol: float = 0.03  # two converged starts within this relative cost: accepted
+    max_passes: int = 6  # evaluations of a model's remainder
+    pass_tol: float = 1e-7  # m and rad: a pass moving the pose less ends the passes
+    chord_radius: float = 5e-5  # m and rad: a chord keeps the last Jacobian within this of it (0: never)
+    linearise_below: float = 2e-3  # m and rad: the first linearisation once a pass moves less
+
+    def __post_init__(self) -> None:
+        if self.n_starts < 1:
+            raise ValueError(f"n_starts must be >= 1, got {self.n_starts}")
 
 
 @dataclass
@@ -138,8 +182,15 @@ def solve(
     ``noise_T``: σ per reading (scalar, (N, 3) or (P, N, 3)); when None the covariance is
     scaled by the residual variance instead of being the Cramér–Rao bound.
     ``valid``: (P, N) or (P, N, 3) mask of readings to use (saturated sensors: False).
-    ``x0``: warm start (P, 6) or (P, nx), tried before the cold-start seeds; when it does
-    not converge to an acceptable χ² the cold-start seeds follow.
+    ``x0``: warm start (P, 6) or (P, nx), tried before the cold-start seeds; when it is
+    not accepted (:class:`LMOptions`) the cold-start seeds follow.
+
+    A model offering ``compiled_core()`` (:class:`~pirnet.forward.CompiledCore`: the dipole,
+    the augmented physics, PIRNet over either) is solved in the compiled kernel, one frame
+    per thread; its ``remainder(poses)`` (:class:`~pirnet.forward.Remainder`: the finite
+    magnet's correction, PIRNet's ΔB), if any, is handled by passes (:func:`_compiled`).
+    ``force_generic``: the model is evaluated through ``field_and_jacobian`` from Python once
+    per iteration instead (the reference path; every model has it).
     """
     B = np.asarray(B, dtype=np.float64)
     if B.ndim == 2:
@@ -163,17 +214,9 @@ def solve(
     arr = model.array
     rot = arr.rotations if arr.rotations is not None else _NO_ROT
     has_rot = arr.rotations is not None
-    if isinstance(model, DipoleModel) and not force_generic:
-        if P >= 16:  # one BLAS product scores every frame against every grid position
-            Y, uniform = seeder.projections(bm, w)
-            fn = solve_dipole_par
-        else:  # a few frames: scored inside the compiled call
-            Y, uniform = _EMPTY_Y, _EMPTY_U
-            fn = solve_dipole_seq
-        fn(bm, w, Y, uniform, seeder.Q, warm, x0 is not None, seeder.G, seeder.Rinv, seeder.centers,
-           min(options.n_starts, seeder.centers.shape[0]), arr.positions, rot, has_rot,
-           float(model.moment), use_bg, use_scale, options.max_iter, options.lambda0,
-           options.ftol, options.chi2_accept, x_out, st_out, cov, aux)
+    core = None if force_generic else _core_of(model)
+    if core is not None:
+        _compiled(model, core, bm, w, x0 is not None, warm, seeder, options, x_out, st_out, cov, aux)
     else:
         # a model with pose-independent terms (background, offsets) states them, so that the
         # closed-form seeds, which assume a pure dipole, see the magnet's field alone
@@ -182,7 +225,8 @@ def solve(
         seeds = seeder.states(bs, w, options.n_starts, use_bg, use_scale)
         if x0 is not None:
             seeds = np.concatenate([warm[:, None], seeds], axis=1)
-        _generic(model, bm, w, seeds, rot, has_rot, options, x_out, st_out, cov, aux)
+        sig = 0.5 * np.einsum("pm,pm->p", w * bs, w * bs)
+        _generic(model, bm, w, seeds, rot, has_rot, options, sig, x_out, st_out, cov, aux)
     ss, nv = aux[:, 0], aux[:, 1]
     if not known:
         cov *= (2.0 * st_out[:, 0] / np.maximum(nv - n, 1))[:, None, None]
@@ -209,12 +253,186 @@ _EMPTY_Y = np.zeros((0, 1))
 _EMPTY_U = np.zeros(0, dtype=np.bool_)
 
 
-def _generic(model, bm, w, seeds, rot, has_rot, opts, x_out, st_out, cov_out, aux_out):
+def _core_of(model) -> CompiledCore | None:
+    fn = getattr(model, "compiled_core", None)
+    return fn() if fn is not None else None
+
+
+def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_out, st_out, cov, aux):
+    """The compiled driver, with passes over a model's remainder R (PIRNet's ΔB, the finite
+    magnet's correction).
+
+    **Passes.** Pass 0 solves the core model c(x) (+ R at the warm start when one is given)
+    from the warm start and the cold-start seeds. Each further pass evaluates R at the current
+    solution x_ref (one batched call for every frame still moving) and re-solves, warm-started
+    at x_ref alone, the model
+
+        m_ref(x) = c(x) + R(x_ref) + J̃ (x − x_ref),
+
+    until the pose moves less than ``pass_tol`` (or ``max_passes``). J̃ is R's Jacobian
+    J_R(x_lin) from the last *linearisation* (a call of ``model.remainder``: value and
+    Jacobian, 6 network rows per frame for PIRNet); in between, a *chord* pass
+    (``model.remainder_value``: the value alone, one network row) keeps it, as long as x_ref
+    is within ``chord_radius`` of x_lin. The first evaluation of a frame is a
+    value (J̃ = 0: the core's solution is 10–70 mm·rad from the full one on a net whose ΔB is
+    3 % of the field, too far for a Jacobian worth keeping; these value passes contract by
+    ~1–30 % each), repeated until a pass moves less than ``linearise_below``; the next
+    evaluation linearises, ≲ 0.1 mm·rad from the end point on matched data; later ones are chords while
+    within ``chord_radius`` of it. (``chord_radius = 0``: every pass linearises — the exact
+    reference the tests compare against.)
+
+    **Why the end point is the full model's.** m_ref and the full model c + R agree in value
+    at x = x_ref, and in Jacobian up to δJ = J̃ − J_R(x_ref). A pass ends at x* stationary for
+    m_ref's cost, J_refᵀ W² r_ref = 0; when the passes stop, x* = x_ref (to ``pass_tol``), so
+    r_ref = r_full and J_ref = J_full + δJ, hence J_fullᵀ W² r_full = −δJᵀ W² r_full: with a
+    fresh linearisation (δJ = 0) x* is a stationary point of the full cost and the covariance
+    (the inverse of the final normal matrix) its Gauss–Newton covariance. A chord leaves the
+    bias δx ≈ −(JᵀW²J)⁻¹ δJᵀ W² r, |δx| ≤ ‖(JᵀW²J)^(−1/2)‖ · ‖W δJ (JᵀW²J)^(−1/2)‖ · ‖W r‖ ≈
+    ε · CRLB · ‖W r‖ / √dof-ish, with ε = ‖δJ‖/‖J‖ ∝ |x_lin − x*|: measured ε ≈ 1.7 per
+    m·rad on a net whose ΔB is 3 % of the field, so within ``chord_radius`` = 5e-5, ε ≲ 1e-4.
+    Measured against passes that re-linearise every time (tests/test_fast_models.py): ≤ 2e-6
+    of the CRLB on matched data, ≤ 1.1e-4 of it (2 nm) on mismatched data (reduced χ² ~200).
+    The covariance carries the same relative error ε. The value passes (J̃ = 0) converge
+    towards the point where J_coreᵀ W² r = 0 instead, which on mismatched data (r ≫ noise) is
+    ~1 mm·rad off; the linearisation there is then followed by a second one.
+
+    **No confirming linearisation.** The pass that shows the pose has stopped (moved less than
+    ``pass_tol``) is a chord: one network row. (A predicted end — the next move bounded from
+    the secant curvature of R — was tried and dropped: on a ReLU network the secant along one
+    direction under-predicted the next move by up to ~3600×.)
+
+    Frames still moving after ``max_passes`` are reported not converged. ``iterations``
+    counts the LM iterations of every pass.
+    """
+    P, nx = x_out.shape
+    use_bg, use_scale = opts.estimate_background, opts.estimate_scale
+    static = core.static_reading().reshape(1, -1)
+    bseed = bm if not static.any() else np.ascontiguousarray(bm - static)
+    ktuple, cpar, cflag0 = core.kernel_args()
+    acc = np.array([opts.chi2_accept, opts.residual_accept, opts.agree_rtol])
+    n_grid = min(opts.n_starts, seeder.centers.shape[0])
+    N = core.n
+
+    def run(idx, rem: Remainder | None, xref, start, warm_on, grid, outs):
+        rin, Jin, rout, Jout, xr = _remainder_arrays(rem, xref, N)
+        cflag = cflag0.copy()
+        cflag[F_RIN] = rem is not None and rem.field is not None
+        cflag[F_ROUT] = rem is not None and rem.reading is not None
+        sub = idx is not None
+        b, bs, ww = (bm[idx], bseed[idx], w[idx]) if sub else (bm, bseed, w)
+        m = b.shape[0]
+        if m >= 16 and grid > 0:  # one BLAS product scores every frame against every grid position
+            Y, uniform = seeder.projections(bs, ww)
+            fn = solve_core_par
+        else:  # a few frames: scored inside the compiled call
+            Y, uniform = _EMPTY_Y, _EMPTY_U
+            fn = solve_core_par if m >= 16 else solve_core_seq
+        fn(b, bs, ww, Y, uniform, seeder.Q, start, warm_on, seeder.G, seeder.Rinv, seeder.centers, grid,
+           ktuple, cpar, cflag, rin, Jin, rout, Jout, xr, float(core.moment), use_bg, use_scale,
+           opts.max_iter, opts.lambda0, opts.ftol, acc, *outs)
+
+    if not core.has_remainder:
+        run(None, None, warm[:, :6], warm, has_warm, n_grid, (x_out, st_out, cov, aux))
+        return
+    passes = _Passes(model, P, N, opts)
+    rem0 = passes.evaluate(np.arange(P), warm[:, :6]) if has_warm else None
+    run(None, rem0, warm[:, :6], warm, has_warm, n_grid, (x_out, st_out, cov, aux))
+    idx = np.arange(P)
+    for k in range(opts.max_passes):
+        xref = np.ascontiguousarray(x_out[idx])
+        rem = passes.evaluate(idx, xref[:, :6])
+        if k == 0 and rem0 is None:  # a remainder that vanishes (an untrained PIRNet): done
+            keep = np.zeros(idx.size, dtype=bool)
+            for a in (rem.field, rem.field_jac, rem.reading, rem.reading_jac):
+                if a is not None:
+                    keep |= np.any(a.reshape(idx.size, -1) != 0.0, axis=1)
+            if not keep.all():
+                idx, xref, rem = idx[keep], xref[keep], rem.take(keep)
+                if idx.size == 0:
+                    break
+        m = idx.size
+        outs = (np.empty((m, nx)), np.zeros((m, 3)), np.empty((m,) + cov.shape[1:]), np.zeros((m, 2)))
+        run(idx, rem, xref[:, :6], xref, True, 0, outs)
+        xn, stn, cvn, axn = outs
+        moved = ((np.abs(xn[:, :3] - xref[:, :3]).max(axis=1) > opts.pass_tol)
+                 | (np.abs(xn[:, 3:6] - xref[:, 3:6]).max(axis=1) > opts.pass_tol))
+        stn[:, 2] += st_out[idx, 2]
+        x_out[idx], st_out[idx], cov[idx], aux[idx] = xn, stn, cvn, axn
+        idx = idx[moved]
+        if idx.size == 0:
+            break
+    st_out[idx, 1] = 0.0  # still moving after the last pass: not a fixed point
+
+
+def _pose_dist(a, b):
+    """|Δx| in the tangent metric (m and rad together) between poses (…, ≥6)."""
+    return np.sqrt(((a[:, :6] - b[:, :6]) ** 2).sum(axis=1))
+
+
+class _Passes:
+    """The remainder evaluations of :func:`_compiled`'s passes, per frame: the linearisation
+    kept for chord passes and where the last evaluation was."""
+
+    def __init__(self, model, P, N, opts: LMOptions):
+        self.model, self.opts, self.N = model, opts, N
+        self.value_fn = getattr(model, "remainder_value", None) if opts.chord_radius > 0.0 else None
+        self.x_lin = np.zeros((P, 6))
+        self.has_lin = np.zeros(P, dtype=bool)
+        self.J = {}  # stage → (P, N, 3, 6) the kept Jacobian
+        self.x_prev = np.zeros((P, 6))
+        self.has_prev = np.zeros(P, dtype=bool)
+
+    def _mode(self, idx, X):
+        """True where the frame linearises (value and Jacobian), False: value alone — with
+        J̃ = 0 while the passes still move more than ``linearise_below``, with the kept
+        Jacobian (a chord) within ``chord_radius`` of where it was taken."""
+        o = self.opts
+        if self.value_fn is None:
+            return np.ones(idx.size, dtype=bool)
+        near_lin = _pose_dist(X, self.x_lin[idx]) <= o.chord_radius
+        settling = self.has_prev[idx] & (_pose_dist(X, self.x_prev[idx]) <= o.linearise_below)
+        return np.where(self.has_lin[idx], ~near_lin, settling)
+
+    def evaluate(self, idx, X) -> Remainder | None:
+        """The remainder at poses X (m, 6) of frames ``idx``: linearised, or its value with
+        the kept Jacobian (zero before the first linearisation)."""
+        full = self._mode(idx, X)
+        m = idx.size
+        parts = [(sel, r) for sel, r in ((full, self.model.remainder(X[full]) if full.any() else None),
+                                         (~full, self.value_fn(X[~full]) if (~full).any() else None))
+                 if r is not None]
+        self.x_prev[idx], self.has_prev[idx] = X, True
+        if not parts:
+            return None
+        out = {}
+        for stage in ("field", "reading"):
+            got = [(sel, getattr(r, stage), getattr(r, stage + "_jac")) for sel, r in parts]
+            if all(v is None for _, v, _ in got):
+                continue
+            R, J = np.zeros((m, self.N, 3)), np.zeros((m, self.N, 3, 6))
+            fresh = np.zeros(m, dtype=bool)
+            for sel, v, j in got:
+                if v is not None:
+                    R[sel] = v
+                if j is not None:
+                    J[sel], fresh[sel] = j, True
+            kept = self.J.setdefault(stage, np.zeros((self.x_lin.shape[0], self.N, 3, 6)))
+            stale = ~fresh & self.has_lin[idx]
+            J[stale] = kept[idx[stale]]
+            kept[idx[full]] = J[full]
+            out[stage] = (R, J)
+        self.x_lin[idx[full]], self.has_lin[idx[full]] = X[full], True
+        f, r = out.get("field", (None, None)), out.get("reading", (None, None))
+        return Remainder(f[0], f[1], r[0], r[1])
+
+
+def _generic(model, bm, w, seeds, rot, has_rot, opts, sig, x_out, st_out, cov_out, aux_out):
     """Python-batched driver: the model is evaluated for all active frames at once, and the
     same compiled step functions as the dipole path update every frame."""
     P, S, nx = seeds.shape
     n = nx - 1
     best = np.full(P, np.inf)
+    best_conv = np.full(P, np.inf)
     total_it = np.zeros(P)
     todo = np.arange(P)
     use_bg, use_scale = opts.estimate_background, opts.estimate_scale
@@ -272,6 +490,10 @@ def _generic(model, bm, w, seeds, rot, has_rot, opts, x_out, st_out, cov_out, au
         cv = np.empty((int(better.sum()), n, n))
         invert_batch(np.ascontiguousarray(A[better]), cv)
         cov_out[idx] = cv
-        good = (st[:, 4] == 1.0) & (2.0 * st[:, 0] / np.maximum(nv - n, 1) < opts.chi2_accept)
+        good = np.array([start_accepted(st[i, 0], st[i, 4] == 1.0, nv[i], n, s, best_conv[todo[i]],
+                                        sig[todo[i]], opts.chi2_accept, opts.residual_accept,
+                                        opts.agree_rtol) for i in range(todo.size)], dtype=bool)
+        conv = (st[:, 4] == 1.0) & (st[:, 0] < best_conv[todo])
+        best_conv[todo[conv]] = st[conv, 0]
         todo = todo[~good]
     st_out[:, 2] = total_it

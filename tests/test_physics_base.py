@@ -32,12 +32,7 @@ MAGNET = MagnetSpec.paper_ring()
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 WORKSPACE = {"xy": (-0.06, 0.06), "z": (0.07, 0.12)}  # the run's plan box
