@@ -27,6 +27,8 @@ array-likes converts the array-likes to the tensor's dtype/device.
 
 This module depends on no other project module. torch is never imported here: a tensor can
 only reach us if the caller already imported torch, so we look it up in ``sys.modules``.
+The ``nb_*`` functions at the end are compiled (numba) scalar forms of a few of these, for
+kernels that work one frame at a time (:mod:`pirnet.lut`'s query).
 """
 
 from __future__ import annotations
@@ -488,3 +490,62 @@ def quat_to_rotvec(q):
     q = np.asarray(q, dtype=float)
     rv = _rotation().from_quat(q.reshape(-1, 4), scalar_first=True).as_rotvec()
     return rv.reshape(q.shape[:-1] + (3,))
+
+
+# --------------------------------------------------------------------------------------
+# compiled (numba) scalar forms, for kernels that work one frame at a time
+# --------------------------------------------------------------------------------------
+# The same formulas as the numpy functions above, on scalars and 4-/3-tuples (no arrays, so
+# nothing is allocated per call); callable from other numba kernels (pirnet.lut's query).
+# Checked against the numpy forms in tests/test_lut.py.
+
+import numba as _nb  # noqa: E402  (kept below the numpy/torch API it mirrors)
+
+_njit = _nb.njit(cache=True, nogil=True)
+
+
+@_njit
+def nb_axis_to_angles(ux, uy, uz):
+    """:func:`axis_to_angles` of one axis: ``(theta, phi)`` (pole: ``phi = 0``; ``-pi`` → ``pi``)."""
+    if ux == 0.0 and uy == 0.0:
+        return math.atan2(0.0, uz), 0.0
+    phi = math.atan2(uy, ux)
+    if phi == -math.pi:
+        phi = math.pi
+    return math.atan2(math.hypot(ux, uy), uz), phi
+
+
+@_njit
+def nb_quat_slerp(a, b, t):
+    """:func:`quat_slerp` of two quaternions (4-tuples ``(w, x, y, z)``) at ``t``: the shorter
+    path, ``omega = 2 atan2(|b - a|, |b + a|)``, nlerp below 1e-6 rad, the result normalised."""
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    if a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3 < 0.0:
+        b0, b1, b2, b3 = -b0, -b1, -b2, -b3
+    d = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2 + (b3 - a3) ** 2)
+    s = math.sqrt((b0 + a0) ** 2 + (b1 + a1) ** 2 + (b2 + a2) ** 2 + (b3 + a3) ** 2)
+    omega = 2.0 * math.atan2(d, s)
+    if omega < 1e-6:
+        c0, c1 = 1.0 - t, t
+    else:
+        so = math.sin(omega)
+        c0, c1 = math.sin((1.0 - t) * omega) / so, math.sin(t * omega) / so
+    r0, r1, r2, r3 = c0 * a0 + c1 * b0, c0 * a1 + c1 * b1, c0 * a2 + c1 * b2, c0 * a3 + c1 * b3
+    n = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3), 2.2250738585072014e-308)
+    return r0 / n, r1 / n, r2 / n, r3 / n
+
+
+@_njit
+def nb_quat_rotate(q, v):
+    """``quat_to_matrix(q) @ v`` for one quaternion (4-tuple, scaled by ``2 / |q|^2`` as there)
+    and one vector (3-tuple): a 3-tuple."""
+    w, x, y, z = q
+    v0, v1, v2 = v
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz = s * x * y, s * x * z, s * y * z
+    wx, wy, wz = s * w * x, s * w * y, s * w * z
+    return ((1 - (yy + zz)) * v0 + (xy - wz) * v1 + (xz + wy) * v2,
+            (xy + wz) * v0 + (1 - (xx + zz)) * v1 + (yz - wx) * v2,
+            (xz - wy) * v0 + (yz + wx) * v1 + (1 - (xx + yy)) * v2)
