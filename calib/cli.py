@@ -19,6 +19,7 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -58,12 +59,14 @@ def _user_errors(fn):
         from calib.data.files import OutputError
         from calib.data.subsets import SubsetError
         from calib.diagnosis.files import PhysicsFileError
+        from calib.learning.lut import LUTError
+        from calib.localize import MethodError
 
         try:
             return fn(*a, **kw)
         except (DatasetError, ProcedureError, UserError, CheckpointError, SubsetError, GridError,
-                PhysicsFileError, OutputError) as e:
-            console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+                PhysicsFileError, OutputError, MethodError, LUTError) as e:
+            console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -172,38 +175,37 @@ def export_cmd(
 @_user_errors
 def localize(
     dataset: Annotated[Path, typer.Argument(help="Dataset to localize (pirnet-calib/1).")],
-    method: Annotated[str, typer.Option(help="Solver: 'lm' (point-dipole Levenberg–Marquardt).")] = "lm",
+    method: Annotated[str, typer.Option(help="lm (point-dipole LM), physics (LM on the diagnosed physics; --physics), loop (PIRNet-in-the-Loop; --model), lut (dipole LM + PIRNet-LUT; --lut), resnet (data-driven baseline; --resnet).")] = "lm",
+    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (--method physics).")] = None,
+    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
+    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
+    resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet (--method resnet).")] = None,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write the poses (HDF5).")] = None,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the summary (JSON).")] = None,
     per_sample: Annotated[bool, typer.Option(help="Localize every reading, not the burst means.")] = False,
-    estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame.")] = False,
-    estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame.")] = False,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: LM on the augmented model.")] = None,
+    estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame (LM methods).")] = False,
+    estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
 ):
     """Localize every configuration and print its errors against the ground truth."""
     from pirnet import lm
 
     from calib.data.dataset import read_dataset
     from calib.data.files import check_output, write_json
-    from calib.localize import localize as run, write_poses
+    from calib.localize import build_method, localize as run, write_poses
 
-    if method != "lm":
-        raise UserError(f"unknown method {method!r}; available: lm (add --physics for the augmented model)")
+    # a --physics without --method is the augmented model, as before the methods existed
+    if physics is not None and method == "lm":
+        method = "physics"
     for path, option in ((out_path, "--out"), (json_path, "--json")):
         if path is not None:
             check_output(path, overwrite=True, option=option)
     ds = read_dataset(str(dataset))
-    phys = None
-    if physics is not None:
-        from calib.diagnosis.files import physics_for_dataset
-
-        transfer = physics_for_dataset(physics, ds)
-        phys = transfer.physics
-        method = f"lm+physics ({', '.join(phys.effects) or 'dipole'})"
+    meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet)
+    if method == "resnet" and (estimate_background or estimate_scale):
+        raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
     opts = lm.LMOptions(estimate_background=estimate_background, estimate_scale=estimate_scale)
-    with console.status(f"localizing {ds.n_configs} configurations…"):
-        loc = run(ds, method=method, per_sample=per_sample, options=opts, physics=phys,
-                  physics_notes=transfer.notes if physics is not None else ())
+    with console.status(f"localizing {ds.n_configs} configurations ({meth.label})…"):
+        loc = run(ds, meth, per_sample=per_sample, options=opts)
     summary = loc.summary()
     print_summary(out, summary)
     if out_path:
@@ -431,6 +433,106 @@ def benchmark_solver(
         write_json(json_path, res)
 
 
+@benchmark_app.command("paradigms")
+@_user_errors
+def benchmark_paradigms(
+    data: Annotated[Path, typer.Option(help="Held-out dataset (configurations no model was trained on).")],
+    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
+    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut: PIRNet-LUT.")] = None,
+    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: the physics LM.")] = None,
+    resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet.")] = None,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
+    latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
+):
+    """Accuracy and per-frame latency of every method there is material for, on the same
+    held-out data (the paper's Tables II and IV on this machine)."""
+    import torch
+
+    from calib.data.files import check_output, json_text, write_json
+    from calib.studies.paradigms import benchmark_paradigms as bench
+
+    if json_path is not None:
+        check_output(json_path, overwrite=overwrite, option="--json")
+    torch.set_num_threads(threads)
+    with console.status("benchmarking…") as st:
+        res = bench(data, model=model, lut=lut, physics=physics, resnet=resnet, latency_frames=latency_frames,
+                    progress=lambda name: st.update(f"benchmarking {name}…"))
+    t = Table(title=f"{res['n_frames']} frames of {data}; ground truth: {res['ground_truth']}")
+    for col in ("method", "position error (mm)", "orientation error (°)", "latency median (ms)", "p95 (ms)",
+                "batched (ms/frame)"):
+        t.add_column(col, justify="left" if col == "method" else "right")
+    for name, r in res["methods"].items():
+        t.add_row(r["name"], f"{r['pos_err_mm']['mean']:.3f} ± {r['pos_err_mm']['std']:.3f}",
+                  f"{r['ori_err_deg']['mean']:.3f} ± {r['ori_err_deg']['std']:.3f}",
+                  f"{r['latency_ms']['median']:.3f}", f"{r['latency_ms']['p95']:.3f}",
+                  f"{r['batched_ms_per_frame']:.3f}")
+    console.print(t)
+    print(json_text(res, indent=None))
+    if json_path:
+        write_json(json_path, res, overwrite=overwrite)
+
+
+@app.command("lut")
+@_user_errors
+def lut_cmd(
+    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (calib finetune); its base is the physics it was fine-tuned on, else the point dipole.")] = None,
+    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: alone, the table of the diagnosed physics itself; with --model, it must be the physics the model was fine-tuned on.")] = None,
+    grid: Annotated[Path, typer.Option(help="Grid file (procedures/lut/*.toml).")] = Path("procedures/lut/paper.toml"),
+    out_path: Annotated[Optional[Path], typer.Option("--out", help="Table to write (HDF5, pirnet-lut/1); default luts/<model or physics file name>.h5. An unfinished build stays as <out>.partial.")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue <out>.partial: compute only the shards it lacks.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing table (or start a partial one again).")] = False,
+    ray: Annotated[Optional[str], typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (pip install -e '.[cluster]').")] = None,
+    batch: Annotated[Optional[int], typer.Option(min=1, help="Poses per network call (default 256; a resume must use the same).")] = None,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads in this process (default 1: more help only on an idle machine and slow a build many-fold on a busy one, docs/lut.md; --ray auto uses every core, one thread per task).")] = 1,
+):
+    """Build a magnet's PIRNet-LUT (paper §II-C): for every grid pose, the corrected model's field
+    solved by the uncorrected dipole LM; the table stores Δp and the orientation quaternion
+    (docs/lut.md). Sharded, resumable (--resume), optionally on Ray."""
+    import torch
+
+    torch.set_num_threads(threads)
+    if out_path is None:
+        src = model if model is not None else physics
+        out_path = Path("luts") / f"{Path(src).stem if src is not None else 'table'}.h5"
+    _build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray, batch=batch)
+
+
+def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=False, ray=None, batch=None):
+    """``calib lut``'s build with its progress bar (also run by ``calib finetune --lut-grid``)."""
+    from calib.learning.lut import build_lut
+
+    bar, task = progress_bar(), []
+
+    def step(done: int, total: int) -> None:  # the bar starts once the inputs are checked
+        if not task:  # resumed shards count as done, not as speed (the ETA is this run's)
+            bar.start()
+            task.append(bar.add_task(f"building {out_path.name}", total=total, completed=done))
+        else:
+            bar.update(task[0], completed=done)
+
+    try:
+        b = build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray,
+                      progress=step, batch=batch, make_folder=True)
+    except KeyboardInterrupt:
+        console.print(f"interrupted: {out_path}.partial keeps the shards done; run again with --resume",
+                      highlight=False)
+        raise typer.Exit(130) from None
+    finally:
+        bar.stop()
+    for note in b.notes:
+        console.print(f"note: {note}", highlight=False)
+    g = b.grid
+    console.print(f"wrote {b.out}: {g.n_entries} entries ({' × '.join(map(str, g.shape))}), {b.source.base_label}; "
+                  f"{b.shards_computed} of {b.shards} shards computed here"
+                  + (f" ({b.shards_resumed} resumed)" if b.shards_resumed else "")
+                  + f" in {b.seconds:.0f} s ({b.executor})"
+                  + (f"; {b.not_converged} entries did not converge (flagged in queries)" if b.not_converged else ""),
+                  highlight=False)
+    return b
+
+
 # ----------------------------------------------------------------------------------------
 # PIRNet (issue: the residual network): pretrain, select, finetune, study few-shot
 
@@ -458,7 +560,9 @@ def pretrain(
     out_path: Annotated[Path, typer.Option("--out", help="Checkpoint to write (.pt).")] = Path("models/pretrained.pt"),
     bench: Annotated[Optional[Path], typer.Option(help="Bench config whose array, magnet and noise the corpus is for (default: the simulated bench).")] = None,
     like: Annotated[Optional[Path], typer.Option(help="Take the array, the magnet and the measured noise from this dataset instead.")] = None,
-    corpus: Annotated[str, typer.Option(help="'plain' (dipole + noise of one reading, the paper's) or 'randomized' (random plant truths).")] = "plain",
+    corpus: Annotated[str, typer.Option(help="'plain' (dipole + noise of one reading, the paper's), 'randomized' (random plant truths), 'inventory' (random plant truths × random magnets with their finite-size fields: one shared prior for every magnet of the array, docs/pirnet.md) or 'inventory-plain' (those magnets, noise only).")] = "plain",
+    magnets: Annotated[int, typer.Option(min=1, max=100000, help="With an inventory corpus: how many magnets to draw from the range.")] = 72,
+    max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default: none, the epochs decide).")] = None,
     variant: Annotated[str, typer.Option(help="Network: full, no-physics, no-gate, no-gate-concat, no-pdiv.")] = "full",
     epochs: Annotated[Optional[int], typer.Option(help="Passes over the corpus (default 6).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the corpus noise, the split and the weights.")] = 0,
@@ -494,7 +598,7 @@ def pretrain(
     with _training_bar() as bar:
         task = bar.add_task("building the corpus", total=n_ep)
         pre = run(src, corpus=corpus, variant=variant, epochs=n_ep, seed=seed, corpus_size=corpus_size,
-                  kernel_channels=kernel_channels, progress=_train_progress(bar, task, "pretraining"),
+                  kernel_channels=kernel_channels, n_magnets=magnets, max_time_s=max_time, progress=_train_progress(bar, task, "pretraining"),
                   status=lambda s: bar.update(task, description=s))
     save_pretrained(out_path, src, pre)
     console.print(f"wrote {out_path}: {pre.corpus_info['n_samples']} samples, best epoch "
@@ -541,6 +645,9 @@ def finetune(
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the minibatch order.")] = 0,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
+    lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml) from the new checkpoint, as calib lut does.")] = None,
+    lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing table at --lut-out.")] = False,
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
     training configuration is a sample; early stopping on the validation configurations)."""
@@ -554,8 +661,22 @@ def finetune(
     cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
     job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics)
+    if lut_out is not None and lut_grid is None:
+        raise UserError("--lut-out needs --lut-grid")
+    if lut_grid is not None:  # the table's inputs and output are checked before the training
+        from calib.data.files import check_output
+        from calib.learning.lut import load_grid
+
+        load_grid(lut_grid)
+        lut_out = lut_out or Path("luts") / f"{job.out.stem}.h5"
+        if lut_out.parent.is_dir():
+            check_output(lut_out, overwrite=overwrite, option="--lut-out")
     for note in job.prep.notes:
         console.print(f"note: {note}", highlight=False)
+    prior = job.checkpoint.meta.get("shared_prior")
+    if prior:
+        console.print(f"note: {pretrained} is a shared prior ({prior.get('covers', 'a range of magnets')}); the "
+                      f"fine-tuned checkpoint belongs to {data}'s magnet only", highlight=False)
     console.print(f"fine-tuning {pretrained} on {len(job.subset.train)} configurations of {data} "
                   f"({len(job.subset.val)} for validation)", highlight=False)
     with _training_bar() as bar:
@@ -584,6 +705,42 @@ def finetune(
             out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
                       "its rows are not held-out scores (calib localize --physics on another run gives those)",
                       highlight=False)
+    if lut_grid is not None:
+        _build_lut(job.out, None, lut_grid, lut_out, overwrite=overwrite)
+
+
+@app.command("train-resnet")
+@_user_errors
+def train_resnet_cmd(
+    data: Annotated[Path, typer.Option(help="Dataset to train on (pirnet-calib/1).")],
+    out_path: Annotated[Path, typer.Option("--out", help="ResNet checkpoint to write; its log (.log.json) goes beside it.")],
+    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0).")] = None,
+    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select.")] = None,
+    epochs: Annotated[Optional[int], typer.Option(min=1, max=100000, help="Maximum epochs (default 50).")] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the weights and the minibatch order.")] = 0,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint.")] = False,
+):
+    """Train the data-driven ResNet baseline (readings → pose, no physics) on a few
+    configurations, for calib localize --method resnet and calib benchmark paradigms."""
+    import torch
+
+    from calib.learning.resnet import resnet_job, run_resnet
+
+    try:
+        job = resnet_job(data, fraction=fraction, subset=subset, out=out_path, overwrite=overwrite)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    torch.set_num_threads(threads)
+    with _training_bar() as bar:
+        task = bar.add_task("training the ResNet", total=epochs or 50)
+        log = run_resnet(job, epochs=epochs, seed=seed, progress=_train_progress(bar, task, "training the ResNet"))
+    ev = log["evaluation"]["validation"]
+    msg = f"wrote {out_path} ({log['seconds']:.0f} s)"
+    if ev:
+        msg += (f"; validation configurations ({ev['n']}): {ev['pos_err_mm']['mean']:.2f} ± "
+                f"{ev['pos_err_mm']['std']:.2f} mm, {ev['ori_err_deg']['mean']:.2f} ± {ev['ori_err_deg']['std']:.2f}°")
+    console.print(msg, highlight=False)
 
 
 @study_app.command("few-shot")

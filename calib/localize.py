@@ -1,19 +1,39 @@
-"""Localize every configuration (or every reading) of a dataset and score it.
+"""Localize every configuration (or every reading) of a dataset with one of the methods,
+and score it.
+
+Methods (``calib localize --method``; what each needs is checked before any work):
+
+======== ================================================ =====================
+method   what estimates the pose                          needs
+======== ================================================ =====================
+lm       LM on the point dipole                            —
+physics  LM on the diagnosed physics (augmented model)     ``--physics``
+loop     PIRNet-in-the-Loop: LM on B_base + ΔB, the        ``--model``
+         network's Jacobian by autodiff; B_base the
+         dipole, or the physics the model was fine-tuned on
+lut      LM on the point dipole, then PIRNet-LUT's         ``--lut``
+         correction (paper §II-C, eq. 6)
+resnet   the data-driven ResNet: readings → pose directly  ``--resnet``
+======== ================================================ =====================
 
 The readings are prepared by :func:`calib.data.frames.prepare_frames`, as for every command:
 the recorded background is subtracted, saturated, overflowed and invalid readings are
 masked, and the noise of what is fitted is *measured* from the scatter within bursts (so
-the covariance LM reports is the Cramér–Rao bound of each frame). Then one batched LM call
+the covariance LM reports is the Cramér–Rao bound of each frame). Then one batched call
 localizes everything, and single-frame solves of a sample of frames give the per-frame
-latency.
+latency (each frame alone, cold start, as a tracker that lost the magnet would see it).
+
+A method whose model carries the diagnosis' registration effects (``physics``; ``loop`` and
+``lut`` built on a diagnosed physics) is scored against the recorded poses re-registered by
+those effects (magnet offset, magnetic axis in the tracked body), as the model was fitted.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import h5py
 import numpy as np
@@ -25,87 +45,259 @@ from pirnet.metrics import orientation_error_deg, position_error, summarize
 from calib.data.dataset import Dataset
 from calib.data.files import atomic_path, sha256_file
 from calib.data.frames import Frames, prepare_frames, register_ground_truth
+from calib.messages import one_line
 
 POSES_SCHEMA = "pirnet-poses/1"
+METHODS = {"lm": "dipole LM", "physics": "physics LM", "loop": "PIRNet-in-the-Loop",
+           "lut": "PIRNet-LUT", "resnet": "data-driven ResNet"}
+NEEDS = {"physics": "--physics", "loop": "--model", "lut": "--lut", "resnet": "--resnet"}
+
+
+class MethodError(ValueError):
+    """A method asked for without what it needs, or given what does not fit the data."""
+
+
+@dataclass
+class Method:
+    """One localization method, its material read and checked against the dataset."""
+
+    name: str
+    label: str
+    model: ForwardModel | None = None  # what LM solves (lm, physics, loop; lut: the dipole)
+    lut: object | None = None  # pirnet.lut.LookupTable
+    resnet: object | None = None  # a kind="resnet" Checkpoint
+    registration: object | None = None  # Physics whose registration effects correct the GT
+    notes: list[str] = field(default_factory=list)
+    files: dict = field(default_factory=dict)  # what it was built from: {role: path}
+
+    def solve(self, B, noise_T, valid, options: lm.LMOptions) -> tuple[np.ndarray, lm.LMResult | None, np.ndarray]:
+        """Poses (P, 6), the LM result (None for the ResNet) and a per-frame flag of frames
+        the method could not treat as it should (the LUT: outside its grid)."""
+        B = np.asarray(B, dtype=np.float64)
+        single = B.ndim == 2
+        if self.name == "resnet":
+            from pirnet.training import predict_pose
+
+            Bb = B[None] if single else B
+            vb = None if valid is None else (np.asarray(valid)[None] if single else valid)
+            pose = predict_pose(self.resnet.net, self.resnet.scaling, Bb, vb)
+            return pose, None, np.zeros(len(pose), dtype=bool)
+        res = lm.solve(self.model, B, noise_T=noise_T, valid=valid, options=options)
+        pose = res.pose
+        flags = np.zeros(len(pose), dtype=bool)
+        if self.lut is not None:
+            pose, flags = self.lut.correct(pose)
+        return pose, res, np.asarray(flags, dtype=bool)
+
+
+def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, resnet=None) -> Method:
+    """The method ``name`` for dataset ``ds`` from the files the user gave (paths as typed:
+    ``physics`` a physics.json, ``model`` a fine-tuned PIRNet checkpoint, ``lut`` a table of
+    ``calib lut``, ``resnet`` a checkpoint of ``calib train-resnet``). Refuses, in one line
+    that names the option, a method without its material or with material it does not use,
+    and material of another array or magnet."""
+    if name not in METHODS:
+        raise MethodError(f"--method {name}: unknown; choose one of {', '.join(METHODS)}")
+    given = {"--physics": physics, "--model": model, "--lut": lut, "--resnet": resnet}
+    need = NEEDS.get(name)
+    if need and given[need] is None:
+        raise MethodError(f"--method {name} needs {need}")
+    used = {"lm": (), "physics": ("--physics",), "loop": ("--model",), "lut": ("--lut",),
+            "resnet": ("--resnet",)}[name]
+    extra = [k for k, v in given.items() if v is not None and k not in used]
+    if extra:
+        hint = " (the physics a model was fine-tuned on comes with the model)" if name in ("loop", "lut") \
+            and "--physics" in extra else ""
+        raise MethodError(f"--method {name} does not use {', '.join(extra)}{hint}")
+    m = Method(name, METHODS[name])
+    if name == "lm":
+        m.model = DipoleModel.for_magnet(ds.array, ds.magnet)
+    elif name == "physics":
+        from calib.diagnosis.files import physics_for_dataset
+
+        transfer = physics_for_dataset(physics, ds)
+        m.registration = transfer.physics
+        m.model = transfer.physics.for_localization()
+        m.notes.extend(transfer.notes)
+        m.label = f"physics LM ({', '.join(transfer.physics.effects) or 'dipole'})"
+        m.files["physics"] = os.fspath(physics)
+    elif name == "loop":
+        from pirnet.pirnet_model import PIRNetModel, load_checkpoint
+
+        ck = load_checkpoint(model)
+        m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=_float32())
+        m.registration = _checkpoint_physics(ck, ds)
+        m.label = "PIRNet-in-the-Loop" + (" on the diagnosed physics" if m.registration is not None else "")
+        m.files["model"] = os.fspath(model)
+    elif name == "lut":
+        m.lut, m.registration = _read_table(lut, ds)
+        m.model = DipoleModel.for_magnet(ds.array, ds.magnet)
+        m.label = "PIRNet-LUT" + (" on the diagnosed physics" if m.registration is not None else "")
+        m.files["lut"] = os.fspath(lut)
+    else:
+        from pirnet.pirnet_model import CheckpointError, check_compatible, load_checkpoint
+
+        ck = load_checkpoint(resnet)
+        if ck.kind != "resnet":
+            raise CheckpointError(f"--resnet {resnet}: a {ck.kind} checkpoint, not a ResNet (calib train-resnet)")
+        check_compatible(ck, ds.array, ds.magnet, what=ds.path or "the dataset")
+        m.resnet = ck
+        m.files["resnet"] = os.fspath(resnet)
+    return m
+
+
+def _read_table(path, ds: Dataset):
+    """The lookup table at ``path`` checked against the dataset's array and magnet (as a
+    checkpoint is), and the diagnosed physics (with its registration effects) it was built on."""
+    import json
+    from types import SimpleNamespace
+
+    from pirnet.lut import LookupTable
+    from pirnet.pirnet_model import array_from_dict, check_compatible, magnet_from_dict
+
+    try:
+        table = LookupTable.load(path)
+    except (OSError, ValueError, KeyError) as e:
+        raise MethodError(f"--lut {path}: {one_line(e)}") from None
+    a = table.attrs
+    magnet = json.loads(a["magnet"]) if a.get("magnet") else None
+    built_for = SimpleNamespace(path=f"--lut {path}", shared_prior=None, array=array_from_dict(json.loads(a["array"])),
+                                magnet=None if magnet is None else magnet_from_dict(magnet))
+    check_compatible(built_for, ds.array, built_for.magnet and ds.magnet, what=ds.path or "the dataset")
+    if built_for.magnet is None and not math.isclose(float(a["moment_Am2"]), ds.magnet.nominal_moment_Am2,
+                                                      rel_tol=1e-6):
+        raise MethodError(f"--lut {path}: built for a moment of {float(a['moment_Am2']):.6g} A·m², "
+                          f"{ds.path or 'the dataset'} has {ds.magnet.nominal_moment_Am2:.6g}")
+    reg = None
+    if a.get("registration_physics"):
+        from pirnet.augmented import Physics
+
+        reg = Physics.from_json(json.loads(a["registration_physics"]), ds.array, ds.magnet)
+    return table, reg
+
+
+def _torch_threads(n: int | None = None) -> int | None:
+    """torch's thread count (set it to ``n`` when given); None when torch is not loaded."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return None
+    if n is not None:
+        torch.set_num_threads(n)
+    return torch.get_num_threads()
+
+
+def _float32():
+    import torch
+
+    return torch.float32
+
+
+def _checkpoint_physics(ck, ds: Dataset):
+    """The diagnosed physics (with its registration effects) a checkpoint was fine-tuned on."""
+    d = ck.meta.get("physics")
+    if not d:
+        return None
+    from pirnet.augmented import Physics
+
+    return Physics.from_json(d, ds.array, ds.magnet)
 
 
 @dataclass
 class Localization:
-    method: str
+    method: str  # the method's name (lm, physics, loop, lut, resnet)
     frames: Frames
-    result: lm.LMResult
+    pose: np.ndarray  # (P, 6) estimated
+    result: lm.LMResult | None  # None for the ResNet
+    flags: np.ndarray  # (P,) bool: the method could not treat the frame as it should
     latency_s: np.ndarray
     dataset_path: str | None
-    model_note: str = ""
+    label: str = ""  # what the tables call it
+    files: dict = field(default_factory=dict)
 
     @property
     def pos_err_m(self) -> np.ndarray:
-        return position_error(self.result.pose, self.frames.gt)
+        return position_error(self.pose, self.frames.gt)
 
     @property
     def ori_err_deg(self) -> np.ndarray:
-        return orientation_error_deg(self.result.pose, self.frames.gt)
+        return orientation_error_deg(self.pose, self.frames.gt)
 
     def summary(self) -> dict:
         r = self.result
         out = {
             "method": self.method,
+            "label": self.label or METHODS.get(self.method, self.method),
             "dataset": self.dataset_path,
-            "n": int(len(r)),
+            "n": int(len(self.pose)),
             "per_sample": bool((self.frames.sample_index >= 0).any()),
             "pos_err_mm": summarize(self.pos_err_m * 1e3),
             "ori_err_deg": summarize(self.ori_err_deg),
             "latency_ms": summarize(self.latency_s * 1e3),
-            "converged_fraction": float(r.converged.mean()),
-            "iterations": summarize(r.iterations),
-            "residual_rms_uT": summarize(r.rms_T * 1e6),
+            "flagged_fraction": float(self.flags.mean()) if self.flags.size else 0.0,
+            "files": dict(self.files),
             "notes": list(self.frames.notes),
         }
-        if r.noise_known:
-            out["crlb_pos_mm"] = summarize(r.pos_std_m * 1e3)
-            out["reduced_chi2"] = summarize(r.reduced_chi2)
-        if r.background is not None:
-            out["background_uT_median"] = (np.median(r.background, axis=0) * 1e6).tolist()
-        if r.scale is not None:
-            out["moment_scale_median"] = float(np.median(r.scale))
+        if r is not None:
+            out["converged_fraction"] = float(r.converged.mean())
+            out["iterations"] = summarize(r.iterations)
+            out["residual_rms_uT"] = summarize(r.rms_T * 1e6)
+            if r.noise_known:
+                out["crlb_pos_mm"] = summarize(r.pos_std_m * 1e3)
+                out["reduced_chi2"] = summarize(r.reduced_chi2)
+            if r.background is not None:
+                out["background_uT_median"] = (np.median(r.background, axis=0) * 1e6).tolist()
+            if r.scale is not None:
+                out["moment_scale_median"] = float(np.median(r.scale))
         return out
 
 
 def localize(
     ds: Dataset,
-    model: ForwardModel | None = None,
+    method: Method | None = None,
     *,
-    method: str = "lm",
     per_sample: bool = False,
     options: lm.LMOptions = lm.LMOptions(),
     latency_frames: int = 200,
-    physics=None,
-    physics_notes: Sequence[str] = (),
+    frames: Frames | None = None,
 ) -> Localization:
-    """Localize ``ds`` with ``model`` (default: the point dipole), or with the augmented
-    ``physics`` of a diagnosis (:class:`pirnet.augmented.Physics`); its registration effects
-    then correct the ground truth the errors are scored against. ``physics_notes`` (what of
-    a physics.json did not apply to this run, :func:`calib.diagnosis.files.physics_for_dataset`)
-    join the summary's notes."""
-    fr = prepare_frames(ds, per_sample=per_sample)
-    fr.notes.extend(physics_notes)
-    if physics is not None:
-        model = physics.for_localization()
-        _correct_ground_truth(ds, fr, physics)
-    model = model or DipoleModel.for_magnet(ds.array, ds.magnet)
-    res = lm.solve(model, fr.B, noise_T=fr.noise_T, valid=fr.valid, options=options)
-    # per-frame latency: each frame solved alone, cold start, as a tracker would see it
+    """Localize ``ds`` with ``method`` (default: the point-dipole LM; :func:`build_method`).
+    ``frames``: the prepared readings, when the caller prepared them once for several
+    methods (the registration of the ground truth is applied to a copy)."""
+    method = method or build_method("lm", ds)
+    fr = frames if frames is not None else prepare_frames(ds, per_sample=per_sample)
+    fr = replace(fr, gt=fr.gt.copy(), notes=list(fr.notes) + list(method.notes))
+    if method.registration is not None:
+        _correct_ground_truth(ds, fr, method.registration)
+    threads = _torch_threads()
+    pose, res, flags = method.solve(fr.B, fr.noise_T, fr.valid, options)
+    _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
+    if flags.any():
+        fr.notes.append(f"{int(flags.sum())} of {flags.size} frames outside the table's grid: "
+                        "their poses are the LM's, uncorrected")
+    lat = latencies(method, fr, options, latency_frames)
+    return Localization(method.name, fr, pose, res, flags, lat, ds.path, method.label, dict(method.files))
+
+
+def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200) -> np.ndarray:
+    """Per-frame latency (s) of ``method`` on up to ``n`` frames spread over ``fr``, each
+    frame alone and cold (after one untimed warm-up)."""
     P = fr.B.shape[0]
-    idx = np.linspace(0, P - 1, min(P, latency_frames)).astype(int)
+    idx = np.linspace(0, P - 1, min(P, n)).astype(int)
     lat = np.empty(idx.size)
-    lm.solve(model, fr.B[0], noise_T=None if fr.noise_T is None else fr.noise_T[0],
-             valid=fr.valid[0], options=options)  # warm-up, not timed
+    if idx.size == 0:
+        return lat
+
+    def one(i):
+        method.solve(fr.B[i], None if fr.noise_T is None else fr.noise_T[i], fr.valid[i], options)
+
+    one(0)
     for k, i in enumerate(idx):
-        noise = None if fr.noise_T is None else fr.noise_T[i]
         t0 = time.perf_counter()
-        lm.solve(model, fr.B[i], noise_T=noise, valid=fr.valid[i], options=options)
+        one(i)
         lat[k] = time.perf_counter() - t0
-    return Localization(method, fr, res, lat, ds.path)
+    return lat
 
 
 def _correct_ground_truth(ds: Dataset, fr: Frames, physics) -> None:
@@ -121,17 +313,25 @@ def write_poses(path: str, loc: Localization, *, overwrite: bool = True) -> None
     with atomic_path(path, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["schema"] = POSES_SCHEMA
         f.attrs["method"] = loc.method
+        f.attrs["method_label"] = loc.label
         if loc.dataset_path:
             f.attrs["dataset"] = os.fspath(loc.dataset_path)
             f.attrs["dataset_sha256"] = sha256_file(loc.dataset_path)
-        f.attrs["noise_known"] = r.noise_known
-        f["pose"] = r.pose
+        f.attrs["noise_known"] = bool(r is not None and r.noise_known)
+        f["pose"] = loc.pose
         f["pose"].attrs["meaning"] = "estimated (x, y, z, ux, uy, uz), array frame, m"
         f["pose_gt"] = fr.gt
         f["config_index"] = fr.config_index
         f["sample_index"] = fr.sample_index
         f["pos_err_m"] = loc.pos_err_m
         f["ori_err_deg"] = loc.ori_err_deg
+        f["flagged"] = loc.flags
+        f["latency_s"] = loc.latency_s
+        for role, path in loc.files.items():
+            f.attrs[f"{role}_path"] = path
+            f.attrs[f"{role}_sha256"] = sha256_file(path)
+        if r is None:
+            return
         f["iterations"] = r.iterations
         f["converged"] = r.converged
         f["residual_rms_T"] = r.rms_T
@@ -140,10 +340,10 @@ def write_poses(path: str, loc: Localization, *, overwrite: bool = True) -> None
         f["cov"] = r.cov
         f["cov"].attrs["meaning"] = ("covariance in tangent coordinates: position (3, m), "
                                      "axis along tangent_basis e1, e2 (2, rad), then background "
-                                     "(3, T) and moment scale (1) when estimated")
+                                     "(3, T) and moment scale (1) when estimated"
+                                     + ("; of the LM estimate before the table's correction" if loc.files.get("lut") else ""))
         f["tangent_basis"] = r.basis
         if r.background is not None:
             f["background_T"] = r.background
         if r.scale is not None:
             f["moment_scale"] = r.scale
-        f["latency_s"] = loc.latency_s

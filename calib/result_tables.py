@@ -13,7 +13,7 @@ def _stats_row(name: str, s: dict, fmt: str = "{:.3f}") -> list[str]:
 
 def print_summary(out: Console, summary: dict) -> None:
     """The error table of `calib localize`."""
-    t = Table(title=f"{summary['method']} on {summary['n']} "
+    t = Table(title=f"{summary.get('label', summary['method'])} on {summary['n']} "
                     f"{'readings' if summary['per_sample'] else 'configurations'}")
     for col in ("", "mean ± std", "median", "p95", "max"):
         t.add_column(col, justify="right" if col else "left")
@@ -21,11 +21,15 @@ def print_summary(out: Console, summary: dict) -> None:
     t.add_row(*_stats_row("orientation error (°)", summary["ori_err_deg"]))
     if "crlb_pos_mm" in summary:
         t.add_row(*_stats_row("position CRLB (mm)", summary["crlb_pos_mm"]))
-    t.add_row(*_stats_row("residual RMS (µT)", summary["residual_rms_uT"]))
+    if "residual_rms_uT" in summary:
+        t.add_row(*_stats_row("residual RMS (µT)", summary["residual_rms_uT"]))
     t.add_row(*_stats_row("latency per frame (ms)", summary["latency_ms"]))
     out.print(t)
-    out.print(f"converged: {summary['converged_fraction'] * 100:.1f} %   "
-              f"median iterations: {summary['iterations']['median']:.0f}")
+    if "converged_fraction" in summary:
+        out.print(f"converged: {summary['converged_fraction'] * 100:.1f} %   "
+                  f"median iterations: {summary['iterations']['median']:.0f}")
+    if summary.get("flagged_fraction"):
+        out.print(f"flagged: {summary['flagged_fraction'] * 100:.1f} % of the frames")
     for note in summary.get("notes", []):
         out.print(f"note: {note}", highlight=False)
 

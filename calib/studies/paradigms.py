@@ -1,0 +1,92 @@
+"""`calib benchmark paradigms`: every localization method on the same held-out data.
+
+The paper's Table II (accuracy and latency per method) and Table IV (latency per paradigm on
+a platform) on one machine: the dipole LM always, and the physics LM, PIRNet-in-the-Loop,
+PIRNet-LUT and the data-driven ResNet for those given material. Every method sees the same
+prepared readings (:func:`calib.data.frames.prepare_frames`) and is scored against the same
+ground truth: when any of the materials carries a diagnosed registration (magnet offset,
+magnetic axis in the tracked body) every method is scored against the recorded poses
+re-registered by it, the dipole LM included, so the rows differ only by the method.
+
+Latency is per frame, each frame solved alone and cold, with one torch thread and the
+machine's numba threads (what a tracker on this machine would see); ``batched_ms_per_frame``
+is the batched call's wall time over the frames.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from pirnet import lm
+
+from calib.data.dataset import read_dataset
+from calib.data.frames import prepare_frames
+from calib.localize import METHODS, Method, build_method, latencies, localize
+
+
+def _machine() -> dict:
+    import numba
+    import torch
+
+    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "numba_threads": numba.get_num_threads(), "platform": platform.platform(),
+            "python": platform.python_version(), "torch": torch.__version__}
+
+
+def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None,
+                        latency_frames: int = 100, per_sample: bool = False, progress=None) -> dict:
+    """``{"methods": {name: {"pos_err_mm": {...}, "ori_err_deg": {...}, "latency_ms": {...},
+    ...}}, ...}`` for every method there is material for. ``progress(name)`` is called as
+    each method starts."""
+    ds = read_dataset(str(data))
+    methods: list[Method] = [build_method("lm", ds)]
+    if physics is not None:
+        methods.append(build_method("physics", ds, physics=physics))
+    if model is not None:
+        methods.append(build_method("loop", ds, model=model))
+    if lut is not None:
+        methods.append(build_method("lut", ds, lut=lut))
+    if resnet is not None:
+        methods.append(build_method("resnet", ds, resnet=resnet))
+    reg = next((m.registration for m in methods if m.registration is not None), None)
+    reg_from = next((m.name for m in methods if m.registration is not None), None)
+    fr = prepare_frames(ds, per_sample=per_sample)
+    for m in methods:
+        m.registration = reg
+    opts = lm.LMOptions()
+    out: dict = {"schema": "pirnet-paradigms/1", "dataset": os.fspath(data), "n_frames": int(fr.B.shape[0]),
+                 "per_sample": per_sample, "ground_truth": (
+                     f"recorded poses re-registered by the diagnosed registration of the {reg_from} "
+                     "material" if reg is not None else "recorded poses"),
+                 "machine": _machine(), "methods": {}}
+    for m in methods:
+        if progress:
+            progress(m.name)
+        loc = localize(ds, m, options=opts, latency_frames=0, frames=fr)  # also the warm-up
+        threads = torch.get_num_threads()
+        t0 = time.perf_counter()
+        m.solve(fr.B, fr.noise_T, fr.valid, opts)
+        batched = (time.perf_counter() - t0) / max(1, fr.B.shape[0])
+        torch.set_num_threads(threads)  # a parallel numba batch changes the shared OpenMP count
+        lat = latencies(m, loc.frames, opts, latency_frames) * 1e3
+        s = loc.summary()
+        row = {"label": m.label, "name": METHODS[m.name], "pos_err_mm": s["pos_err_mm"], "ori_err_deg": s["ori_err_deg"],
+               "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+                              "mean": float(lat.mean()), "n": int(lat.size)},
+               "batched_ms_per_frame": batched * 1e3, "flagged_fraction": s["flagged_fraction"],
+               "files": s["files"]}
+        for k in ("converged_fraction", "iterations"):
+            if k in s:
+                row[k] = s[k]
+        out["methods"][m.name] = row
+    base = out["methods"]["lm"]
+    for name, row in out["methods"].items():
+        row["pos_err_ratio_to_lm"] = row["pos_err_mm"]["mean"] / base["pos_err_mm"]["mean"]
+        row["latency_ratio_to_lm"] = row["latency_ms"]["median"] / base["latency_ms"]["median"]
+    out["notes"] = list(fr.notes)
+    return out
