@@ -180,6 +180,7 @@ def localize(
     model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
     lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
     resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet (--method resnet).")] = None,
+    lut_inverse: Annotated[bool, typer.Option(help="With --method lut: the inverse lookup (the table is keyed by the true pose; docs/lut.md) instead of the paper's direct one.")] = False,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write the poses (HDF5).")] = None,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the summary (JSON).")] = None,
     per_sample: Annotated[bool, typer.Option(help="Localize every reading, not the burst means.")] = False,
@@ -200,7 +201,9 @@ def localize(
         if path is not None:
             check_output(path, overwrite=True, option=option)
     ds = read_dataset(str(dataset))
-    meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet)
+    if lut_inverse and method != "lut":
+        raise UserError("--lut-inverse needs --method lut")
+    meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse)
     if method == "resnet" and (estimate_background or estimate_scale):
         raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
     opts = lm.LMOptions(estimate_background=estimate_background, estimate_scale=estimate_scale)
@@ -431,6 +434,34 @@ def benchmark_solver(
     print(json_text(res, indent=None))
     if json_path:
         write_json(json_path, res)
+
+
+@benchmark_app.command("lut")
+@_user_errors
+def benchmark_lut_cmd(
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
+    shards: Annotated[int, typer.Option(min=1, max=561, help="Shards of the paper grid timed per executor.")] = 2,
+    ray: Annotated[bool, typer.Option(help="Also time the Ray executor (needs the cluster extra).")] = True,
+):
+    """PIRNet-LUT: build throughput (in-process, Ray), the paper grid's extrapolated build time,
+    load time of a paper-size table, query cost per frame against the dipole LM, direct vs
+    inverse lookup accuracy (docs/lut.md)."""
+    import torch
+
+    from calib.data.files import check_output, json_text, write_json
+    from calib.learning.lut import benchmark_lut, import_ray
+
+    if json_path is not None:
+        check_output(json_path, overwrite=overwrite, option="--json")
+    if ray:
+        import_ray()
+    torch.set_num_threads(1)
+    with console.status("benchmarking the lookup table…"):
+        res = benchmark_lut(shards=shards, ray=ray)
+    print(json_text(res, indent=None))
+    if json_path:
+        write_json(json_path, res, overwrite=overwrite)
 
 
 @benchmark_app.command("paradigms")

@@ -69,6 +69,7 @@ class Method:
     registration: object | None = None  # Physics whose registration effects correct the GT
     notes: list[str] = field(default_factory=list)
     files: dict = field(default_factory=dict)  # what it was built from: {role: path}
+    inverse: bool = False  # lut: the inverse lookup (fixed point p ← p_LM + Δ(p)), not the direct
 
     def solve(self, B, noise_T, valid, options: lm.LMOptions) -> tuple[np.ndarray, lm.LMResult | None, np.ndarray]:
         """Poses (P, 6), the LM result (None for the ResNet) and a per-frame flag of frames
@@ -86,14 +87,16 @@ class Method:
         pose = res.pose
         flags = np.zeros(len(pose), dtype=bool)
         if self.lut is not None:
-            pose, flags = self.lut.correct(pose)
+            pose, flags = self.lut.correct(pose, inverse=self.inverse)
         return pose, res, np.asarray(flags, dtype=bool)
 
 
-def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, resnet=None) -> Method:
+def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, resnet=None,
+                 inverse: bool = False) -> Method:
     """The method ``name`` for dataset ``ds`` from the files the user gave (paths as typed:
     ``physics`` a physics.json, ``model`` a fine-tuned PIRNet checkpoint, ``lut`` a table of
-    ``calib lut``, ``resnet`` a checkpoint of ``calib train-resnet``). Refuses, in one line
+    ``calib lut``, ``resnet`` a checkpoint of ``calib train-resnet``; ``inverse``: the table's
+    inverse lookup instead of the paper's direct one). Refuses, in one line
     that names the option, a method without its material or with material it does not use,
     and material of another array or magnet."""
     if name not in METHODS:
@@ -132,7 +135,9 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
     elif name == "lut":
         m.lut, m.registration = _read_table(lut, ds)
         m.model = DipoleModel.for_magnet(ds.array, ds.magnet)
-        m.label = "PIRNet-LUT" + (" on the diagnosed physics" if m.registration is not None else "")
+        m.inverse = inverse
+        m.label = ("PIRNet-LUT" + (", inverse lookup" if inverse else "")
+                   + (" on the diagnosed physics" if m.registration is not None else ""))
         m.files["lut"] = os.fspath(lut)
     else:
         from pirnet.pirnet_model import CheckpointError, check_compatible, load_checkpoint

@@ -55,6 +55,8 @@ def test_each_method_localizes_from_the_files_the_commands_wrote(run, tmp_path):
     table, _ = _summary(run, tmp_path, "--method", "lut", "--lut", str(run["lut"]))
     assert table["label"] == "PIRNet-LUT" and table["files"]["lut"] == str(run["lut"])
     assert 0.0 <= table["flagged_fraction"] < 1.0
+    inverse, _ = _summary(run, tmp_path, "--method", "lut", "--lut", str(run["lut"]), "--lut-inverse")
+    assert inverse["label"] == "PIRNet-LUT, inverse lookup"  # the lookups themselves: tests/test_lut.py
     assert lm_s["method"] == "lm" and lm_s["label"] == "dipole LM" and lm_s["n"] == 32
     assert phys["label"].startswith("physics LM") and phys["files"]["physics"] == str(run["physics"])
     assert loop["label"].startswith("PIRNet-in-the-Loop") and "iterations" in loop
@@ -102,11 +104,11 @@ def test_registration_of_the_model_is_applied_to_the_ground_truth(run):
 def test_benchmark_paradigms_json_has_every_method_with_material(run, tmp_path):
     js = tmp_path / "p.json"
     r = runner.invoke(app, ["benchmark", "paradigms", "--data", str(run["data"]), "--model", str(run["model"]),
-                            "--physics", str(run["physics"]), "--resnet", str(run["resnet"]), "--json", str(js),
-                            "--latency-frames", "3"])
+                            "--physics", str(run["physics"]), "--resnet", str(run["resnet"]), "--lut", str(run["lut"]),
+                            "--json", str(js), "--latency-frames", "3"])
     assert r.exit_code == 0, r.output
     res = json.loads(js.read_text())
-    assert set(res["methods"]) == {"lm", "physics", "loop", "resnet"}
+    assert set(res["methods"]) == {"lm", "physics", "loop", "lut", "lut_inverse", "resnet"}
     for row in res["methods"].values():
         for k in ("mean", "std"):
             assert np.isfinite(row["pos_err_mm"][k]) and np.isfinite(row["ori_err_deg"][k])

@@ -49,8 +49,9 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
         methods.append(build_method("physics", ds, physics=physics))
     if model is not None:
         methods.append(build_method("loop", ds, model=model))
-    if lut is not None:
+    if lut is not None:  # the paper's direct lookup, and the inverse one (keyed by the true pose)
         methods.append(build_method("lut", ds, lut=lut))
+        methods.append(build_method("lut", ds, lut=lut, inverse=True))
     if resnet is not None:
         methods.append(build_method("resnet", ds, resnet=resnet))
     reg = next((m.registration for m in methods if m.registration is not None), None)
@@ -75,7 +76,7 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
         torch.set_num_threads(threads)  # a parallel numba batch changes the shared OpenMP count
         lat = latencies(m, loc.frames, opts, latency_frames) * 1e3
         s = loc.summary()
-        row = {"label": m.label, "name": METHODS[m.name], "pos_err_mm": s["pos_err_mm"], "ori_err_deg": s["ori_err_deg"],
+        row = {"label": m.label, "name": METHODS[m.name] + (", inverse" if m.inverse else ""), "pos_err_mm": s["pos_err_mm"], "ori_err_deg": s["ori_err_deg"],
                "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                               "mean": float(lat.mean()), "n": int(lat.size)},
                "batched_ms_per_frame": batched * 1e3, "flagged_fraction": s["flagged_fraction"],
@@ -83,7 +84,7 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
         for k in ("converged_fraction", "iterations"):
             if k in s:
                 row[k] = s[k]
-        out["methods"][m.name] = row
+        out["methods"]["lut_inverse" if m.inverse else m.name] = row
     base = out["methods"]["lm"]
     for name, row in out["methods"].items():
         row["pos_err_ratio_to_lm"] = row["pos_err_mm"]["mean"] / base["pos_err_mm"]["mean"]
