@@ -186,6 +186,7 @@ def localize(
     per_sample: Annotated[bool, typer.Option(help="Localize every reading, not the burst means.")] = False,
     estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame (LM methods).")] = False,
     estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads for the networks (loop, resnet); 1 is fastest for one frame at a time.")] = 1,
 ):
     """Localize every configuration and print its errors against the ground truth."""
     from pirnet import lm
@@ -204,6 +205,10 @@ def localize(
     if lut_inverse and method != "lut":
         raise UserError("--lut-inverse needs --method lut")
     meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse)
+    if method in ("loop", "resnet"):
+        import torch
+
+        torch.set_num_threads(threads)
     if method == "resnet" and (estimate_background or estimate_scale):
         raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
     opts = lm.LMOptions(estimate_background=estimate_background, estimate_scale=estimate_scale)
