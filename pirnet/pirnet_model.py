@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 import torch
 
-import torch.autograd.forward_ad as fwAD
 import torch.nn.functional as tF
 
 from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
@@ -414,15 +413,6 @@ class PIRNetModel:
                 out[i:i + self.chunk] = self.scaling.delta_out(y, s).numpy()
         return out
 
-    def _pose_in_jacobian(self) -> torch.Tensor:
-        """(n_in, 6): the pose branch's input is affine in the pose (the scaled position, the
-        axis, a constant magnet descriptor), so its Jacobian is one constant matrix."""
-        if getattr(self, "_pin_jac", None) is None:
-            f = lambda q: self.scaling.pose_in(q[None])[0]  # noqa: E731
-            self._pin_jac = torch.func.jacfwd(f)(torch.tensor([0.0, 0.0, 0.1, 0.0, 0.0, 1.0],
-                                                              dtype=torch.float64))
-        return self._pin_jac
-
     def delta_and_jacobian(self, poses: np.ndarray, axis_tangent: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """ΔB (P, N, 3) and its Jacobian (P, N, 3, 6) w.r.t. the ambient pose by forward-mode
         differentiation, exact (no finite differences), in one batched network call of
@@ -434,9 +424,9 @@ class PIRNetModel:
         ones; the component along u itself (a change of |u|, which no pose has) is dropped.
 
         The network's inputs and their pose tangents come analytically: B_sim and the kernel
-        fields from the compiled dipole and its Jacobian (:mod:`pirnet.dipole`); the scaling
-        (:meth:`Scaling.pirnet_in`, :meth:`Scaling.delta_out`) is differentiated by torch's
-        forward-mode AD with the tangents stacked along the batch. Through the network the
+        fields from the compiled dipole and its Jacobian (:mod:`pirnet.dipole`); the scaling's
+        tangents in closed form (:meth:`Scaling.pirnet_in_jvp`, :meth:`Scaling.delta_out_jvp`),
+        so that only the network itself sees tangents. Through the network the
         tangents are propagated by linearity (:func:`pirnet_jvp`): the primal and the tangent
         rows go through each convolution / linear layer as one batch (the bias on the primal
         rows only), a ReLU passes a tangent where its primal is positive, the gate's sigmoid
@@ -466,45 +456,31 @@ class PIRNetModel:
             D[:, 3:, 3], D[:, 3:, 4] = e1, e2
             Js = Js @ D[:, None]
         T = Js.shape[-1]
-        t = lambda a: torch.from_numpy(np.array(a, dtype=np.float64, order="C"))  # noqa: E731
-
-        def tangents(J):  # (P, ..., T) → (T·P, ...): tangent k of frame i at row k·P + i
-            return t(np.moveaxis(J, -1, 0).reshape((T * P,) + J.shape[1:-1]))
-
-        def tile(a):
-            return t(np.broadcast_to(a, (T,) + a.shape).reshape((T * P,) + a.shape[1:]))
-
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
+        dirs = lambda J: torch.from_numpy(np.moveaxis(J, -1, 0))  # noqa: E731  (P, ..., T) → (T, P, ...)
         pose = t(p)
-        with torch.no_grad(), fwAD.dual_level():
-            Bs_d = fwAD.make_dual(tile(Bs), tangents(Js))
-            K_d = None
-            if self._kernel:
-                e = np.zeros((P, 3, 6))
-                e[:, :, :3] = p[:, None, :3]
-                e[:, :, 3:] = np.eye(3)
-                K, JK = dipole_field_and_jacobian(e, pos, self.moment, rot)  # (P, 3, N, 3[, 6])
-                JK[..., 3:] = 0.0  # the kernel fields do not depend on the axis
-                if D is not None:
-                    JK = JK[..., :3]
-                    JK = np.concatenate([JK, np.zeros(JK.shape[:-1] + (T - 3,))], axis=-1)
-                K_d = fwAD.make_dual(tile(K), tangents(JK))
-            b_d, _, s_d = self.scaling.pirnet_in(Bs_d, pose.repeat(T, 1), K_d)
-            b, bt = fwAD.unpack_dual(b_d)
-            s6, st = fwAD.unpack_dual(s_d)
-            b, bt, s6, st = b[:P].contiguous(), bt.contiguous(), s6.clone(), st.clone()
+        dpose = torch.eye(6, dtype=torch.float64)[:, None, :] if D is None else dirs(D)  # (T, 1|P, 6)
+        K = JK = None
+        if self._kernel:
+            e = np.zeros((P, 3, 6))
+            e[:, :, :3] = p[:, None, :3]
+            e[:, :, 3:] = np.eye(3)
+            K, JK = dipole_field_and_jacobian(e, pos, self.moment, rot)  # (P, 3, N, 3[, 6])
+            JK[..., 3:] = 0.0  # the kernel fields do not depend on the axis
+            if D is not None:
+                JK = np.concatenate([JK[..., :3], np.zeros(JK.shape[:-1] + (T - 3,))], axis=-1)
+            K, JK = t(K), dirs(JK)
         with torch.inference_mode():
-            pin = self.scaling.pose_in(pose)
-            pj = self._pose_in_jacobian()  # (n_in, 6)
-            pj = pj[None].expand(P, -1, -1) if D is None else pj[None] @ torch.from_numpy(D)
-            pint = pj.permute(2, 0, 1).reshape(T * P, -1)  # tangent k: the (affine) pose input's Jacobian · D_k
+            # the scaling in closed form (Scaling.pirnet_in_jvp); only the network sees tangents
+            (b, pin, s), (bt, pint, st) = self.scaling.pirnet_in_jvp(t(Bs), dirs(Js), pose, dpose, K, JK)
+            bt = bt.reshape((T * P,) + bt.shape[2:])  # tangent k of frame i at row k·P + i
+            pint = pint.expand(T, P, pint.shape[-1]).reshape(T * P, -1)
             dt = self.dtype
             y, yt = pirnet_jvp(self.net, b.to(dt), bt.to(dt), pin.to(dt), pint.to(dt))
             y, yt = y.to(torch.float64), yt.to(torch.float64)
-            d = self.scaling.delta_out(y, s6[:P])
-            # ΔB = delta_out(y, s) is bilinear in (y, s): its tangent is the sum of the two parts
-            dd = self.scaling.delta_out(yt, s6) + self.scaling.delta_out(y.repeat(T, 1, 1, 1), st)
+            d, dd = self.scaling.delta_out_jvp(y, yt.view((T, P) + y.shape[1:]), s, st)
         dB = d.numpy().copy()
-        J = np.moveaxis(dd.numpy().reshape(T, P, n, 3), 0, -1)
+        J = np.moveaxis(dd.numpy(), 0, -1)
         if D is not None:  # back to ambient columns: J·D·Dᵀ (D's columns are orthonormal)
             J = J @ np.swapaxes(D, 1, 2)[:, None]
         return dB, np.ascontiguousarray(J)

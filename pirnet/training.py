@@ -268,9 +268,46 @@ class Scaling:
             b = torch.cat([b, k], dim=-3)
         return b, self.pose_in(pose, descriptor), s
 
+    def pirnet_in_jvp(self, B_sim: torch.Tensor, dB_sim: torch.Tensor, pose: torch.Tensor, dpose: torch.Tensor,
+                      kernel: torch.Tensor | None = None, dkernel: torch.Tensor | None = None,
+                      descriptor: torch.Tensor | None = None):
+        """:meth:`pirnet_in` and its tangent in closed form: ``((b, pin, s), (db, dpin, ds))``.
+
+        The tangents ``dB_sim``, ``dpose``, ``dkernel`` have their primal's shape, optionally
+        with leading axes of directions (e.g. (T, ..., N, 3) for T directions), which the
+        outputs' tangents then carry too. With s = sqrt(mean_i |B_i|² + s0²):
+        ds = mean_i(B_i·dB_i)/s, d(B/s) = dB/s − B ds/s² (and K/s alike); the pose input is
+        affine in the pose (the descriptor a constant), so dpin is its linear part applied
+        to ``dpose``. ``kernel`` and ``dkernel`` go together."""
+        if (kernel is None) != (dkernel is None):
+            raise ValueError("the kernel fields and their tangent go together")
+        b, pin, s = self.pirnet_in(B_sim, pose, kernel, descriptor)
+        ds = (B_sim * dB_sim).sum(-1).mean(-1) / s
+        r = (ds / s)[..., None, None]
+        si = s[..., None, None]
+        db = grid_image(dB_sim / si - B_sim / si * r, self.grid_shape)
+        if kernel is not None:
+            dk = dkernel / si[..., None] - kernel / si[..., None] * r[..., None]
+            dk = torch.cat([grid_image(dk[..., j, :, :], self.grid_shape) for j in range(3)], dim=-3)
+            db = torch.cat([db, dk], dim=-3)
+        h = torch.as_tensor(self.pos_half_range_m, dtype=dpose.dtype, device=dpose.device)
+        dpin = torch.cat([dpose[..., :3] / h, dpose[..., 3:6]], dim=-1)
+        if self.n_descriptor:
+            dpin = torch.cat([dpin, dpin.new_zeros(*dpin.shape[:-1], self.n_descriptor)], dim=-1)
+        return (b, pin, s), (db, dpin, ds)
+
     def delta_out(self, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """Network output image (..., 3, r, c) → ΔB (..., N, 3) tesla."""
         return grid_flat(y) * (self.delta_rel * s)[..., None, None]
+
+    def delta_out_jvp(self, y: torch.Tensor, dy: torch.Tensor, s: torch.Tensor, ds: torch.Tensor):
+        """:meth:`delta_out` and its tangent: ``(ΔB, dΔB)``, dΔB = κ (ds y + s dy) (ΔB = κ s y
+        is bilinear); ``dy`` (…, 3, r, c) and ``ds`` (…) may carry leading axes of
+        directions, as in :meth:`pirnet_in_jvp`."""
+        k = self.delta_rel
+        fy = grid_flat(y)
+        return (fy * (k * s)[..., None, None],
+                grid_flat(dy) * (k * s)[..., None, None] + fy * (k * ds)[..., None, None])
 
     def delta_target(self, dB: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """Physical residual (..., N, 3) → the network's target image (..., 3, r, c)."""

@@ -166,6 +166,58 @@ def test_scaling_round_trips_and_is_relative():
     assert torch.allclose(sc.delta_out(t, s), dB)
 
 
+@pytest.mark.parametrize("kernel", [False, True])
+@pytest.mark.parametrize("descriptor", ["none", "bound", "per-sample"])
+def test_scaling_jvp_is_the_derivative_of_pirnet_in_and_delta_out(kernel, descriptor):
+    """The closed-form tangents of the scaling (what PIRNet-in-the-Loop linearises with) are
+    torch's forward-mode derivatives of pirnet_in / delta_out, one direction or T at once."""
+    from pirnet.dipole import dipole_field_torch
+    from pirnet.training import MagnetRange
+
+    rng = np.random.default_rng(11)
+    arr = SensorArray.grid(5, 5, 0.04)
+    P, T, N = 4, 3, arr.n
+    sc = Scaling() if descriptor == "none" else Scaling(magnet_range=MagnetRange())
+    if descriptor == "bound":
+        sc = sc.for_magnet(MagnetSpec.paper_ring())
+    desc = torch.as_tensor(rng.uniform(size=(P, sc.n_descriptor))) if descriptor == "per-sample" else None
+    pose = torch.as_tensor(random_poses(rng, P, **WORKSPACE))
+    B = dipole_field_torch(pose, arr.positions, MOMENT)
+    K = kernel_fields(pose, arr.positions, MOMENT) if kernel else None
+    f64 = lambda *s: torch.as_tensor(rng.normal(size=s))  # noqa: E731
+    dB, dpose = f64(T, P, N, 3) * B.abs().mean(), f64(T, P, 6)
+    dK = f64(T, P, 3, N, 3) * K.abs().mean() if kernel else None
+
+    (b, pin, s), (db, dpin, ds) = sc.pirnet_in_jvp(B, dB, pose, dpose, K, dK, desc)
+    assert db.shape == (T,) + b.shape and dpin.shape == (T,) + pin.shape and ds.shape == (T, P)
+    for k in range(T):
+        if kernel:
+            prim, tan = torch.func.jvp(lambda B_, p_, K_: sc.pirnet_in(B_, p_, K_, desc), (B, pose, K),
+                                       (dB[k], dpose[k], dK[k]))
+        else:
+            prim, tan = torch.func.jvp(lambda B_, p_: sc.pirnet_in(B_, p_, None, desc), (B, pose),
+                                       (dB[k], dpose[k]))
+        for a, r in zip((b, pin, s), prim):
+            assert torch.equal(a, r)
+        for a, r in zip((db[k], dpin[k], ds[k]), tan):
+            assert (a - r).abs().max() <= 1e-12 * r.abs().max()
+    if descriptor != "none":
+        assert (dpin[..., 6:] == 0).all() and (dpin[..., :6] != 0).all()  # the descriptor is no function of the pose
+
+    # a gain change of the field (dB = B) leaves the scale-free image unchanged but for the floor
+    _, (dbg, _, dsg) = sc.pirnet_in_jvp(B, B, pose, torch.zeros_like(pose), descriptor=desc)
+    s0 = sc.field_floor_T
+    torch.testing.assert_close(dsg, (s ** 2 - s0 ** 2) / s, rtol=1e-13, atol=0)
+    torch.testing.assert_close(dbg, b[:, :3] * (s0 / s)[:, None, None, None] ** 2, rtol=1e-12, atol=0)
+
+    y, dy = f64(P, 3, 5, 5), f64(T, P, 3, 5, 5)
+    d, dd = sc.delta_out_jvp(y, dy, s, ds)
+    assert torch.equal(d, sc.delta_out(y, s)) and dd.shape == (T, P, N, 3)
+    for k in range(T):
+        _, r = torch.func.jvp(sc.delta_out, (y, s), (dy[k], ds[k]))
+        assert (dd[k] - r).abs().max() <= 1e-12 * r.abs().max()
+
+
 def test_resnet_loss_is_zero_at_the_truth_and_grows_with_errors():
     sc = Scaling()
     pose = torch.tensor([[0.01, -0.02, 0.09, 0.0, 0.6, 0.8]], dtype=torch.float64)
