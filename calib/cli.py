@@ -30,7 +30,28 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("pirnet-calib")
+        except PackageNotFoundError:  # pragma: no cover - not installed
+            v = "unknown (not installed)"
+        typer.echo(f"calib (pirnet-calib) {v}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="Print the version and exit.")] = False) -> None:
+    """Magnetic capsule tracking calibration: simulate, collect, localize, diagnose, fine-tune."""
+
+
 benchmark_app = typer.Typer(help="Speed and accuracy benchmarks (print one JSON line).",
                             no_args_is_help=True)
 app.add_typer(benchmark_app, name="benchmark")

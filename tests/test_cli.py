@@ -134,3 +134,15 @@ def test_console_script_refuses_a_non_hdf5_file(tmp_path):
     assert p.returncode == 2
     assert "Traceback" not in p.stderr
     assert "junk.h5" in p.stderr and "HDF5" in p.stderr
+
+
+def test_version_and_short_help_on_every_level():
+    from importlib.metadata import version
+
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.strip() == f"calib (pirnet-calib) {version('pirnet-calib')}"
+    for args in (["-h"], ["localize", "-h"], ["benchmark", "-h"], ["benchmark", "paradigms", "-h"]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0 and "Usage:" in r.output, args
+    r = runner.invoke(app, [])
+    assert "Usage:" in r.output and "localize" in r.output
