@@ -203,11 +203,12 @@ def localize(
     resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet (--method resnet).")] = None,
     lut_inverse: Annotated[bool, typer.Option(help="With --method lut: the inverse lookup (the table is keyed by the true pose; docs/lut.md) instead of the paper's direct one.")] = False,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write the poses (HDF5).")] = None,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the summary (JSON).")] = None,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the summary (JSON, schema pirnet-localize/1); - writes it to standard output, the table then to standard error.")] = None,
     per_sample: Annotated[bool, typer.Option(help="Localize every reading, not the burst means.")] = False,
     estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame (LM methods).")] = False,
     estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads for the networks (loop, resnet); 1 is fastest for one frame at a time.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --out or --json file.")] = False,
 ):
     """Localize every configuration and print its errors against the ground truth."""
     from pirnet import lm
@@ -219,9 +220,10 @@ def localize(
     # a --physics without --method is the augmented model, as before the methods existed
     if physics is not None and method == "lm":
         method = "physics"
-    for path, option in ((out_path, "--out"), (json_path, "--json")):
+    to_stdout = json_path is not None and str(json_path) == "-"
+    for path, option in ((out_path, "--out"), (None if to_stdout else json_path, "--json")):
         if path is not None:
-            check_output(path, overwrite=True, option=option)
+            check_output(path, overwrite=overwrite, option=option)
     ds = read_dataset(str(dataset))
     if lut_inverse and method != "lut":
         raise UserError("--lut-inverse needs --method lut")
@@ -236,12 +238,16 @@ def localize(
     with console.status(f"localizing {ds.n_configs} configurations ({meth.label})…"):
         loc = run(ds, meth, per_sample=per_sample, options=opts)
     summary = loc.summary()
-    print_summary(out, summary)
+    print_summary(console if to_stdout else out, summary)
     if out_path:
-        write_poses(str(out_path), loc)
+        write_poses(str(out_path), loc, overwrite=overwrite)
         console.print(f"wrote {out_path}")
-    if json_path:
-        write_json(json_path, summary)
+    if to_stdout:
+        from calib.data.files import json_text
+
+        print(json_text(summary))
+    elif json_path:
+        write_json(json_path, summary, overwrite=overwrite)
         console.print(f"wrote {json_path}")
 
 

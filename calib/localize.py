@@ -48,6 +48,7 @@ from calib.data.frames import Frames, prepare_frames, register_ground_truth
 from calib.messages import one_line
 
 POSES_SCHEMA = "pirnet-poses/1"
+SUMMARY_SCHEMA = "pirnet-localize/1"  # the --json summary
 METHODS = {"lm": "dipole LM", "physics": "physics LM", "loop": "PIRNet-in-the-Loop",
            "lut": "PIRNet-LUT", "resnet": "data-driven ResNet"}
 NEEDS = {"physics": "--physics", "loop": "--model", "lut": "--lut", "resnet": "--resnet"}
@@ -222,6 +223,10 @@ class Localization:
     files: dict = field(default_factory=dict)
 
     @property
+    def dataset_sha256(self) -> str | None:
+        return sha256_file(self.dataset_path) if self.dataset_path and os.path.exists(self.dataset_path) else None
+
+    @property
     def pos_err_m(self) -> np.ndarray:
         return position_error(self.pose, self.frames.gt)
 
@@ -232,9 +237,11 @@ class Localization:
     def summary(self) -> dict:
         r = self.result
         out = {
+            "schema": SUMMARY_SCHEMA,
             "method": self.method,
             "label": self.label or METHODS.get(self.method, self.method),
             "dataset": self.dataset_path,
+            "dataset_sha256": self.dataset_sha256,
             "n": int(len(self.pose)),
             "per_sample": bool((self.frames.sample_index >= 0).any()),
             "pos_err_mm": summarize(self.pos_err_m * 1e3),

@@ -146,3 +146,23 @@ def test_version_and_short_help_on_every_level():
         assert r.exit_code == 0 and "Usage:" in r.output, args
     r = runner.invoke(app, [])
     assert "Usage:" in r.output and "localize" in r.output
+
+
+def test_localize_outputs_are_checked_before_the_work_and_never_overwritten(sim_file, tmp_path):
+    """A missing folder or an existing file is refused in one line before anything is
+    localized (nothing written, nothing replaced); --overwrite replaces; --json - is stdout."""
+    js = tmp_path / "s.json"
+    js.write_text("keep")
+    r = runner.invoke(app, ["localize", str(sim_file), "--json", str(js)])
+    assert r.exit_code == 2 and f"--json {js}: file exists; pass --overwrite" in r.output
+    assert js.read_text() == "keep" and "position error" not in r.output
+    r = runner.invoke(app, ["localize", str(sim_file), "--out", str(tmp_path / "nodir" / "p.h5"),
+                            "--json", str(tmp_path / "x.json")])
+    assert r.exit_code == 2 and "does not exist" in r.output and not (tmp_path / "x.json").exists()
+    r = runner.invoke(app, ["localize", str(sim_file), "--json", str(js), "--overwrite"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(js.read_text())
+    assert s["schema"] == "pirnet-localize/1" and len(s["dataset_sha256"]) == 64
+    r = runner.invoke(app, ["localize", str(sim_file), "--json", "-"])
+    assert r.exit_code == 0 and not (tmp_path / "-").exists()
+    assert json.loads(r.stdout)["schema"] == "pirnet-localize/1"

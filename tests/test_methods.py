@@ -42,7 +42,7 @@ def run(tmp_path_factory):
 
 def _summary(run, tmp_path, *args):
     js = tmp_path / "s.json"
-    r = runner.invoke(app, ["localize", str(run["data"]), "--json", str(js), *args])
+    r = runner.invoke(app, ["localize", str(run["data"]), "--json", str(js), "--overwrite", *args])
     assert r.exit_code == 0, r.output
     return json.loads(js.read_text()), r.output
 

@@ -25,6 +25,7 @@ import torch
 from pirnet import lm
 
 from calib.data.dataset import read_dataset
+from calib.data.files import sha256_file
 from calib.data.frames import prepare_frames
 from calib.localize import METHODS, Method, build_method, latencies, localize
 
@@ -60,7 +61,8 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
     for m in methods:
         m.registration = reg
     opts = lm.LMOptions()
-    out: dict = {"schema": "pirnet-paradigms/1", "dataset": os.fspath(data), "n_frames": int(fr.B.shape[0]),
+    out: dict = {"schema": "pirnet-paradigms/1", "dataset": os.fspath(data), "dataset_sha256": sha256_file(data),
+                 "n_frames": int(fr.B.shape[0]),
                  "per_sample": per_sample, "ground_truth": (
                      f"recorded poses re-registered by the diagnosed registration of the {reg_from} "
                      "material" if reg is not None else "recorded poses"),
