@@ -93,6 +93,12 @@ def _user_errors(fn):
     return wrapper
 
 
+def _positive_fraction(value: float | None, option: str = "--fraction") -> None:
+    """Fractions are in (0, 1]: the range declared on the option closes at 0, this opens it."""
+    if value is not None and not value > 0.0:
+        raise UserError(f"{option} must be greater than 0 (a share of the configurations, 0 < F ≤ 1), got {value:g}")
+
+
 def progress_bar() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), console=console, transient=False)
@@ -105,7 +111,7 @@ def simulate(
     bench: Annotated[Path, typer.Option(help="Simulated bench config (TOML).")] = DEFAULT_BENCH,
     plan: Annotated[Path, typer.Option(help="Collection plan (TOML).")] = DEFAULT_PLAN,
     ideal: Annotated[bool, typer.Option(help="Sensor noise and ADC only: the point dipole is exact.")] = False,
-    seed: Annotated[Optional[int], typer.Option(help="Seed of the plant's hidden truth and noise (default: the bench's).")] = None,
+    seed: Annotated[Optional[int], typer.Option(min=0, help="Seed of the plant's hidden truth and noise (default: the bench's).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ):
     """Read a collection run straight from the simulated plant (no serial link or robot loop)."""
@@ -315,8 +321,8 @@ def collect(
 def diagnose(
     datasets: Annotated[Optional[list[Path]], typer.Argument(metavar="DATASET", help="Dataset(s) to diagnose (pirnet-calib/1); several runs of one bench are fitted jointly and validated by leaving one run out.")] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for diagnosis.json, physics.json, report.html.")] = Path("out/diagnosis"),
-    folds: Annotated[int, typer.Option(help="Cross-validation folds (by configuration; several runs: one fold per run).")] = 3,
-    seed: Annotated[int, typer.Option(help="Seed of the split into folds.")] = 0,
+    folds: Annotated[int, typer.Option(min=2, max=1000, help="Cross-validation folds (by configuration; several runs: one fold per run).")] = 3,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the split into folds.")] = 0,
     subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
     tracker_sigma_mm: Annotated[Optional[float], typer.Option("--tracker-sigma-mm", min=0.0, max=10.0, help="The tracker's position error per axis (mm) of a recorded pose, where the file has no /configs/pose_std (default: from --bench, else estimated from the data).")] = None,
     bench: Annotated[Optional[Path], typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
@@ -377,7 +383,7 @@ app.add_typer(bench_app, name="bench")
 def bench_check(
     bench: Annotated[Path, typer.Option(help="Bench config (TOML).")] = DEFAULT_BENCH,
     plan: Annotated[Path, typer.Option(help="Plan whose envelope fit and saturation margin to check.")] = DEFAULT_PLAN,
-    frames: Annotated[int, typer.Option(help="Frames read for the rate and noise figures.")] = 200,
+    frames: Annotated[int, typer.Option(min=2, max=1000000, help="Frames read for the rate and noise figures.")] = 200,
 ):
     """Connect to each device and report rates, noise per sensor, the background field, the
     saturation margin at the plan's closest pose, and whether the plan fits the envelope."""
@@ -452,8 +458,8 @@ def bench_effects(
 @benchmark_app.command("solver")
 def benchmark_solver(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here.")] = None,
-    frames: Annotated[int, typer.Option(help="Frames for the batched throughput.")] = 20000,
-    single: Annotated[int, typer.Option(help="Frames timed one by one (ours and scipy).")] = 300,
+    frames: Annotated[int, typer.Option(min=1, max=10000000, help="Frames for the batched throughput.")] = 20000,
+    single: Annotated[int, typer.Option(min=1, max=1000000, help="Frames timed one by one (ours and scipy).")] = 300,
 ):
     """Our LM vs scipy.optimize.least_squares(method='lm') on the same noise-only frames."""
     from calib.data.files import check_output, json_text, write_json
@@ -627,10 +633,10 @@ def pretrain(
     magnets: Annotated[int, typer.Option(min=1, max=100000, help="With an inventory corpus: how many magnets to draw from the range.")] = 72,
     max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default: none, the epochs decide).")] = None,
     variant: Annotated[str, typer.Option(help="Network: full, no-physics, no-gate, no-gate-concat, no-pdiv.")] = "full",
-    epochs: Annotated[Optional[int], typer.Option(help="Passes over the corpus (default 6).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the corpus noise, the split and the weights.")] = 0,
+    epochs: Annotated[Optional[int], typer.Option(min=1, max=100000, help="Passes over the corpus (default 6).")] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the corpus noise, the split and the weights.")] = 0,
     kernel_channels: Annotated[bool, typer.Option(help="Also feed the unit-axis dipole fields to the CNN branch (docs/pirnet.md); --no-kernel-channels is the paper's input, B_sim only.")] = True,
-    threads: Annotated[int, typer.Option(help="torch threads (1 is fastest on a busy 2-core machine).")] = 1,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1 is fastest on a busy 2-core machine).")] = 1,
     corpus_size: Annotated[Optional[int], typer.Option(hidden=True, help="Train on a random subset of the corpus (tests).")] = None,
 ):
     """Pretrain PIRNet on the simulated corpus: 58 320 dipole samples over x, y ∈ [−80, 80] mm,
@@ -677,14 +683,15 @@ def pretrain(
 @_user_errors
 def select_cmd(
     dataset: Annotated[Path, typer.Argument(help="Dataset whose configurations to choose from.")],
-    fraction: Annotated[float, typer.Option(help="Share of the configurations to use, train + validation (0 < F ≤ 1).")],
+    fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the configurations to use, train + validation (0 < F ≤ 1).")],
     out_path: Annotated[Path, typer.Option("--out", help="Subset file to write (JSON).")],
     strategy: Annotated[str, typer.Option(help="'spread' (even cover of positions and axes) or 'random'.")] = "spread",
-    seed: Annotated[int, typer.Option(help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
-    val_fraction: Annotated[float, typer.Option(help="Share of the chosen configurations held out for early stopping.")] = 0.2,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
+    val_fraction: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of the chosen configurations held out for early stopping.")] = 0.2,
 ):
     """Choose a few-shot subset by configuration (a configuration's readings never split between
     training and validation) and write it as JSON with the dataset's sha256."""
+    _positive_fraction(fraction)
     from calib.data.subsets import select_dataset, write_subset
 
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
@@ -698,15 +705,15 @@ def select_cmd(
 def finetune(
     pretrained: Annotated[Path, typer.Option(help="Pretrained checkpoint (calib pretrain).")],
     data: Annotated[Path, typer.Option(help="Dataset of the bench to adapt to (pirnet-calib/1).")],
-    fraction: Annotated[Optional[float], typer.Option(help="Use this share of the configurations (a 'spread' subset, seed 0).")] = None,
+    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0).")] = None,
     subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select.")] = None,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Checkpoint to write (default models/<magnet id>.pt); the log (.log.json) and loss curve (.png) go beside it.")] = None,
-    epochs: Annotated[Optional[int], typer.Option(help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
-    max_time: Annotated[Optional[float], typer.Option(help="Wall-clock budget in seconds (default 110).")] = None,
-    lambda_pdiv: Annotated[Optional[float], typer.Option(help="Weight λ of the pseudo-divergence penalty (default 0.1; a no-pdiv model always trains with 0).")] = None,
+    epochs: Annotated[Optional[int], typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
+    max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
+    lambda_pdiv: Annotated[Optional[float], typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0.1; a no-pdiv model always trains with 0).")] = None,
     evaluate: Annotated[bool, typer.Option(help="Score the result on the validation configurations (field RMS, in-the-loop LM).")] = True,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
-    seed: Annotated[int, typer.Option(help="Seed of the minibatch order.")] = 0,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the minibatch order.")] = 0,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
     lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml) from the new checkpoint, as calib lut does.")] = None,
     lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
@@ -714,6 +721,7 @@ def finetune(
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
     training configuration is a sample; early stopping on the validation configurations)."""
+    _positive_fraction(fraction)
     import torch
 
     from calib.learning.finetune import FINETUNE_DEFAULTS, finetune_job, run_finetune
@@ -786,6 +794,7 @@ def train_resnet_cmd(
 ):
     """Train the data-driven ResNet baseline (readings → pose, no physics) on a few
     configurations, for calib localize --method resnet and calib benchmark paradigms."""
+    _positive_fraction(fraction)
     import torch
 
     from calib.learning.resnet import resnet_job, run_resnet
@@ -814,9 +823,9 @@ def study_few_shot(
     figure: Annotated[Path, typer.Option(help="Figure to write (PNG).")] = Path("docs/figures/few-shot.png"),
     results: Annotated[Optional[Path], typer.Option(help="Markdown file whose few-shot section to write (default docs/results.md; skipped with --quick unless given).")] = None,
     quick: Annotated[bool, typer.Option(help="A reduced run (small corpus, short training, fewer fractions): minutes, for checks.")] = False,
-    seed: Annotated[Optional[int], typer.Option(help="Plant seed (default: the bench's).")] = None,
+    seed: Annotated[Optional[int], typer.Option(min=0, help="Plant seed (default: the bench's).")] = None,
     kernel_channels: Annotated[bool, typer.Option(help="PIRNet with the unit-axis dipole fields as extra input channels (--no-kernel-channels: B_sim only, the paper's input).")] = True,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
 ):
     """The paper's few-shot study (Fig. 6) and ablation (Table III) on the simulated bench: PIRNet
     (plain and randomized priors) and the ResNet baseline at 0/5/10/20/50/100 % of 288

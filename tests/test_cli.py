@@ -166,3 +166,28 @@ def test_localize_outputs_are_checked_before_the_work_and_never_overwritten(sim_
     r = runner.invoke(app, ["localize", str(sim_file), "--json", "-"])
     assert r.exit_code == 0 and not (tmp_path / "-").exists()
     assert json.loads(r.stdout)["schema"] == "pirnet-localize/1"
+
+
+@pytest.mark.parametrize("args, option", [
+    (["simulate", "--out", "OUT", "--seed", "-1"], "--seed"),
+    (["bench", "check", "--frames", "0"], "--frames"),
+    (["diagnose", "DATA", "--folds", "1", "--out", "OUT"], "--folds"),
+    (["diagnose", "DATA", "--folds", "0", "--out", "OUT"], "--folds"),
+    (["select", "DATA", "--fraction", "1.5", "--out", "OUT"], "--fraction"),
+    (["select", "DATA", "--fraction", "0", "--out", "OUT"], "--fraction"),
+    (["select", "DATA", "--fraction", "0.5", "--val-fraction", "1", "--out", "OUT"], "--val-fraction"),
+    (["finetune", "--pretrained", "DATA", "--data", "DATA", "--fraction", "0.2", "--epochs", "-3"], "--epochs"),
+    (["finetune", "--pretrained", "DATA", "--data", "DATA", "--fraction", "0.2", "--max-time", "-1"], "--max-time"),
+    (["finetune", "--pretrained", "DATA", "--data", "DATA", "--fraction", "0.2", "--threads", "0"], "--threads"),
+    (["finetune", "--pretrained", "DATA", "--data", "DATA", "--fraction", "0.2", "--lambda-pdiv", "-5"], "--lambda-pdiv"),
+    (["pretrain", "--out", "OUT", "--epochs", "0"], "--epochs"),
+    (["localize", "DATA", "--threads", "0"], "--threads"),
+    (["lut", "--physics", "DATA", "--batch", "0"], "--batch"),
+])
+def test_out_of_range_options_are_refused_by_name_before_any_work(sim_file, tmp_path, args, option):
+    out = tmp_path / "never"
+    args = [{"DATA": str(sim_file), "OUT": str(out)}.get(a, a) for a in args]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2, r.output
+    assert option in r.output and "Traceback" not in r.output
+    assert not out.exists()
