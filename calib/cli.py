@@ -46,10 +46,20 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as one line on stderr, without the source line Python would print."""
+    from calib.messages import one_line
+
+    console.print(f"[yellow]warning:[/] {escape(one_line(message))}", highlight=False, soft_wrap=True)
+
+
 @app.callback()
 def _root(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
                                                 help="Print the version and exit.")] = False) -> None:
     """Magnetic capsule tracking calibration: simulate, collect, localize, diagnose, fine-tune."""
+    import warnings
+
+    warnings.showwarning = _show_warning
 
 
 benchmark_app = typer.Typer(help="Speed and accuracy benchmarks (print one JSON line).",

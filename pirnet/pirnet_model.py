@@ -175,10 +175,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(f"{p}: no such checkpoint")
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # UnpicklingError for anything that is not plain tensors/containers
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{p}: not a loadable PIRNet checkpoint (weights-only load refused it: "
-                              f"{first})") from None
+    except Exception:  # torch's own message advises weights_only=False: never shown
+        raise CheckpointError(f"{p}: {_not_a_checkpoint(p)}") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a {FORMAT} file")
     try:
@@ -198,6 +196,25 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     except Exception as e:
         raise CheckpointError(f"{p}: damaged checkpoint ({type(e).__name__}: {e})") from None
     return ck
+
+
+def _not_a_checkpoint(path: str) -> str:
+    """What a file that torch's weights-only load refused is, in words for the user."""
+    import zipfile
+
+    import h5py
+
+    try:
+        if h5py.is_hdf5(path):
+            return f"an HDF5 file (a dataset or a table?), not a {FORMAT} checkpoint"
+    except OSError:
+        pass
+    if os.path.getsize(path) == 0:
+        return "an empty file, not a checkpoint"
+    if not zipfile.is_zipfile(path):
+        return f"not a PyTorch checkpoint file (a {FORMAT} checkpoint is written by calib pretrain or finetune)"
+    return (f"a PyTorch file that holds more than weights (pickled objects or code, which are never "
+            f"loaded here), not a {FORMAT} checkpoint")
 
 
 def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | None = None,

@@ -333,13 +333,13 @@ def test_minor_version_is_accepted(run_file):
 def test_not_hdf5_and_missing_file(tmp_path):
     txt = tmp_path / "notes.h5"
     txt.write_text("not hdf5\n")
-    with pytest.raises(DatasetError, match=r"^.*notes\.h5: /: not an HDF5 file$"):
+    with pytest.raises(DatasetError, match=r"^.*notes\.h5: not an HDF5 file$"):
         read_dataset(txt)
     missing = tmp_path / "nope.h5"
     with pytest.raises(DatasetError) as exc:
         read_dataset(missing)
-    assert str(exc.value) == f"{missing}: /: no such file"
-    assert validate_file(missing) == [f"{missing}: /: no such file"]
+    assert str(exc.value) == f"{missing}: no such file"
+    assert validate_file(missing) == [f"{missing}: no such file"]
 
 
 def test_validate_file_lists_every_problem(run_file):
@@ -449,3 +449,18 @@ def test_resume_refuses_mismatched_array_magnet_or_samples(run_file):
         DatasetWriter(run_file, array=make_array(), magnet=MAGNET, n_samples=S + 1, source="sim",
                       resume=True)
     assert read_dataset(run_file).n_configs == 3  # the file is left as it was
+
+
+def test_the_cli_prints_a_warning_as_one_line(tmp_path):
+    """Localizing a partial file says so in one line, without Python's source-line echo."""
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+
+    path = tmp_path / "run.h5"
+    write_run(path, 3, background=False, stream=False)
+    _crash_mid_append(path, all_resized=True)
+    r = CliRunner().invoke(app, ["localize", str(path)])
+    lines = [ln for ln in r.output.splitlines() if "incomplete configuration" in ln]
+    assert lines and all(ln.startswith("warning: ") for ln in lines), r.output
+    assert "warnings.warn" not in r.output and "DatasetWriter(" not in r.output

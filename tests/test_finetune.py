@@ -214,12 +214,24 @@ def test_checkpoints_load_weights_only(tmp_path):
             return (os.system, ("echo pwned",))
 
     torch.save({"format": FORMAT, "state_dict": {}, "meta_json": "{}", "x": Evil()}, tmp_path / "evil.pt")
-    with pytest.raises(CheckpointError, match="weights-only"):
+    with pytest.raises(CheckpointError, match="pickled objects or code, which are never loaded") as e:
         load_checkpoint(tmp_path / "evil.pt")
+    assert "weights_only" not in str(e.value)  # torch's advice to load unsafely is never shown
     with open(tmp_path / "plain.pkl", "wb") as f:
         pickle.dump({"format": FORMAT}, f)
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError, match="not a PyTorch checkpoint file"):
         load_checkpoint(tmp_path / "plain.pkl")
+    (tmp_path / "notes.txt").write_text("e" * 101)
+    with pytest.raises(CheckpointError, match="not a PyTorch checkpoint file") as e:
+        load_checkpoint(tmp_path / "notes.txt")
+    assert "101" not in str(e.value)
+    import h5py
+
+    with h5py.File(tmp_path / "run.h5", "w") as f:
+        f["x"] = [1.0]
+    with pytest.raises(CheckpointError, match="an HDF5 file") as e:
+        load_checkpoint(tmp_path / "run.h5")
+    assert "weights_only" not in str(e.value)
     with pytest.raises(CheckpointError, match="no such"):
         load_checkpoint(tmp_path / "missing.pt")
 

@@ -59,7 +59,9 @@ class Table:
         if kind is float and not math.isfinite(v):
             raise self.fail(key, f"must be finite, got {v!r}")
         if lo is not None and v < lo or hi is not None and v > hi:
-            raise self.fail(key, f"must be in [{lo}, {hi}], got {v!r}")
+            bound = (f"in [{lo}, {hi}]" if lo is not None and hi is not None
+                     else f"at least {lo}" if lo is not None else f"at most {hi}")
+            raise self.fail(key, f"must be {bound}, got {v!r}")
         if choices is not None and v not in choices:
             raise self.fail(key, f"must be one of {', '.join(map(str, choices))}; got {v!r}")
         return v

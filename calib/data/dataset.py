@@ -134,15 +134,15 @@ def open_checked(path: Any, mode: str = "r") -> h5py.File:
     """The HDF5 file at ``path``; DatasetError (one line) when it is missing or not HDF5."""
     name = path_name(path)
     if not os.path.exists(path):
-        raise DatasetError(f"{name}: /: no such file")
+        raise DatasetError(f"{name}: no such file")
     if os.path.isdir(path):
-        raise DatasetError(f"{name}: /: is a directory, not an HDF5 file")
+        raise DatasetError(f"{name}: is a folder, not an HDF5 file")
     try:
         is_h5 = h5py.is_hdf5(path)
     except Exception as e:  # unreadable file
         raise DatasetError(f"{name}: /: cannot read file ({type(e).__name__}: {e})") from None
     if not is_h5:
-        raise DatasetError(f"{name}: /: not an HDF5 file")
+        raise DatasetError(f"{name}: not an HDF5 file")
     try:
         return h5py.File(path, mode)
     except Exception as e:
