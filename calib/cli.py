@@ -127,13 +127,14 @@ def simulate(
     """Read a collection run straight from the simulated plant (no serial link or robot loop)."""
     from calib.config.bench import load_bench
     from calib.config.plan import load_plan
+    from calib.data.files import check_output
     from calib.sim.simulate import simulate_dataset
 
+    check_output(out_path, overwrite=overwrite, option="--out")  # before the simulation, not after
     cfg = load_bench(bench)
     if cfg.kind != "sim":
         raise UserError(f"{bench}: not a simulated bench (kind = \"{cfg.kind}\")")
     p = load_plan(plan)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     with progress_bar() as bar:
         task = bar.add_task(f"simulating {p.name}", total=p.n_configs)
         simulate_dataset(str(out_path), cfg, p, ideal=ideal, seed=seed, overwrite=overwrite,
@@ -698,14 +699,17 @@ def select_cmd(
     strategy: Annotated[str, typer.Option(help="'spread' (even cover of positions and axes) or 'random'.")] = "spread",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
     val_fraction: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of the chosen configurations held out for early stopping.")] = 0.2,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing subset file.")] = False,
 ):
     """Choose a few-shot subset by configuration (a configuration's readings never split between
     training and validation) and write it as JSON with the dataset's sha256."""
     _positive_fraction(fraction)
+    from calib.data.files import check_output
     from calib.data.subsets import select_dataset, write_subset
 
+    check_output(out_path, overwrite=overwrite, option="--out")
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
-    write_subset(out_path, sub)
+    write_subset(out_path, sub, overwrite=overwrite)
     console.print(f"wrote {out_path}: {len(sub.train)} training + {len(sub.val)} validation of "
                   f"{sub.n_configs} configurations ({strategy}, seed {seed})", highlight=False)
 

@@ -191,3 +191,20 @@ def test_out_of_range_options_are_refused_by_name_before_any_work(sim_file, tmp_
     assert r.exit_code == 2, r.output
     assert option in r.output and "Traceback" not in r.output
     assert not out.exists()
+
+
+def test_simulate_and_select_refuse_an_existing_output_before_any_work(sim_file, tmp_path):
+    import time
+
+    t0 = time.perf_counter()
+    r = runner.invoke(app, ["simulate", "--out", str(sim_file)])
+    assert r.exit_code == 2 and f"--out {sim_file}: file exists; pass --overwrite" in r.output
+    assert time.perf_counter() - t0 < 5.0 and "simulating" not in r.output  # refused, not simulated
+    r = runner.invoke(app, ["simulate", "--out", str(tmp_path / "nodir" / "x.h5")])
+    assert r.exit_code == 2 and "does not exist" in r.output
+    sub = tmp_path / "s.json"
+    sub.write_text("{}")
+    r = runner.invoke(app, ["select", str(sim_file), "--fraction", "0.5", "--out", str(sub)])
+    assert r.exit_code == 2 and "--overwrite" in r.output and sub.read_text() == "{}"
+    r = runner.invoke(app, ["select", str(sim_file), "--fraction", "0.5", "--out", str(sub), "--overwrite"])
+    assert r.exit_code == 0 and json.loads(sub.read_text())["schema"].startswith("pirnet-subset")

@@ -126,10 +126,10 @@ def select_dataset(path: str | os.PathLike, fraction: float, strategy: str = "sp
                   os.fspath(path), sha256_file(path))
 
 
-def write_subset(path: str | os.PathLike, sub: Subset) -> None:
-    """Write the subset's ``pirnet-subset/1`` JSON atomically (its folder is made if needed)."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, sub.to_dict())
+def write_subset(path: str | os.PathLike, sub: Subset, *, overwrite: bool = True) -> None:
+    """Write the subset's ``pirnet-subset/1`` JSON atomically (an existing file is replaced
+    only with ``overwrite``)."""
+    write_json(path, sub.to_dict(), overwrite=overwrite)
 
 
 def read_subset(path: str | os.PathLike) -> Subset:
