@@ -266,6 +266,12 @@ def localize(
     elif json_path:
         write_json(json_path, summary, overwrite=overwrite)
         console.print(f"wrote {json_path}")
+    if loc.untrusted:
+        fl = summary["flagged"]
+        console.print(f"[bold red]error:[/] {fl['count']} of {summary['n']} frames cannot be trusted "
+                      f"({', '.join(f'{k}: {n}' for k, n in fl['reasons'].items())}): this run is not a "
+                      "localization result", highlight=False)
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -54,6 +54,53 @@ METHODS = {"lm": "dipole LM", "physics": "physics LM", "loop": "PIRNet-in-the-Lo
 NEEDS = {"physics": "--physics", "loop": "--model", "lut": "--lut", "resnet": "--resnet"}
 
 
+#: the quality verdict of a localized frame: bits of the reasons it cannot be trusted
+QUALITY = {"no_signal": 1, "poor_fit": 2, "not_converged": 4, "far": 8, "outside_table": 16}
+QUALITY_MEANING = {
+    "no_signal": "the readings carry no magnet: their RMS is under {snr:g}× the noise",
+    "poor_fit": "the model leaves over {fit:.0%} of the field unexplained",
+    "not_converged": "LM did not converge",
+    "far": "the estimate is over {far:g} m from the array",
+    "outside_table": "outside the lookup table's grid (the LM's pose, uncorrected)",
+}
+MIN_SNR = 5.0  # signal RMS over noise RMS under which a frame has no magnet in it
+MAX_UNEXPLAINED = 0.05  # share of the field energy a trusted fit may leave (docs/solver.md)
+MAX_DISTANCE_M = 0.5  # from the array's centre
+UNTRUSTED_RUN = 0.5  # a run with more flagged frames than this exits 1
+
+
+def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """The reasons (bit mask, :data:`QUALITY`) each frame cannot be trusted; 0 for a good one.
+
+    ``no_signal``: the RMS of the valid readings is under :data:`MIN_SNR` times their noise
+    (measured, else the sensors' nominal σ); ``poor_fit``: the fit leaves more than
+    :data:`MAX_UNEXPLAINED` of the field's energy unexplained (the same share the LM's
+    acceptance rule takes as a wrong basin); ``not_converged``; ``far``: more than
+    :data:`MAX_DISTANCE_M` from the array's centre; ``outside_table``: a LUT query outside
+    its grid."""
+    P = pose.shape[0]
+    v = fr.valid
+    n = np.maximum(v.sum(axis=(1, 2)), 1)
+    B = np.where(v, np.nan_to_num(fr.B), 0.0)
+    sig = lm.NOMINAL_SIGMA_T if fr.noise_T is None else np.where(v, np.nan_to_num(fr.noise_T, nan=np.inf), np.inf)
+    snr = np.sqrt((np.where(v, (B / sig) ** 2, 0.0)).sum(axis=(1, 2)) / n)
+    reasons = np.zeros(P, dtype=np.uint8)
+    reasons[snr < MIN_SNR] |= QUALITY["no_signal"]
+    if res is not None:
+        signal_rms = np.sqrt((B * B).sum(axis=(1, 2)) / n)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unexplained = (res.rms_T / signal_rms) ** 2
+        reasons[~(unexplained <= MAX_UNEXPLAINED)] |= QUALITY["poor_fit"]
+        reasons[~res.converged] |= QUALITY["not_converged"]
+    reasons[~(np.linalg.norm(pose[:, :3] - center, axis=1) <= MAX_DISTANCE_M)] |= QUALITY["far"]
+    reasons[np.asarray(table_flags, dtype=bool)] |= QUALITY["outside_table"]
+    return reasons
+
+
+def reason_counts(reasons: np.ndarray) -> dict:
+    return {name: int(((reasons & bit) != 0).sum()) for name, bit in QUALITY.items() if ((reasons & bit) != 0).any()}
+
+
 class MethodError(ValueError):
     """A method asked for without what it needs, or given what does not fit the data."""
 
@@ -216,11 +263,21 @@ class Localization:
     frames: Frames
     pose: np.ndarray  # (P, 6) estimated
     result: lm.LMResult | None  # None for the ResNet
-    flags: np.ndarray  # (P,) bool: the method could not treat the frame as it should
+    reasons: np.ndarray  # (P,) uint8: why each frame cannot be trusted (QUALITY bits); 0: good
     latency_s: np.ndarray
     dataset_path: str | None
     label: str = ""  # what the tables call it
     files: dict = field(default_factory=dict)
+
+    @property
+    def flags(self) -> np.ndarray:
+        """(P,) bool: frames that cannot be trusted."""
+        return self.reasons != 0
+
+    @property
+    def untrusted(self) -> bool:
+        """Most frames cannot be trusted: the run's result is not one."""
+        return bool(self.flags.mean() > UNTRUSTED_RUN) if self.flags.size else False
 
     @property
     def dataset_sha256(self) -> str | None:
@@ -248,11 +305,17 @@ class Localization:
             "ori_err_deg": summarize(self.ori_err_deg),
             "latency_ms": summarize(self.latency_s * 1e3),
             "flagged_fraction": float(self.flags.mean()) if self.flags.size else 0.0,
+            "flagged": {"count": int(self.flags.sum()), "reasons": reason_counts(self.reasons),
+                        "meaning": {k: QUALITY_MEANING[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED,
+                                                                 far=MAX_DISTANCE_M)
+                                    for k in reason_counts(self.reasons)}},
+            "verdict": "untrusted" if self.untrusted else "ok",
             "files": dict(self.files),
             "notes": list(self.frames.notes),
         }
-        if r is not None:
-            out["converged_fraction"] = float(r.converged.mean())
+        if r is not None:  # "converged" means it: LM converged and nothing else is wrong with the frame
+            out["converged_fraction"] = float((r.converged & ~self.flags).mean())
+            out["lm_converged_fraction"] = float(r.converged.mean())
             out["iterations"] = summarize(r.iterations)
             out["residual_rms_uT"] = summarize(r.rms_T * 1e6)
             if r.noise_known:
@@ -285,11 +348,9 @@ def localize(
     threads = _torch_threads()
     pose, res, flags = method.solve(fr.B, fr.noise_T, fr.valid, options)
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
-    if flags.any():
-        fr.notes.append(f"{int(flags.sum())} of {flags.size} frames outside the table's grid: "
-                        "their poses are the LM's, uncorrected")
+    reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0))
     lat = latencies(method, fr, options, latency_frames)
-    return Localization(method.name, fr, pose, res, flags, lat, ds.path, method.label, dict(method.files))
+    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files))
 
 
 def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200) -> np.ndarray:
@@ -338,6 +399,8 @@ def write_poses(path: str, loc: Localization, *, overwrite: bool = True) -> None
         f["pos_err_m"] = loc.pos_err_m
         f["ori_err_deg"] = loc.ori_err_deg
         f["flagged"] = loc.flags
+        f["flag_reasons"] = loc.reasons
+        f["flag_reasons"].attrs["meaning"] = "bits: " + ", ".join(f"{b} {k}" for k, b in QUALITY.items())
         f["latency_s"] = loc.latency_s
         for role, path in loc.files.items():
             f.attrs[f"{role}_path"] = path

@@ -28,8 +28,10 @@ def print_summary(out: Console, summary: dict) -> None:
     if "converged_fraction" in summary:
         out.print(f"converged: {summary['converged_fraction'] * 100:.1f} %   "
                   f"median iterations: {summary['iterations']['median']:.0f}")
-    if summary.get("flagged_fraction"):
-        out.print(f"flagged: {summary['flagged_fraction'] * 100:.1f} % of the frames")
+    fl = summary.get("flagged") or {}
+    if fl.get("count"):
+        out.print(f"flagged: {fl['count']} of {summary['n']} frames cannot be trusted — "
+                  + "; ".join(f"{k} ({n}): {fl['meaning'][k]}" for k, n in fl["reasons"].items()), highlight=False)
     for note in summary.get("notes", []):
         out.print(f"note: {note}", highlight=False)
 

@@ -208,3 +208,33 @@ def test_simulate_and_select_refuse_an_existing_output_before_any_work(sim_file,
     assert r.exit_code == 2 and "--overwrite" in r.output and sub.read_text() == "{}"
     r = runner.invoke(app, ["select", str(sim_file), "--fraction", "0.5", "--out", str(sub), "--overwrite"])
     assert r.exit_code == 0 and json.loads(sub.read_text())["schema"].startswith("pirnet-subset")
+
+
+def test_a_run_without_a_magnet_is_not_reported_as_a_result(sim_file, tmp_path):
+    """Background and noise only: every frame is flagged 'no_signal', 'converged' is 0 %, the
+    JSON and the poses file say why, and the command exits 1 in one line — while the real
+    run's frames are all trusted."""
+    import shutil
+
+    good = tmp_path / "good.json"
+    r = runner.invoke(app, ["localize", str(sim_file), "--json", str(good)])
+    assert r.exit_code == 0, r.output
+    s = json.loads(good.read_text())
+    assert s["flagged"]["count"] == 0 and s["verdict"] == "ok" and s["converged_fraction"] == 1.0
+
+    empty = tmp_path / "empty.h5"
+    shutil.copy(sim_file, empty)
+    rng = np.random.default_rng(0)
+    with h5py.File(empty, "r+") as f:
+        bg = f["background/B"][0].mean(axis=0)  # what the array reads with no magnet near
+        B = f["configs/B"]
+        B[...] = bg + rng.normal(scale=2.5e-7, size=B.shape)
+    js, poses = tmp_path / "empty.json", tmp_path / "empty-poses.h5"
+    r = runner.invoke(app, ["localize", str(empty), "--json", str(js), "--out", str(poses)])
+    assert r.exit_code == 1, r.output
+    assert "cannot be trusted" in r.output and "no_signal" in r.output
+    s = json.loads(js.read_text())  # the outputs are written, with the verdict in them
+    assert s["verdict"] == "untrusted" and s["flagged"]["reasons"]["no_signal"] == s["n"]
+    assert s["converged_fraction"] == 0.0
+    with h5py.File(poses, "r") as f:
+        assert f["flagged"][...].all() and (f["flag_reasons"][...] & 1).all()
