@@ -109,6 +109,17 @@ def _positive_fraction(value: float | None, option: str = "--fraction") -> None:
         raise UserError(f"{option} must be greater than 0 (a share of the configurations, 0 < F ≤ 1), got {value:g}")
 
 
+def _check_envelope(cfg, plan, plan_path) -> None:
+    """The whole plan (and the park pose) against the bench's safety envelope, as
+    ``calib collect`` checks it, summarised in one line when it is refused."""
+    from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+
+    try:
+        plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s, accel=cfg.accel_m_s2)
+    except EnvelopeError as e:
+        raise UserError(f"{plan_path}: {e}") from None
+
+
 def progress_bar() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), console=console, transient=False)
@@ -135,6 +146,7 @@ def simulate(
     if cfg.kind != "sim":
         raise UserError(f"{bench}: not a simulated bench (kind = \"{cfg.kind}\")")
     p = load_plan(plan)
+    _check_envelope(cfg, p, plan)  # what collect would refuse, simulate refuses too
     with progress_bar() as bar:
         task = bar.add_task(f"simulating {p.name}", total=p.n_configs)
         simulate_dataset(str(out_path), cfg, p, ideal=ideal, seed=seed, overwrite=overwrite,
@@ -292,6 +304,7 @@ def collect(
 
     cfg = load_bench(bench)
     p = load_plan(plan)
+    _check_envelope(cfg, p, plan)  # before anything connects or a bar is drawn
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if out_path.exists() and not (resume or overwrite):
         raise UserError(f"{out_path} exists: add --resume to continue that run, or --overwrite "

@@ -238,3 +238,18 @@ def test_a_run_without_a_magnet_is_not_reported_as_a_result(sim_file, tmp_path):
     assert s["converged_fraction"] == 0.0
     with h5py.File(poses, "r") as f:
         assert f["flagged"][...].all() and (f["flag_reasons"][...] & 1).all()
+
+
+def test_a_plan_outside_the_envelope_is_refused_by_simulate_and_collect_in_one_short_line(tmp_path):
+    plan = tmp_path / "high.toml"
+    plan.write_text('[plan]\nname = "high"\nsamples_per_config = 5\nbackground = []\n'
+                    '[plan.grid]\nx_m = [-0.06, 0.06, 5]\ny_m = [-0.06, 0.06, 4]\nz_m = [0.9, 0.9, 1]\n'
+                    'axes_per_position = 1\naxis_polar_deg = [30.0, 150.0]\nseed = 1\n')
+    for cmd in (["simulate", "--out", str(tmp_path / "s.h5")], ["collect", "--out", str(tmp_path / "c.h5")]):
+        r = runner.invoke(app, [*cmd, "--plan", str(plan)])
+        assert r.exit_code == 2, r.output
+        line = " ".join(r.output.split())
+        assert "20 of 20 targets" in line and "leave the safety envelope" in line
+        assert "targets with" in line and "(worst " in line and "more" in line  # summarised, then a few
+        assert len(line) < 900 and "collecting" not in line and "simulating" not in line
+        assert not any(tmp_path.glob("*.h5"))

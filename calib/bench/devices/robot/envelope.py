@@ -62,11 +62,12 @@ class Violation:
 class EnvelopeError(Exception):
     """A plan or a move that leaves the safety envelope; nothing was sent.
 
-    ``violations`` lists every violation; the message lists up to ``max_listed`` of them.
+    ``violations`` lists every violation; the message summarises them by limit (how many
+    break it, the worst value, the first target) and then lists up to ``max_listed``.
     """
 
     def __init__(self, violations: Sequence[Violation], n_targets: int = 1, what: str = "plan",
-                 max_listed: int = 50):
+                 max_listed: int = 5):
         self.violations = list(violations)
         self.n_targets = n_targets
         self.what = what
@@ -84,7 +85,28 @@ class EnvelopeError(Exception):
         listed = "; ".join(str(v) for v in self.violations[:max_listed])
         if len(self.violations) > max_listed:
             listed += f"; ... and {len(self.violations) - max_listed} more"
-        super().__init__(f"{what} refused: {subject} {verb} the safety envelope: {listed}")
+        summary = ""
+        if len(self.violations) > max_listed:
+            summary = _summarise(self.violations) + "; first: "
+        super().__init__(f"{what} refused: {subject} {verb} the safety envelope: {summary}{listed}")
+
+
+def _summarise(violations: Sequence[Violation]) -> str:
+    """One clause per broken limit: '60 targets with z > 500.0 mm (worst 900.0 mm)'."""
+    groups: dict = {}
+    for v in violations:
+        if v.index is None or v.relation == "not finite":
+            continue
+        key = (v.quantity, v.relation, v.limit, v.unit, v.segment)
+        g = groups.setdefault(key, [0, v.value])
+        g[0] += 1
+        if abs(v.value - v.limit) > abs(g[1] - v.limit):
+            g[1] = v.value
+    parts = []
+    for (q, rel, lim, unit, seg), (n, worst) in groups.items():
+        f = (lambda x: f"{x:.1f}°") if unit == "deg" else (lambda x: f"{x:.1f} {unit}")
+        parts.append(f"{n} {'moves' if seg else 'targets'} with {q} {rel} {f(lim)} (worst {f(worst)})")
+    return ", ".join(parts)
 
 
 def _stack_transforms(ts: Sequence[Transform] | Any) -> tuple[np.ndarray, np.ndarray]:
