@@ -243,7 +243,9 @@ class Physics:
         (:meth:`sensors`); moment_scale → the moment; background → a constant reading before
         the gain; sensor_gain → a per-reading factor; saturation → the kernel's per-reading
         chain rule; sensor_offset → a constant reading; ferromagnetic → the induced dipole,
-        analytic. finite_size is the one remainder (:meth:`remainder`)."""
+        analytic; finite_size → the magnet's tabulated correction
+        (:func:`pirnet.finite_table.finite_table`, analytic Jacobian; within ~1e-6 of
+        magpylib's from 30 mm out, tests/test_finite_table.py). No remainder is left."""
         from .forward import CompiledCore
 
         p = self.params
@@ -277,15 +279,25 @@ class Physics:
             kw.update(sat_kappa=float(p["saturation"][0]), sat_fs=float(self.full_scale_T),
                       sat_bg=np.zeros((N, 3)) if self.background_reading is None
                       else np.broadcast_to(self.background_reading, (N, 3)).astype(np.float64))
-        core = CompiledCore(np.ascontiguousarray(pos), np.ascontiguousarray(rot), moment,
-                            has_remainder="finite_size" in p and has_finite_model(self.magnet), **kw)
+        if "finite_size" in p and has_finite_model(self.magnet):
+            from .finite_table import finite_table
+
+            kw.update(finite=finite_table(self.magnet), finite_scale=moment / self.moment)
+        core = CompiledCore(np.ascontiguousarray(pos), np.ascontiguousarray(rot), moment, **kw)
         self._core_cache = (key, core)
         return core
 
-    def remainder(self, poses: np.ndarray, h: float = 1e-6):
+    def remainder(self, poses: np.ndarray):
+        """What :meth:`compiled_core` leaves out: nothing (None) — finite_size is in the core
+        as a table. :meth:`remainder_magpylib` is the exact form, for reference."""
+        return None
+
+    def remainder_magpylib(self, poses: np.ndarray, h: float = 1e-6):
         """The finite magnet's correction (:func:`finite_size_correction`, array frame, the
         field stage of :meth:`predict`) at ``poses`` (P, 6) and its Jacobian, or None without
-        finite_size. magpylib gives no derivatives, so the Jacobian is the central difference
+        finite_size — magpylib's, exact: the reference of the tabulated core effect (a core
+        without ``finite`` plus this remainder is :meth:`predict`).
+        magpylib gives no derivatives, so the Jacobian is the central difference
         of this correction alone (step ``h``: m for the position, 1 for the axis; the
         correction is ≪ the field and smooth, so its truncation error, O(h²) of a small term,
         is negligible against the noise) — the only finite difference of the fast path; the

@@ -10,11 +10,12 @@ A model may also offer the compiled fast path of :func:`pirnet.lm.solve`:
 
 * ``compiled_core() -> CompiledCore``: the arrays of an *effective dipole* the compiled LM
   kernel (:func:`pirnet.lm_kernels.core_frame`) evaluates with its analytic Jacobian — true
-  sensor places and axes, the moment, per-reading gain, constant readings, soft iron at a
-  point, saturation;
-* ``remainder(poses) -> Remainder | None``: what the core leaves out (the finite magnet's
-  correction, PIRNet's ΔB), with its Jacobian at those poses. LM linearises it there and
-  re-solves until the pose stops moving (:func:`pirnet.lm.solve`, "passes").
+  sensor places and axes, the moment, the finite magnet's tabulated correction
+  (:mod:`pirnet.finite_table`), per-reading gain, constant readings, soft iron at a point,
+  saturation;
+* ``remainder(poses) -> Remainder | None``: what the core leaves out (PIRNet's ΔB), with
+  its Jacobian at those poses. LM linearises it there and re-solves until the pose stops
+  moving (:func:`pirnet.lm.solve`, "passes").
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .dipole import dipole_field, dipole_field_and_jacobian
+from .finite_table import FiniteTable
 from .geometry import MagnetSpec, SensorArray
 
 
@@ -38,7 +40,10 @@ class CompiledCore:
     with B_dip the dipole of ``moment`` at the true sensor places ``sens_pos``, B_ind the
     field of the dipole induced in soft iron at ``ferro_q``, m = ``ferro_c`` · B_dip(q)
     (B_ind,i = ferro_D[i] · m), sat(x) = f(x + sat_bg) − f(sat_bg), f(t) = t (1 − κ (t/FS)²).
-    Absent stages are None. ``has_remainder``: :meth:`remainder` is not identically zero.
+    ``finite`` (:class:`pirnet.finite_table.FiniteTable`): the finite magnet's correction
+    × ``finite_scale`` added to B_dip, with the dipole taken at û = u/|u| as magpylib's magnet
+    is (B_dip + ΔB = the real magnet's field, whatever |u|). Absent stages are None.
+    ``has_remainder``: :meth:`remainder` is not identically zero.
     """
 
     sens_pos: np.ndarray  # (N, 3) m, array frame
@@ -53,6 +58,8 @@ class CompiledCore:
     sat_kappa: float = 0.0
     sat_fs: float = 1.0  # T
     sat_bg: np.ndarray | None = None  # (N, 3) T, the background the sensor also sees
+    finite: FiniteTable | None = None  # the finite magnet's correction, tabulated
+    finite_scale: float = 1.0  # its moment scale (the table is at the nominal moment)
     has_remainder: bool = False
 
     @classmethod
@@ -91,11 +98,16 @@ class CompiledCore:
                 z if self.post is None else np.ascontiguousarray(self.post, np.float64),
                 np.zeros((N, 3, 3)) if self.ferro_D is None else np.ascontiguousarray(self.ferro_D, np.float64),
                 np.ascontiguousarray(q),
-                z if self.sat_bg is None else np.ascontiguousarray(self.sat_bg, np.float64))
-        cpar = np.array([self.moment, self.ferro_c, self.sat_kappa, self.sat_fs], dtype=np.float64)
+                z if self.sat_bg is None else np.ascontiguousarray(self.sat_bg, np.float64),
+                np.zeros((1, 1)) if self.finite is None else self.finite.G,
+                np.zeros((1, 1)) if self.finite is None else self.finite.H)
+        tp = np.zeros(3) if self.finite is None else self.finite.params
+        cpar = np.array([self.moment, self.ferro_c, self.sat_kappa, self.sat_fs, self.finite_scale, *tp],
+                        dtype=np.float64)
         cflag = np.array([self.sens_rot is not None, self.gain is not None,
                           self.pre is not None or self.post is not None, self.ferro_D is not None,
-                          self.sat_kappa != 0.0, field_rem, reading_rem], dtype=np.int64)
+                          self.sat_kappa != 0.0, field_rem, reading_rem, self.finite is not None],
+                         dtype=np.int64)
         return core, cpar, cflag
 
     def field_and_jacobian(self, poses: np.ndarray, remainder: Remainder | None = None,

@@ -19,7 +19,7 @@ One algorithm, two drivers over the same compiled step functions (:mod:`pirnet.l
 * a model with a compiled core (the dipole, the augmented physics, PIRNet over either;
   :class:`~pirnet.forward.CompiledCore`) runs entirely compiled, one frame per thread (the
   fast path, used for single-frame latency and batched throughput); what the core leaves out
-  (PIRNet's ΔB, the finite magnet's correction) is linearised at the solution and the solve
+  (PIRNet's ΔB; the finite magnet is a tabulated core effect) is linearised at the solution and the solve
   repeated until the pose stops moving (:func:`_compiled`);
 * any other :class:`~pirnet.forward.ForwardModel` — or any model with ``force_generic`` — is
   evaluated batched from Python once per iteration, and the same step functions update every
@@ -187,8 +187,8 @@ def solve(
 
     A model offering ``compiled_core()`` (:class:`~pirnet.forward.CompiledCore`: the dipole,
     the augmented physics, PIRNet over either) is solved in the compiled kernel, one frame
-    per thread; its ``remainder(poses)`` (:class:`~pirnet.forward.Remainder`: the finite
-    magnet's correction, PIRNet's ΔB), if any, is handled by passes (:func:`_compiled`).
+    per thread; its ``remainder(poses)`` (:class:`~pirnet.forward.Remainder`: PIRNet's
+    ΔB; a model's own slow part, as the magpylib path of the finite magnet), if any, is handled by passes (:func:`_compiled`).
     ``force_generic``: the model is evaluated through ``field_and_jacobian`` from Python once
     per iteration instead (the reference path; every model has it).
     """
@@ -259,8 +259,7 @@ def _core_of(model) -> CompiledCore | None:
 
 
 def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_out, st_out, cov, aux):
-    """The compiled driver, with passes over a model's remainder R (PIRNet's ΔB, the finite
-    magnet's correction).
+    """The compiled driver, with passes over a model's remainder R (PIRNet's ΔB).
 
     **Passes.** Pass 0 solves the core model c(x) (+ R at the warm start when one is given)
     from the warm start and the cold-start seeds. Each further pass evaluates R at the current

@@ -22,6 +22,7 @@ import numba as nb
 import numpy as np
 
 from .dipole import dipole_frame
+from .finite_table import finite_frame
 from .seed import fill_missing, frame_seeds
 
 _nb = nb.njit(cache=True, nogil=True)
@@ -234,19 +235,23 @@ def _invert_spd(A, out):
 # pirnet.augmented.Physics.predict's)
 
 #: cflag entries
-F_ROT, F_GAIN, F_CONST, F_FERRO, F_SAT, F_RIN, F_ROUT = 0, 1, 2, 3, 4, 5, 6
+F_ROT, F_GAIN, F_CONST, F_FERRO, F_SAT, F_RIN, F_ROUT, F_FINITE = 0, 1, 2, 3, 4, 5, 6, 7
 
 
 @_nb
 def core_frame(x, core, cpar, cflag, rin, Jin, rout, Jout, xref, F, Jp, Bq, Jq):
     """The compiled core model's readings F (N, 3) and Jacobian Jp (N, 3, 6) at pose ``x``.
 
-    ``core`` = (sens_pos, sens_rot, gain, pre, post, ferro_D, ferro_q, sat_bg),
-    ``cpar`` = [moment, ferro_c, sat_kappa, sat_fs], ``cflag`` the stages present (F_*).
+    ``core`` = (sens_pos, sens_rot, gain, pre, post, ferro_D, ferro_q, sat_bg, finite_G,
+    finite_H), ``cpar`` = [moment, ferro_c, sat_kappa, sat_fs, finite_scale, finite table
+    params (3)], ``cflag`` the stages present (F_*).
     Stages, in :meth:`pirnet.augmented.Physics.predict`'s order:
 
     1. the array-frame field at the true sensor places: the dipole of moment ``moment``,
-       plus the induced dipole of soft iron at q, m = c·B_magnet(q) (B_ind,i = D_i m, so
+       plus the finite magnet's tabulated correction × finite_scale
+       (:func:`pirnet.finite_table.finite_frame`; the dipole then taken at û = u/|u|, as
+       magpylib's magnet is), plus the induced dipole of soft iron at q, m = c·B_magnet(q)
+       (B_ind,i = D_i m, so
        ∂B_ind/∂x = c·D_i·∂B_magnet(q)/∂x, the dipole Jacobian at the field point q), plus
        the field-stage remainder linearised at ``xref``: rin + Jin·(x − xref);
     2. into each sensor's axes (R_iᵀ), plus ``pre`` (the background, already in sensor axes);
@@ -259,11 +264,14 @@ def core_frame(x, core, cpar, cflag, rin, Jin, rout, Jout, xref, F, Jp, Bq, Jq):
     has_rot = cflag[F_ROT] != 0
     moment = cpar[0]
     N = sens_pos.shape[0]
-    array_stage = cflag[F_FERRO] != 0 or cflag[F_RIN] != 0
+    array_stage = cflag[F_FERRO] != 0 or cflag[F_RIN] != 0 or cflag[F_FINITE] != 0
     # 1. the field in the array frame (rotated here when the array stage has more than the
     #    dipole; else dipole_frame rotates inline)
     dipole_frame(x, sens_pos, sens_rot, has_rot and not array_stage, moment, F, Jp, True)
     if array_stage:
+        if cflag[F_FINITE] != 0:
+            _unit_axis_dipole(x, F, Jp)
+            finite_frame(x, sens_pos, core[8], core[9], cpar[5:8], cpar[4], F, Jp)
         if cflag[F_FERRO] != 0:
             D, q, c = core[5], core[6], cpar[1]
             dipole_frame(x, q.reshape(1, 3), sens_rot, False, moment, Bq, Jq, True)
@@ -312,6 +320,22 @@ def core_frame(x, core, cpar, cflag, rin, Jin, rout, Jout, xref, F, Jp, Bq, Jq):
                         Jp[i, a, k] *= d
     if cflag[F_ROUT] != 0:
         _add_linear(F, Jp, rout, Jout, x, xref)
+
+
+@_nb
+def _unit_axis_dipole(x, F, Jp):
+    """The dipole F(u), Jp (linear in u) → at û = u/|u|: F ← F/|u|, ∂/∂u ← (∂F/∂u − F ûᵀ)/|u|."""
+    inv = 1.0 / np.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+    u0, u1, u2 = x[3] * inv * inv, x[4] * inv * inv, x[5] * inv * inv  # û/|u|
+    for i in range(F.shape[0]):
+        for a in range(3):
+            f = F[i, a] * inv
+            F[i, a] = f
+            for k in range(3):
+                Jp[i, a, k] *= inv
+            Jp[i, a, 3] = Jp[i, a, 3] * inv - f * u0
+            Jp[i, a, 4] = Jp[i, a, 4] * inv - f * u1
+            Jp[i, a, 5] = Jp[i, a, 5] * inv - f * u2
 
 
 @_nb

@@ -390,7 +390,7 @@ class PIRNetModel:
     def remainder(self, poses: np.ndarray) -> Remainder:
         """ΔB at ``poses`` (P, 6) with its Jacobian at the reading stage (:meth:`delta_and_jacobian`,
         the axis columns projected on the tangent plane: the only directions LM moves the axis
-        in), plus the base's remainder (the finite magnet's correction) at the field stage."""
+        in), plus the base's remainder, if it has one, at the field stage."""
         dB, J = self.delta_and_jacobian(poses, axis_tangent=True)
         br = self._base_remainder(poses)
         if br is None:

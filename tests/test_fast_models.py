@@ -60,10 +60,17 @@ def test_compiled_physics_is_predict_with_its_jacobian(effects):
     near = {"xy": (-0.04, 0.04), "z": (0.03, 0.05)}  # where the finite magnet differs from a dipole
     poses = random_poses(np.random.default_rng(1), 6, **(near if "finite_size" in effects else WORKSPACE))
     core = phys.compiled_core()
-    assert core is not None and core.has_remainder == ("finite_size" in effects)
-    F, J = core.field_and_jacobian(poses, phys.remainder(poses))
+    assert core is not None and not core.has_remainder and phys.remainder(poses) is None
+    assert (core.finite is not None) == ("finite_size" in effects)
+    F, J = core.field_and_jacobian(poses)
     ref = phys.predict(poses)
-    assert np.abs(F - ref).max() <= 1e-12 * np.abs(ref).max()
+    # finite_size is tabulated (tests/test_finite_table.py: ~1e-5 of the correction): allow
+    # 1e-4 of the correction's largest value, else rounding
+    fin = 0.0
+    if "finite_size" in effects:
+        fin = np.abs(ref - physics_with([e for e in effects if e != "finite_size"]).predict(poses)).max()
+        assert fin > 1e-3 * np.abs(ref).max()
+    assert np.abs(F - ref).max() <= 1e-12 * np.abs(ref).max() + 1e-4 * fin
     # against central differences of the whole model (the generic reference path)
     _, Jfd = phys.field_and_jacobian(poses, h_pos=1e-6, h_ax=1e-6)
     for k in range(6):
@@ -124,17 +131,18 @@ def test_physics_lm_recovers_known_poses_on_the_fast_path():
     np.testing.assert_allclose(f.cov, g.cov, rtol=1e-4)
 
 
-def test_finite_size_remainder_passes_reach_the_full_models_poses():
+def test_finite_size_in_the_core_reaches_the_full_models_poses():
+    """finite_size is tabulated in the core (pirnet.finite_table): no remainder, no passes,
+    and LM lands on magpylib's poses (tests/test_finite_table.py: the magpylib remainder path)."""
     phys = physics_with(["finite_size", "sensor_gain"]).for_localization()
+    assert phys.remainder(np.zeros((1, 6))) is None and not phys.compiled_core().has_remainder
     gt = random_poses(np.random.default_rng(5), 6, xy=(-0.04, 0.04), z=(0.04, 0.07))
     B = phys.predict(gt)
-    dip = DipoleModel(ARR, MOMENT)
-    without = lm.solve(physics_with(["sensor_gain"]), B, noise_T=1e-7)  # the core alone
+    without = lm.solve(physics_with(["sensor_gain"]), B, noise_T=1e-7)  # the dipole core
     r = lm.solve(phys, B, noise_T=1e-7)
     assert r.converged.all()
     assert np.abs(r.pose[:, :3] - gt[:, :3]).max() < 1e-8
     assert np.abs(without.pose[:, :3] - gt[:, :3]).max() > 100 * np.abs(r.pose[:, :3] - gt[:, :3]).max()
-    assert r.iterations.min() > lm.solve(dip, dip.field(gt), noise_T=1e-7).iterations.min()
 
 
 def random_head_model(scale, dtype=torch.float64, variant="full", kernel=True):
