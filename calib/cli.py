@@ -603,6 +603,7 @@ def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=
     from calib.learning.lut import build_lut
 
     bar, task = progress_bar(), []
+    new_folder = not out_path.parent.is_dir()
 
     def step(done: int, total: int) -> None:  # the bar starts once the inputs are checked
         if not task:  # resumed shards count as done, not as speed (the ETA is this run's)
@@ -620,6 +621,8 @@ def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=
         raise typer.Exit(130) from None
     finally:
         bar.stop()
+    if new_folder:
+        console.print(f"note: made the folder {out_path.parent}", highlight=False)
     for note in b.notes:
         console.print(f"note: {note}", highlight=False)
     g = b.grid
