@@ -671,6 +671,7 @@ def pretrain(
     kernel_channels: Annotated[bool, typer.Option(help="Also feed the unit-axis dipole fields to the CNN branch (docs/pirnet.md); --no-kernel-channels is the paper's input, B_sim only.")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1 is fastest on a busy 2-core machine).")] = 1,
     corpus_size: Annotated[Optional[int], typer.Option(hidden=True, help="Train on a random subset of the corpus (tests).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint.")] = False,
 ):
     """Pretrain PIRNet on the simulated corpus: 58 320 dipole samples over x, y ∈ [−80, 80] mm,
     z ∈ [60, 140] mm (9 × 9 × 5 positions × 144 axes), with the noise of one reading."""
@@ -690,8 +691,11 @@ def pretrain(
         raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     if epochs is not None and epochs < 1:
         raise UserError("--epochs must be at least 1")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    check_output(out_path, overwrite=True, option="--out")
+    if out_path.parent.is_dir():
+        check_output(out_path, overwrite=overwrite, option="--out")
+    else:
+        out_path.parent.mkdir(parents=True)
+        console.print(f"note: made the folder {out_path.parent}", highlight=False)
     torch.set_num_threads(max(1, threads))
     src = source_from_dataset(like) if like is not None else source_from_bench(bench or DEFAULT_BENCH)
     n_ep = epochs if epochs is not None else PRETRAIN_DEFAULTS.epochs
@@ -753,7 +757,7 @@ def finetune(
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
     lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml) from the new checkpoint, as calib lut does.")] = None,
     lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing table at --lut-out.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint (its log and plot with it) and --lut-out table.")] = False,
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
     training configuration is a sample; early stopping on the validation configurations)."""
@@ -767,7 +771,10 @@ def finetune(
     torch.set_num_threads(max(1, threads))
     cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
-    job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics)
+    job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics,
+                       overwrite=overwrite)
+    if job.made_folder:
+        console.print(f"note: made the folder {job.out.parent}", highlight=False)
     if lut_out is not None and lut_grid is None:
         raise UserError("--lut-out needs --lut-grid")
     if lut_grid is not None:  # the table's inputs and output are checked before the training

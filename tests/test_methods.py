@@ -160,3 +160,20 @@ def test_a_table_of_the_diagnosed_physics_carries_its_registration(run, tmp_path
     # a file that is not a table is refused in one line naming --lut
     r = runner.invoke(app, ["localize", str(run["data"]), "--method", "lut", "--lut", str(run["data"])])
     assert r.exit_code == 2 and "--lut" in r.output and "Traceback" not in r.output
+
+
+def test_pretrain_and_finetune_refuse_an_existing_checkpoint_before_any_work(run, tmp_path):
+    before = run["model"].read_bytes()
+    r = runner.invoke(app, ["finetune", "--pretrained", str(run["model"]), "--data", str(run["data"]),
+                            "--fraction", "0.5", "--out", str(run["model"]), "--epochs", "1"])
+    assert r.exit_code == 2 and "file exists; pass --overwrite" in r.output and "fine-tuning" not in r.output
+    assert run["model"].read_bytes() == before
+    pre = tmp_path / "pre.pt"
+    pre.write_bytes(b"keep")
+    r = runner.invoke(app, ["pretrain", "--out", str(pre), "--epochs", "1", "--corpus-size", "100"])
+    assert r.exit_code == 2 and "--overwrite" in r.output and pre.read_bytes() == b"keep"
+    # a missing folder is made, and said so
+    r = runner.invoke(app, ["finetune", "--pretrained", str(run["model"]), "--data", str(run["data"]),
+                            "--fraction", "0.5", "--out", str(tmp_path / "new" / "m.pt"), "--epochs", "1",
+                            "--no-evaluate"])
+    assert r.exit_code == 0 and "made the folder" in r.output and (tmp_path / "new" / "m.pt").exists()

@@ -224,5 +224,5 @@ def test_diagnose_a_subset_then_finetune_on_its_physics(run):
     assert isinstance(m.base, Physics)
     assert not set(m.base.params) & {"magnet_offset", "magnetization_tilt"}  # for localization
     r = runner.invoke(app, ["finetune", "--pretrained", str(pre), "--data", str(data), "--subset", str(sub),
-                            "--physics", str(d / "nothing.json"), "--out", str(out)])
+                            "--physics", str(d / "nothing.json"), "--out", str(d / "other.pt")])
     assert r.exit_code == 2 and "no such file" in r.output

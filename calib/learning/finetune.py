@@ -378,6 +378,7 @@ class FinetuneJob:
     out: Path
     base_label: str  # what PIRNet corrects, as the score table names it
     physics_saw_validation: bool  # the physics was fitted on validation configurations too
+    made_folder: bool = False  # the checkpoint's folder did not exist and was made
 
 
 def default_model_path(ds: Dataset) -> Path:
@@ -389,12 +390,13 @@ def default_model_path(ds: Dataset) -> Path:
 
 def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, fraction: float | None = None,
                  subset: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
-                 physics: str | os.PathLike | None = None) -> FinetuneJob:
+                 physics: str | os.PathLike | None = None, overwrite: bool = True) -> FinetuneJob:
     """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset (of
     the same array and magnet), the configurations (exactly one of ``subset``, a file from
     ``calib select``, or ``fraction``, a ``spread`` subset with seed 0), the diagnosed
     ``physics`` to correct (default: the point dipole), and the checkpoint path ``out``
-    (default :func:`default_model_path`; its folder is created)."""
+    (default :func:`default_model_path`; its folder is created, ``job.made_folder`` says so;
+    an existing checkpoint is replaced only with ``overwrite``)."""
     ck = load_checkpoint(pretrained)
     if ck.kind != "pirnet":
         raise CheckpointError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
@@ -407,8 +409,8 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
     else:
         sub = select_dataset(data, fraction, "spread", 0, poses=ds.pose)
     out = Path(out) if out is not None else default_model_path(ds)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    check_output(out, overwrite=True, option="--out")
+    if out.parent.is_dir():
+        check_output(out, overwrite=overwrite, option="--out")
     phys, saw_val = None, False
     if physics is not None:
         transfer = physics_for_dataset(physics, ds)
@@ -418,8 +420,10 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
     prep = prepare(ds, phys)
     if physics is not None:
         prep.notes[:0] = transfer.notes
+    made = not out.parent.is_dir()
+    out.parent.mkdir(parents=True, exist_ok=True)
     return FinetuneJob(ck, data, prep, sub, out,
-                       "dipole LM" if physics is None else f"LM on {physics}", saw_val)
+                       "dipole LM" if physics is None else f"LM on {physics}", saw_val, made)
 
 
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
