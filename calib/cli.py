@@ -290,9 +290,9 @@ def localize(
 @_user_errors
 def collect(
     bench: Annotated[Path, typer.Option(help="Bench config (TOML).")] = DEFAULT_BENCH,
-    plan: Annotated[Path, typer.Option(help="Collection plan (TOML).")] = DEFAULT_PLAN,
+    plan: Annotated[Optional[Path], typer.Option(help="Collection plan (TOML; default procedures/plans/paper-288.toml; with --resume, the plan the run was collected with).")] = None,
     out_path: Annotated[Path, typer.Option("--out", help="Dataset to write (HDF5, pirnet-calib/1).")] = Path("datasets/run.h5"),
-    resume: Annotated[bool, typer.Option(help="Continue an interrupted run in --out.")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run in --out (its plan is taken from the file).")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out (a new run).")] = False,
 ):
     """Move, settle, record a burst with the tracker pose, check it, and write it — for every
@@ -302,8 +302,29 @@ def collect(
     from calib.bench.devices.robot.envelope import EnvelopeError
     from calib.config.plan import load_plan
 
+    if resume and overwrite:
+        raise UserError("--resume continues --out and --overwrite replaces it: give one of them")
+    if resume and not out_path.is_file():
+        raise UserError(f"--out {out_path}: no such file to resume (leave out --resume to start a new run)")
     cfg = load_bench(bench)
-    p = load_plan(plan)
+    p = None
+    if resume:  # the file must be a collection run; without --plan, its own plan is used
+        from calib.bench.collect import NotACollectionRun, plan_of_run
+
+        try:
+            found = plan_of_run(str(out_path))
+        except NotACollectionRun as e:
+            raise UserError(f"--out {e}") from None
+        except (OSError, ValueError) as e:
+            if plan is None:
+                raise UserError(str(e)) from None
+            found = None
+        if plan is None:
+            p, plan = found, Path(found.source)
+            console.print(f"resuming with the run's own plan: {plan}", highlight=False)
+    if p is None:
+        plan = plan or DEFAULT_PLAN
+        p = load_plan(plan)
     _check_envelope(cfg, p, plan)  # before anything connects or a bar is drawn
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if out_path.exists() and not (resume or overwrite):

@@ -632,3 +632,33 @@ def test_cli_refuses_to_resume_with_another_plan(tmp_path):
     assert res.exit_code == 2, res.output
     assert "plan_sha256" in error_line(res.output)
     assert read_clean(out).attrs["plan_sha256"] == plan_digest(small_plan())
+
+
+def test_cli_resume_takes_the_plan_from_the_file_and_refuses_what_it_cannot_resume(tmp_path, monkeypatch):
+    """--resume without --plan continues with the run's own plan; --resume --overwrite, a
+    missing file and a file calib simulate wrote are refused in one line, nothing touched."""
+    plan = write_plan_toml(tmp_path / "plan.toml")
+    out = tmp_path / "run.h5"
+    real = collect_mod.collect
+    monkeypatch.setattr(collect_mod, "collect",
+                        lambda *a, **kw: real(*a, faults=SimFaults(protective_stop_at_move=4), **kw))
+    assert cli("--plan", plan, "--out", out).exit_code == 3
+    monkeypatch.setattr(collect_mod, "collect", real)
+    stamp = out.read_bytes()
+
+    res = cli("--out", out, "--resume", "--overwrite")
+    assert res.exit_code == 2 and "give one of them" in one_line(res.output) and out.read_bytes() == stamp
+    res = cli("--out", tmp_path / "typo.h5", "--resume")
+    assert res.exit_code == 2 and "no such file to resume" in one_line(res.output)
+    assert not (tmp_path / "typo.h5").exists()
+
+    res = cli("--out", out, "--resume")  # no --plan: the file's own
+    assert res.exit_code == 0, res.output
+    assert f"resuming with the run's own plan: {plan}" in " ".join(res.output.split())
+    assert read_clean(out).n_configs == N_CONFIGS
+
+    sim = tmp_path / "sim.h5"
+    assert runner.invoke(app, ["simulate", "--out", str(sim), "--plan", str(plan)]).exit_code == 0
+    stamp = sim.read_bytes()
+    res = cli("--out", sim, "--resume", "--plan", plan)
+    assert res.exit_code == 2 and "not a collection run" in one_line(res.output) and sim.read_bytes() == stamp

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -182,7 +183,9 @@ def collect(
         attrs={"bench": cfg.name, "magnet_id": cfg.magnet_id, "array_id": cfg.array_id,
                "plan": plan.name, "plan_sha256": digest, "bench_config": cfg.path,
                # pose_std is the scatter of this many tracker samples (its mean's error: /√n)
-               "pose_std_n_samples": 2 * cfg.collect.tracker_window},
+               "pose_std_n_samples": 2 * cfg.collect.tracker_window,
+               # where the plan came from, so that --resume can find it again
+               **({"plan_file": str(plan.source)} if plan.source else {})},
         resume=resume, overwrite=overwrite,
         optional={"valid", "pose_std", "temperature", "tcp"},
     )
@@ -254,6 +257,38 @@ def _run(cfg, plan, out, writer, tcp_base, tcp_park, digest, faults, progress, o
         res.link_stats = bench.link.stats.as_dict() if bench.link is not None else {}
         res.n_done = writer.n_written
     return res
+
+
+class NotACollectionRun(ValueError):
+    """A file --resume cannot continue: it was not written by calib collect."""
+
+
+def plan_of_run(out: str) -> Plan:
+    """The plan a collection run in ``out`` was collected with, for ``--resume`` without
+    ``--plan``: the plan file it records (``/@plan_file``) when that file still has the same
+    hash, else the plan of ``procedures/plans/`` with that hash. :class:`NotACollectionRun`
+    when the file was not written by ``calib collect``; ValueError (one line) when its plan
+    cannot be found."""
+    from calib.config.loader import PROCEDURES_DIR
+    from calib.config.plan import load_plan
+
+    with h5py.File(out, "r") as f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    digest = attrs.get("plan_sha256")
+    if not digest:
+        raise NotACollectionRun(f"{out}: not a collection run (no /@plan_sha256: written by calib simulate or "
+                                "calib import?), so it cannot be resumed")
+    candidates = [attrs["plan_file"]] if attrs.get("plan_file") else []
+    candidates += sorted(str(q) for q in (Path(PROCEDURES_DIR) / "plans").glob("*.toml"))
+    for c in candidates:
+        try:
+            plan = load_plan(c)
+        except Exception:
+            continue
+        if plan_digest(plan) == digest:
+            return plan
+    raise ValueError(f"{out} was collected with plan {attrs.get('plan', '?')!r} (sha256 {digest[:12]}…), "
+                     "which is neither the file it records nor one of procedures/plans/: give it with --plan")
 
 
 def _check_same_plan(out: str, digest: str) -> None:
