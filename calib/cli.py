@@ -166,6 +166,14 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
         console.print(f"[red]✗[/] {p}", highlight=False, soft_wrap=True)
     if problems:
         raise typer.Exit(2)
+    import h5py
+
+    with h5py.File(dataset, "r") as f:
+        planned, done = f.attrs.get("n_planned"), f.attrs.get("n_complete")
+    if planned is not None and done is not None and int(done) < int(planned):
+        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {int(done)}/{int(planned)} "
+                      "configurations[/] (calib collect --resume continues it)", highlight=False)
+        return
     console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
 
 

@@ -652,10 +652,15 @@ def test_cli_resume_takes_the_plan_from_the_file_and_refuses_what_it_cannot_resu
     assert res.exit_code == 2 and "no such file to resume" in one_line(res.output)
     assert not (tmp_path / "typo.h5").exists()
 
+    res = runner.invoke(app, ["validate", str(out)])  # a partial run is valid, and says how far it got
+    assert res.exit_code == 0 and "incomplete: 3/8 configurations" in " ".join(res.output.split())
+
     res = cli("--out", out, "--resume")  # no --plan: the file's own
     assert res.exit_code == 0, res.output
     assert f"resuming with the run's own plan: {plan}" in " ".join(res.output.split())
     assert read_clean(out).n_configs == N_CONFIGS
+    res = runner.invoke(app, ["validate", str(out)])
+    assert res.exit_code == 0 and "incomplete" not in res.output
 
     sim = tmp_path / "sim.h5"
     assert runner.invoke(app, ["simulate", "--out", str(sim), "--plan", str(plan)]).exit_code == 0

@@ -184,6 +184,7 @@ def collect(
                "plan": plan.name, "plan_sha256": digest, "bench_config": cfg.path,
                # pose_std is the scatter of this many tracker samples (its mean's error: /√n)
                "pose_std_n_samples": 2 * cfg.collect.tracker_window,
+               "n_planned": int(plan.n_configs),  # a partial run says how far it got
                # where the plan came from, so that --resume can find it again
                **({"plan_file": str(plan.source)} if plan.source else {})},
         resume=resume, overwrite=overwrite,
