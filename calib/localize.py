@@ -173,10 +173,12 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
         m.label = f"physics LM ({', '.join(transfer.physics.effects) or 'dipole'})"
         m.files["physics"] = os.fspath(physics)
     elif name == "loop":
+        import torch
+
         from pirnet.pirnet_model import PIRNetModel, load_checkpoint
 
-        ck = load_checkpoint(model)
-        m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=_float32())
+        ck = load_checkpoint(model)  # a float32 network: several times faster, ΔB rounded to ~1e-7
+        m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=torch.float32)
         m.registration = _checkpoint_physics(ck, ds)
         m.label = "PIRNet-in-the-Loop" + (" on the diagnosed physics" if m.registration is not None else "")
         m.files["model"] = os.fspath(model)
@@ -241,12 +243,6 @@ def _torch_threads(n: int | None = None) -> int | None:
     return torch.get_num_threads()
 
 
-def _float32():
-    import torch
-
-    return torch.float32
-
-
 def _checkpoint_physics(ck, ds: Dataset):
     """The diagnosed physics (with its registration effects) a checkpoint was fine-tuned on."""
     d = ck.meta.get("physics")
@@ -268,6 +264,7 @@ class Localization:
     dataset_path: str | None
     label: str = ""  # what the tables call it
     files: dict = field(default_factory=dict)
+    dataset_sha256: str | None = None  # of the dataset's bytes, hashed once
 
     @property
     def flags(self) -> np.ndarray:
@@ -279,9 +276,6 @@ class Localization:
         """Most frames cannot be trusted: the run's result is not one."""
         return bool(self.flags.mean() > UNTRUSTED_RUN) if self.flags.size else False
 
-    @property
-    def dataset_sha256(self) -> str | None:
-        return sha256_file(self.dataset_path) if self.dataset_path and os.path.exists(self.dataset_path) else None
 
     @property
     def pos_err_m(self) -> np.ndarray:
@@ -350,7 +344,8 @@ def localize(
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
     reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0))
     lat = latencies(method, fr, options, latency_frames)
-    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files))
+    digest = sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None
+    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files), digest)
 
 
 def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200) -> np.ndarray:
@@ -389,7 +384,7 @@ def write_poses(path: str, loc: Localization, *, overwrite: bool = True) -> None
         f.attrs["method_label"] = loc.label
         if loc.dataset_path:
             f.attrs["dataset"] = os.fspath(loc.dataset_path)
-            f.attrs["dataset_sha256"] = sha256_file(loc.dataset_path)
+            f.attrs["dataset_sha256"] = loc.dataset_sha256 or sha256_file(loc.dataset_path)
         f.attrs["noise_known"] = bool(r is not None and r.noise_known)
         f["pose"] = loc.pose
         f["pose"].attrs["meaning"] = "estimated (x, y, z, ux, uy, uz), array frame, m"
