@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .pose import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from .pose import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix
 
 class Transform:
     """Rigid transform ``p -> R @ p + t`` (rotation ``R`` 3x3, translation ``t`` in metres).
@@ -152,3 +152,18 @@ def fit_rigid(points_from: Any, points_to: Any) -> RigidFit:
     T = Transform(R, cq - R @ cp)
     res = np.linalg.norm(T.apply(P) - Q, axis=1)
     return RigidFit(T, float(np.sqrt(np.mean(res**2))), res)
+
+
+def transform_error(fit: Transform, truth: Transform,
+                    points: np.ndarray | None = None) -> tuple[float, float]:
+    """``(translation error m, rotation error rad)`` of ``fit`` (``a_to_b``) against ``truth``
+    (or of a new registration against the old one: how far it moved).
+
+    The rigid discrepancy in the target frame ``b``: ``D = fit @ truth.inverse()`` (identity
+    when they agree). The translation error is the largest ``|D p - p|`` over ``points``
+    (``(K, 3)`` b-frame points, default the origin of ``b``): how far the fit moves a point
+    that truly sits at ``p``; the rotation error is the angle of ``R_D``.
+    """
+    D = fit @ truth.inverse()
+    P = np.zeros((1, 3)) if points is None else np.asarray(points, dtype=float).reshape(-1, 3)
+    return float(np.max(np.linalg.norm(D.apply(P) - P, axis=1))), float(rotation_angle(D.R))
