@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -98,10 +97,12 @@ def load_toml(path: str | Path) -> Table:
     return Table(data, str(path), "")
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_tables(base: dict, over: dict) -> dict:
+    """``over`` merged into ``base`` key by key (sub-tables merged, other values replaced):
+    how an ``extends`` chain combines."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = merge_tables(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -120,4 +121,4 @@ def load_toml_extending(path: str | Path, _seen: tuple[Path, ...] = ()) -> Table
     if not isinstance(parent, str):
         raise t.fail("extends", f"expected the path of a TOML file, got {type(parent).__name__}")
     base = load_toml_extending(path.parent / parent, (*_seen, here))
-    return Table(_merge(base.data, t.data), str(path), "")
+    return Table(merge_tables(base.data, t.data), str(path), "")
