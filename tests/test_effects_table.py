@@ -79,7 +79,7 @@ def test_every_plant_effect_has_a_row_and_every_named_catalog_effect_exists():
 
     # every physical setting of the simulated bench outside the plant has a row; the seed, the
     # effects and what the simulated tracker writes to the file are not physics
-    not_physics = {"seed", "effects", "record_pose_std"}
+    not_physics = {"seed", "effects", "record_pose_std", "as_built"}
     assert set(OUTSIDE_PLANT) == set(SimSettings.__dataclass_fields__) - not_physics
     # no former name is still an effect, and each points at one
     assert not set(RENAMED) & set(EFFECTS) and set(RENAMED.values()) <= set(EFFECTS)

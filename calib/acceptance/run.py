@@ -23,10 +23,8 @@ for every row, the same latency measurement. What is added:
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +32,7 @@ from pirnet.pirnet_model import software_versions
 
 from calib.acceptance.criteria import METRICS, Criteria, display, resolve_method
 from calib.data.dataset import Dataset, read_dataset
-from calib.data.files import sha256_file
+from calib.data.files import read_json_document, sha256_file
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
 from calib.studies.paradigms import Paradigms, run_paradigms
@@ -382,16 +380,7 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
 def read_json_input(path, schema_prefix: str, option: str) -> dict:
     """A JSON file the report shows (``--study`` few-shot.json, ``--diagnosis`` diagnosis.json),
     checked to be of its schema (AcceptanceError, one line naming the option and file)."""
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise AcceptanceError(f"{option} {path}: no such file") from None
-    except (OSError, ValueError) as e:
-        raise AcceptanceError(f"{option} {path}: not a JSON file ({one_line(e)})") from None
-    if not isinstance(doc, dict) or not str(doc.get("schema", "")).startswith(schema_prefix):
-        raise AcceptanceError(f"{option} {path}: not a {schema_prefix}… file (schema "
-                              f"{doc.get('schema') if isinstance(doc, dict) else None!r})")
-    return doc
+    return read_json_document(path, schema_prefix, AcceptanceError, said=f"{option} {path}", prefix=True)
 
 
 __all__ = ["SCHEMA", "Acceptance", "AcceptanceError", "HeldOut", "METRICS", "bench_attributes",

@@ -1,23 +1,27 @@
 """`calib bench check`: connect to each device and report whether the bench is ready.
 
-Reports the array link's frame rate and health, the noise of every sensor and the
+Reports the registrations' age and residuals (their records in the bench file), the array
+link's frame rate and health, the noise of every sensor and the
 background field (with the magnet parked), the saturation margin at the plan's closest
 pose, the tracker's rate and jitter, and whether the plan fits the safety envelope.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from pirnet.forward import DipoleModel
+from pirnet.rigid import Transform
 
 from calib.bench.connect import open_bench
 from calib.config.bench import BenchConfig
 from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
 from calib.config.plan import Plan
+from calib.config.registrations import REGISTRATIONS
 
 
 @dataclass
@@ -42,8 +46,101 @@ class BenchReport:
         self.checks.append(Check(*a, **kw))
 
 
+#: a registration older than this is flagged: arrays, trackers and tools get knocked and moved
+REGISTRATION_MAX_AGE_DAYS = 90.0
+
+
+def registration_checks(cfg: BenchConfig, now: dt.datetime | None = None) -> list[Check]:
+    """One row per registration: its age, method and residuals from its record, whether the
+    file's value is still the one recorded (a later hand edit is flagged), and, with no
+    record, that it was entered by hand (a fault on a real bench, where nothing else checks
+    it)."""
+    rows = []
+    values = {"robot_array": lambda: _robot_value(cfg), "tracker_array": lambda: _tracker_value(cfg),
+              "body_magnet": lambda: _magnet_value(cfg)}
+    for name, (what, key, command) in REGISTRATIONS.items():
+        rec = cfg.registrations.get(name)
+        label = f"registration {name} ({key})"
+        if rec is None:
+            sim = cfg.kind == "sim"
+            rows.append(Check(label, sim, "no record: entered by hand",
+                              "" if sim else f"measure {what} with {command}"))
+            continue
+        age = rec.age_days(now)
+        res = []
+        if rec.rms_m is not None:
+            res.append(f"RMS {rec.rms_m * 1e3:.3f} mm")
+        if rec.worst_m is not None:
+            res.append(f"worst {rec.worst_point or '?'} {rec.worst_m * 1e3:.3f} mm")
+        if rec.n_points is not None:
+            res.append(f"{rec.n_points} points")
+        edited = rec.value is not None and not _same_value(rec.value, values[name]())
+        ok = age <= REGISTRATION_MAX_AGE_DAYS and not edited
+        detail = []
+        if age > REGISTRATION_MAX_AGE_DAYS:
+            detail.append(f"older than {REGISTRATION_MAX_AGE_DAYS:g} days: measure it again ({command})")
+        if edited:
+            detail.append(f"{key} was edited after this registration: measure it again, or remove the record")
+        rows.append(Check(label, ok, f"{_age_text(age)} old, {rec.method or 'method not recorded'}"
+                          + (f"; {', '.join(res)}" if res else ""), "; ".join(detail)))
+    return rows
+
+
+def _age_text(days: float) -> str:
+    if days < 1.0 / 24:
+        return f"{max(days * 1440, 0):.0f} min"
+    if days < 2:
+        return f"{days * 24:.1f} h"
+    return f"{days:.0f} days"
+
+
+def _robot_value(cfg: BenchConfig) -> dict:
+    b2a = cfg.geometry.base_to_array
+    return {"base_to_array": b2a.to_pose6(), "array_in_base": b2a.inverse().to_pose6(),
+            "base_to_array_matrix": b2a.matrix, "array_in_base_matrix": b2a.inverse().matrix}
+
+
+def _tracker_value(cfg: BenchConfig) -> dict:
+    T = cfg.registration.tracker_to_array
+    return {"translation_m": T.t, "quat_wxyz": T.quat_wxyz, "rotation_matrix": T.R}
+
+
+def _magnet_value(cfg: BenchConfig) -> dict:
+    r = cfg.registration
+    return {"offset_m": r.magnet_offset_body_m, "axis": r.magnet_axis_body}
+
+
+def _same_value(recorded: object, now: dict, tol: float = 1e-8) -> bool:
+    """Whether every key of the recorded value still holds in the file (a quaternion up to
+    its sign; a pose vector or a matrix as the file's form)."""
+    if not isinstance(recorded, dict):
+        return False
+    for k, v in recorded.items():
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            return False
+        ref = now.get(f"{k}_matrix") if a.shape == (4, 4) else now.get(k)
+        if ref is None:
+            return False
+        ref = np.asarray(ref, dtype=float)
+        if a.shape != ref.shape:
+            return False
+        if k == "quat_wxyz" and np.allclose(a, -ref, atol=tol):
+            continue
+        if k in ("base_to_array", "array_in_base"):  # the same rotation, any rotation-vector form
+            A, B = Transform.from_pose6(a), Transform.from_pose6(ref)
+            if np.allclose(A.matrix, B.matrix, atol=tol):
+                continue
+            return False
+        if not np.allclose(a, ref, atol=tol):
+            return False
+    return True
+
+
 def check_bench(cfg: BenchConfig, plan: Plan, *, frames: int = 200) -> BenchReport:
     rep = BenchReport()
+    rep.checks.extend(registration_checks(cfg))
     # the plan first: nothing moves for a plan that leaves the envelope
     try:
         tcp, _ = plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,

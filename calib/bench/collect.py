@@ -16,6 +16,7 @@ robot is stopped, the file keeps every complete configuration, and the returned
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from pathlib import Path
 from collections.abc import Callable
@@ -27,7 +28,7 @@ import numpy as np
 from pirnet.pose import matrix_to_quat, quat_to_matrix
 
 from calib.bench.connect import Bench, SimFaults, open_bench
-from calib.config.bench import BenchConfig
+from calib.config.bench import BenchConfig, registration_values
 from calib.data.dataset import DatasetError
 from calib.data.writer import DatasetWriter
 from calib.bench.devices.array_link import ArrayLinkError, Burst
@@ -182,6 +183,8 @@ def collect(
         source="sim" if cfg.kind == "sim" else "bench",
         attrs={"bench": cfg.name, "magnet_id": cfg.magnet_id, "array_id": cfg.array_id,
                "plan": plan.name, "plan_sha256": digest, "bench_config": cfg.path,
+               # the registration the poses were recorded with (a diagnosed correction applies to it)
+               "registration": json.dumps(registration_values(cfg)),
                # pose_std is the scatter of this many tracker samples (its mean's error: /√n)
                "pose_std_n_samples": 2 * cfg.collect.tracker_window,
                "n_planned": int(plan.n_configs),  # a partial run says how far it got

@@ -20,7 +20,8 @@ from calib.bench.devices.robot.ur import URRobot
 from calib.bench.devices.tracker.nokov import NokovTracker
 from calib.bench.devices.tracker.qualisys import QualisysTracker
 from calib.bench.devices.tracker.sim import SimTracker
-from calib.sim.plant import Plant
+from calib.sim.plant import EffectConfig, Plant
+from calib.sim.world import SimWorld, sim_world
 
 
 @dataclass
@@ -46,6 +47,7 @@ class Bench:
     tracker: Any
     plant: Plant | None = None
     emulator: FirmwareEmulator | None = None
+    world: SimWorld | None = None  # the simulated bench's true registrations
     _closed: bool = field(default=False, repr=False)
 
     def set_magnet_present(self, present: bool, operator: Callable[[str], None] | None) -> None:
@@ -84,9 +86,13 @@ class Bench:
         self.close()
 
 
-def make_plant(cfg: BenchConfig) -> Plant:
-    return Plant(cfg.array, cfg.magnet, cfg.sim.effects, seed=cfg.sim.seed,
-                 range_gauss=cfg.range_gauss, tracker_to_array=cfg.registration.tracker_to_array)
+def make_plant(cfg: BenchConfig, effects: EffectConfig | None = None, world: SimWorld | None = None) -> Plant:
+    """The plant of the simulated bench ``cfg`` (its effects, or ``effects``), in its true
+    world (:func:`calib.sim.world.sim_world`)."""
+    world = world or sim_world(cfg)
+    return Plant(cfg.array, cfg.magnet, cfg.sim.effects if effects is None else effects, seed=cfg.sim.seed,
+                 range_gauss=cfg.range_gauss, tracker_to_array=world.tracker_to_array,
+                 magnet_error_body=world.magnet_error_body)
 
 
 def open_bench(cfg: BenchConfig, faults: SimFaults | None = None) -> Bench:
@@ -99,13 +105,14 @@ def open_bench(cfg: BenchConfig, faults: SimFaults | None = None) -> Bench:
 
 
 def _open_sim(cfg: BenchConfig, f: SimFaults) -> Bench:
-    plant = make_plant(cfg)
+    world = sim_world(cfg)
+    plant = make_plant(cfg, world=world)
     seed = cfg.sim.seed
     emu = FirmwareEmulator(plant, rate_hz=cfg.rate_hz, realtime=False, seed=seed + 1,
                            corrupt_prob=f.link_corrupt_prob, drop_prob=f.link_drop_prob,
                            duplicate_prob=f.link_duplicate_prob, garbage_prob=f.link_garbage_prob,
                            vanish_after_frames=f.link_vanish_after_frames)
-    bench = Bench(cfg, None, None, None, plant, emu)
+    bench = Bench(cfg, None, None, None, plant, emu, world)
     try:
         link = ArrayLink(emu.port, baudrate=cfg.link_baudrate, n_sensors=cfg.array.n,
                          timeout_s=cfg.link_timeout_s)
@@ -114,7 +121,8 @@ def _open_sim(cfg: BenchConfig, f: SimFaults) -> Bench:
         bench.robot = SimRobot(cfg.geometry, cfg.envelope, plant, cfg.sim.robot_repeatability_m,
                                seed=seed + 2, speed=cfg.speed_m_s, accel=cfg.accel_m_s2,
                                protective_stop_at_move=f.protective_stop_at_move,
-                               connection_lost_at_move=f.connection_lost_at_move)
+                               connection_lost_at_move=f.connection_lost_at_move,
+                               world_base_to_array=world.base_to_array)
         bench.robot.connect()
         bench.tracker = SimTracker(plant, cfg.registration, noise_pos_m=cfg.sim.tracker_noise_m,
                                    noise_rot_rad=cfg.sim.tracker_noise_rad, rate_hz=cfg.tracker_rate_hz,
@@ -136,12 +144,40 @@ def _open_real(cfg: BenchConfig) -> Bench:
         bench.robot = URRobot(cfg.robot_host, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
                               accel=cfg.accel_m_s2)
         bench.robot.connect()
-        if cfg.tracker_system == "nokov":
-            bench.tracker = NokovTracker(cfg.tracker_address or "10.1.1.198")
-        else:
-            bench.tracker = QualisysTracker(cfg.tracker_address or "127.0.0.1")
+        bench.tracker = _real_tracker(cfg)
         bench.tracker.connect()
     except BaseException:
         bench.close()
         raise
     return bench
+
+
+def open_for_registration(cfg: BenchConfig, *, robot: str = "none", tracker: bool = False) -> Bench:
+    """The devices a registration needs, connected: ``robot`` ``"none"``, ``"read"`` (the
+    receive interface only: the operator jogs the arm on the pendant while the command
+    reads its TCP pose, and nothing can be sent) or ``"drive"`` (moves, checked against the
+    envelope); the tracker when ``tracker``. The array is not read. A simulated bench opens
+    whole (its devices share one plant)."""
+    if robot not in ("none", "read", "drive"):
+        raise ValueError(f"open_for_registration: robot must be none, read or drive, got {robot!r}")
+    if cfg.kind == "sim":
+        return open_bench(cfg)
+    bench = Bench(cfg, None, None, None)
+    try:
+        if robot != "none":
+            bench.robot = URRobot(cfg.robot_host, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
+                                  accel=cfg.accel_m_s2, receive_only=robot == "read")
+            bench.robot.connect()
+        if tracker:
+            bench.tracker = _real_tracker(cfg)
+            bench.tracker.connect()
+    except BaseException:
+        bench.close()
+        raise
+    return bench
+
+
+def _real_tracker(cfg: BenchConfig) -> Any:
+    if cfg.tracker_system == "nokov":
+        return NokovTracker(cfg.tracker_address or "10.1.1.198")
+    return QualisysTracker(cfg.tracker_address or "127.0.0.1")

@@ -53,6 +53,7 @@ the temporary ``.NAME.*.tmp`` beside ``out``, never a partial ``out``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import threading
@@ -68,7 +69,7 @@ from calib.bench.devices.robot.base import ServoPath, servo_path, stop_requested
 from calib.bench.devices.robot.envelope import plan_tcp_targets
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import RigidBodySample, TrackerError
-from calib.config.bench import BenchConfig
+from calib.config.bench import BenchConfig, registration_values
 from calib.config.trajectory import Trajectory, check_trajectory_envelope
 from calib.data.files import atomic_path, check_output
 from calib.data.writer import DatasetWriter
@@ -365,6 +366,7 @@ def _root_attrs(cfg: BenchConfig, traj: Trajectory) -> dict:
         cfg.sim.tracker_noise_m if cfg.sim is not None else None)
     return {
         "bench": f"{cfg.name} (calib stream, live)", "bench_config": cfg.path,
+        "registration": json.dumps(registration_values(cfg)),
         "magnet_id": cfg.magnet_id, "array_id": cfg.array_id,
         "trajectory": traj.name, "trajectory_kind": traj.kind, "trajectory_file": traj.source,
         "trajectory_sha256": traj.sha256, "stream_duration_s": float(traj.duration_s),

@@ -17,6 +17,7 @@ import numpy as np
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
 from calib.config.devices import Registration, RobotGeometry, SafetyEnvelope
+from calib.config.registrations import REGISTRATIONS, Fiducials, RegistrationRecord, parse_fiducials, parse_records
 from calib.sim.plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
 
@@ -40,6 +41,12 @@ class SimSettings:
     tracker_noise_rad: float = 8.7e-4
     robot_repeatability_m: float = 3e-5
     record_pose_std: bool = True  # False: the simulated tracker does not record its scatter
+    # [sim.registration_error]: registration name -> (translation m, rotation rad) by which this
+    # file's registration misses the simulated truth (directions drawn from the seed)
+    registration_error: dict[str, tuple[float, float]] = field(default_factory=dict)
+    # the registrations the errors apply to (calib register pins them on its first edit, so
+    # that editing the registrations never moves the simulated world): key -> UR pose vector
+    as_built: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,15 @@ class BenchConfig:
     # array time t carries the tracker timestamp t + lag_s (simulated streams apply it;
     # pirnet.tracking.clock.estimate_lag measures it)
     tracker_lag_s: float = 0.0
+    # the array's fiducials ([fiducials]) the registrations touch; None: the file has none
+    fiducials: Fiducials | None = None
+    # the robot's touch probe tip in the TCP frame ([robot] probe_tip_tcp_m)
+    robot_probe_tip_tcp_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # the tracker's pointer body ([tracker] probe_id) and its tip in that body's frame
+    tracker_probe_id: str | None = None
+    tracker_probe_tip_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # what calib register recorded ([registrations.<name>])
+    registrations: dict[str, RegistrationRecord] = field(default_factory=dict)
 
 
 def _array(t: Table) -> tuple[SensorArray, int, float]:
@@ -120,7 +136,7 @@ def _magnet(t: Table) -> tuple[MagnetSpec, str]:
 
 def _sim(t: Table) -> SimSettings:
     t.unknown({"seed", "tracker_noise_m", "tracker_noise_rad", "robot_repeatability_m", "effects",
-               "record_pose_std"})
+               "record_pose_std", "registration_error"})
     e = t.table("effects", required=False)
     renamed = sorted(set(e.data) & set(RENAMED))
     if renamed:
@@ -151,12 +167,33 @@ def _sim(t: Table) -> SimSettings:
         tracker_noise_rad=t.get("tracker_noise_rad", float, 8.7e-4, lo=0.0),
         robot_repeatability_m=t.get("robot_repeatability_m", float, 3e-5, lo=0.0),
         record_pose_std=t.get("record_pose_std", bool, True),
+        **_registration_error(t.table("registration_error", required=False)),
     )
+
+
+#: [sim.registration_error] keys that pin the registrations the errors apply to
+AS_BUILT_KEYS = ("base_to_array", "tracker_to_array")
+
+
+def _registration_error(t: Table) -> dict:
+    """``[sim.registration_error]``: ``<name> = [translation_m, rotation_deg]`` per registration
+    (docs/registration.md), and the pinned ``base_to_array`` / ``tracker_to_array``."""
+    t.unknown(set(REGISTRATIONS) | set(AS_BUILT_KEYS))
+    err = {}
+    for name in REGISTRATIONS:
+        if name in t.data:
+            v = t.vector(name, 2)
+            if v[0] < 0 or v[0] > 0.05 or v[1] < 0 or v[1] > 10.0:
+                raise t.fail(name, f"expected [translation_m in [0, 0.05], rotation_deg in [0, 10]], got {v.tolist()}")
+            err[name] = (float(v[0]), float(np.radians(v[1])))
+    built = {k: t.vector(k, 6) for k in AS_BUILT_KEYS if k in t.data}
+    return {"registration_error": err, "as_built": built}
 
 
 def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
     root = load_toml_extending(path)
-    root.unknown({"bench", "array", "magnet", "link", "robot", "tracker", "collect", "sim"})
+    root.unknown({"bench", "array", "magnet", "link", "robot", "tracker", "collect", "sim", "fiducials",
+                  "registrations"})
     b = root.table("bench")
     b.unknown({"name", "kind", "description", "array_id"})
     kind = b.get("kind", str, choices=("sim", "real"))
@@ -171,7 +208,7 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
 
     r = root.table("robot")
     r.unknown({"host", "base_to_array", "array_in_base", "magnet_offset_tcp_m", "magnet_axis_tcp",
-               "speed_m_s", "accel_m_s2", "park_pose_m", "envelope"})
+               "speed_m_s", "accel_m_s2", "park_pose_m", "envelope", "probe_tip_tcp_m"})
     try:
         geometry = RobotGeometry.from_dict(r.data, where=f"{r.file}: robot")
         env_tab = r.table("envelope")
@@ -185,7 +222,7 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
 
     tr = root.table("tracker")
     tr.unknown({"system", "address", "body_id", "rate_hz", "tracker_to_array", "body_to_magnet", "sigma_m",
-                "lag_s"})
+                "lag_s", "probe_id", "probe_tip_m"})
     system = tr.get("system", str, "sim" if kind == "sim" else ..., choices=("sim", "nokov", "qualisys"))
     if (system == "sim") != (kind == "sim"):
         raise tr.fail("system", f"a {kind} bench cannot use tracker system {system!r}")
@@ -222,4 +259,28 @@ def load_bench(path: str | Path = DEFAULT_BENCH) -> BenchConfig:
         tracker_sigma_m=tr.get("sigma_m", float, None, lo=0.0, hi=0.01) if "sigma_m" in tr.data else None,
         collect=collect, sim=sim,
         tracker_lag_s=tr.get("lag_s", float, 0.0, lo=-1.0, hi=1.0),
+        fiducials=parse_fiducials(root.table("fiducials")) if "fiducials" in root.data else None,
+        robot_probe_tip_tcp_m=_tip(r, "probe_tip_tcp_m"),
+        tracker_probe_id=tr.get("probe_id", str, None) if "probe_id" in tr.data else None,
+        tracker_probe_tip_m=_tip(tr, "probe_tip_m"),
+        registrations=parse_records(root.table("registrations", required=False)),
     )
+
+
+def _tip(t: Table, key: str) -> np.ndarray:
+    """A probe tip offset (m), at most 0.5 m from its frame's origin."""
+    v = t.vector(key, 3, [0.0, 0.0, 0.0])
+    if np.linalg.norm(v) > 0.5:
+        raise t.fail(key, f"a probe tip {np.linalg.norm(v):.3f} m from its frame is not a probe")
+    return v
+
+
+def registration_values(cfg: BenchConfig) -> dict[str, list[float]]:
+    """The bench's three registrations as numbers (SI; transforms as UR pose vectors), as a
+    dataset records them (root attribute ``registration``) so that a correction found on the
+    data can be told to belong to this registration."""
+    reg = cfg.registration
+    return {"base_to_array": cfg.geometry.base_to_array.to_pose6().tolist(),
+            "tracker_to_array": reg.tracker_to_array.to_pose6().tolist(),
+            "magnet_offset_body_m": reg.magnet_offset_body_m.tolist(),
+            "magnet_axis_body": reg.magnet_axis_body.tolist()}

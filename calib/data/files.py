@@ -184,3 +184,24 @@ def sha256_file(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def read_json_document(path: str | os.PathLike, schema: str, error: type[Exception], *, said: str = "",
+                       prefix: bool = False) -> dict:
+    """The JSON object of an input file of a known ``schema`` (one of ours: a subset, a
+    physics file, a few-shot study …); ``error(message)`` with one line, naming the file as
+    ``said`` (e.g. ``--study FILE``; default the path), when it is missing, not JSON, or of
+    another schema (``prefix``: any version of it, ``schema`` ending in ``/``)."""
+    from calib.messages import one_line
+
+    said = said or str(path)
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise error(f"{said}: no such file") from None
+    except (OSError, ValueError) as e:
+        raise error(f"{said}: not a JSON file ({one_line(e)})") from None
+    found = doc.get("schema") if isinstance(doc, dict) else None
+    if not (isinstance(found, str) and (found.startswith(schema) if prefix else found == schema)):
+        raise error(f"{said}: not a {schema}{'…' if prefix else ''} file (schema {found!r})")
+    return doc

@@ -22,14 +22,12 @@ fraction, validation share and seed, and the sorted train and validation indices
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
-from calib.data.files import sha256_file, write_json
+from calib.data.files import read_json_document, sha256_file, write_json
 
 SCHEMA = "pirnet-subset/1"
 STRATEGIES = ("random", "spread")
@@ -133,14 +131,7 @@ def write_subset(path: str | os.PathLike, sub: Subset, *, overwrite: bool = True
 
 
 def read_subset(path: str | os.PathLike) -> Subset:
-    try:
-        d = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise SubsetError(f"{path}: no such subset file") from None
-    except (OSError, ValueError) as e:
-        raise SubsetError(f"{path}: not a subset file ({e})") from None
-    if not isinstance(d, dict) or d.get("schema") != SCHEMA:
-        raise SubsetError(f"{path}: not a {SCHEMA} file")
+    d = read_json_document(path, SCHEMA, SubsetError, said=f"subset file {path}")
     try:
         sub = Subset(**{k: v for k, v in d.items() if k != "schema"})
     except TypeError as e:

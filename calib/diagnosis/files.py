@@ -59,7 +59,9 @@ def physics_file_document(phys: Physics, ds: Dataset) -> dict:
            **phys.to_json(), "fingerprint": _fingerprint(ds.array, ds.magnet),
            "array_id": identifier(ds.attrs.get("array_id")), "magnet_id": identifier(ds.attrs.get("magnet_id")),
            "n_sensors": ds.array.n, "effect_kinds": {e: EFFECT_KINDS[e] for e in phys.effects},
-           "dataset_sha256": sha256_file(ds.path) if ds.path and os.path.isfile(ds.path) else None}
+           "dataset_sha256": sha256_file(ds.path) if ds.path and os.path.isfile(ds.path) else None,
+           # the registration the data were recorded with (calib register from-diagnosis checks it)
+           "registration": _recorded_registration(ds)}
     reg = {}
     if "magnet_offset" in phys.params:
         d = phys.params["magnet_offset"]
@@ -73,9 +75,18 @@ def physics_file_document(phys: Physics, ds: Dataset) -> dict:
         reg["tilt_deg"] = math.degrees(math.acos(n[2]))
     if reg:
         doc["tracker_body_to_magnet_correction"] = {
-            **reg, "meaning": "add to [tracker.body_to_magnet] of the bench config (body frame): the "
-                              "magnet's real centre offset and magnetic axis found by the diagnosis"}
+            **reg, "meaning": "the magnet's real centre and magnetic axis in the tracked body's frame, "
+                              "found by the diagnosis: offset_m adds to [tracker.body_to_magnet] offset_m, "
+                              "axis replaces its axis; calib register from-diagnosis applies both"}
     return json_safe(doc)
+
+
+def _recorded_registration(ds: Dataset) -> dict | None:
+    try:
+        v = json.loads(ds.attrs.get("registration") or "null")
+    except (TypeError, ValueError):
+        return None
+    return v if isinstance(v, dict) else None
 
 
 #: the files ``calib diagnose`` writes into its ``--out`` folder (the figures are in report.html)

@@ -210,10 +210,9 @@ def truth_residual_rms(cfg: BenchConfig, seed: int, d) -> float:
     means — the sensor noise and the tracker's error. The background and the sensor offsets
     are left out: the background capture removes them."""
     from calib.sim.effects import catalog_physics
-    from calib.sim.plant import Plant
+    from calib.bench.connect import make_plant
 
-    plant = Plant(cfg.array, cfg.magnet, cfg.sim.effects, seed=seed, range_gauss=cfg.range_gauss,
-                  tracker_to_array=cfg.registration.tracker_to_array)
+    plant = make_plant(replace(cfg, sim=replace(cfg.sim, seed=seed)))
     truth = catalog_physics(plant)
     truth = truth.with_params({k: v for k, v in truth.params.items() if k not in ("background", "sensor_offset")})
     r = truth.predict(d.pose, d.ctx) - d.B

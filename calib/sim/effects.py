@@ -116,6 +116,12 @@ OUTSIDE_PLANT = {
     "tracker_noise_rad": "random pose noise: the floor's pose term (/configs/pose_std)",
     "robot_repeatability_m": "the robot misses its target, but the tracker records where the body "
                              "is: no error in the data",
+    "registration_error": "the file's registrations vs the simulated truth (calib.sim.world): "
+                          "robot_array moves where the robot goes, not the data (as "
+                          "robot_repeatability_m); tracker_array moves every recorded pose "
+                          "rigidly, an array_pose of the whole array in the file's frame; "
+                          "body_magnet is inside the plant's magnet_offset and "
+                          "magnetization_tilt (their rows derive it)",
 }
 
 

@@ -115,6 +115,17 @@ def _small_rotation(rng, sigma_rad: float) -> np.ndarray:
     return rotvec_to_matrix(rng.normal(scale=sigma_rad, size=3))
 
 
+def _turned(axis: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """``axis`` turned by ``|rotvec|`` about ``rotvec``'s direction made perpendicular to it."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle == 0.0:
+        return axis
+    d = rotvec - np.dot(rotvec, axis) * axis
+    if np.linalg.norm(d) < 1e-12 * angle:  # along the axis: any perpendicular will do
+        d = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return rotvec_to_matrix(d / np.linalg.norm(d) * angle) @ axis
+
+
 def body_rotation(axis: np.ndarray) -> np.ndarray:
     """Body → array rotation (..., 3, 3) that puts the body's +z on ``axis`` (..., 3) by the
     shortest arc: how the plant places a body given only a magnet pose."""
@@ -130,10 +141,17 @@ class Plant:
     and the resulting ``true_positions`` / ``true_rotations``; ``gain``, ``offset``,
     ``offset_tempco``, ``cross_axis``; ``moment_factor``, ``magnet_axis_body``,
     ``magnet_offset_body``; ``background_T``, ``background_drift_T_per_s``.
-    :mod:`calib.sim.effects` maps them onto the catalog's parameters."""
+    :mod:`calib.sim.effects` maps them onto the catalog's parameters.
+
+    ``magnet_error_body`` is the magnet's hidden registration error in the body frame
+    (:mod:`calib.sim.world`): the magnetic centre moves by its translation and the axis turns
+    by its rotation's angle (about the rotation's axis made perpendicular to the magnet's, so
+    that the axis turns by the full angle), on top of ``magnet_offset`` and
+    ``magnetization_tilt``."""
 
     def __init__(self, array: SensorArray, magnet: MagnetSpec, effects: EffectConfig | None = None,
-                 *, seed: int = 0, range_gauss: int = 8, tracker_to_array: Transform | None = None) -> None:
+                 *, seed: int = 0, range_gauss: int = 8, tracker_to_array: Transform | None = None,
+                 magnet_error_body: Transform | None = None) -> None:
         if range_gauss not in QMC5883L_RANGES:
             raise ValueError(f"range_gauss must be 2 or 8, got {range_gauss}")
         if tracker_to_array is not None and not isinstance(tracker_to_array, Transform):
@@ -145,6 +163,7 @@ class Plant:
         self.range_code, self.full_scale_T, self.lsb_T = QMC5883L_RANGES[range_gauss]
         self.n_sensors = array.n
         self.tracker_to_array = tracker_to_array if tracker_to_array is not None else Transform()
+        self.magnet_error_body = magnet_error_body if magnet_error_body is not None else Transform()
         self._lock = threading.RLock()
         self._draw_truth(np.random.default_rng(seed))
         self._noise_rng = np.random.default_rng([seed, 1])
@@ -195,8 +214,8 @@ class Plant:
                               else np.zeros((N, 3)))
         self.moment_factor = 1.0 + (m_err if e.on("moment_scale") else 0.0)
         t_axis = np.array([tilt[0], tilt[1], 1.0]) if e.on("magnetization_tilt") else np.array([0, 0, 1.0])
-        self.magnet_axis_body = t_axis / np.linalg.norm(t_axis)
-        self.magnet_offset_body = m_off if e.on("magnet_offset") else np.zeros(3)
+        self.magnet_axis_body = _turned(t_axis / np.linalg.norm(t_axis), self.magnet_error_body.rotvec)
+        self.magnet_offset_body = (m_off if e.on("magnet_offset") else np.zeros(3)) + self.magnet_error_body.t
         self.cross_axis = cross if e.on("cross_axis_nonlinearity") else np.zeros((N, 3))
         bg = e["background"]
         self.background_T = np.asarray(bg["field_T"], float) if e.on("background") else np.zeros(3)

@@ -2,25 +2,29 @@
 
 A view of the same plant the simulated bench serves over its serial link, without the link,
 the robot or the tracker loop: for each configuration of a plan the magnet is put at the
-target (plus the robot's repeatability), a burst is sampled at the array's rate, and the
-recorded pose is the body's nominal pose seen through the tracker's noise (averaged over
-the tracker windows, as `calib collect` does). Background captures are taken with the
-magnet off the tool. ``--ideal`` keeps only sensor noise and the ADC, so the point-dipole
-model is exact: the data for solver checks.
+target (plus the robot's repeatability; displaced by the robot's hidden registration error,
+:mod:`calib.sim.world`), a burst is sampled at the array's rate, and the recorded pose is
+what the tracker reports of the body through the file's registration, with the tracker's
+noise (averaged over the tracker windows, as `calib collect` does). Background captures are
+taken with the magnet off the tool. ``--ideal`` keeps only sensor noise and the ADC, and no
+registration error, so the point-dipole model is exact: the data for solver checks.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.config.bench import BenchConfig
+from calib.config.bench import BenchConfig, registration_values
 from calib.data.writer import DatasetWriter
 from calib.config.plan import Plan
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig, Plant
+from calib.sim.plant import EffectConfig, Plant, body_rotation
+from calib.sim.world import sim_world
+from pirnet.pose import matrix_to_quat, quat_to_matrix
 
 CADENCE_S = 3.0  # move + settle + burst per configuration on the real bench
 
@@ -48,8 +52,13 @@ def plant_run(cfg: BenchConfig, plan: Plan, effects: EffectConfig | None = None,
               progress: Callable[[int, int], None] | None = None) -> PlantRun:
     """Sample a whole plan from a fresh plant (hidden truth from ``seed``)."""
     seed = cfg.sim.seed if seed is None else seed
-    plant = Plant(cfg.array, cfg.magnet, effects or cfg.sim.effects, seed=seed,
-                  range_gauss=cfg.range_gauss, tracker_to_array=cfg.registration.tracker_to_array)
+    from calib.bench.connect import make_plant  # the one plant of a simulated bench, in its world
+
+    cfg_seed = replace(cfg, sim=replace(cfg.sim, seed=seed))
+    world = sim_world(cfg_seed)
+    plant = make_plant(cfg_seed, effects, world)
+    # the robot places the body through its file registration: really, displaced by this
+    robot_error = world.robot_error(cfg)
     rng = np.random.default_rng([seed, 7])
     dt = 1.0 / cfg.rate_hz
     N, S, C = cfg.array.n, plan.samples_per_config, plan.n_configs
@@ -82,9 +91,11 @@ def plant_run(cfg: BenchConfig, plan: Plan, effects: EffectConfig | None = None,
     for i, target in enumerate(plan.poses):
         pose = np.array(target, float)
         pose[:3] += rng.normal(scale=cfg.sim.robot_repeatability_m, size=3)
-        plant.set_magnet_pose_array(pose)
-        out.pose_nominal[i] = plant.nominal_pose()
-        out.body_quat[i] = plant.body_quat_array()
+        plant.set_body_pose_array(robot_error.R @ body_rotation(pose[3:6]), robot_error.apply(pose[:3]))
+        # what a perfect tracker reports through the file's registration
+        p_trk, q_trk = plant.body_pose_tracker()
+        out.pose_nominal[i] = cfg.registration.magnet_pose_from(p_trk, q_trk)
+        out.body_quat[i] = matrix_to_quat(cfg.registration.tracker_to_array.R @ quat_to_matrix(q_trk))
         out.B[i], out.t[i], out.overflow[i], out.temperature[i] = burst(
             CADENCE_S * (i + 1) + plan.settle_s, S)
         if progress:
@@ -128,6 +139,8 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
     if cfg.sim is None:
         raise ValueError("simulation needs a simulated bench config")
     effects = ideal_effects(cfg.sim.effects) if ideal else cfg.sim.effects
+    if ideal:  # the file's registrations are the truth
+        cfg = replace(cfg, sim=replace(cfg.sim, registration_error={}))
     seed = cfg.sim.seed if seed is None else seed
     run = plant_run(cfg, plan, effects, seed, progress)
     rng = np.random.default_rng([seed, 8])
@@ -137,7 +150,8 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
     record = cfg.sim.record_pose_std
     attrs = {"bench": f"{cfg.name} (calib simulate{', ideal' if ideal else ''})",
              "magnet_id": cfg.magnet_id, "array_id": cfg.array_id, "plan": plan.name,
-             "sim_seed": seed, "sim_effects": ",".join(sorted(effects.enabled))}
+             "sim_seed": seed, "sim_effects": ",".join(sorted(effects.enabled)),
+             "registration": json.dumps(registration_values(cfg))}
     if record:
         attrs["pose_std_n_samples"] = n_trk
     with DatasetWriter(out, array=cfg.array, magnet=cfg.magnet, n_samples=plan.samples_per_config,

@@ -29,13 +29,15 @@ each frame has its own time (its position changes the field frame by frame).
 
 from __future__ import annotations
 
+import json
+
 import os
 from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 
-from calib.config.bench import BenchConfig
+from calib.config.bench import BenchConfig, registration_values
 from calib.config.trajectory import Trajectory
 from calib.data.files import check_output
 from calib.data.writer import DatasetWriter
@@ -185,6 +187,7 @@ def simulate_stream(out: str | os.PathLike, cfg: BenchConfig, traj: Trajectory, 
         "bench": f"{cfg.name} (calib simulate, stream{', ideal' if ideal else ''})",
         "magnet_id": cfg.magnet_id, "array_id": cfg.array_id, "sim_seed": seed,
         "sim_effects": ",".join(sorted(effects.enabled)),
+        "registration": json.dumps(registration_values(cfg)),
         "trajectory": traj.name, "trajectory_kind": traj.kind, "trajectory_file": traj.source,
         "trajectory_sha256": traj.sha256, "sensor_rate_hz": float(rate),
         "tracker_rate_hz": float(traj.tracker_rate_hz), "stream_start_s": LEAD_IN_S,

@@ -75,7 +75,7 @@ class EnvelopeError(Exception):
         moves = {v.index for v in self.violations if v.index is not None and v.segment}
         parts = []
         if targets:
-            parts.append(f"{len(targets)} of {n_targets} targets" if what == "plan" else "the target")
+            parts.append(f"{len(targets)} of {n_targets} targets" if what != "move" else "the target")
         if moves:
             parts.append(f"{len(moves)} of {max(n_targets - 1, 0)} moves between targets")
         if any(v.index is None for v in self.violations):
@@ -234,16 +234,28 @@ def plan_tcp_targets(magnet_targets: Any, geometry: RobotGeometry, envelope: Saf
         raise ValueError(f"magnet_targets: axis not of unit norm at {_indices(bad)} "
                          f"(norm {norms[bad[0]]:.6g} at #{bad[0]})")
     tcp_array = [tcp_for_magnet(p, geometry, roll_hint) for p in m]
+    return tcp_targets(tcp_array, geometry, envelope, speed=speed, accel=accel, check_moves=check_moves,
+                       what="plan", magnet_targets=m), tcp_array
+
+
+def tcp_targets(tcp_array: Sequence[Transform], geometry: RobotGeometry, envelope: SafetyEnvelope, *,
+                speed: float | None = None, accel: float | None = None, check_moves: bool = True,
+                what: str = "targets", magnet_targets: Any = None) -> np.ndarray:
+    """Full TCP poses in the array frame (each with its roll, e.g. the poses of a hand-eye
+    registration), checked whole as :func:`plan_tcp_targets` checks a plan (the magnet each
+    carries, the straight moves between them, ``speed``/``accel``); returns the (C, 6) UR
+    pose vectors in the base frame. One :class:`EnvelopeError` lists every violation."""
+    m = (np.stack([magnet_pose_for_tcp(T, geometry) for T in tcp_array]) if magnet_targets is None
+         else np.asarray(magnet_targets, float))
     violations = check_targets(envelope, tcp_array, m)
     violations += check_motion(envelope, speed, accel)
     if check_moves:
         failed = {v.index for v in violations if v.index is not None}
         violations += _segment_violations(tcp_array, geometry, envelope, failed)
     if violations:
-        raise EnvelopeError(violations, len(m), "plan")
+        raise EnvelopeError(violations, len(m), what)
     a2b = geometry.array_to_base
-    tcp_base = np.stack([(a2b @ T).to_pose6() for T in tcp_array]) if len(m) else np.zeros((0, 6))
-    return tcp_base, tcp_array
+    return np.stack([(a2b @ T).to_pose6() for T in tcp_array]) if len(m) else np.zeros((0, 6))
 
 
 def check_move(robot: Any, pose6: Any, speed: float | None, accel: float | None) -> tuple[np.ndarray, float, float]:

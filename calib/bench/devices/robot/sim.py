@@ -42,6 +42,11 @@ class SimRobot:
     has produced readings past the path's end — call it from another thread than the one
     reading the array. Without a plant the path takes no time to play and the clock is
     :attr:`sim_time_s`.
+
+    ``world_base_to_array`` is where the array really is for the arm (the simulated bench's
+    truth, :mod:`calib.sim.world`; default: where ``geometry`` says): the arm plans with
+    ``geometry``, the plant receives the body where the truth puts it. :meth:`jog_to` is the
+    operator moving the arm by hand (pendant or freedrive), which no command sends.
     """
 
     #: how far ahead of the last reading produced a followed path starts, at least (s)
@@ -50,8 +55,11 @@ class SimRobot:
     def __init__(self, geometry: RobotGeometry, envelope: SafetyEnvelope, plant: Any = None,
                  repeatability_m: float = 3e-5, seed: int = 0, *, speed: float = 0.05, accel: float = 0.3,
                  angular_repeatability_rad: float = 0.0, start_tcp_base: Any = None,
-                 protective_stop_at_move: int | None = None, connection_lost_at_move: int | None = None):
+                 protective_stop_at_move: int | None = None, connection_lost_at_move: int | None = None,
+                 world_base_to_array: Any = None):
         self.geometry = geometry
+        self.world = geometry if world_base_to_array is None else RobotGeometry(
+            world_base_to_array, geometry.magnet_offset_tcp, geometry.magnet_axis_tcp)
         self.envelope = envelope
         self.plant = plant
         self.repeatability_m = number(repeatability_m, "SimRobot: repeatability_m", lo=0.0)
@@ -182,7 +190,7 @@ class SimRobot:
         magnet = self.geometry.magnet_in_tcp
 
         def body(tau: float) -> tuple[np.ndarray, np.ndarray]:
-            T = to_array(tcp(tau), self.geometry) @ magnet
+            T = to_array(tcp(tau), self.world) @ magnet
             return T.R, T.t
 
         t0 = plant.follow(body, start_s=start_s, lead_s=max(self.FOLLOW_LEAD_S, 0.0))
@@ -230,10 +238,22 @@ class SimRobot:
         if self.plant is None:
             return
         if hasattr(self.plant, "set_body_pose_array"):
-            body = to_array(self._pose, self.geometry) @ self.geometry.magnet_in_tcp
+            body = to_array(self._pose, self.world) @ self.geometry.magnet_in_tcp
             self.plant.set_body_pose_array(body.R, body.t)
         else:
-            self.plant.set_magnet_pose_array(self.magnet_pose_array())
+            self.plant.set_magnet_pose_array(magnet_pose_for_tcp(to_array(self._pose, self.world), self.geometry))
+
+    def jog_to(self, tcp_base_pose6: Any) -> np.ndarray:
+        """The operator jogs the arm to a TCP pose (base frame) by hand: no envelope check (our
+        code sends nothing; the operator watches the arm), no fault injection. The arm gets
+        there within its repeatability, as after a move; returns the pose reached."""
+        self.check_ok()
+        reached = np.asarray(tcp_base_pose6, dtype=float).reshape(6).copy()
+        if self.repeatability_m > 0:
+            reached[:3] += self._rng.normal(0.0, self.repeatability_m, 3)
+        self._pose = reached
+        self._inform_plant()
+        return reached.copy()
 
     def reset_faults(self) -> None:
         """The operator cleared the fault (and the connection is back)."""

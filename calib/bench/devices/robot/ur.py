@@ -73,6 +73,10 @@ class URRobot:
     ``servoStop(stop_accel)`` (``stopL``, then ``stopScript``, if that fails) at the end, on a
     stop request, a fault or Ctrl-C. A lost connection during a path is not resumed (the
     path is timed): ConnectionLost.
+
+    ``receive_only=True`` connects only the receive interface: the arm can be read (its TCP
+    pose, its safety state) while the operator jogs it on the pendant, and nothing can be
+    sent (no control script runs on the controller); a move raises RobotFault.
     """
 
     clock = "host"  # follow's times: time.monotonic() on this computer
@@ -81,8 +85,10 @@ class URRobot:
                  accel: float = 0.3, control_factory: Callable[[str], Any] | None = None,
                  receive_factory: Callable[[str], Any] | None = None, reconnect_attempts: int = 3, *,
                  reconnect_delay_s: float = 1.0, pos_tol_m: float = 5e-4, angle_tol_deg: float = 0.5,
-                 stop_accel: float = 10.0, sleep: Callable[[float], Any] = time.sleep):
+                 stop_accel: float = 10.0, sleep: Callable[[float], Any] = time.sleep,
+                 receive_only: bool = False):
         self.host = host
+        self.receive_only = bool(receive_only)
         self.geometry = geometry
         self.envelope = envelope
         self.speed, self.accel = checked_motion(envelope, speed, accel)
@@ -100,7 +106,7 @@ class URRobot:
 
     # connection -----------------------------------------------------------------------
     def connect(self) -> None:
-        if self._ctrl is not None:
+        if self._recv is not None:
             return
         cf, rf = self._control_factory, self._receive_factory
         if cf is None:
@@ -113,7 +119,8 @@ class URRobot:
             rf = rtde_receive.RTDEReceiveInterface
         try:
             self._recv = rf(self.host)
-            self._ctrl = cf(self.host)
+            if not self.receive_only:
+                self._ctrl = cf(self.host)
         except RuntimeError as e:
             self._close_quietly()
             raise ConnectionLost(f"cannot connect to the UR controller at {self.host}: {one_line(e)}",
@@ -128,12 +135,19 @@ class URRobot:
         self.close()
 
     def _require(self) -> None:
-        if self._ctrl is None or self._recv is None:
+        if self._recv is None or (self._ctrl is None and not self.receive_only):
             raise RobotFault(f"UR robot at {self.host} is not connected", "call connect() first")
+
+    def _require_control(self) -> None:
+        if self.receive_only:
+            raise RobotFault(f"UR robot at {self.host} is connected to be read only: nothing can be sent")
+
+    def _interfaces(self) -> tuple:
+        return tuple(i for i in (self._recv, self._ctrl) if i is not None)
 
     def _connected(self) -> bool:
         try:
-            return bool(self._ctrl.isConnected()) and bool(self._recv.isConnected())
+            return all(bool(i.isConnected()) for i in self._interfaces())
         except RuntimeError:
             return False
 
@@ -141,7 +155,7 @@ class URRobot:
         last: BaseException | None = cause
         for attempt in range(self.reconnect_attempts):
             try:
-                for iface in (self._recv, self._ctrl):
+                for iface in self._interfaces():
                     if not iface.isConnected():
                         if iface.reconnect() is False:
                             raise RuntimeError("reconnect() returned False")
@@ -197,6 +211,7 @@ class URRobot:
     # motion ---------------------------------------------------------------------------
     def move_to(self, tcp_base_pose6: Any, speed: float | None = None, accel: float | None = None) -> np.ndarray:
         pose, speed, accel = check_move(self, tcp_base_pose6, speed, accel)
+        self._require_control()
         self.check_ok()
         target = [float(x) for x in pose]
         ok = self._send_moveL(target, speed, accel)
@@ -253,6 +268,7 @@ class URRobot:
         just before the first servoL. Returns when the last target was sent (the arm then
         decelerated to rest), or ``stopped=True`` at a stop request; a fault stops the arm
         and raises (``e.at_s``: when, on this computer's clock)."""
+        self._require_control()
         dt = self.step_time_s()
         path = path.resampled(1.0 / dt, self.geometry)
         check_path(path, self.geometry, self.envelope)  # the robot never receives a pose outside

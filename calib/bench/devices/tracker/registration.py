@@ -1,8 +1,9 @@
 """Tracked rigid-body samples -> 5-DoF magnet poses in the array frame, through a
 :class:`~calib.config.devices.Registration` (the config's ``[tracker]`` tables).
 
-To register the array, fit ``tracker_to_array`` to probed points with
-:func:`pirnet.rigid.fit_rigid` (docs/tracker.md).
+The registration is measured by ``calib register tracker-array`` (the pointer on the
+array's fiducials, :func:`pirnet.rigid.fit_rigid`; or hand–eye) and corrected from a
+diagnosis by ``calib register from-diagnosis`` (docs/registration.md).
 """
 
 from __future__ import annotations
