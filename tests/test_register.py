@@ -22,7 +22,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pirnet.rigid import transform_error
-from pirnet.pose import rotation_angle, rotvec_to_matrix
+from pirnet.pose import axis_angle_between, rotation_angle, rotvec_to_matrix
 from pirnet.rigid import Transform
 
 from calib.bench.check import registration_checks
@@ -64,7 +64,7 @@ def test_the_hidden_errors_have_their_configured_size_and_move_only_the_truth():
     clean = load_bench(BENCH_DIR / "sim.toml")
     bad, good = make_plant(cfg), make_plant(clean)
     assert np.linalg.norm(bad.magnet_offset_body - good.magnet_offset_body) == pytest.approx(0.002, abs=1e-12)
-    turn = math.acos(np.clip(bad.magnet_axis_body @ good.magnet_axis_body, -1, 1))
+    turn = axis_angle_between(bad.magnet_axis_body, good.magnet_axis_body)
     assert turn == pytest.approx(math.radians(1.0), abs=1e-9)
     # without [sim.registration_error] the file is the truth
     wc = sim_world(clean)
@@ -436,6 +436,6 @@ def test_after_the_three_registrations_the_dipole_lm_error_is_the_error_free_ben
     pl = make_plant(load_bench(MISREG))
     reg = load_bench(tmp_path / "fixed.toml").registration
     assert np.linalg.norm(reg.magnet_offset_body_m - pl.magnet_offset_body) < TOL_M
-    assert math.acos(np.clip(reg.magnet_axis_body @ pl.magnet_axis_body, -1, 1)) < TOL_RAD
+    assert axis_angle_between(reg.magnet_axis_body, pl.magnet_axis_body) < TOL_RAD
     assert bad > clean + 1.0  # the errors are there
     assert abs(fixed - clean) < 0.05 * clean, (bad, fixed, clean)

@@ -101,7 +101,8 @@ def record_hand_eye(robot: Any, tracker: Any, body_id: str, targets: np.ndarray,
         if progress:
             progress(k + 1, len(targets))
     rec = {"n_points": len(tcp), "tcp_in_base": [T.to_pose6().tolist() for T in tcp],
-           "body_in_tracker": [np.r_[T.t, T.quat_wxyz].tolist() for T in body]}
+           "body_in_tracker": [np.r_[T.t, T.quat_wxyz].tolist() for T in body],
+           "body_scatter_m": scatter}  # the body's position scatter while each pose was read
     return tcp, body, rec
 
 

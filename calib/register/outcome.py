@@ -17,7 +17,6 @@ between the two axes.
 from __future__ import annotations
 
 import datetime as dt
-import math
 import shlex
 import sys
 from collections.abc import Callable
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from pirnet.pose import axis_angle_between
 from pirnet.rigid import Transform, transform_error
 
 from calib.config.bench import BenchConfig
@@ -43,10 +43,9 @@ class Outcome:
     rows: list[tuple[str, str, str]]  # (quantity, before, after), as shown
     moved_m: float  # how far it moved (see the module docstring)
     turned_rad: float
-    apply: Callable[[BenchFileEdit], Any]  # sets the bench file keys; returns the value written
-    previous: Any  # the value the file had, as written in the record
+    # sets the bench file keys; returns (the value written, the value the file had), as recorded
+    apply: Callable[[BenchFileEdit], tuple[Any, Any]]
     record: dict = field(default_factory=dict)  # residuals, points … (date and command are added)
-    notes: list[str] = field(default_factory=list)
 
 
 def _short(v: Any) -> Any:
@@ -79,15 +78,15 @@ def robot_array_outcome(cfg: BenchConfig, base_to_array: Transform, method: str,
         matrix = np.shape(robot.get(key)) == (4, 4)
         return key, _short(X.matrix if matrix else X.to_pose6())
 
-    def apply(edit: BenchFileEdit) -> Any:
+    def apply(edit: BenchFileEdit) -> tuple[Any, Any]:
         key, v = value(edit, base_to_array)
+        previous = dict([value(edit, old)])
         edit.set("robot", key, v)
-        return {key: v}
+        return {key: v}, previous
 
     moved, turned = transform_error(base_to_array, old)
     return Outcome("robot_array", method, transform_rows(old.inverse(), base_to_array.inverse()),
-                   moved, turned, apply,
-                   _lazy_previous(lambda edit: dict([value(edit, old)])), record)
+                   moved, turned, apply, record)
 
 
 def tracker_array_outcome(cfg: BenchConfig, tracker_to_array: Transform, method: str, record: dict) -> Outcome:
@@ -100,16 +99,14 @@ def tracker_array_outcome(cfg: BenchConfig, tracker_to_array: Transform, method:
         rot = ("rotation_matrix", _short(T.R)) if "rotation_matrix" in tab else ("quat_wxyz", _short(T.quat_wxyz))
         return {"translation_m": _short(T.t), rot[0]: rot[1]}
 
-    def apply(edit: BenchFileEdit) -> Any:
-        v = value(edit, tracker_to_array)
+    def apply(edit: BenchFileEdit) -> tuple[Any, Any]:
+        v, previous = value(edit, tracker_to_array), value(edit, old)
         for k, x in v.items():
             edit.set("tracker.tracker_to_array", k, x)
-        return v
+        return v, previous
 
     moved, turned = transform_error(tracker_to_array, old)
-    return Outcome("tracker_array", method, transform_rows(old, tracker_to_array),
-                   moved, turned, apply,
-                   _lazy_previous(lambda edit: value(edit, old)), record)
+    return Outcome("tracker_array", method, transform_rows(old, tracker_to_array), moved, turned, apply, record)
 
 
 def body_magnet_outcome(cfg: BenchConfig, offset_m: np.ndarray, axis: np.ndarray, method: str,
@@ -119,25 +116,17 @@ def body_magnet_outcome(cfg: BenchConfig, offset_m: np.ndarray, axis: np.ndarray
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     offset_m = np.asarray(offset_m, float)
 
-    def apply(edit: BenchFileEdit) -> Any:
+    def apply(edit: BenchFileEdit) -> tuple[Any, Any]:
         v = {"offset_m": _short(offset_m), "axis": _short(axis)}
         for k, x in v.items():
             edit.set("tracker.body_to_magnet", k, x)
-        return v
+        return v, {"offset_m": _short(reg.magnet_offset_body_m), "axis": _short(reg.magnet_axis_body)}
 
-    turned = math.acos(float(np.clip(np.dot(axis, reg.magnet_axis_body), -1.0, 1.0)))
+    turned = float(axis_angle_between(axis, reg.magnet_axis_body))
     rows = [("t (mm)", _xyz(reg.magnet_offset_body_m, 1e3), _xyz(offset_m, 1e3)),
             ("axis", _xyz(reg.magnet_axis_body, digits=5), _xyz(axis, digits=5))]
     return Outcome("body_magnet", method, rows, float(np.linalg.norm(offset_m - reg.magnet_offset_body_m)),
-                   turned, apply,
-                   {"offset_m": _short(reg.magnet_offset_body_m), "axis": _short(reg.magnet_axis_body)}, record)
-
-
-class _lazy_previous:
-    """A previous value that depends on the file's form (known once the edit is open)."""
-
-    def __init__(self, fn: Callable[[BenchFileEdit], Any]):
-        self.fn = fn
+                   turned, apply, record)
 
 
 # ------------------------------------------------------------------------ writing
@@ -166,9 +155,8 @@ def write_bench(cfg: BenchConfig, outcomes: list[Outcome], *, out: Path | None, 
     edit = BenchFileEdit(cfg.path)
     pin_sim_world(edit, cfg)
     now = (now or dt.datetime.now(dt.timezone.utc)).replace(microsecond=0)
-    previous = [o.previous.fn(edit) if isinstance(o.previous, _lazy_previous) else o.previous for o in outcomes]
-    written = [o.apply(edit) for o in outcomes]  # every value before any record: new tables stay in place
-    for o, before, value in zip(outcomes, previous, written):
+    applied = [o.apply(edit) for o in outcomes]  # every value before any record: new tables stay in place
+    for o, (value, before) in zip(outcomes, applied):
         rec = {"date": now, "command": command_line(), "method": o.method, "what": REGISTRATIONS[o.name][0],
                "moved_m": short_float(o.moved_m), "turned_rad": short_float(o.turned_rad),
                **o.record, "value": value, "previous": before}

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from pirnet.pose import axis_angle_between
+
 from calib.bench.connect import open_for_registration
 from calib.bench.devices.robot.envelope import EnvelopeError
 from calib.bench.devices.robot.faults import RobotFault
@@ -118,7 +120,7 @@ def register_hand_eye(cfg: BenchConfig, *, n_poses: int, max_tilt_rad: float, sa
     centre = fit.body_to_tcp.apply(reg.magnet_offset_body_m)
     axis = fit.body_to_tcp.apply_vector(reg.magnet_axis_body)
     d = float(np.linalg.norm(centre - cfg.geometry.magnet_offset_tcp))
-    a = math.degrees(math.acos(float(np.clip(np.dot(axis, cfg.geometry.magnet_axis_tcp), -1, 1))))
+    a = math.degrees(float(axis_angle_between(axis, cfg.geometry.magnet_axis_tcp)))
     notes.append(f"the body on the TCP and [tracker.body_to_magnet] put the magnet at "
                  f"({', '.join(f'{x * 1e3:.3f}' for x in centre)}) mm, axis "
                  f"({', '.join(f'{x:.4f}' for x in axis)}) in the TCP frame: {d * 1e3:.3f} mm and {a:.3f}° from "
