@@ -374,6 +374,48 @@ def test_tracker_pointer_on_a_real_bench_asks_again_when_the_pointer_moved(tmp_p
     assert err[0] < 1e-9 and err[1] < 1e-9
 
 
+def test_hand_eye_on_a_real_bench_drives_the_ur_through_checked_poses(tmp_path, monkeypatch):
+    from fake_rtde import FakeURController
+
+    from calib.bench.devices.robot.envelope import check_move
+    from calib.bench.devices.tracker.base import RigidBodySample
+
+    bench = tmp_path / "lab.toml"
+    bench.write_text((BENCH_DIR / "real-template.toml").read_text())
+    cfg = load_bench(bench)
+    body_to_tcp = Transform.from_pose6([0.01, -0.02, 0.08, 0.3, -0.2, 1.0])
+    tracker_to_base = Transform.from_pose6([1.2, 0.4, 0.9, 0.5, 2.0, -0.4])
+    ctrl = FakeURController()
+    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=ctrl.receive_factory))
+    monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=ctrl.control_factory))
+
+    class Camera:  # the tracker sees the body wherever the arm has put it
+        def connect(self):
+            pass
+
+        def close(self):
+            pass
+
+        def read_window(self, body_id, n):
+            assert body_id == cfg.tracker_body
+            T = tracker_to_base.inverse() @ Transform.from_pose6(ctrl.pose) @ body_to_tcp
+            return [RigidBodySample(float(k), None, k, body_id, T.t, T.quat_wxyz, True) for k in range(n)]
+
+    monkeypatch.setattr("calib.bench.connect._real_tracker", lambda cfg: Camera())
+    out = tmp_path / "lab-he.toml"
+    r = invoke("register", "tracker-array", "--bench", bench, "--out", out, "--method", "hand-eye", "--samples", "10",
+               "--poses", "8")
+    assert r.exit_code == 0, r.output
+    err = transform_error(load_bench(out).registration.tracker_to_array,
+                          cfg.geometry.base_to_array @ tracker_to_base)
+    assert err[0] < 1e-8 and err[1] < 1e-8, err
+    assert ctrl.n_moveL == 8
+    robot = types.SimpleNamespace(geometry=cfg.geometry, envelope=cfg.envelope, speed=0.1, accel=0.5)
+    for call in ctrl.moveL_calls:  # every pose sent was inside the envelope
+        check_move(robot, call["pose"], None, None)
+    assert "has no registration record" in " ".join(r.output.split())  # the robot's was hand-entered
+
+
 # ------------------------------------------------------------------ the records bench check reads
 
 
