@@ -42,7 +42,6 @@ from calib.data.schema import (
     axis_errors,
     entry,
     shape_text,
-    sizes_of,
     unmarked_nonfinite,
 )
 from calib.messages import one_line
