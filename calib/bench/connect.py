@@ -136,16 +136,20 @@ def _open_sim(cfg: BenchConfig, f: SimFaults) -> Bench:
     return bench
 
 
-def _open_real(cfg: BenchConfig) -> Bench:
+def _open_real(cfg: BenchConfig, *, link: bool = True, robot: str = "drive", tracker: bool = True) -> Bench:
+    """The real devices asked for, connected (everything closed again if one fails)."""
     bench = Bench(cfg, None, None, None)
     try:
-        bench.link = ArrayLink(cfg.link_port, baudrate=cfg.link_baudrate, n_sensors=cfg.array.n,
-                               timeout_s=cfg.link_timeout_s)
-        bench.robot = URRobot(cfg.robot_host, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
-                              accel=cfg.accel_m_s2)
-        bench.robot.connect()
-        bench.tracker = _real_tracker(cfg)
-        bench.tracker.connect()
+        if link:
+            bench.link = ArrayLink(cfg.link_port, baudrate=cfg.link_baudrate, n_sensors=cfg.array.n,
+                                   timeout_s=cfg.link_timeout_s)
+        if robot != "none":
+            bench.robot = URRobot(cfg.robot_host, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
+                                  accel=cfg.accel_m_s2, receive_only=robot == "read")
+            bench.robot.connect()
+        if tracker:
+            bench.tracker = _real_tracker(cfg)
+            bench.tracker.connect()
     except BaseException:
         bench.close()
         raise
@@ -162,19 +166,7 @@ def open_for_registration(cfg: BenchConfig, *, robot: str = "none", tracker: boo
         raise ValueError(f"open_for_registration: robot must be none, read or drive, got {robot!r}")
     if cfg.kind == "sim":
         return open_bench(cfg)
-    bench = Bench(cfg, None, None, None)
-    try:
-        if robot != "none":
-            bench.robot = URRobot(cfg.robot_host, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
-                                  accel=cfg.accel_m_s2, receive_only=robot == "read")
-            bench.robot.connect()
-        if tracker:
-            bench.tracker = _real_tracker(cfg)
-            bench.tracker.connect()
-    except BaseException:
-        bench.close()
-        raise
-    return bench
+    return _open_real(cfg, link=False, robot=robot, tracker=tracker)
 
 
 def _real_tracker(cfg: BenchConfig) -> Any:
