@@ -105,6 +105,18 @@ def _user_errors(fn):
     return wrapper
 
 
+#: the re-survey tolerance of a model, table or physics used on another survey of its array
+MaxSurveyMoveMm = Annotated[Optional[float], typer.Option(
+    min=0.0, max=1000.0, help="How far (mm) a sensor of a re-surveyed array may have moved from the survey a "
+    "model, table or physics was fitted on (default: a quarter of the smallest sensor spacing; docs/pirnet.md, "
+    "'One array, several surveys').")]
+
+
+def _mm(value: float | None) -> float | None:
+    """An option in mm, in metres (None stays None)."""
+    return None if value is None else value * 1e-3
+
+
 def _positive_fraction(value: float | None, option: str = "--fraction") -> None:
     """Fractions are in (0, 1]: the range declared on the option closes at 0, this opens it."""
     if value is not None and not value > 0.0:
@@ -362,6 +374,7 @@ def localize(
     estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame (LM methods).")] = False,
     estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads for the networks (loop, resnet); 1 is fastest for one frame at a time.")] = 1,
+    max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out or --json file.")] = False,
 ):
     """Localize every configuration and print its errors against the ground truth."""
@@ -382,7 +395,8 @@ def localize(
     if method == "resnet" and (estimate_background or estimate_scale):
         raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
     ds = read_dataset(str(dataset))
-    meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse)
+    meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse,
+                        max_survey_move_m=_mm(max_survey_move_mm))
     _prepare_outputs((out_path, "--out"), (json_path, "--json"), overwrite=overwrite)  # before the work
     if method in ("loop", "resnet"):
         import torch
@@ -937,6 +951,7 @@ def finetune(
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
     lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml) from the new checkpoint, as calib lut does.")] = None,
     lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
+    max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint (its log and plot with it) and --lut-out table.")] = False,
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
@@ -953,7 +968,7 @@ def finetune(
     cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
     job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics,
-                       overwrite=overwrite)
+                       overwrite=overwrite, max_survey_move_m=_mm(max_survey_move_mm))
     if job.made_folder:
         console.print(f"note: made the folder {job.out.parent}", highlight=False)
     if lut_out is not None and lut_grid is None:
@@ -1331,6 +1346,7 @@ def accept(
     pdf: Annotated[bool, typer.Option(help="Also print the report to report.pdf (headless Chromium).")] = False,
     latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1: the latency a tracker on this machine sees; more slow a busy 2-core machine many-fold).")] = 1,
+    max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the outputs that exist in --out.")] = False,
 ):
     """Run every method there is material for on validation configurations training never saw,
@@ -1366,7 +1382,7 @@ def accept(
             acc = run_acceptance(dataset, crit, model=model, lut=lut, physics=physics, resnet=resnet, method=method,
                                  latency_frames=latency_frames, threads=threads,
                                  progress=lambda name: say(f"accepting: {name}…"),
-                                 command=["calib", *sys.argv[1:]])
+                                 command=["calib", *sys.argv[1:]], max_survey_move_m=_mm(max_survey_move_mm))
         for note in acc.notes:
             console.print(f"note: {note}", highlight=False, soft_wrap=True)
         paths = write_report(acc, out_dir, pdf=pdf, study=study, diagnosis=diagnosis, overwrite=overwrite)

@@ -143,7 +143,7 @@ class Method:
 
 
 def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, resnet=None,
-                 inverse: bool = False) -> Method:
+                 inverse: bool = False, max_survey_move_m: float | None = None) -> Method:
     """The method ``name`` for dataset ``ds`` from the files the user gave (paths as typed:
     ``physics`` a physics.json, ``model`` a fine-tuned PIRNet checkpoint, ``lut`` a table of
     ``calib lut``, ``resnet`` a checkpoint of ``calib train-resnet``; ``inverse``: the table's
@@ -164,12 +164,13 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
             and "--physics" in extra else ""
         raise MethodError(f"--method {name} does not use {', '.join(extra)}{hint}")
     m = Method(name, METHODS[name])
+    survey = {"array_id": ds.attrs.get("array_id"), "max_survey_move_m": max_survey_move_m}
     if name == "lm":
         m.model = DipoleModel.for_magnet(ds.array, ds.magnet)
     elif name == "physics":
         from calib.diagnosis.files import physics_for_dataset
 
-        transfer = physics_for_dataset(physics, ds)
+        transfer = physics_for_dataset(physics, ds, max_survey_move_m=max_survey_move_m)
         m.registration = transfer.physics
         m.model = transfer.physics.for_localization()
         m.notes.extend(transfer.notes)
@@ -178,15 +179,18 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
     elif name == "loop":
         import torch
 
-        from pirnet.pirnet_model import PIRNetModel, load_checkpoint
+        from pirnet.pirnet_model import PIRNetModel, check_compatible, checkpoint_physics, load_checkpoint
 
-        ck = load_checkpoint(model)  # a float32 network: several times faster, ΔB rounded to ~1e-7
-        m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=torch.float32)
-        m.registration = _checkpoint_physics(ck, ds)
+        ck = load_checkpoint(model)
+        m.notes += check_compatible(ck, ds.array, ds.magnet, what=ds.path or "the dataset", **survey)
+        # a float32 network: several times faster, ΔB rounded to ~1e-7
+        m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=torch.float32, **survey)
+        m.registration = checkpoint_physics(ck, ds.array, ds.magnet)
         m.label = "PIRNet-in-the-Loop" + (" on the diagnosed physics" if m.registration is not None else "")
         m.files["model"] = os.fspath(model)
     elif name == "lut":
-        m.lut, m.registration = _read_table(lut, ds)
+        m.lut, m.registration, more = _read_table(lut, ds, **survey)
+        m.notes += more
         m.model = DipoleModel.for_magnet(ds.array, ds.magnet)
         m.inverse = inverse
         m.label = ("PIRNet-LUT" + (", inverse lookup" if inverse else "")
@@ -198,20 +202,21 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
         ck = load_checkpoint(resnet)
         if ck.kind != "resnet":
             raise CheckpointError(f"--resnet {resnet}: a {ck.kind} checkpoint, not a ResNet (calib train-resnet)")
-        check_compatible(ck, ds.array, ds.magnet, what=ds.path or "the dataset")
+        m.notes += check_compatible(ck, ds.array, ds.magnet, what=ds.path or "the dataset", **survey)
         m.resnet = ck
         m.files["resnet"] = os.fspath(resnet)
     return m
 
 
-def _read_table(path, ds: Dataset):
+def _read_table(path, ds: Dataset, **survey):
     """The lookup table at ``path`` checked against the dataset's array and magnet (as a
-    checkpoint is), and the diagnosed physics (with its registration effects) it was built on."""
+    checkpoint is), the diagnosed physics (with its registration effects) it was built on,
+    and the notes of the check."""
     import json
     from types import SimpleNamespace
 
     from pirnet.lut import LookupTable
-    from pirnet.pirnet_model import array_from_dict, check_compatible, magnet_from_dict
+    from pirnet.pirnet_model import array_from_dict, check_compatible, checkpoint_physics, magnet_from_dict
 
     try:
         table = LookupTable.load(path)
@@ -219,19 +224,17 @@ def _read_table(path, ds: Dataset):
         raise MethodError(f"--lut {path}: {one_line(e)}") from None
     a = table.attrs
     magnet = json.loads(a["magnet"]) if a.get("magnet") else None
+    physics = json.loads(a["registration_physics"]) if a.get("registration_physics") else None
     built_for = SimpleNamespace(path=f"--lut {path}", shared_prior=None, array=array_from_dict(json.loads(a["array"])),
-                                magnet=None if magnet is None else magnet_from_dict(magnet))
-    check_compatible(built_for, ds.array, built_for.magnet and ds.magnet, what=ds.path or "the dataset")
+                                magnet=None if magnet is None else magnet_from_dict(magnet),
+                                meta={"array_id": a.get("array_id") or None, "physics": physics})
+    notes = check_compatible(built_for, ds.array, built_for.magnet and ds.magnet, what=ds.path or "the dataset",
+                             **survey)
     if built_for.magnet is None and not math.isclose(float(a["moment_Am2"]), ds.magnet.nominal_moment_Am2,
                                                       rel_tol=1e-6):
         raise MethodError(f"--lut {path}: built for a moment of {float(a['moment_Am2']):.6g} A·m², "
                           f"{ds.path or 'the dataset'} has {ds.magnet.nominal_moment_Am2:.6g}")
-    reg = None
-    if a.get("registration_physics"):
-        from pirnet.augmented import Physics
-
-        reg = Physics.from_json(json.loads(a["registration_physics"]), ds.array, ds.magnet)
-    return table, reg
+    return table, checkpoint_physics(built_for, ds.array, ds.magnet), notes
 
 
 def _torch_threads(n: int | None = None) -> int | None:
@@ -244,16 +247,6 @@ def _torch_threads(n: int | None = None) -> int | None:
     if n is not None:
         torch.set_num_threads(n)
     return torch.get_num_threads()
-
-
-def _checkpoint_physics(ck, ds: Dataset):
-    """The diagnosed physics (with its registration effects) a checkpoint was fine-tuned on."""
-    d = ck.meta.get("physics")
-    if not d:
-        return None
-    from pirnet.augmented import Physics
-
-    return Physics.from_json(d, ds.array, ds.magnet)
 
 
 @dataclass

@@ -68,6 +68,16 @@ EFFECT_KINDS = {
 }
 
 
+#: the kinds of effect that belong to the survey they were fitted on (:mod:`pirnet.survey`)
+SURVEY_KINDS = ("geometry", "environment")
+
+
+def survey_effects(effects) -> list[str]:
+    """Those of ``effects`` (names) that a re-survey of the array replaces: not applied on
+    another survey than the one they were fitted on."""
+    return [e for e in effects if EFFECT_KINDS.get(e) in SURVEY_KINDS]
+
+
 @dataclass
 class Context:
     """Per-frame inputs beyond the pose."""

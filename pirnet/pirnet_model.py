@@ -39,15 +39,15 @@ import torch
 import torch.nn.functional as tF
 
 from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
+from .augmented import survey_effects
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
 from .network import NetConfig, PIRNet, ResBlock, build, require_grid
 from .pose import tangent_basis
+from .survey import SurveyMismatch, compare_surveys, survey_change
 from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
 
 FORMAT = "pirnet-checkpoint/1"
-POSITION_TOL_M = 1e-6
-ROTATION_TOL = 1e-6
 MOMENT_RTOL = 1e-6
 
 
@@ -230,10 +230,18 @@ def _not_a_checkpoint(path: str) -> str:
 
 
 def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | None = None,
-                     what: str = "this data") -> None:
-    """Refuse a model trained for another array or magnet (one-line CheckpointError). A
-    shared prior accepts any magnet inside its range; a model of one magnet (a fine-tuning,
-    from a shared prior or not) that magnet only."""
+                     what: str = "this data", *, array_id: str | None = None,
+                     max_survey_move_m: float | None = None) -> list[str]:
+    """Refuse a model trained for another array or magnet (one-line CheckpointError); return
+    the notes to tell the user (a re-survey, what of the stored physics it drops).
+
+    The array: the same grid and sensor count, and a survey that is the model's or a
+    re-survey of the same array (:func:`pirnet.survey.compare_surveys`, the rule physics
+    files follow too; ``array_id`` the data's, ``max_survey_move_m`` the tolerance): the
+    network reads each sensor's dipole field in its own axes at the data's survey, and its
+    residual is per sensor in those axes, so it carries to another survey by sensor index.
+    A shared prior accepts any magnet inside its range; a model of one magnet (a
+    fine-tuning, from a shared prior or not) that magnet only."""
     name = ck.path or "checkpoint"
     a, b = ck.array, array
     if a.grid_shape != b.grid_shape:
@@ -241,23 +249,28 @@ def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | No
                               f"{b.grid_shape}")
     if a.positions.shape != b.positions.shape:
         raise CheckpointError(f"{name}: trained for {a.n} sensors, {what} has {b.n}")
-    dpos = float(np.abs(a.positions - b.positions).max())
-    if dpos > POSITION_TOL_M:
-        raise CheckpointError(f"{name}: trained for another array: sensor positions differ by up to "
-                              f"{dpos * 1e3:.3f} mm from {what}'s (tolerance 1e-6 m)")
-    drot = float(np.abs(a.rotation_stack - b.rotation_stack).max())
-    if drot > ROTATION_TOL:
-        raise CheckpointError(f"{name}: trained for another array: sensor rotations differ from "
-                              f"{what}'s (by {drot:.2e})")
+    meta = getattr(ck, "meta", None) or {}
+    try:
+        change, notes = compare_surveys(name, a.positions, a.rotations, b, what=what,
+                                        id_old=meta.get("array_id"), id_new=array_id,
+                                        max_move_m=max_survey_move_m)
+    except SurveyMismatch as e:
+        raise CheckpointError(f"{name}: trained for another array ({e.detail})") from None
+    if not change.same:
+        dropped = survey_effects((meta.get("physics") or {}).get("params") or {})
+        notes.insert(0, f"{name}: trained on another survey of this array ({change.describe()}); its base "
+                        "uses the survey of " + what
+                        + (f", and its physics' {', '.join(dropped)} (of the old survey) are not applied"
+                           if dropped else ""))
     if magnet is None:
-        return
+        return notes
     prior = ck.shared_prior
     if prior is not None:
         why = prior.outside(magnet)
         if why:
             raise CheckpointError(f"{name}: a shared prior for {prior.describe()}; the magnet of {what} is "
                                   f"outside that range ({'; '.join(why)})")
-        return
+        return notes
     m, n = ck.magnet, magnet
     diffs = []
     if m.shape != n.shape:
@@ -274,6 +287,7 @@ def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | No
         diffs.append(f"moment {mm:.6g} vs {mn:.6g} A·m²")
     if diffs:
         raise CheckpointError(f"{name}: trained for another magnet ({'; '.join(diffs)} in {what})")
+    return notes
 
 
 # --------------------------------------------------------------------------------------
@@ -326,14 +340,16 @@ class PIRNetModel:
 
     @classmethod
     def from_checkpoint(cls, path_or_ck: Any, array: SensorArray | None = None,
-                        magnet: MagnetSpec | None = None, **kw) -> PIRNetModel:
-        """The checkpoint's model; its base is the physics stored with it (``meta["physics"]``,
-        written by a fine-tuning on a diagnosis), else the point dipole."""
+                        magnet: MagnetSpec | None = None, *, array_id: str | None = None,
+                        max_survey_move_m: float | None = None, **kw) -> PIRNetModel:
+        """The checkpoint's model on ``array`` (its survey; default the checkpoint's own),
+        checked by :func:`check_compatible`; its base is the physics stored with it
+        (``meta["physics"]``, written by a fine-tuning on a diagnosis), else the point dipole."""
         ck = path_or_ck if isinstance(path_or_ck, Checkpoint) else load_checkpoint(path_or_ck)
         if ck.kind != "pirnet":
             raise CheckpointError(f"{ck.path}: a {ck.kind} model is not a forward model")
         if array is not None:
-            check_compatible(ck, array, magnet)
+            check_compatible(ck, array, magnet, array_id=array_id, max_survey_move_m=max_survey_move_m)
         arr, mag = array or ck.array, magnet or ck.magnet
         ck = ck.for_magnet(mag)  # a shared prior used as it is: bound to this magnet
         if "base" not in kw:
@@ -580,15 +596,28 @@ def pirnet_jvp(net: PIRNet, b: torch.Tensor, bt: torch.Tensor, pin: torch.Tensor
     return y[:P], y[P:]
 
 
-def base_physics(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec):
-    """The diagnosed physics a checkpoint was fine-tuned on (for localization: without its
-    registration effects), or None (the point dipole)."""
-    d = ck.meta.get("physics")
+def checkpoint_physics(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec):
+    """The diagnosed physics a checkpoint (or a table built from one) was fine-tuned on, as
+    diagnosed (with its registration effects), on ``array``'s survey: on another survey of
+    the array its survey effects (:func:`pirnet.augmented.survey_effects`) are not applied,
+    as for a physics file. None: the point dipole."""
+    d = (getattr(ck, "meta", None) or {}).get("physics")
     if not d:
         return None
     from .augmented import Physics
 
     try:
-        return Physics.from_json(d, array, magnet).for_localization()
+        params = d["params"]
+        if not survey_change(ck.array.positions, ck.array.rotations, array).same:
+            gone = set(survey_effects(params))
+            d = {**d, "params": {k: v for k, v in params.items() if k not in gone}}
+        return Physics.from_json(d, array, magnet)
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{ck.path}: damaged physics in the checkpoint ({e})") from None
+
+
+def base_physics(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec):
+    """The base a checkpoint corrects on ``array``: its diagnosed physics for localization
+    (without the registration effects), or None (the point dipole)."""
+    phys = checkpoint_physics(ck, array, magnet)
+    return None if phys is None else phys.for_localization()

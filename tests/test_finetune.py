@@ -193,11 +193,20 @@ def test_checkpoint_refuses_another_array_or_magnet(tmp_path):
     path = save_checkpoint(tmp_path / "m.pt", ck.net, kind="pirnet", net_config=ck.net_config,
                            scaling=ck.scaling, array=ARRAY, magnet=MAGNET)
     back = load_checkpoint(path)
-    check_compatible(back, SensorArray.grid(5, 5, 0.04), MagnetSpec.paper_ring())  # the same: fine
-    moved = SensorArray(ARRAY.positions + np.r_[2e-6, 0, 0], grid_shape=(5, 5))
+    assert check_compatible(back, SensorArray.grid(5, 5, 0.04), MagnetSpec.paper_ring()) == []  # the same
+    # a re-survey (every sensor within a quarter of the 40 mm pitch): the same array, said
+    resurveyed = SensorArray(ARRAY.positions + np.r_[2e-3, 0, 0], grid_shape=(5, 5))
+    notes = check_compatible(back, resurveyed, MAGNET, what="run2.h5")
+    assert len(notes) == 1 and "another survey of this array" in notes[0] and "moved by 2 mm" in notes[0]
+    # one sensor 12 mm away: another array, and the refusal says which sensor and how far
+    pos = ARRAY.positions.copy()
+    pos[7, 1] += 0.012
+    moved = SensorArray(pos, grid_shape=(5, 5))
     with pytest.raises(CheckpointError, match="another array") as e:
         check_compatible(back, moved, MAGNET)
-    assert "\n" not in str(e.value)
+    assert "\n" not in str(e.value) and "sensor 7 moved by 12 mm" in str(e.value)
+    assert "--max-survey-move-mm" in str(e.value)
+    assert check_compatible(back, moved, MAGNET, max_survey_move_m=0.015)  # a wider tolerance: accepted
     with pytest.raises(CheckpointError, match="grid"):
         check_compatible(back, SensorArray.grid(4, 6, 0.04), MAGNET)
     with pytest.raises(CheckpointError, match="another magnet"):
@@ -365,6 +374,95 @@ def test_finetune_refuses_a_checkpoint_of_another_array(small_run, tmp_path):
     r = runner.invoke(app, ["finetune", "--pretrained", str(tmp_path / "nope.pt"), str(data),
                             "--fraction", "0.5"])
     assert r.exit_code == 2 and "no such checkpoint" in r.output
+
+
+def _resurveyed_copy(data, path, move_m: float, turn_deg: float, seed: int = 3, array_id: str | None = "keep"):
+    """``data`` again with its array surveyed anew: each sensor moved by ``move_m`` and turned
+    by ``turn_deg`` (the readings unchanged: only the model's survey is at stake here)."""
+    from dataclasses import replace as dc_replace
+
+    from calib.data.dataset import read_dataset
+    from calib.data.writer import write_dataset
+    from pirnet.pose import rotvec_to_matrix
+
+    ds = read_dataset(str(data))
+    r = np.random.default_rng(seed)
+    axes = r.normal(size=(ds.array.n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rot = rotvec_to_matrix(np.radians(turn_deg) * axes) @ ds.array.rotation_stack
+    arr = dc_replace(ds.array, positions=ds.array.positions + move_m * axes, rotations=rot)
+    attrs = dict(ds.attrs)
+    if array_id != "keep":
+        attrs.pop("array_id", None)
+        attrs.update({"array_id": array_id} if array_id else {})
+    write_dataset(path, dc_replace(ds, path=None, array=arr, attrs=attrs))
+    return path
+
+
+def test_a_model_of_one_survey_runs_on_another_survey_of_its_array(small_run, tmp_path):
+    """A checkpoint fine-tuned on run 1 localizes run 2 of the same array, re-surveyed (every
+    sensor 1 mm and 1° elsewhere), on run 2's survey, and says so; a sensor that moved further
+    than the tolerance is refused by name, and --max-survey-move-mm widens the tolerance."""
+    d, data = small_run
+    pre = tmp_path / "pre.pt"
+    ck = small_ck()
+    save_checkpoint(pre, ck.net, kind="pirnet", net_config=ck.net_config, scaling=ck.scaling,
+                    array=load_bench().array, magnet=load_bench().magnet)
+    model = tmp_path / "m.pt"
+    r = runner.invoke(app, ["finetune", "--pretrained", str(pre), str(data), "--fraction", "0.5",
+                            "--out", str(model), "--epochs", "2", "--no-evaluate"])
+    assert r.exit_code == 0, r.output
+    run2 = _resurveyed_copy(data, tmp_path / "run2.h5", 1e-3, 1.0)
+    r = runner.invoke(app, ["localize", str(run2), "--method", "loop", "--model", str(model)])
+    assert r.exit_code == 0, r.output
+    assert "another survey of this array" in r.output and "moved by 1 mm" in r.output
+    r = runner.invoke(app, ["localize", str(run2), "--method", "loop", "--model", str(model),
+                            "--max-survey-move-mm", "0.5"])
+    assert r.exit_code == 2 and "another array" in r.output and "--max-survey-move-mm" in r.output, r.output
+    assert "moved by 1 mm" in r.output
+    # the same prior fine-tuned on the re-surveyed run: accepted, and the checkpoint has run 2's survey
+    out2 = tmp_path / "m2.pt"
+    r = runner.invoke(app, ["finetune", "--pretrained", str(model), str(run2), "--fraction", "0.5",
+                            "--out", str(out2), "--epochs", "1", "--no-evaluate"])
+    assert r.exit_code == 0, r.output
+    assert np.allclose(load_checkpoint(out2).array.positions, read_dataset_array(run2).positions)
+    # past a quarter of the 40 mm pitch: another array, unless both files name one array_id
+    far = _resurveyed_copy(data, tmp_path / "far.h5", 12e-3, 1.0, array_id=None)
+    r = runner.invoke(app, ["localize", str(far), "--method", "loop", "--model", str(model)])
+    assert r.exit_code == 2 and "another array" in r.output, r.output
+    r = runner.invoke(app, ["localize", str(far), "--method", "loop", "--model", str(model),
+                            "--max-survey-move-mm", "20"])
+    assert r.exit_code in (0, 1) and "another survey of this array" in r.output, r.output
+    named = _resurveyed_copy(data, tmp_path / "named.h5", 12e-3, 1.0)
+    r = runner.invoke(app, ["localize", str(named), "--method", "loop", "--model", str(model)])
+    assert r.exit_code in (0, 1) and "more than a re-survey usually does" in r.output, r.output
+
+
+def test_a_checkpoints_physics_on_another_survey_keeps_the_sensors_and_drops_the_survey(tmp_path):
+    """The physics a model was fine-tuned on follows the physics-file rule on a re-survey: the
+    sensors' own effects carry by index, the old survey's corrections are not applied."""
+    from pirnet.augmented import Physics
+    from pirnet.pirnet_model import base_physics
+
+    ck = small_ck()
+    params = {"sensor_gain": np.full(75, 0.01), "sensor_position": np.full(75, 1e-4)}
+    meta = {"physics": Physics(ARRAY, MAGNET, params).to_json(), "array_id": "A"}
+    path = save_checkpoint(tmp_path / "m.pt", ck.net, kind="pirnet", net_config=ck.net_config,
+                           scaling=ck.scaling, array=ARRAY, magnet=MAGNET, meta=meta)
+    back = load_checkpoint(path)
+    assert set(base_physics(back, ARRAY, MAGNET).params) == {"sensor_gain", "sensor_position"}
+    moved = SensorArray(ARRAY.positions + np.r_[1e-3, 0, 0], grid_shape=(5, 5))
+    assert set(base_physics(back, moved, MAGNET).params) == {"sensor_gain"}
+    notes = check_compatible(back, moved, MAGNET, array_id="A")
+    assert "sensor_position (of the old survey) are not applied" in notes[0]
+    with pytest.raises(CheckpointError, match="array_id 'A'"):
+        check_compatible(back, ARRAY, MAGNET, array_id="B")
+
+
+def read_dataset_array(path):
+    from calib.data.dataset import read_dataset
+
+    return read_dataset(str(path)).array
 
 
 def test_select_refuses_bad_requests(small_run, tmp_path):

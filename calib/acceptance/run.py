@@ -338,7 +338,7 @@ def check_request(criteria: Criteria, *, method: str | None = None, model=None, 
 
 def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=None, resnet=None,
                    method: str | None = None, latency_frames: int = 100, threads: int = 1, progress=None,
-                   command=None) -> Acceptance:
+                   command=None, max_survey_move_m: float | None = None) -> Acceptance:
     """Accept (or not) the material for the dataset file ``data`` against ``criteria``
     (:func:`calib.acceptance.criteria.load_criteria`). ``method`` overrides the criteria
     file's method; ``progress(name)`` is called as each method starts; ``command`` (a string
@@ -357,7 +357,7 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
     torch.set_num_threads(max(1, int(threads)))
     try:
         par = run_paradigms(ds, data=data, model=model, lut=lut, physics=physics, resnet=resnet,
-                            latency_frames=latency_frames, progress=progress)
+                            latency_frames=latency_frames, progress=progress, max_survey_move_m=max_survey_move_m)
     finally:
         torch.set_num_threads(before)
     row = par.document["methods"][accepted]

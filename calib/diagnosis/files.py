@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pirnet.augmented import EFFECT_KINDS, Physics
+from pirnet.augmented import EFFECT_KINDS, Physics, survey_effects
 from pirnet.geometry import MagnetSpec, SensorArray
-from pirnet.pose import rotation_angle
+from pirnet.survey import SurveyMismatch, compare_surveys
 
 from calib.data.dataset import Dataset
 from calib.data.files import json_safe, json_text, sha256_file, write_text
@@ -132,15 +132,6 @@ def fitted_on_file(path: str | Path, data: str | Path) -> bool:
         return True
 
 
-#: a survey this close to the one a physics was fitted on is that survey (float noise of a file)
-SAME_SURVEY_M, SAME_SURVEY_RAD = 1e-6, 1e-6
-#: a re-survey of one array moves no sensor by more than this fraction of the smallest
-#: distance between two of its sensors (so sensor i stays nearest its old place and the
-#: indices still name the same sensors), nor turns one by more than this angle
-RESURVEY_FRACTION_OF_SPACING, RESURVEY_MAX_TURN_DEG = 0.25, 10.0
-RESURVEY_SINGLE_SENSOR_M = 0.005  # an array of one sensor has no spacing
-
-
 @dataclass
 class PhysicsTransfer:
     """A physics.json read for one dataset: the physics rebuilt on that dataset's array and
@@ -160,23 +151,6 @@ def _names(effects) -> str:
     return ", ".join(effects)
 
 
-def _survey_change(fp: dict, array: SensorArray) -> tuple[float, float]:
-    """Largest sensor displacement (m) and turn (rad) between the survey of ``fp`` and ``array``."""
-    pos = np.asarray(fp["positions_m"], float)
-    move = float(np.max(np.linalg.norm(pos - array.positions, axis=1)))
-    rot = fp.get("rotations")
-    old = np.broadcast_to(np.eye(3), (array.n, 3, 3)) if rot is None else np.asarray(rot, float)
-    rel = np.einsum("nji,njk->nik", old, array.rotation_stack)  # R_oldᵀ R_new
-    return move, float(np.max(rotation_angle(rel)))
-
-
-def _resurvey_bound_m(positions: np.ndarray) -> float:
-    if positions.shape[0] < 2:
-        return RESURVEY_SINGLE_SENSOR_M
-    d = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
-    return RESURVEY_FRACTION_OF_SPACING * float(np.min(d[~np.eye(len(d), dtype=bool)]))
-
-
 def _magnet_summary(m: dict) -> str:
     moment = m.get("moment_Am2")
     return f"{m.get('shape')}, {moment:.4g} A·m²" if isinstance(moment, (int, float)) else f"{m.get('shape')}"
@@ -192,14 +166,17 @@ def same_magnet(m: dict, magnet: MagnetSpec) -> bool:
 
 
 def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, array_id: str | None = None,
-                 magnet_id: str | None = None, background_reading: np.ndarray | None = None) -> PhysicsTransfer:
+                 magnet_id: str | None = None, background_reading: np.ndarray | None = None,
+                 max_survey_move_m: float | None = None) -> PhysicsTransfer:
     """physics.json → the augmented model of the run whose ``array`` (its survey), ``magnet``
     and ids are given. The rules ("Physics across runs" in docs/diagnosis.md): another array
     — other sensor count, other array id, or, where a file names no array id, sensors moved
     further than a re-survey moves them — is refused; intrinsic effects carry by sensor index;
     geometry and environment effects are kept on the same survey and dropped, with a note, on
     another; magnet effects are dropped with a note for another magnet (refused when nothing
-    else is left). ``background_reading`` (this run's, N×3) replaces the fitted run's."""
+    else is left). ``background_reading`` (this run's, N×3) replaces the fitted run's. The
+    survey rule is :func:`pirnet.survey.compare_surveys` (``max_survey_move_m``: its tolerance),
+    the one checkpoints and tables follow too."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -220,32 +197,23 @@ def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, ar
         raise PhysicsFileError(f"{path}: fitted on another sensor array ({n_file} sensors, this dataset has "
                                f"{array.n}); diagnose this bench's data instead")
     id_file, id_here = identifier(doc.get("array_id")), identifier(array_id)
-    if id_file and id_here and id_file != id_here:
-        raise PhysicsFileError(f"{path}: fitted on another sensor array (array_id {id_file!r}, this dataset's "
-                               f"is {id_here!r}); diagnose this bench's data instead")
     params = dict(doc.get("params") or {})
     notes, dropped = [], []
-    move, turn = _survey_change(fp, array)
-    if move > SAME_SURVEY_M or turn > SAME_SURVEY_RAD:
-        bound = _resurvey_bound_m(pos)
-        beyond = move > bound or math.degrees(turn) > RESURVEY_MAX_TURN_DEG
-        moved = (f"sensors moved by up to {move * 1e3:.3g} mm and turned by up to "
-                 f"{math.degrees(turn):.2g}°")
-        if beyond and not (id_file and id_here):
-            raise PhysicsFileError(
-                f"{path}: fitted on another sensor array ({moved}, more than a re-survey of one array: "
-                f"{bound * 1e3:.3g} mm, {RESURVEY_MAX_TURN_DEG:g}°; name the array_id in both files if it is "
-                f"the same one); diagnose this bench's data instead")
-        survey = [e for e in params if EFFECT_KINDS.get(e) in ("geometry", "environment")]
+    try:
+        change, more = compare_surveys(path.name, pos, fp.get("rotations"), array, what="this dataset",
+                                       id_old=id_file, id_new=id_here, max_move_m=max_survey_move_m)
+    except SurveyMismatch as e:
+        raise PhysicsFileError(f"{path}: fitted on another sensor array ({e.detail}); diagnose this bench's "
+                               "data instead") from None
+    if not change.same:
+        survey = survey_effects(params)
         kept = [e for e in params if EFFECT_KINDS.get(e) == "intrinsic"]
         if survey:
             dropped += survey
             notes.append(f"{path.name}: {_names(survey)} not applied: fitted on another survey of this array "
-                         f"({moved}), which this file's own survey replaces"
+                         f"({change.describe()}), which this file's own survey replaces"
                          + (f"; {_names(kept)} carried by sensor index" if kept else ""))
-        if beyond:
-            notes.append(f"{path.name}: array_id {id_here!r} matches but its {moved}, more than a re-survey "
-                         f"usually does ({bound * 1e3:.3g} mm): check that the id names one array")
+        notes += more
     m = fp.get("magnet") if isinstance(fp.get("magnet"), dict) else {}
     mid_file, mid_here = identifier(doc.get("magnet_id")), identifier(magnet_id)
     other_id = bool(mid_file and mid_here and mid_file != mid_here)
@@ -269,10 +237,11 @@ def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, ar
     return PhysicsTransfer(phys, notes, dropped)
 
 
-def physics_for_dataset(path: str | Path, ds: Dataset) -> PhysicsTransfer:
+def physics_for_dataset(path: str | Path, ds: Dataset, max_survey_move_m: float | None = None) -> PhysicsTransfer:
     """:func:`read_physics` for ``ds``: its array, magnet, ids and background capture."""
     return read_physics(path, ds.array, ds.magnet, array_id=ds.attrs.get("array_id"),
-                        magnet_id=ds.attrs.get("magnet_id"), background_reading=ds.background_mean())
+                        magnet_id=ds.attrs.get("magnet_id"), background_reading=ds.background_mean(),
+                        max_survey_move_m=max_survey_move_m)
 
 
 def load_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, **ids) -> Physics:

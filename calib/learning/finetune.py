@@ -150,7 +150,7 @@ class Finetuned:
 
 
 def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None = None, *,
-             rows: str = "mean", progress=None) -> Finetuned:
+             rows: str = "mean", progress=None, max_survey_move_m: float | None = None) -> Finetuned:
     """Fine-tune a copy of ``ck``'s network on ``sub``'s training configurations.
 
     Every valid reading of a training configuration is a sample with the configuration's
@@ -163,7 +163,8 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
         raise ValueError(f"rows must be 'mean' or 'samples', got {rows!r}")
     import copy
 
-    check_compatible(ck, prep.ds.array, prep.ds.magnet, what=prep.ds.path or "the dataset")
+    check_compatible(ck, prep.ds.array, prep.ds.magnet, what=prep.ds.path or "the dataset",
+                     array_id=prep.ds.attrs.get("array_id"), max_survey_move_m=max_survey_move_m)
     ck = ck.for_magnet(prep.ds.magnet)  # a shared prior: this magnet's descriptor from now on
     cfg = cfg or FINETUNE_DEFAULTS
     if ck.variant == "no-pdiv":
@@ -359,7 +360,7 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
     :func:`input_files` gives them (``pretrained_path`` / ``pretrained_sha256``, and
     ``physics_…``, ``subset_…`` when those were used)."""
     ck = ft.checkpoint
-    meta = {"stage": "finetuned", "variant": ck.variant,
+    meta = {"stage": "finetuned", "variant": ck.variant, "array_id": prep.ds.attrs.get("array_id") or None,
             "physics": None if prep.physics is None else prep.physics.to_json(),
             "pretrained": {"path": ck.path, "corpus": ck.meta.get("corpus"),
                            "data_sha256": ck.meta.get("data_sha256"),
@@ -396,6 +397,7 @@ class FinetuneJob:
     physics_saw_validation: bool  # the physics was fitted on validation configurations too
     made_folder: bool = False  # the checkpoint's folder did not exist and was made
     inputs: dict = field(default_factory=dict)  # input_files(): data, pretrained, physics, subset
+    max_survey_move_m: float | None = None  # the re-survey tolerance (None: pirnet.survey's)
 
 
 def default_model_path(ds: Dataset) -> Path:
@@ -407,19 +409,23 @@ def default_model_path(ds: Dataset) -> Path:
 
 def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, fraction: float | None = None,
                  subset: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
-                 physics: str | os.PathLike | None = None, overwrite: bool = True) -> FinetuneJob:
+                 physics: str | os.PathLike | None = None, overwrite: bool = True,
+                 max_survey_move_m: float | None = None) -> FinetuneJob:
     """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset (of
     the same array and magnet), the configurations (exactly one of ``subset``, a file from
     ``calib select``, or ``fraction``, a ``spread`` subset with seed 0), the diagnosed
     ``physics`` to correct (default: the point dipole), and the checkpoint path ``out``
     (default :func:`default_model_path`; its folder is created, ``job.made_folder`` says so;
-    an existing checkpoint is replaced only with ``overwrite``)."""
+    an existing checkpoint is replaced only with ``overwrite``). A prior of another survey of
+    the dataset's array is used on the dataset's survey (``max_survey_move_m``: the tolerance,
+    :mod:`pirnet.survey`)."""
     ck = load_checkpoint(pretrained)
     if ck.kind != "pirnet":
         raise CheckpointError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
     data = Path(data)
     ds = read_dataset(str(data))
-    check_compatible(ck, ds.array, ds.magnet, what=str(data))
+    notes = check_compatible(ck, ds.array, ds.magnet, what=str(data), array_id=ds.attrs.get("array_id"),
+                             max_survey_move_m=max_survey_move_m)
     if subset is not None:
         sub = read_subset(subset)
         check_subset_matches(sub, data, ds.n_configs, where=str(subset))
@@ -430,18 +436,18 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
         check_output(out, overwrite=overwrite, option="--out")
     phys, saw_val = None, False
     if physics is not None:
-        transfer = physics_for_dataset(physics, ds)
+        transfer = physics_for_dataset(physics, ds, max_survey_move_m=max_survey_move_m)
         phys = transfer.physics
         fitted = fitted_on_configs(physics)
         saw_val = fitted_on_file(physics, data) and (fitted is None or bool(set(fitted) & set(sub.val)))
     prep = prepare(ds, phys)
-    if physics is not None:
-        prep.notes[:0] = transfer.notes
+    prep.notes[:0] = notes + (transfer.notes if physics is not None else [])
     made = not out.parent.is_dir()
     out.parent.mkdir(parents=True, exist_ok=True)
     inputs = input_files(data=data, pretrained=pretrained, physics=physics, subset=subset)
     return FinetuneJob(ck, data, prep, sub, out,
-                       "dipole LM" if physics is None else f"LM on {physics}", saw_val, made, inputs)
+                       "dipole LM" if physics is None else f"LM on {physics}", saw_val, made, inputs,
+                       max_survey_move_m)
 
 
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
@@ -451,7 +457,7 @@ def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: 
     ``evaluation["base_validation"]``) and write the checkpoint, its log and loss curve.
     ``status(text)`` says what runs after the training."""
     ck, prep, sub = job.checkpoint, job.prep, job.subset
-    ft = finetune(ck, prep, sub, cfg, progress=progress)
+    ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m)
     if evaluate and sub.val:
         if status:
             status("scoring on the validation configurations…")

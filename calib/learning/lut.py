@@ -173,6 +173,7 @@ class Source:
     # the diagnosed physics *with* its registration effects (magnet offset, magnetic axis),
     # stored in the table so that a query's poses are scored as the model was fitted
     registration: dict | None = None
+    array_id: str = ""  # the array the model was fitted on, when its data named one
 
     @property
     def base_label(self) -> str:
@@ -260,7 +261,7 @@ def resolve_source(model=None, physics=None, *, dtype: str = "float32") -> Sourc
     pm = PIRNetModel.from_checkpoint(ck, **kw)
     return Source(pm, model_spec(pm), "pirnet", ck.array, ck.magnet, model_path=str(model),
                   model_sha256=sha256_file(model), physics_path=ph_path, physics_sha256=ph_sha, notes=notes,
-                  registration=ck.meta.get("physics") or None)
+                  registration=ck.meta.get("physics") or None, array_id=ck.meta.get("array_id") or "")
 
 
 # --------------------------------------------------------------------------------------
@@ -289,7 +290,7 @@ def _table_attrs(grid: LUTGrid, src: Source, identity: dict, grid_file: str) -> 
     return {"schema": SCHEMA, "complete": False, **identity, "grid_file": grid_file, "model_kind": src.kind,
             "base": src.base_label, "model_path": src.model_path, "model_sha256": src.model_sha256,
             "physics_path": src.physics_path, "physics_sha256": src.physics_sha256,
-            "array": json.dumps(array_to_dict(src.array)),
+            "array": json.dumps(array_to_dict(src.array)), "array_id": src.array_id,
             "magnet": json.dumps(None if src.magnet is None else magnet_to_dict(src.magnet)),
             "moment_Am2": float(src.model.moment), "software": json.dumps(software_versions()),
             "registration_physics": json.dumps(src.registration) if src.registration else "",

@@ -63,25 +63,28 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
 
 
 def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None, resnet=None,
-                  latency_frames: int = 100, per_sample: bool = False, progress=None) -> Paradigms:
+                  latency_frames: int = 100, per_sample: bool = False, progress=None,
+                  max_survey_move_m: float | None = None) -> Paradigms:
     """Every method there is material for on the dataset ``ds`` (a file read, or some of its
     configurations, ``Dataset.take``), as :func:`benchmark_paradigms` runs them; ``data`` is
-    the file it came from (default ``ds.path``), named and hashed in the document."""
+    the file it came from (default ``ds.path``), named and hashed in the document;
+    ``max_survey_move_m``: the re-survey tolerance (:mod:`pirnet.survey`)."""
     data = ds.path if data is None else data
     # the caller's torch threads, read before any batch: a parallel numba batch sets the OpenMP
     # count torch shares to every core, and single-frame latencies timed with PIRNet on 2
     # threads of 2 busy cores came out 5–20× slower (40–90 ms instead of 4.5 ms per frame)
     threads = torch.get_num_threads()
+    tol = {"max_survey_move_m": max_survey_move_m}
     methods: list[Method] = [build_method("lm", ds)]
     if physics is not None:
-        methods.append(build_method("physics", ds, physics=physics))
+        methods.append(build_method("physics", ds, physics=physics, **tol))
     if model is not None:
-        methods.append(build_method("loop", ds, model=model))
+        methods.append(build_method("loop", ds, model=model, **tol))
     if lut is not None:  # the paper's direct lookup, and the inverse one (keyed by the true pose)
-        methods.append(build_method("lut", ds, lut=lut))
-        methods.append(build_method("lut", ds, lut=lut, inverse=True))
+        methods.append(build_method("lut", ds, lut=lut, **tol))
+        methods.append(build_method("lut", ds, lut=lut, inverse=True, **tol))
     if resnet is not None:
-        methods.append(build_method("resnet", ds, resnet=resnet))
+        methods.append(build_method("resnet", ds, resnet=resnet, **tol))
     reg = next((m.registration for m in methods if m.registration is not None), None)
     reg_from = next((m.name for m in methods if m.registration is not None), None)
     fr = prepare_frames(ds, per_sample=per_sample)
