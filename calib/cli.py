@@ -945,7 +945,8 @@ def finetune(
     epochs: Annotated[Optional[int], typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
     max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
     lambda_pdiv: Annotated[Optional[float], typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0.1; a no-pdiv model always trains with 0).")] = None,
-    evaluate: Annotated[bool, typer.Option(help="Score the result on the validation configurations (field RMS, in-the-loop LM).")] = True,
+    evaluate: Annotated[bool, typer.Option(help="Judge the result against its base on the configurations training never saw (and score it on the validation ones); --no-evaluate writes the network unjudged.")] = True,
+    keep_if_no_gain: Annotated[bool, typer.Option(help="Write the fine-tuned network even when it shows no gain over its base (default: the base is written, ΔB ≡ 0).")] = False,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the minibatch order.")] = 0,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
@@ -992,7 +993,7 @@ def finetune(
     with _training_bar() as bar:
         task = bar.add_task("fine-tuning", total=cfg.epochs)
         ft = run_finetune(job, cfg, evaluate=evaluate, progress=_train_progress(bar, task, "fine-tuning"),
-                          status=lambda s: bar.update(task, description=s))
+                          status=lambda s: bar.update(task, description=s), keep_if_no_gain=keep_if_no_gain)
         last = ft.log.epochs[-1] if ft.log.epochs else 0
         bar.update(task, total=last or cfg.epochs, completed=last)
     console.print(f"wrote {job.out} ({ft.seconds:.0f} s, best epoch {ft.log.best_epoch}, {ft.log.stopped})",
@@ -1000,6 +1001,10 @@ def finetune(
     if ft.log.best_epoch == 0:
         console.print("no epoch beat the pretrained weights on the validation configurations: the model "
                       "written is the pretrained one", highlight=False)
+    if ft.shrink < 1.0:
+        console.print(f"the correction is scaled by {ft.shrink:.2f}, the factor that fits the validation "
+                      "configurations best", highlight=False)
+    _print_gain(ft.gain_over_base, evaluate)
     ev = ft.evaluation.get("validation")
     if ev:
         d = ft.evaluation["base_validation"]
@@ -1017,6 +1022,21 @@ def finetune(
                       highlight=False)
     if lut_grid is not None:
         _build_lut(job.out, None, lut_grid, lut_out, overwrite=overwrite)
+
+
+def _print_gain(gain: dict | None, evaluated: bool) -> None:
+    """The fine-tuning's one line against its base (calib.learning.gain)."""
+    from calib.learning.gain import verdict_line
+
+    if not evaluated:
+        console.print("note: --no-evaluate: the network was not compared with its base", highlight=False)
+    elif gain is None:
+        console.print("note: no configuration outside training to compare the network with its base on",
+                      highlight=False)
+    else:
+        style = "bold green" if gain["improves"] else "bold yellow"
+        line = verdict_line(gain) + ("" if gain["improves"] else f"; written: {gain['written']}")
+        console.print(f"[{style}]{escape(line)}[/]", highlight=False, soft_wrap=True)
 
 
 @app.command("train-resnet")
@@ -1416,6 +1436,8 @@ def _print_acceptance(doc: dict) -> None:
         m.add_row(r["name"], f"{pe['mean']:.3f} ± {pe['std']:.3f}", f"{pe['p95']:.3f}",
                   f"{oe['mean']:.3f} ± {oe['std']:.3f}", f"{lat['median']:.3f}", f"{lat['p95']:.3f}")
     out.print(m)
+    if doc.get("accepted_because"):
+        out.print(f"{doc['accepted_label']}: {doc['accepted_because']}", highlight=False, soft_wrap=True)
 
 
 # ----------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from calib.acceptance.criteria import (DEFAULT_CRITERIA, ProcedureError, auto_method, load_criteria,
+from calib.acceptance.criteria import (DEFAULT_CRITERIA, ProcedureError, load_criteria,
                                        resolve_method)
 from calib.acceptance.report import field_correction, height_groups, write_report
 from calib.acceptance.run import AcceptanceError, held_out_configs, run_acceptance
@@ -123,11 +123,9 @@ def test_a_lab_file_extends_the_default_and_changes_only_what_differs(tmp_path):
     assert c.sha256 == sha256_file(lab)
 
 
-def test_the_accepted_method_is_the_most_refined_one_given_material():
+def test_the_method_asked_for_is_checked_for_its_material_and_auto_waits_for_the_results():
     c = load_criteria()
-    assert auto_method(["lm"]) == "lm" and auto_method(["lm", "physics"]) == "physics"
-    assert auto_method(["lm", "physics", "lut"]) == "lut" and auto_method(["lm", "lut", "loop", "resnet"]) == "loop"
-    assert resolve_method(c, None, model="m", lut="l") == "loop"
+    assert resolve_method(c, None, model="m", lut="l") == "auto"  # chosen once every method has run
     assert resolve_method(c, "lut_inverse", model="m", lut="l") == "lut_inverse"  # the option overrides the file
     with pytest.raises(ValueError, match=r"^--method loop needs --model$"):
         resolve_method(c, "loop", lut="l")
@@ -182,6 +180,45 @@ def test_a_method_without_its_material_is_refused_before_any_work(run):
         run_acceptance(run["data"], load_criteria(), method="loop")
 
 
+def _paradigms_of(errors_mm: dict, latency_ms: dict | None = None):
+    """A stand-in for the paradigms' results: per-frame position errors of each method."""
+    from types import SimpleNamespace
+
+    rows, locs = {}, {}
+    for m, e in errors_mm.items():
+        e = np.asarray(e, float)
+        lat = (latency_ms or {}).get(m, 1.0)
+        rows[m] = {"label": m, "pos_err_mm": {"mean": float(e.mean())}, "latency_ms": {"median": lat}}
+        locs[m] = SimpleNamespace(pos_err_m=e * 1e-3)
+    return SimpleNamespace(document={"methods": rows}, localizations=locs)
+
+
+def test_auto_accepts_the_best_method_that_meets_the_criteria_and_a_tie_goes_to_the_simpler(tmp_path):
+    from calib.acceptance.run import choose_method
+
+    crit = load_criteria(write_criteria(tmp_path / "c.toml", '[criteria.position_mean]\nmetric = '
+                                        '"position_error.mean"\nmax_m = 1e-3\n[criteria.lat]\nmetric = '
+                                        '"latency.median"\nmax_s = 0.01\n'))
+    r = np.random.default_rng(0)
+    e = 0.5 + 0.2 * r.random(60)
+    # PIRNet equal to its physics (reset to its base): a tie, the physics is accepted
+    ch = choose_method(_paradigms_of({"lm": 3 * e, "physics": e, "loop": e + 1e-6 * r.normal(size=60)}), crit)
+    assert ch["method"] == "physics" and "tie goes to the simpler" in ch["why"]
+    # PIRNet clearly better: accepted
+    ch = choose_method(_paradigms_of({"lm": 3 * e, "physics": e, "loop": 0.6 * e}), crit)
+    assert ch["method"] == "loop"
+    # PIRNet worse than the physics: never accepted over it, and the comparison says so
+    ch = choose_method(_paradigms_of({"lm": 3 * e, "physics": e, "loop": 1.3 * e}), crit)
+    assert ch["method"] == "physics"
+    assert {c["method"]: c["worse_than_accepted"] for c in ch["compared"]}["loop"]
+    # the best fails a criterion (too slow): the best of those that meet them, and why
+    ch = choose_method(_paradigms_of({"lm": 3 * e, "physics": e, "loop": 0.6 * e}, {"loop": 50.0}), crit)
+    assert ch["method"] == "physics" and "better on these frames: loop (each fails a criterion)" in ch["why"]
+    # asked by name: that one, and the better one named
+    ch = choose_method(_paradigms_of({"lm": 3 * e, "physics": e, "loop": 1.3 * e}), crit, "loop")
+    assert ch["method"] == "loop" and "better on these frames: physics" in ch["why"]
+
+
 # --------------------------------------------------------------------------------------
 # validation configurations that training never saw
 
@@ -200,7 +237,10 @@ def test_only_configurations_training_never_saw_are_validated_on(run):
     assert set(doc["left_out"]["--lut"]) == set(half.train + half.val)  # its model is at hand: the same subset
     assert any(f"validating on the {len(val)} of {run['n']} configurations" in n for n in doc["notes"])
     # every method is scored on those frames, against the same (re-registered) ground truth
-    assert set(doc["methods"]) == {"lm", "physics", "loop", "lut", "lut_inverse"} and acc.method == "loop"
+    assert set(doc["methods"]) == {"lm", "physics", "loop", "lut", "lut_inverse"} and acc.method in doc["methods"]
+    # no method that ran and met the criteria beats the accepted one on these frames
+    assert not [c for c in doc["method_comparison"] if c["better_than_accepted"] and c["meets_criteria"]]
+    assert doc["accepted_because"]
     gts = [loc.frames.gt for loc in acc.paradigms.localizations.values()]
     assert all(np.array_equal(g, gts[0]) for g in gts)
     # and each frame is the file's configuration it says it is

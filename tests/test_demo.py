@@ -39,7 +39,9 @@ def test_the_demo_runs_the_whole_workflow_and_ends_with_the_verdict(demo):
         assert f"step {i}/{len(steps)}" in r.output and s.command_line().split(" --")[0] in r.output
         assert s.done(), s.title
     doc = json.loads((out / "reports" / "magnet" / "acceptance.json").read_text())
-    assert doc["schema"] == "pirnet-acceptance/1" and doc["accepted_method"] == "loop"
+    assert doc["schema"] == "pirnet-acceptance/1" and doc["accepted_method"] in ("physics", "loop")
+    # the best that meets the criteria: nothing that ran and met them beats it
+    assert not [c for c in doc["method_comparison"] if c["better_than_accepted"] and c["meets_criteria"]]
     assert f"acceptance: {doc['verdict'].upper()}" in r.output
     m = doc["methods"]
     assert set(m) >= {"lm", "physics", "loop", "lut", "lut_inverse"}

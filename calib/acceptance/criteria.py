@@ -22,7 +22,7 @@ from calib.data.files import sha256_file
 DEFAULT_CRITERIA = PROCEDURES_DIR / "acceptance" / "default.toml"
 
 #: the methods a verdict can be for: the keys of ``calib benchmark paradigms``' ``methods``,
-#: and ``auto`` (:func:`auto_method`)
+#: and ``auto`` (the best that meets the criteria, :func:`calib.acceptance.run.choose_method`)
 METHOD_CHOICES = ("auto", "lm", "physics", "loop", "lut", "lut_inverse", "resnet")
 
 #: what material each method needs (the ``calib accept`` option)
@@ -144,20 +144,17 @@ def _criterion(key: str, c: Table) -> Criterion | None:
     return Criterion(key, metric, threshold, bounds[given[0]], m.unit, description)
 
 
-def auto_method(available) -> str:
-    """The most refined method there is material for: PIRNet-in-the-Loop, else PIRNet-LUT,
-    else the physics LM, else the dipole LM."""
-    for name in ("loop", "lut", "physics"):
-        if name in available:
-            return name
-    return "lm"
+#: the methods from the simplest to the most elaborate: a tie between two that meet the
+#: criteria goes to the simpler (:func:`calib.acceptance.run.choose_method`)
+SIMPLEST_FIRST = ("lm", "physics", "loop", "lut", "lut_inverse", "resnet")
 
 
 def resolve_method(criteria: Criteria, method: str | None, *, model=None, lut=None, physics=None,
                    resnet=None) -> str:
     """The method the verdict is for: ``method`` (the command's option) when given, else the
-    criteria file's; ``auto`` resolved by :func:`auto_method`. Refused (ValueError, one line)
-    when its material was not given."""
+    criteria file's; ``auto`` stays ``auto`` (the best method on the held-out data among those
+    that meet the criteria, chosen once they have run). Refused (ValueError, one line) when
+    its material was not given."""
     given = {"lm": True, "physics": physics is not None, "loop": model is not None,
              "lut": lut is not None, "lut_inverse": lut is not None, "resnet": resnet is not None}
     said = f"--method {method}" if method is not None else f"{criteria.source}: acceptance.method = {criteria.method!r}"
@@ -165,7 +162,7 @@ def resolve_method(criteria: Criteria, method: str | None, *, model=None, lut=No
     if m not in METHOD_CHOICES:
         raise ValueError(f"--method {m}: unknown; choose one of {', '.join(METHOD_CHOICES)}")
     if m == "auto":
-        return auto_method([k for k, v in given.items() if v])
+        return m
     if not given[m]:
         raise ValueError(f"{said} needs {METHOD_NEEDS[m]}")
     return m
@@ -185,4 +182,4 @@ def display(value: float | None, unit: str) -> str:
 
 
 __all__ = ["DEFAULT_CRITERIA", "METHOD_CHOICES", "METRICS", "Criteria", "Criterion", "Metric",
-           "ProcedureError", "auto_method", "display", "load_criteria", "resolve_method"]
+           "ProcedureError", "SIMPLEST_FIRST", "display", "load_criteria", "resolve_method"]

@@ -435,7 +435,9 @@ def render(acc: Acceptance, *, study: dict | None = None, diagnosis: dict | None
     body = [verdict_banner(acc.passed, headline, detail), criteria_table(acc)]
     body.append(section("Accuracy and latency per method (the paper's Table II)",
                         methods_table(acc) + f"<p>Ground truth: {esc(doc['ground_truth'])}. Latency: each frame "
-                        "solved alone and cold, as a tracker that lost the magnet sees it.</p>", id="methods"))
+                        "solved alone and cold, as a tracker that lost the magnet sees it.</p>"
+                        + (f"<p>Why {esc(label)}: {esc(doc['accepted_because'])}.</p>"
+                           if doc.get("accepted_because") else ""), id="methods"))
     figs = [figure(error_map_figure(acc), "position error over the workspace per method and height band",
                    "Each marker is a validation configuration at its recorded x, y; colour: position error (one "
                    "scale for all panels); the worst configurations are drawn on top."),

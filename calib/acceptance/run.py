@@ -11,7 +11,8 @@ for every row, the same latency measurement. What is added:
   them: nothing is left, an :class:`AcceptanceError`); a lookup table those of the model (or
   physics) it was built from, when that file is at hand;
 - **the verdict** (:class:`Acceptance`): each criterion on the accepted method's row
-  (``auto``: the most refined method given material), pass iff every criterion passes;
+  (``auto``: the best method on the held-out frames among those that meet the criteria, a tie
+  to the simpler, :func:`choose_method`), pass iff every criterion passes;
 - **the flagged frames** of the accepted method and why, and **provenance**: the sha256 of
   every file read, what the dataset records about its bench, the software version, the date
   and the command line.
@@ -30,7 +31,7 @@ import numpy as np
 
 from pirnet.pirnet_model import software_versions
 
-from calib.acceptance.criteria import METRICS, Criteria, display, resolve_method
+from calib.acceptance.criteria import METRICS, SIMPLEST_FIRST, Criteria, display, resolve_method
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
@@ -200,6 +201,7 @@ class Acceptance:
     flagged: list[dict]
     notes: list[str]
     provenance: dict
+    choice: dict = field(default_factory=dict)  # why this method (choose_method)
 
     @property
     def passed(self) -> bool:
@@ -240,6 +242,8 @@ class Acceptance:
             "verdict": self.verdict,
             "accepted_method": self.method,
             "accepted_label": self.methods[self.method]["label"],
+            "accepted_because": self.choice.get("why", ""),
+            "method_comparison": list(self.choice.get("compared", [])),
             "criteria_name": self.criteria.name,
             "criteria": [dict(r) for r in self.results],
             "criteria_disabled": list(self.criteria.disabled),
@@ -327,6 +331,57 @@ def provenance(data, criteria: Criteria, *, model=None, lut=None, physics=None, 
     return out
 
 
+def _meets(criteria: Criteria, row: dict) -> bool:
+    return all(c.passes(c.value(row)) for c in criteria.criteria)
+
+
+def choose_method(par: Paradigms, criteria: Criteria, asked: str = "auto") -> dict:
+    """The method the verdict is for, and why: ``{"method", "why", "compared"}``.
+
+    ``auto``: among the methods that ran and meet every criterion (all of them, when none
+    does), the simplest (:data:`SIMPLEST_FIRST`) unless a more elaborate one is better on the
+    held-out frames — its position error smaller by the paired test of a fine-tuning against
+    its base (:func:`calib.learning.gain.paired_gain`: p < 0.01 and the interval above 0);
+    a tie goes to the simpler one. So no method is accepted that another method that ran and
+    met the criteria beats. A method asked for by name is the one judged; ``compared`` still
+    says which of the others are better on these frames."""
+    from calib.learning.gain import paired_gain, significant
+
+    rows, locs = par.document["methods"], par.localizations
+    ran = [m for m in SIMPLEST_FIRST if m in rows and m in locs]
+    meets = [m for m in ran if _meets(criteria, rows[m])]
+    pool = meets or ran
+    label = lambda m: rows[m]["label"]  # noqa: E731
+    if asked != "auto":
+        best, why = asked, "asked for by name"
+    else:
+        best = pool[0]
+        for m in pool[1:]:
+            if significant(paired_gain(locs[best].pos_err_m, locs[m].pos_err_m)):
+                best = m
+        if not meets:
+            why = "no method meets every criterion; the best of those that ran"
+        elif len(meets) == 1:
+            why = "the only method that meets every criterion"
+        else:
+            why = "the best on the held-out frames among those that meet every criterion (a tie goes to the simpler)"
+    compared = []
+    for m in ran:
+        if m == best:
+            continue
+        g = paired_gain(locs[best].pos_err_m, locs[m].pos_err_m)
+        h = paired_gain(locs[m].pos_err_m, locs[best].pos_err_m)
+        compared.append({"method": m, "label": label(m), "meets_criteria": m in meets,
+                         "position_mean_mm": g["model_mean"] * 1e3 if g["model_mean"] is not None else None,
+                         "better_than_accepted": significant(g), "worse_than_accepted": significant(h),
+                         "p_better": g["p"]})
+    better = [c["label"] for c in compared if c["better_than_accepted"]]
+    if better:
+        why += ("; better on these frames: " + ", ".join(better)
+                + (" (each fails a criterion)" if asked == "auto" else ""))
+    return {"method": best, "why": why, "compared": compared}
+
+
 def check_request(criteria: Criteria, *, method: str | None = None, model=None, lut=None, physics=None,
                   resnet=None) -> str:
     """The method the verdict will be for, checked before any work (AcceptanceError, one line)."""
@@ -360,6 +415,8 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
                             latency_frames=latency_frames, progress=progress, max_survey_move_m=max_survey_move_m)
     finally:
         torch.set_num_threads(before)
+    choice = choose_method(par, criteria, accepted)
+    accepted = choice["method"]
     row = par.document["methods"][accepted]
     results = []
     for c in criteria.criteria:
@@ -374,7 +431,8 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
         notes.append(f"criteria switched off in {criteria.source}: {', '.join(criteria.disabled)}")
     prov = provenance(data, criteria, model=model, lut=lut, physics=physics, resnet=resnet, ds=ds_file,
                       command=command, machine=par.document.get("machine"))
-    return Acceptance(criteria, accepted, held, ds, par, results, flagged_frames(loc, held.configs), notes, prov)
+    return Acceptance(criteria, accepted, held, ds, par, results, flagged_frames(loc, held.configs), notes, prov,
+                      choice)
 
 
 def read_json_input(path, schema_prefix: str, option: str) -> dict:

@@ -56,6 +56,8 @@ from calib.data.files import atomic_path, check_output, sha256_file, write_json
 from calib.data.frames import prepare_readings, register_ground_truth
 from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
 from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for_dataset
+from calib.learning.gain import (compare_to_base, errors_per_config, shrink_factor, shrink_head,
+                                 validation_output)
 
 FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
                                 max_time_s=110.0)
@@ -87,6 +89,11 @@ class Prepared:
     @property
     def n_configs(self) -> int:
         return self.pose.shape[0]
+
+    @property
+    def base_name(self) -> str:
+        """What PIRNet corrects, in words: "the point dipole" or "the physics"."""
+        return "the point dipole" if self.physics is None else "the diagnosed physics"
 
     @property
     def shift(self) -> np.ndarray:
@@ -147,6 +154,8 @@ class Finetuned:
     subset: Subset
     seconds: float
     evaluation: dict = field(default_factory=dict)
+    shrink: float = 1.0  # the factor ΔB was scaled by (calib.learning.gain.shrink_factor)
+    gain_over_base: dict | None = None  # calib.learning.gain.compare_to_base, with what was written
 
 
 def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None = None, *,
@@ -177,7 +186,11 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
     val = mean_rows(prep, sub.val, ck.scaling, kernel=kern) if sub.val else None
     log = fit_pirnet(net, ck.scaling, train, val, cfg, pitch_m=prep.ds.array.pitch_m,
                      rotations=prep.ds.array.rotations, progress=progress)
-    return Finetuned(net, ck, log, cfg, sub, time.perf_counter() - t0)
+    alpha = 1.0
+    if val is not None and len(val):  # shrinkage: ΔB scaled by the α that fits the validation best
+        alpha = shrink_factor(*validation_output(net, val))
+        shrink_head(net, alpha)
+    return Finetuned(net, ck, log, cfg, sub, time.perf_counter() - t0, shrink=alpha)
 
 
 def pirnet_model(net, ck: Checkpoint, prep: Prepared, dtype=torch.float64) -> PIRNetModel:
@@ -367,7 +380,8 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
                            "shared_prior": ck.meta.get("shared_prior")},
             "data_sha256": data_sha256, "data_path": data_path, **(inputs or {}), "subset": ft.subset.to_dict(),
             "train_config": ft.train_config.to_dict(), "train_log": ft.log.to_dict(),
-            "seconds": ft.seconds, "evaluation": ft.evaluation}
+            "seconds": ft.seconds, "evaluation": ft.evaluation, "shrink": ft.shrink,
+            "gain_over_base": ft.gain_over_base}
     with atomic_path(out) as tmp:
         save_checkpoint(tmp, ft.net, kind="pirnet", net_config=ck.net_config, scaling=ck.scaling,
                         array=prep.ds.array, magnet=prep.ds.magnet, meta=meta)
@@ -450,14 +464,50 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
                        max_survey_move_m)
 
 
+def held_out_configs(prep: Prepared, sub: Subset) -> tuple[np.ndarray, str]:
+    """The configurations to judge a fine-tuning on, and what they are: those of the run the
+    subset did not select; else (a subset of every configuration) its validation ones."""
+    seen = set(sub.train) | set(sub.val)
+    rest = np.array([c for c in range(prep.n_configs) if c not in seen], dtype=int)
+    if rest.size:
+        return rest, "held-out configurations"
+    return np.asarray(sub.val, int), "validation configurations (early stopping and the shrinkage saw them)"
+
+
+def judge(ft: Finetuned, prep: Prepared, base_label: str, *, keep_if_no_gain: bool = False) -> dict | None:
+    """Compare ``ft``'s network with its base on the configurations it never saw
+    (:func:`held_out_configs`, :func:`calib.learning.gain.compare_to_base`); without a gain the
+    network is reset to its base (ΔB ≡ 0) unless ``keep_if_no_gain``. The record (also in
+    ``ft.gain_over_base``) says what was written."""
+    configs, what = held_out_configs(prep, ft.subset)
+    if configs.size == 0:
+        ft.gain_over_base = None
+        return None
+    model = pirnet_model(ft.net, ft.checkpoint, prep, torch.float32)
+    g = compare_to_base(errors_per_config(model, prep, configs), measured_on=what, base_label=base_label)
+    g["shrink"] = ft.shrink
+    if g["improves"] or keep_if_no_gain:
+        g["written"] = "the fine-tuned network"
+    else:
+        shrink_head(ft.net, 0.0)
+        g["written"] = "its base (the correction set to zero: no gain was shown)"
+    ft.gain_over_base = g
+    return g
+
+
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
-                 progress=None, status=None) -> Finetuned:
-    """Fine-tune ``job``, score it (``evaluate``: PIRNet-in-the-Loop and the base alone on
-    the validation configurations, in ``evaluation["validation"]`` and
-    ``evaluation["base_validation"]``) and write the checkpoint, its log and loss curve.
-    ``status(text)`` says what runs after the training."""
+                 progress=None, status=None, keep_if_no_gain: bool = False) -> Finetuned:
+    """Fine-tune ``job``, judge it against its base on what it never saw (``evaluate``:
+    :func:`judge`, which resets a network that shows no gain unless ``keep_if_no_gain``; and
+    PIRNet-in-the-Loop and the base alone on the validation configurations, in
+    ``evaluation["validation"]`` and ``evaluation["base_validation"]``) and write the
+    checkpoint, its log and loss curve. ``status(text)`` says what runs after the training."""
     ck, prep, sub = job.checkpoint, job.prep, job.subset
     ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m)
+    if evaluate:
+        if status:
+            status("comparing with the base on what training never saw…")
+        judge(ft, prep, prep.base_name, keep_if_no_gain=keep_if_no_gain)
     if evaluate and sub.val:
         if status:
             status("scoring on the validation configurations…")

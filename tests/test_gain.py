@@ -1,0 +1,118 @@
+"""A fine-tuned PIRNet judged against its base: the paired test, the shrinkage, and the
+checkpoint that is its base exactly when it shows no gain."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from calib.cli import app
+from calib.config.bench import load_bench
+from calib.config.plan import Plan, grid_plan_poses
+from calib.learning.gain import (P_GAIN, paired_gain, shrink_factor, shrink_head, significant,
+                                 verdict_line)
+from calib.sim.simulate import simulate_dataset
+from pirnet.network import NetConfig, PIRNet
+from pirnet.pirnet_model import Checkpoint, load_checkpoint, save_checkpoint
+from pirnet.training import Scaling
+
+runner = CliRunner()
+
+
+def test_the_paired_test_sees_a_real_gain_and_no_gain_in_noise():
+    r = np.random.default_rng(1)
+    base = 1.0 + r.random(80)
+    better = paired_gain(base, 0.7 * base + 0.02 * r.normal(size=80))
+    assert significant(better) and better["gain"] == pytest.approx(0.3, abs=0.03)
+    assert better["ci95"][0] > 0.2 and better["ci95"][1] < 0.4 and better["p"] < 1e-6
+    same = paired_gain(base, base + 0.05 * r.normal(size=80))
+    assert not significant(same) and same["ci95"][0] < 0 < same["ci95"][1]
+    worse = paired_gain(base, 1.2 * base)
+    assert not significant(worse) and worse["gain"] == pytest.approx(-0.2) and worse["p"] > 0.99
+    identical = paired_gain(base, base)
+    assert not significant(identical) and identical["p"] == 1.0
+    # few configurations: a 10 % gain in 5 of them is not shown at p < 0.01
+    assert not significant(paired_gain(base[:5], 0.9 * base[:5]))
+    assert P_GAIN == 0.01
+
+
+def test_shrinkage_scales_the_correction_and_zero_is_the_base():
+    torch.manual_seed(0)
+    net = PIRNet(NetConfig(channels=8, stem_channels=4, blocks=1, mlp_hidden=8, kernel_channels=False,
+                           zero_head=False)).double()
+    b, pose = torch.randn(6, 3, 5, 5, dtype=torch.float64), torch.randn(6, 6, dtype=torch.float64)
+    y = net(b, pose).detach()
+    assert shrink_factor(y, 0.5 * y) == pytest.approx(0.5)
+    assert shrink_factor(y, -y) == 0.0 and shrink_factor(y, 3 * y) == 1.0  # clipped to [0, 1]
+    assert shrink_factor(torch.zeros_like(y), y) == 1.0  # nothing predicted: nothing to shrink
+    shrink_head(net, 0.25)
+    torch.testing.assert_close(net(b, pose), 0.25 * y)
+    shrink_head(net, 0.0)
+    assert torch.count_nonzero(net(b, pose)) == 0
+
+
+def test_verdict_line_says_which_base_and_by_how_much():
+    g = {"base": "the diagnosed physics", "n_configs": 50, "measured_on": "held-out configurations",
+         "improves": True, "position": {"base_mean": 2e-4, "model_mean": 1e-4, "gain": 0.5, "ci95": [0.4, 0.6],
+                                        "p": 1e-8}}
+    assert verdict_line(g).startswith("PIRNet improves on the diagnosed physics by 50 %")
+    g.update(improves=False)
+    g["position"].update(gain=0.02, ci95=[-0.05, 0.08], p=0.3)
+    line = verdict_line(g)
+    assert line.startswith("PIRNet does not improve on its base here") and "the diagnosed physics is the model to use" in line
+
+
+@pytest.fixture(scope="module")
+def ideal_run(tmp_path_factory):
+    """An ideal bench (noise and the ADC only): the point dipole is the truth, nothing to learn."""
+    d = tmp_path_factory.mktemp("gain")
+    cfg = load_bench()
+    poses = grid_plan_poses((-0.06, 0.06, 4), (-0.06, 0.06, 3), (0.07, 0.12, 2), 1, (30, 150), 5)
+    path = d / "ideal.h5"
+    from calib.sim.plant import EffectConfig
+    from calib.sim.effects import FLOOR
+    from dataclasses import replace
+
+    cfg = replace(cfg, sim=replace(cfg.sim, effects=EffectConfig(set(FLOOR), {})))
+    simulate_dataset(str(path), cfg, Plan("ideal-24", poses, samples_per_config=6, background_samples=6), seed=3)
+    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
+    torch.manual_seed(0)
+    pre = d / "pre.pt"
+    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=cfg.array,
+                    magnet=cfg.magnet)
+    return d, path, pre
+
+
+def test_a_finetuning_that_shows_no_gain_writes_its_base_and_says_so(ideal_run, tmp_path):
+    """On an ideal bench the fine-tuned network can only fit noise: on the held-out
+    configurations it is no better than the dipole, so the checkpoint written is the dipole
+    (ΔB ≡ 0), the record and the log say so, and --keep-if-no-gain keeps the weights."""
+    d, data, pre = ideal_run
+    out = tmp_path / "m.pt"
+    r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "0.5", "--out", str(out),
+                            "--epochs", "40", "--lambda-pdiv", "0", "--max-time", "600"])
+    assert r.exit_code == 0, r.output
+    assert "PIRNet does not improve on its base here" in r.output and "the point dipole is the model to use" in r.output
+    ck = load_checkpoint(out)
+    g = ck.meta["gain_over_base"]
+    assert g["schema"] == "pirnet-gain-over-base/1" and not g["improves"] and g["base"] == "the point dipole"
+    assert g["measured_on"] == "held-out configurations" and g["n_configs"] == 12  # 24 − 12 selected
+    assert g["written"].startswith("its base") and g["position"]["p"] >= P_GAIN
+    assert torch.count_nonzero(ck.net.head.weight) == 0 and torch.count_nonzero(ck.net.head.bias) == 0
+    log = json.loads(out.with_suffix(".log.json").read_text())
+    assert log["gain_over_base"] == g
+    kept = tmp_path / "kept.pt"
+    r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "0.5", "--out", str(kept),
+                            "--epochs", "40", "--lambda-pdiv", "0", "--max-time", "600", "--keep-if-no-gain"])
+    assert r.exit_code == 0, r.output
+    kg = load_checkpoint(kept)
+    assert kg.meta["gain_over_base"]["written"] == "the fine-tuned network"
+    assert kg.meta["gain_over_base"]["position"] == g["position"]  # the same training, the same judgement
+    assert torch.count_nonzero(kg.net.head.weight) > 0
+    # a subset of every configuration: judged on its validation ones, and the record says so
+    r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "1", "--out",
+                            str(tmp_path / "all.pt"), "--epochs", "5", "--max-time", "600"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "all.pt").meta["gain_over_base"]["measured_on"].startswith("validation")
