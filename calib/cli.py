@@ -777,7 +777,7 @@ def benchmark_paradigms(
 def lut_cmd(
     model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (calib finetune); its base is the physics it was fine-tuned on, else the point dipole.")] = None,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: alone, the table of the diagnosed physics itself; with --model, it must be the physics the model was fine-tuned on.")] = None,
-    grid: Annotated[Path, typer.Option(help="Grid file (procedures/lut/*.toml).")] = Path("procedures/lut/paper.toml"),
+    grid: Annotated[Path, typer.Option(help="Grid file (procedures/lut/*.toml), or auto[:STEP_MM[,STEP_DEG]]: the model's workspace at 10 mm and 10° (or the steps given; docs/lut.md).")] = Path("procedures/lut/paper.toml"),
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Table to write (HDF5, pirnet-lut/1); default luts/<model or physics file name>.h5. An unfinished build stays as <out>.partial.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue <out>.partial: compute only the shards it lacks.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing table (or start a partial one again).")] = False,
@@ -860,7 +860,8 @@ def _train_progress(bar: Progress, task, what: str):
 def pretrain(
     out_path: Annotated[Path, typer.Option("--out", help="Checkpoint to write (.pt).")] = Path("models/pretrained.pt"),
     bench: Annotated[Optional[Path], typer.Option(help="Bench config whose array, magnet and noise the corpus is for (default: the simulated bench).")] = None,
-    like: Annotated[Optional[Path], typer.Option(help="Take the array, the magnet and the measured noise from this dataset instead.")] = None,
+    like: Annotated[Optional[list[Path]], typer.Option(help="Take the array, the magnet, the measured noise and the workspace (the poses' range with a margin) from this dataset instead; repeat it for several runs of one bench.")] = None,
+    workspace: Annotated[Optional[Path], typer.Option(help="Workspace file (procedures/workspaces/*.toml): the box of magnet positions the corpus covers and the network is scaled for (default: --like's data, else the paper's box).")] = None,
     corpus: Annotated[str, typer.Option(help="'plain' (dipole + noise of one reading, the paper's), 'randomized' (random plant truths), 'inventory' (random plant truths × random magnets with their finite-size fields: one shared prior for every magnet of the array, docs/pirnet.md) or 'inventory-plain' (those magnets, noise only).")] = "plain",
     magnets: Annotated[int, typer.Option(min=1, max=100000, help="With an inventory corpus: how many magnets to draw from the range.")] = 72,
     max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default: none, the epochs decide).")] = None,
@@ -889,12 +890,22 @@ def pretrain(
         raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     if epochs is not None and epochs < 1:
         raise UserError("--epochs must be at least 1")
+    ws = None
+    if workspace is not None:
+        from calib.config.workspace import load_workspace
+
+        ws = load_workspace(workspace)
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     torch.set_num_threads(max(1, threads))
-    src = source_from_dataset(like) if like is not None else source_from_bench(bench or DEFAULT_BENCH)
+    src = source_from_dataset(*like) if like else source_from_bench(bench or DEFAULT_BENCH)
+    if ws is not None:
+        src = replace(src, workspace=ws)
     n_ep = epochs if epochs is not None else PRETRAIN_DEFAULTS.epochs
-    console.print(f"pretraining PIRNet ({variant}) on the {corpus} corpus for {src.name}: "
-                  f"σ {src.noise_T * 1e6:.3f} µT per reading, {n_ep} epoch(s)", highlight=False)
+    noise = f"σ {src.noise_T * 1e6:.3f} µT per reading" + (
+        " (assumed: nothing measured or declared it)" if src.noise_assumed else "")
+    console.print(f"pretraining PIRNet ({variant}) on the {corpus} corpus for {src.name}: {noise}, "
+                  f"{n_ep} epoch(s); workspace {src.workspace.describe()} (from {src.workspace.source})",
+                  highlight=False, soft_wrap=True)
     with _training_bar() as bar:
         task = bar.add_task("building the corpus", total=n_ep)
         pre = run(src, corpus=corpus, variant=variant, epochs=n_ep, seed=seed, corpus_size=corpus_size,
@@ -950,7 +961,7 @@ def finetune(
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the minibatch order.")] = 0,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
-    lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml) from the new checkpoint, as calib lut does.")] = None,
+    lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml, or auto[:STEP_MM[,STEP_DEG]] over the model's workspace) from the new checkpoint, as calib lut does.")] = None,
     lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
     max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint (its log and plot with it) and --lut-out table.")] = False,
@@ -976,14 +987,14 @@ def finetune(
         raise UserError("--lut-out needs --lut-grid")
     if lut_grid is not None:  # the table's inputs and output are checked before the training
         from calib.data.files import check_output
-        from calib.learning.lut import load_grid
+        from calib.learning.lut import is_auto_grid, load_grid, parse_auto_grid
 
-        load_grid(lut_grid)
+        parse_auto_grid(lut_grid) if is_auto_grid(lut_grid) else load_grid(lut_grid)
         lut_out = lut_out or Path("luts") / f"{job.out.stem}.h5"
         if lut_out.parent.is_dir():
             check_output(lut_out, overwrite=overwrite, option="--lut-out")
     for note in job.prep.notes:
-        console.print(f"note: {note}", highlight=False)
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
     prior = job.checkpoint.meta.get("shared_prior")
     if prior:
         console.print(f"note: {pretrained} is a shared prior ({prior.get('covers', 'a range of magnets')}); the "

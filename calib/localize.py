@@ -41,6 +41,7 @@ import numpy as np
 from pirnet import lm
 from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
+from pirnet.workspace import outside_note
 
 from calib.data.dataset import Dataset
 from calib.data.files import atomic_path, sha256_file
@@ -55,13 +56,15 @@ NEEDS = {"physics": "--physics", "loop": "--model", "lut": "--lut", "resnet": "-
 
 
 #: the quality verdict of a localized frame: bits of the reasons it cannot be trusted
-QUALITY = {"no_signal": 1, "poor_fit": 2, "not_converged": 4, "far": 8, "outside_table": 16}
+QUALITY = {"no_signal": 1, "poor_fit": 2, "not_converged": 4, "far": 8, "outside_table": 16,
+           "outside_workspace": 32}
 QUALITY_MEANING = {
     "no_signal": "the readings carry no magnet: their RMS is under {snr:g}× the noise",
     "poor_fit": "the model leaves over {fit:.0%} of the field unexplained",
     "not_converged": "LM did not converge",
     "far": "the estimate is over {far:g} m from the array",
     "outside_table": "outside the lookup table's grid (the LM's pose, uncorrected)",
+    "outside_workspace": "outside the workspace the model was made for (its correction extrapolates)",
 }
 MIN_SNR = 5.0  # signal RMS over noise RMS under which a frame has no magnet in it
 MAX_UNEXPLAINED = 0.05  # share of the field energy a trusted fit may leave (docs/solver.md)
@@ -69,7 +72,8 @@ MAX_DISTANCE_M = 0.5  # from the array's centre
 UNTRUSTED_RUN = 0.5  # a run with more flagged frames than this exits 1
 
 
-def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: np.ndarray) -> np.ndarray:
+def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: np.ndarray,
+            workspace=None) -> np.ndarray:
     """The reasons (bit mask, :data:`QUALITY`) each frame cannot be trusted; 0 for a good one.
 
     ``no_signal``: the RMS of the valid readings is under :data:`MIN_SNR` times their noise
@@ -77,7 +81,8 @@ def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: 
     :data:`MAX_UNEXPLAINED` of the field's energy unexplained (the same share the LM's
     acceptance rule takes as a wrong basin); ``not_converged``; ``far``: more than
     :data:`MAX_DISTANCE_M` from the array's centre; ``outside_table``: a LUT query outside
-    its grid."""
+    its grid; ``outside_workspace``: the estimate outside ``workspace`` (a learned model's,
+    :class:`pirnet.workspace.Workspace`)."""
     P = pose.shape[0]
     v = fr.valid
     n = np.maximum(v.sum(axis=(1, 2)), 1)
@@ -94,6 +99,8 @@ def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: 
         reasons[~res.converged] |= QUALITY["not_converged"]
     reasons[~(np.linalg.norm(pose[:, :3] - center, axis=1) <= MAX_DISTANCE_M)] |= QUALITY["far"]
     reasons[np.asarray(table_flags, dtype=bool)] |= QUALITY["outside_table"]
+    if workspace is not None:
+        reasons[~workspace.contains(pose)] |= QUALITY["outside_workspace"]
     return reasons
 
 
@@ -118,6 +125,7 @@ class Method:
     notes: list[str] = field(default_factory=list)
     files: dict = field(default_factory=dict)  # what it was built from: {role: path}
     inverse: bool = False  # lut: the inverse lookup (fixed point p ← p_LM + Δ(p)), not the direct
+    workspace: object | None = None  # loop, resnet: where the model was made for (pirnet.workspace)
 
     def solve(self, B, noise_T, valid, options: lm.LMOptions, x0=None) -> tuple[np.ndarray, lm.LMResult | None, np.ndarray]:
         """Poses (P, 6), the LM result (None for the ResNet) and a per-frame flag of frames
@@ -186,6 +194,9 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
         # a float32 network: several times faster, ΔB rounded to ~1e-7
         m.model = PIRNetModel.from_checkpoint(ck, ds.array, ds.magnet, dtype=torch.float32, **survey)
         m.registration = checkpoint_physics(ck, ds.array, ds.magnet)
+        m.workspace = ck.workspace
+        outside = outside_note(ck.workspace, ds.pose, f"--model {model}", ds.path or "the dataset")
+        m.notes += [outside + " (frames estimated outside it are flagged outside_workspace)"] if outside else []
         m.label = "PIRNet-in-the-Loop" + (" on the diagnosed physics" if m.registration is not None else "")
         m.files["model"] = os.fspath(model)
     elif name == "lut":
@@ -346,7 +357,7 @@ def localize(
     threads = _torch_threads()
     pose, res, flags = method.solve(fr.B, fr.noise_T, fr.valid, options)
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
-    reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0))
+    reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0), method.workspace)
     lat = latencies(method, fr, options, latency_frames)
     digest = sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None
     return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files), digest)

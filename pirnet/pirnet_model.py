@@ -45,6 +45,7 @@ from .geometry import MagnetSpec, SensorArray
 from .network import NetConfig, PIRNet, ResBlock, build, require_grid
 from .pose import tangent_basis
 from .survey import SurveyMismatch, compare_surveys, survey_change
+from .workspace import Workspace
 from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
 
 FORMAT = "pirnet-checkpoint/1"
@@ -112,6 +113,13 @@ class Checkpoint:
     @property
     def variant(self) -> str:
         return self.net_config.variant
+
+    @property
+    def workspace(self) -> Workspace:
+        """Where the model was made for (``meta["workspace"]``; a checkpoint that records none:
+        the box of its input scaling)."""
+        d = self.meta.get("workspace")
+        return Workspace.from_dict(d) if d else Workspace.from_scaling(self.scaling)
 
     @property
     def shared_prior(self) -> MagnetRange | None:

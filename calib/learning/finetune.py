@@ -48,6 +48,7 @@ from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.network import NetConfig, ResNetBaseline, require_grid
 from pirnet.pirnet_model import (Checkpoint, CheckpointError, PIRNetModel, check_compatible, load_checkpoint,
                                  save_checkpoint)
+from pirnet.workspace import outside_note
 from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet,
                              fit_resnet, kernel_fields, pose_set, predict_pose)
 
@@ -374,6 +375,7 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
     ``physics_…``, ``subset_…`` when those were used)."""
     ck = ft.checkpoint
     meta = {"stage": "finetuned", "variant": ck.variant, "array_id": prep.ds.attrs.get("array_id") or None,
+            "workspace": ck.workspace.to_dict(),
             "physics": None if prep.physics is None else prep.physics.to_json(),
             "pretrained": {"path": ck.path, "corpus": ck.meta.get("corpus"),
                            "data_sha256": ck.meta.get("data_sha256"),
@@ -456,6 +458,9 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, frac
         saw_val = fitted_on_file(physics, data) and (fitted is None or bool(set(fitted) & set(sub.val)))
     prep = prepare(ds, phys)
     prep.notes[:0] = notes + (transfer.notes if physics is not None else [])
+    outside = outside_note(ck.workspace, ds.pose, str(pretrained), str(data))
+    if outside:
+        prep.notes.append(outside + "; calib pretrain --like DATASET makes a prior for the data's workspace")
     made = not out.parent.is_dir()
     out.parent.mkdir(parents=True, exist_ok=True)
     inputs = input_files(data=data, pretrained=pretrained, physics=physics, subset=subset)

@@ -46,6 +46,8 @@ from calib.data.frames import SATURATION_MARGIN
 
 PAPER_GRID = PROCEDURES_DIR / "lut" / "paper.toml"
 COARSE_GRID = PROCEDURES_DIR / "lut" / "coarse.toml"
+#: ``--grid auto[:STEP_MM[,STEP_DEG]]``: a grid over the model's workspace (docs/lut.md)
+AUTO_GRID, AUTO_STEP_MM, AUTO_STEP_DEG = "auto", 10.0, 10.0
 RAY_HINT = "pip install -e '.[cluster]'"
 
 Progress = Callable[[int, int], None]  # (entries done, entries in the table)
@@ -59,6 +61,42 @@ class LUTError(Exception):
 # grid files
 
 _GRID_KEYS = {"name", "description", "x_m", "y_m", "z_m", "polar_deg", "azimuth_deg"}
+
+
+def is_auto_grid(grid) -> bool:
+    """``grid`` names the automatic grid (``auto`` or ``auto:STEP_MM[,STEP_DEG]``), not a file."""
+    return isinstance(grid, (str, os.PathLike)) and os.fspath(grid).split(":")[0] == AUTO_GRID \
+        and not os.path.exists(os.fspath(grid))
+
+
+def parse_auto_grid(spec: str | os.PathLike) -> tuple[float, float]:
+    """``auto[:STEP_MM[,STEP_DEG]]`` → (position step m, angle step rad); ProcedureError (one
+    line naming --grid) for anything else."""
+    text = os.fspath(spec)
+    head, _, rest = text.partition(":")
+    parts = [p for p in rest.split(",")] if rest else []
+    try:
+        mm = float(parts[0]) if parts else AUTO_STEP_MM
+        deg = float(parts[1]) if len(parts) > 1 else AUTO_STEP_DEG
+        if head != AUTO_GRID or len(parts) > 2 or not (0.5 <= mm <= 100.0 and 1.0 <= deg <= 90.0):
+            raise ValueError
+    except ValueError:
+        raise ProcedureError(f"--grid {text}: expected a grid file or auto[:STEP_MM[,STEP_DEG]] with a step of "
+                             "0.5–100 mm and 1–90°") from None
+    return mm * 1e-3, math.radians(deg)
+
+
+def grid_for_workspace(ws, step_m: float, step_rad: float, name: str = "auto") -> LUTGrid:
+    """The model's workspace (:class:`pirnet.workspace.Workspace`) at positions no further
+    apart than ``step_m`` (both ends included) and axes at ``step_rad`` in polar angle (both
+    poles) and azimuth (periodic)."""
+    def span(lo, hi):
+        return Axis.count(lo, hi, max(2, int(math.ceil((hi - lo) / step_m - 1e-9)) + 1))
+
+    n_pol = max(2, int(round(math.pi / step_rad)) + 1)
+    n_az = max(2, int(round(2 * math.pi / step_rad)))
+    return LUTGrid(span(*ws.x_m), span(*ws.y_m), span(*ws.z_m), Axis.count(0.0, math.pi, n_pol),
+                   Axis.count(0.0, 2 * math.pi * (n_az - 1) / n_az, n_az, periodic_turn=True), name=name)
 
 
 def load_grid(path: str | os.PathLike) -> LUTGrid:
@@ -174,6 +212,7 @@ class Source:
     # stored in the table so that a query's poses are scored as the model was fitted
     registration: dict | None = None
     array_id: str = ""  # the array the model was fitted on, when its data named one
+    workspace: Any = None  # pirnet.workspace.Workspace of a checkpoint (None: a physics has none)
 
     @property
     def base_label(self) -> str:
@@ -261,7 +300,8 @@ def resolve_source(model=None, physics=None, *, dtype: str = "float32") -> Sourc
     pm = PIRNetModel.from_checkpoint(ck, **kw)
     return Source(pm, model_spec(pm), "pirnet", ck.array, ck.magnet, model_path=str(model),
                   model_sha256=sha256_file(model), physics_path=ph_path, physics_sha256=ph_sha, notes=notes,
-                  registration=ck.meta.get("physics") or None, array_id=ck.meta.get("array_id") or "")
+                  registration=ck.meta.get("physics") or None, array_id=ck.meta.get("array_id") or "",
+                  workspace=ck.workspace)
 
 
 # --------------------------------------------------------------------------------------
@@ -467,9 +507,18 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
         check_output(out, overwrite=overwrite, option="--out")
     if ray is not None:
         import_ray()
-    g = grid if isinstance(grid, LUTGrid) else load_grid(grid)
-    grid_file = "" if isinstance(grid, LUTGrid) else str(grid)
+    auto = is_auto_grid(grid)
+    if auto:
+        steps = parse_auto_grid(grid)
+    g = grid if isinstance(grid, LUTGrid) or auto else load_grid(grid)
     src = resolve_source(model, physics)
+    if auto:
+        if src.workspace is None:
+            raise LUTError(f"--grid {grid}: the grid comes from a model's workspace; a physics alone records none "
+                           "(give --model, or a grid file)")
+        g = grid_for_workspace(src.workspace, *steps, name=os.fspath(grid))
+    grid_file = "" if isinstance(grid, LUTGrid) else (
+        f"{os.fspath(grid)} (the model's workspace: {src.workspace.describe()})" if auto else str(grid))
     fs = src.array.full_scale_T
     clip_T = SATURATION_MARGIN * fs if clip and fs else None
     batch = DEFAULT_BATCH if batch is None else max(1, int(batch))

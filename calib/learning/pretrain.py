@@ -64,12 +64,15 @@ from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet, require_grid
 from pirnet.pirnet_model import magnet_to_dict, save_checkpoint
 from pirnet.training import MagnetRange, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
+from pirnet.workspace import Workspace
 
 from calib.data.files import atomic_path, sha256_file
 from calib.sim.plant import EFFECTS, EffectConfig, Plant
 from calib.config.plan import fibonacci_directions
 
-CORPUS_GRID = {"n_xy": 9, "n_z": 5, "n_axes": 144, "x_m": (-0.08, 0.08), "z_m": (0.06, 0.14)}
+#: the corpus grid's counts; its box is the source's workspace (the paper's by default)
+CORPUS_COUNTS = {"n_xy": 9, "n_z": 5, "n_axes": 144}
+CORPUS_GRID = dict(CORPUS_COUNTS, x_m=Workspace().x_m, z_m=Workspace().z_m)  # the paper's
 RANDOMIZED_EFFECTS = ("sensor_gain", "sensor_misalignment", "sensor_position", "array_pose",
                       "moment_scale", "magnetization_tilt", "magnet_offset")
 SIZE_FACTOR = (0.25, 1.75)
@@ -89,6 +92,8 @@ class Source:
     effects: EffectConfig = field(default_factory=EffectConfig)
     name: str = ""
     sha256: str | None = None  # of the bench config or dataset file it came from
+    workspace: Workspace = field(default_factory=Workspace)  # the corpus' box and the scaling's
+    noise_assumed: bool = False  # ``noise_T`` is a default, neither measured nor declared
 
 
 def reading_sigma(effects: EffectConfig, lsb_T: float | None) -> float:
@@ -104,27 +109,42 @@ def source_from_bench(path) -> Source:
     cfg = load_bench(path)
     effects = cfg.sim.effects if cfg.sim is not None else EffectConfig()
     noise = reading_sigma(effects, cfg.array.lsb_T)
-    if noise == 0.0:
+    assumed = noise == 0.0
+    if assumed:
         noise = EFFECTS["sensor_noise"]["sigma_T"]
-    return Source(cfg.array, cfg.magnet, noise, effects, f"bench {cfg.name} ({path})", sha256_file(path))
+    return Source(cfg.array, cfg.magnet, noise, effects, f"bench {cfg.name} ({path})", sha256_file(path),
+                  noise_assumed=assumed)
 
 
-def source_from_dataset(path) -> Source:
+def source_from_dataset(*paths) -> Source:
+    """The array, magnet, noise and workspace of one or several runs of one bench: the array
+    (its survey) and magnet of the first; the σ of one reading pooled over every run that has
+    bursts to measure it from (else the sensor's nominal σ, *assumed*); the workspace the box
+    of every run's poses with a margin (:meth:`Workspace.from_poses`)."""
     from calib.data.dataset import read_dataset
     from calib.data.frames import prepare_readings
 
-    ds = read_dataset(str(path))
-    sig = prepare_readings(ds).sigma_T  # σ of one reading, as every command measures it
-    noise = float(np.sqrt(np.mean(sig ** 2))) if sig is not None else EFFECTS["sensor_noise"]["sigma_T"]
-    return Source(ds.array, ds.magnet, noise, EffectConfig(), f"like dataset {path}", sha256_file(path))
+    if not paths:
+        raise ValueError("source_from_dataset needs at least one dataset")
+    dss = [read_dataset(str(p)) for p in paths]
+    sig = [s for s in (prepare_readings(ds).sigma_T for ds in dss) if s is not None]
+    measured = bool(sig)
+    noise = (float(np.sqrt(np.mean(np.concatenate([np.ravel(s) for s in sig]) ** 2))) if measured
+             else EFFECTS["sensor_noise"]["sigma_T"])
+    names = ", ".join(str(p) for p in paths)
+    ws = Workspace.from_poses(np.concatenate([ds.pose for ds in dss]), source=f"the poses of {names}")
+    sha = sha256_file(paths[0]) if len(paths) == 1 else None
+    return Source(dss[0].array, dss[0].magnet, noise, EffectConfig(), f"like dataset {names}", sha, ws, not measured)
 
 
 def corpus_poses(n_xy: int = 9, n_z: int = 5, n_axes: int = 144, x_m=(-0.08, 0.08),
-                 z_m=(0.06, 0.14)) -> np.ndarray:
-    """(n_xy² · n_z · n_axes, 6) poses: every grid position with every axis."""
+                 z_m=(0.06, 0.14), y_m=None) -> np.ndarray:
+    """(n_xy² · n_z · n_axes, 6) poses: every grid position with every axis (``y_m``
+    default: ``x_m``)."""
     xs = np.linspace(*x_m, n_xy)
+    ys = np.linspace(*(x_m if y_m is None else y_m), n_xy)
     zs = np.linspace(*z_m, n_z)
-    gx, gy, gz = np.meshgrid(xs, xs, zs, indexing="ij")
+    gx, gy, gz = np.meshgrid(xs, ys, zs, indexing="ij")
     pos = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
     axes = fibonacci_directions(n_axes)
     P = np.repeat(pos, n_axes, axis=0)
@@ -229,14 +249,16 @@ def make_corpus(source: Source, kind: str = "plain", *, seed: int = 0, size: int
         if why:
             raise ValueError(f"magnet {magnet_label(m)} is outside the prior's range ({'; '.join(why)})")
     rng = np.random.default_rng([seed, 11])
-    poses = corpus_poses(**CORPUS_GRID)
+    ws = source.workspace
+    grid = dict(CORPUS_COUNTS, x_m=ws.x_m, y_m=ws.y_m, z_m=ws.z_m)
+    poses = corpus_poses(**grid)
     n_full = poses.shape[0]
     if size is not None and size < n_full:
         poses = poses[np.sort(rng.choice(n_full, size=size, replace=False))]
     M = poses.shape[0]
-    info = {"kind": kind, "grid": dict(CORPUS_GRID, n_full=n_full), "n_samples": int(M),
-            "noise_T": source.noise_T, "seed": seed, "source": source.name,
-            "source_sha256": source.sha256}
+    info = {"kind": kind, "grid": dict(grid, n_full=n_full), "n_samples": int(M),
+            "noise_T": source.noise_T, "noise_assumed": source.noise_assumed, "seed": seed,
+            "source": source.name, "source_sha256": source.sha256, "workspace": ws.to_dict()}
     if kind == "plain":
         B_sim = dipole_sim(source.array, source.magnet, poses)
         B_real = B_sim + rng.normal(scale=source.noise_T, size=B_sim.shape)
@@ -284,12 +306,10 @@ def make_corpus(source: Source, kind: str = "plain", *, seed: int = 0, size: int
 
 
 def default_scaling(source: Source) -> Scaling:
-    lo, hi = CORPUS_GRID["x_m"]
-    zlo, zhi = CORPUS_GRID["z_m"]
-    return Scaling(grid_shape=require_grid(source.array),
-                   pos_center_m=(0.0, 0.0, (zlo + zhi) / 2),
-                   pos_half_range_m=((hi - lo) / 2, (hi - lo) / 2, (zhi - zlo) / 2),
-                   noise_T=float(source.noise_T))
+    """The network's scaling for ``source``: positions mapped from its workspace to [−1, 1]."""
+    ws = source.workspace
+    return Scaling(grid_shape=require_grid(source.array), pos_center_m=ws.center_m,
+                   pos_half_range_m=ws.half_range_m, noise_T=float(source.noise_T))
 
 
 PRETRAIN_DEFAULTS = TrainConfig(epochs=6, batch_size=512, lr=2e-3, lambda_pdiv=0.1, patience=3,
@@ -362,6 +382,7 @@ def pretrain(source: Source, *, corpus: str = "plain", variant: str = "full", ep
 def save_pretrained(out, source: Source, pre: Pretrained) -> str:
     """Write the checkpoint atomically (its folder is made if needed); returns its path."""
     meta = {"stage": "pretrained", "variant": pre.net_config.variant, "corpus": pre.corpus_info,
+            "workspace": source.workspace.to_dict(),
             "train_config": pre.train_config.to_dict(), "train_log": pre.log.to_dict(),
             "seconds": pre.seconds, "data_sha256": source.sha256}
     out = os.fspath(out)
