@@ -947,11 +947,11 @@ def select_cmd(
 @app.command()
 @_user_errors
 def finetune(
-    dataset: Annotated[Optional[Path], typer.Argument(metavar="DATASET", help="Dataset of the bench to adapt to (pirnet-calib/1).")] = None,
+    datasets: Annotated[Optional[list[Path]], typer.Argument(metavar="DATASET...", help="Dataset(s) of the bench to adapt to (pirnet-calib/1): one run, or several runs of one bench (each on its own survey; judged by leaving whole runs out).")] = None,
     pretrained: Annotated[Path, typer.Option(help="Pretrained checkpoint (calib pretrain; its default --out).")] = Path("models/pretrained.pt"),
     data: Annotated[Optional[Path], typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
-    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0).")] = None,
-    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select.")] = None,
+    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0); of each run when several (default there: all of them).")] = None,
+    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select (one run).")] = None,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Checkpoint to write (default models/<magnet id>.pt); the log (.log.json) and loss curve (.png) go beside it.")] = None,
     epochs: Annotated[Optional[int], typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
     max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
@@ -973,13 +973,21 @@ def finetune(
 
     from calib.learning.finetune import FINETUNE_DEFAULTS, finetune_job, run_finetune
 
-    data = _the_dataset(dataset, data, "finetune")
-    if (fraction is None) == (subset is None):
-        raise UserError("give exactly one of --fraction or --subset")
+    if datasets and len(datasets) > 1:
+        if data is not None:
+            raise UserError("give the datasets as DATASET..., without --data")
+        runs = list(datasets)
+        if subset is not None:
+            raise UserError("--subset is for one run; with several runs give --fraction (of each run) or nothing")
+    else:
+        runs = [_the_dataset(datasets[0] if datasets else None, data, "finetune")]
+        if (fraction is None) == (subset is None):
+            raise UserError("give exactly one of --fraction or --subset")
+    data = runs[0]
     torch.set_num_threads(max(1, threads))
     cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
-    job = finetune_job(pretrained, data, fraction=fraction, subset=subset, out=out_path, physics=physics,
+    job = finetune_job(pretrained, runs, fraction=fraction, subset=subset, out=out_path, physics=physics,
                        overwrite=overwrite, max_survey_move_m=_mm(max_survey_move_mm))
     if job.made_folder:
         console.print(f"note: made the folder {job.out.parent}", highlight=False)
@@ -993,14 +1001,17 @@ def finetune(
         lut_out = lut_out or Path("luts") / f"{job.out.stem}.h5"
         if lut_out.parent.is_dir():
             check_output(lut_out, overwrite=overwrite, option="--lut-out")
-    for note in job.prep.notes:
+    for note in [n for r in job.runs for n in r.prep.notes]:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
     prior = job.checkpoint.meta.get("shared_prior")
     if prior:
         console.print(f"note: {pretrained} is a shared prior ({prior.get('covers', 'a range of magnets')}); the "
                       f"fine-tuned checkpoint belongs to {data}'s magnet only", highlight=False)
-    console.print(f"fine-tuning {pretrained} on {len(job.subset.train)} configurations of {data} "
-                  f"({len(job.subset.val)} for validation)", highlight=False)
+    n_tr, n_va = sum(len(r.subset.train) for r in job.runs), sum(len(r.subset.val) for r in job.runs)
+    of = f"{data}" if len(job.runs) == 1 else f"{len(job.runs)} runs ({', '.join(str(r.data) for r in job.runs)})"
+    console.print(f"fine-tuning {pretrained} on {n_tr} configurations of {of} ({n_va} for validation)"
+                  + (f"; judged by leaving each run out ({len(job.runs)} more fine-tunings first)"
+                     if len(job.runs) > 1 and evaluate else ""), highlight=False, soft_wrap=True)
     with _training_bar() as bar:
         task = bar.add_task("fine-tuning", total=cfg.epochs)
         ft = run_finetune(job, cfg, evaluate=evaluate, progress=_train_progress(bar, task, "fine-tuning"),
@@ -1016,10 +1027,12 @@ def finetune(
         console.print(f"the correction is scaled by {ft.shrink:.2f}, the factor that fits the validation "
                       "configurations best", highlight=False)
     _print_gain(ft.gain_over_base, evaluate)
-    ev = ft.evaluation.get("validation")
-    if ev:
-        d = ft.evaluation["base_validation"]
-        t = Table(title=f"validation configurations ({ev['n']})")
+    scores = ft.evaluation.get("runs") or ([{"data": str(data), "validation": ft.evaluation["validation"],
+                                              "base_validation": ft.evaluation["base_validation"]}]
+                                            if ft.evaluation.get("validation") else [])
+    for sc in scores:
+        ev, d = sc["validation"], sc["base_validation"]
+        t = Table(title=f"validation configurations ({ev['n']})" + (f" of {sc['data']}" if len(scores) > 1 else ""))
         for col in ("", "field RMS at the recorded pose (µT)", "position error (mm)", "orientation error (°)"):
             t.add_column(col, justify="left" if not col else "right")
         for name, r, f in ((job.base_label, d, d["field_rms_uT_before"]),
@@ -1027,6 +1040,7 @@ def finetune(
             t.add_row(name, f"{f:.2f}", f"{r['pos_err_mm']['mean']:.2f} ± {r['pos_err_mm']['std']:.2f}",
                       f"{r['ori_err_deg']['mean']:.2f} ± {r['ori_err_deg']['std']:.2f}")
         out.print(t)
+    if scores:
         if job.physics_saw_validation:
             out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
                       "its rows are not held-out scores (calib localize --physics on another run gives those)",
@@ -1045,6 +1059,12 @@ def _print_gain(gain: dict | None, evaluated: bool) -> None:
         console.print("note: no configuration outside training to compare the network with its base on",
                       highlight=False)
     else:
+        for r in gain.get("per_run") or []:
+            pos = r["position"]
+            if pos.get("gain") is not None:
+                console.print(f"  withheld {r['data']}: {pos['base_mean'] * 1e3:.3g} → {pos['model_mean'] * 1e3:.3g} mm "
+                              f"({pos['gain'] * 100:+.0f} %, p {pos['p']:.2g}, {r['n_configs']} configurations)",
+                              highlight=False, soft_wrap=True)
         style = "bold green" if gain["improves"] else "bold yellow"
         line = verdict_line(gain) + ("" if gain["improves"] else f"; written: {gain['written']}")
         console.print(f"[{style}]{escape(line)}[/]", highlight=False, soft_wrap=True)

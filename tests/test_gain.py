@@ -116,3 +116,56 @@ def test_a_finetuning_that_shows_no_gain_writes_its_base_and_says_so(ideal_run, 
                             str(tmp_path / "all.pt"), "--epochs", "5", "--max-time", "600"])
     assert r.exit_code == 0, r.output
     assert load_checkpoint(tmp_path / "all.pt").meta["gain_over_base"]["measured_on"].startswith("validation")
+
+
+@pytest.fixture(scope="module")
+def three_surveys(tmp_path_factory):
+    """Three runs of one bench, the array re-surveyed for each (sensors ~0.5 mm elsewhere)."""
+    from dataclasses import replace
+
+    d = tmp_path_factory.mktemp("runs")
+    base = load_bench()
+    rng = np.random.default_rng(4)
+    paths = []
+    for r in range(3):
+        arr = replace(base.array, positions=base.array.positions + rng.normal(scale=5e-4, size=(25, 3)))
+        poses = grid_plan_poses((-0.05, 0.05, 3), (-0.05, 0.05, 2), (0.07, 0.11, 2), 1, (30, 150), 10 + r)
+        p = d / f"run{r + 1}.h5"
+        simulate_dataset(str(p), replace(base, array=arr), Plan(f"r{r}", poses, samples_per_config=4,
+                                                                background_samples=4), seed=5 + r)
+        paths.append(p)
+    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
+    torch.manual_seed(0)
+    pre = d / "pre.pt"
+    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=base.array,
+                    magnet=base.magnet)
+    return paths, pre
+
+
+def test_several_runs_are_fine_tuned_together_and_judged_by_leaving_each_run_out(three_surveys, tmp_path):
+    from calib.data.dataset import read_dataset
+
+    paths, pre = three_surveys
+    out = tmp_path / "m.pt"
+    r = runner.invoke(app, ["finetune", *map(str, paths), "--pretrained", str(pre), "--out", str(out),
+                            "--epochs", "10", "--max-time", "600"])
+    assert r.exit_code == 0, r.output
+    assert "12 configurations of 3 runs" not in r.output and "of 3 runs" in r.output
+    assert r.output.count("withheld ") >= 3 and "another survey of this array" in r.output
+    ck = load_checkpoint(out)
+    g = ck.meta["gain_over_base"]
+    assert g["n_runs"] == 3 and g["measured_on"].startswith("withheld runs") and len(g["per_run"]) == 3
+    assert g["n_configs"] == 3 * 12  # every configuration of every run, each by a model that never saw it
+    assert [x["data_path"] for x in ck.meta["runs"]] == list(map(str, paths))
+    assert np.allclose(ck.array.positions, read_dataset(str(paths[0])).array.positions)  # the first run's survey
+    assert len(ck.meta["evaluation"]["runs"]) == 3
+    # --subset is for one run; a run given twice is refused
+    r = runner.invoke(app, ["finetune", *map(str, paths[:2]), "--pretrained", str(pre), "--subset", "s.json",
+                            "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code == 2 and "--subset is for one run" in r.output
+    r = runner.invoke(app, ["finetune", str(paths[0]), str(paths[0]), "--pretrained", str(pre),
+                            "--out", str(tmp_path / "x.pt")])
+    assert r.exit_code == 2 and "given twice" in r.output
+    # accepting on one of the training runs leaves out what the model saw of it: here all of it
+    r = runner.invoke(app, ["accept", str(paths[1]), "--model", str(out), "--out", str(tmp_path / "acc")])
+    assert r.exit_code == 2 and "configuration" in r.output, r.output

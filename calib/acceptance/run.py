@@ -75,14 +75,17 @@ def _checkpoint_seen(path, option: str, data, data_sha: str) -> tuple[list[int] 
     meta, notes = ck.meta, []
     seen: set[int] = set()
     touched = False
-    if meta.get("data_sha256") == data_sha and meta.get("stage") != "pretrained":
-        sub = meta.get("subset") or {}
+    runs = meta.get("runs") or [{"data_sha256": meta.get("data_sha256"), "subset": meta.get("subset")}]
+    for run in runs if meta.get("stage") != "pretrained" else []:
+        if run.get("data_sha256") != data_sha:
+            continue
+        sub = run.get("subset") or {}
         if not sub.get("train") and not sub.get("val"):
             raise AcceptanceError(f"{option} {path}: trained on {data} without a recorded subset: every "
                                   "configuration may have been seen; validate on another run")
         seen |= {int(i) for i in sub.get("train", []) + sub.get("val", [])}
         touched = True
-    elif meta.get("stage") == "pretrained" and meta.get("data_sha256") == data_sha:
+    if meta.get("stage") == "pretrained" and meta.get("data_sha256") == data_sha:
         notes.append(f"{option} {path} is a pretrained checkpoint that took only the geometry and noise of "
                      f"{data} (no pose): no configuration is left out for it")
     phys = meta.get("physics_path")

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -55,7 +56,7 @@ from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json
 from calib.data.frames import prepare_readings, register_ground_truth
-from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
+from calib.data.subsets import Subset, SubsetError, check_subset_matches, read_subset, select_dataset
 from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for_dataset
 from calib.learning.gain import (compare_to_base, errors_per_config, shrink_factor, shrink_head,
                                  validation_output)
@@ -156,12 +157,16 @@ class Finetuned:
     seconds: float
     evaluation: dict = field(default_factory=dict)
     shrink: float = 1.0  # the factor ΔB was scaled by (calib.learning.gain.shrink_factor)
+    more_subsets: list = field(default_factory=list)  # the subsets of the further runs, in order
     gain_over_base: dict | None = None  # calib.learning.gain.compare_to_base, with what was written
 
 
 def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None = None, *,
-             rows: str = "mean", progress=None, max_survey_move_m: float | None = None) -> Finetuned:
-    """Fine-tune a copy of ``ck``'s network on ``sub``'s training configurations.
+             rows: str = "mean", progress=None, max_survey_move_m: float | None = None,
+             more: Sequence[tuple[Prepared, Subset]] = ()) -> Finetuned:
+    """Fine-tune a copy of ``ck``'s network on ``sub``'s training configurations (and on those
+    of each further run of ``more``, each on its own survey; early stopping and the shrinkage
+    on every run's validation configurations together).
 
     Every valid reading of a training configuration is a sample with the configuration's
     B_sim and pose as input. Those inputs are the same for all the readings of a
@@ -173,8 +178,10 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
         raise ValueError(f"rows must be 'mean' or 'samples', got {rows!r}")
     import copy
 
-    check_compatible(ck, prep.ds.array, prep.ds.magnet, what=prep.ds.path or "the dataset",
-                     array_id=prep.ds.attrs.get("array_id"), max_survey_move_m=max_survey_move_m)
+    parts = [(prep, sub), *more]
+    for p, _ in parts:
+        check_compatible(ck, p.ds.array, p.ds.magnet, what=p.ds.path or "the dataset",
+                         array_id=p.ds.attrs.get("array_id"), max_survey_move_m=max_survey_move_m)
     ck = ck.for_magnet(prep.ds.magnet)  # a shared prior: this magnet's descriptor from now on
     cfg = cfg or FINETUNE_DEFAULTS
     if ck.variant == "no-pdiv":
@@ -182,16 +189,33 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
     t0 = time.perf_counter()
     net = copy.deepcopy(ck.net).float().train()
     kern = ck.net_config.kernel_channels
-    train = (sample_rows(prep, sub.train, ck.scaling, kernel=kern) if rows == "samples"
-             else mean_rows(prep, sub.train, ck.scaling, kernel=kern, weighted=True))
-    val = mean_rows(prep, sub.val, ck.scaling, kernel=kern) if sub.val else None
+    train = concat_sets([sample_rows(p, s.train, ck.scaling, kernel=kern) if rows == "samples"
+                         else mean_rows(p, s.train, ck.scaling, kernel=kern, weighted=True) for p, s in parts])
+    val = concat_sets([mean_rows(p, s.val, ck.scaling, kernel=kern) for p, s in parts if s.val])
+    # the pseudo-divergence on the first run's grid (a re-survey turns the sensors by a few
+    # degrees at most: the smoothness prior does not depend on it)
     log = fit_pirnet(net, ck.scaling, train, val, cfg, pitch_m=prep.ds.array.pitch_m,
                      rotations=prep.ds.array.rotations, progress=progress)
     alpha = 1.0
     if val is not None and len(val):  # shrinkage: ΔB scaled by the α that fits the validation best
         alpha = shrink_factor(*validation_output(net, val))
         shrink_head(net, alpha)
-    return Finetuned(net, ck, log, cfg, sub, time.perf_counter() - t0, shrink=alpha)
+    return Finetuned(net, ck, log, cfg, sub, time.perf_counter() - t0, shrink=alpha,
+                     more_subsets=[s for _, s in more])
+
+
+def concat_sets(sets: list[FieldSet]) -> FieldSet | None:
+    """Rows of several runs as one set (None for none); a missing mask is all ones."""
+    if not sets:
+        return None
+    if len(sets) == 1:
+        return sets[0]
+    masks = None
+    if any(s.mask is not None for s in sets):
+        masks = torch.cat([torch.ones_like(s.target) if s.mask is None else s.mask.to(s.target.dtype)
+                           for s in sets])
+    return FieldSet(torch.cat([s.b for s in sets]), torch.cat([s.pose for s in sets]), torch.cat([s.s for s in sets]),
+                    torch.cat([s.target for s in sets]), masks, np.concatenate([s.group for s in sets]))
 
 
 def pirnet_model(net, ck: Checkpoint, prep: Prepared, dtype=torch.float64) -> PIRNetModel:
@@ -368,11 +392,12 @@ def input_files(**paths: str | os.PathLike | None) -> dict:
 
 
 def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_path: str,
-                   data_sha256: str, *, inputs: dict | None = None) -> dict:
+                   data_sha256: str, *, inputs: dict | None = None, runs: list[dict] | None = None) -> dict:
     """Checkpoint + ``.log.json`` (schema ``pirnet-finetune-log/1``) + loss-curve ``.png``
     beside it; returns the log dict. ``inputs``: the other files it was made from, as
     :func:`input_files` gives them (``pretrained_path`` / ``pretrained_sha256``, and
-    ``physics_…``, ``subset_…`` when those were used)."""
+    ``physics_…``, ``subset_…`` when those were used); ``runs``: every run fine-tuned on
+    (``data_path``, ``data_sha256``, ``subset``), the first being ``data_path``'s."""
     ck = ft.checkpoint
     meta = {"stage": "finetuned", "variant": ck.variant, "array_id": prep.ds.attrs.get("array_id") or None,
             "workspace": ck.workspace.to_dict(),
@@ -383,15 +408,19 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
             "data_sha256": data_sha256, "data_path": data_path, **(inputs or {}), "subset": ft.subset.to_dict(),
             "train_config": ft.train_config.to_dict(), "train_log": ft.log.to_dict(),
             "seconds": ft.seconds, "evaluation": ft.evaluation, "shrink": ft.shrink,
-            "gain_over_base": ft.gain_over_base}
+            "gain_over_base": ft.gain_over_base,
+            "runs": runs or [{"data_path": data_path, "data_sha256": data_sha256, "subset": ft.subset.to_dict()}]}
     with atomic_path(out) as tmp:
         save_checkpoint(tmp, ft.net, kind="pirnet", net_config=ck.net_config, scaling=ck.scaling,
                         array=prep.ds.array, magnet=prep.ds.magnet, meta=meta)
     js, png = log_paths(out)
     log = {"schema": LOG_SCHEMA, "model": os.fspath(out), **meta}
     write_json(js, log)
-    plot_log(png, ft.log, f"fine-tuning on {len(ft.subset.train)} + {len(ft.subset.val)} configurations "
-                          f"({ft.subset.strategy}, {ft.subset.fraction:g})")
+    subs = [ft.subset, *ft.more_subsets]
+    n_tr, n_va = sum(len(x.train) for x in subs), sum(len(x.val) for x in subs)
+    plot_log(png, ft.log, f"fine-tuning on {n_tr} + {n_va} configurations"
+                          + (f" of {len(subs)} runs" if len(subs) > 1 else "")
+                          + f" ({ft.subset.strategy}, {ft.subset.fraction:g})")
     return log
 
 
@@ -400,20 +429,44 @@ def save_finetuned(out: str | os.PathLike, ft: Finetuned, prep: Prepared, data_p
 
 
 @dataclass
-class FinetuneJob:
-    """A checked ``calib finetune``: every input read and found consistent, the output
-    path checked, before any training starts."""
+class RunPart:
+    """One run of a ``calib finetune``: its file, its prepared data and its configurations."""
 
-    checkpoint: Checkpoint
     data: Path
     prep: Prepared
     subset: Subset
+    physics_saw_validation: bool = False  # the physics was fitted on validation configurations too
+
+
+@dataclass
+class FinetuneJob:
+    """A checked ``calib finetune``: every input read and found consistent, the output
+    path checked, before any training starts. Several runs of one bench: ``runs`` in the
+    order given (the first's survey is the checkpoint's)."""
+
+    checkpoint: Checkpoint
+    runs: list[RunPart]
     out: Path
     base_label: str  # what PIRNet corrects, as the score table names it
-    physics_saw_validation: bool  # the physics was fitted on validation configurations too
     made_folder: bool = False  # the checkpoint's folder did not exist and was made
     inputs: dict = field(default_factory=dict)  # input_files(): data, pretrained, physics, subset
     max_survey_move_m: float | None = None  # the re-survey tolerance (None: pirnet.survey's)
+
+    @property
+    def data(self) -> Path:
+        return self.runs[0].data
+
+    @property
+    def prep(self) -> Prepared:
+        return self.runs[0].prep
+
+    @property
+    def subset(self) -> Subset:
+        return self.runs[0].subset
+
+    @property
+    def physics_saw_validation(self) -> bool:
+        return any(r.physics_saw_validation for r in self.runs)
 
 
 def default_model_path(ds: Dataset) -> Path:
@@ -423,50 +476,71 @@ def default_model_path(ds: Dataset) -> Path:
     return Path("models") / f"{''.join(c if c.isalnum() or c in '-_.' else '_' for c in mid)}.pt"
 
 
-def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike, *, fraction: float | None = None,
-                 subset: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
-                 physics: str | os.PathLike | None = None, overwrite: bool = True,
-                 max_survey_move_m: float | None = None) -> FinetuneJob:
-    """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset (of
-    the same array and magnet), the configurations (exactly one of ``subset``, a file from
-    ``calib select``, or ``fraction``, a ``spread`` subset with seed 0), the diagnosed
-    ``physics`` to correct (default: the point dipole), and the checkpoint path ``out``
-    (default :func:`default_model_path`; its folder is created, ``job.made_folder`` says so;
-    an existing checkpoint is replaced only with ``overwrite``). A prior of another survey of
-    the dataset's array is used on the dataset's survey (``max_survey_move_m``: the tolerance,
-    :mod:`pirnet.survey`)."""
+def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike | Sequence[str | os.PathLike], *,
+                 fraction: float | None = None, subset: str | os.PathLike | None = None,
+                 out: str | os.PathLike | None = None, physics: str | os.PathLike | None = None,
+                 overwrite: bool = True, max_survey_move_m: float | None = None) -> FinetuneJob:
+    """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset(s)
+    (runs of the same array and magnet, each on its own survey), the configurations (one
+    run: exactly one of ``subset``, a file from ``calib select``, or ``fraction``, a
+    ``spread`` subset with seed 0; several runs: ``fraction`` of each run, default all of
+    it, a fifth of them for early stopping), the diagnosed ``physics`` to correct (default:
+    the point dipole; a joint physics of the runs applies to each by the survey rule), and
+    the checkpoint path ``out`` (default :func:`default_model_path`; its folder is created,
+    ``job.made_folder`` says so; an existing checkpoint is replaced only with
+    ``overwrite``). A prior of another survey of the dataset's array is used on the
+    dataset's survey (``max_survey_move_m``: the tolerance, :mod:`pirnet.survey`)."""
     ck = load_checkpoint(pretrained)
     if ck.kind != "pirnet":
         raise CheckpointError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
-    data = Path(data)
-    ds = read_dataset(str(data))
-    notes = check_compatible(ck, ds.array, ds.magnet, what=str(data), array_id=ds.attrs.get("array_id"),
-                             max_survey_move_m=max_survey_move_m)
-    if subset is not None:
-        sub = read_subset(subset)
-        check_subset_matches(sub, data, ds.n_configs, where=str(subset))
-    else:
-        sub = select_dataset(data, fraction, "spread", 0, poses=ds.pose)
-    out = Path(out) if out is not None else default_model_path(ds)
+    paths = [Path(data)] if isinstance(data, (str, os.PathLike)) else [Path(d) for d in data]
+    several = len(paths) > 1
+    if several and subset is not None:
+        raise SubsetError("--subset is for one run; with several runs give --fraction (of each run) or nothing "
+                          "(every configuration, a fifth for early stopping)")
+    if len({p.resolve() for p in paths}) < len(paths):
+        raise SubsetError("the same run is given twice: each run is fine-tuned on once")
+    runs: list[RunPart] = []
+    for path in paths:
+        ds = read_dataset(str(path))
+        notes = check_compatible(ck, ds.array, ds.magnet, what=str(path), array_id=ds.attrs.get("array_id"),
+                                 max_survey_move_m=max_survey_move_m)
+        if runs:
+            _same_bench(runs[0].prep.ds, ds, runs[0].data, path)
+        if subset is not None:
+            sub = read_subset(subset)
+            check_subset_matches(sub, path, ds.n_configs, where=str(subset))
+        else:
+            sub = select_dataset(path, 1.0 if fraction is None else fraction, "spread", 0, poses=ds.pose)
+        phys, saw_val = None, False
+        if physics is not None:
+            transfer = physics_for_dataset(physics, ds, max_survey_move_m=max_survey_move_m)
+            phys = transfer.physics
+            fitted = fitted_on_configs(physics)
+            saw_val = fitted_on_file(physics, path) and (fitted is None or bool(set(fitted) & set(sub.val)))
+        prep = prepare(ds, phys)
+        prep.notes[:0] = notes + (transfer.notes if physics is not None else [])
+        outside = outside_note(ck.workspace, ds.pose, str(pretrained), str(path))
+        if outside:
+            prep.notes.append(outside + "; calib pretrain --like DATASET makes a prior for the data's workspace")
+        runs.append(RunPart(path, prep, sub, saw_val))
+    out = Path(out) if out is not None else default_model_path(runs[0].prep.ds)
     if out.parent.is_dir():
         check_output(out, overwrite=overwrite, option="--out")
-    phys, saw_val = None, False
-    if physics is not None:
-        transfer = physics_for_dataset(physics, ds, max_survey_move_m=max_survey_move_m)
-        phys = transfer.physics
-        fitted = fitted_on_configs(physics)
-        saw_val = fitted_on_file(physics, data) and (fitted is None or bool(set(fitted) & set(sub.val)))
-    prep = prepare(ds, phys)
-    prep.notes[:0] = notes + (transfer.notes if physics is not None else [])
-    outside = outside_note(ck.workspace, ds.pose, str(pretrained), str(data))
-    if outside:
-        prep.notes.append(outside + "; calib pretrain --like DATASET makes a prior for the data's workspace")
     made = not out.parent.is_dir()
     out.parent.mkdir(parents=True, exist_ok=True)
-    inputs = input_files(data=data, pretrained=pretrained, physics=physics, subset=subset)
-    return FinetuneJob(ck, data, prep, sub, out,
-                       "dipole LM" if physics is None else f"LM on {physics}", saw_val, made, inputs,
+    inputs = input_files(data=paths[0], pretrained=pretrained, physics=physics, subset=subset)
+    return FinetuneJob(ck, runs, out, "dipole LM" if physics is None else f"LM on {physics}", made, inputs,
                        max_survey_move_m)
+
+
+def _same_bench(first: Dataset, ds: Dataset, first_path, path) -> None:
+    """Several runs must be of one array and one magnet (the ids, where both name them)."""
+    for key, what in (("array_id", "array"), ("magnet_id", "magnet")):
+        a, b = first.attrs.get(key), ds.attrs.get(key)
+        if a and b and a != b:
+            raise SubsetError(f"{path}: another {what} ({key} {b!r}) than {first_path} ({a!r}): fine-tune the runs of "
+                              "one bench together")
 
 
 def held_out_configs(prep: Prepared, sub: Subset) -> tuple[np.ndarray, str]:
@@ -479,46 +553,99 @@ def held_out_configs(prep: Prepared, sub: Subset) -> tuple[np.ndarray, str]:
     return np.asarray(sub.val, int), "validation configurations (early stopping and the shrinkage saw them)"
 
 
+def _decide(ft: Finetuned, g: dict | None, keep_if_no_gain: bool) -> dict | None:
+    """Record the comparison ``g`` in ``ft`` and, without a gain, reset the network to its
+    base (ΔB ≡ 0) unless ``keep_if_no_gain``."""
+    if g is not None:
+        g["shrink"] = ft.shrink
+        if g["improves"] or keep_if_no_gain:
+            g["written"] = "the fine-tuned network"
+        else:
+            shrink_head(ft.net, 0.0)
+            g["written"] = "its base (the correction set to zero: no gain was shown)"
+    ft.gain_over_base = g
+    return g
+
+
 def judge(ft: Finetuned, prep: Prepared, base_label: str, *, keep_if_no_gain: bool = False) -> dict | None:
-    """Compare ``ft``'s network with its base on the configurations it never saw
+    """Compare ``ft``'s network with its base on the configurations of its run it never saw
     (:func:`held_out_configs`, :func:`calib.learning.gain.compare_to_base`); without a gain the
     network is reset to its base (ΔB ≡ 0) unless ``keep_if_no_gain``. The record (also in
     ``ft.gain_over_base``) says what was written."""
     configs, what = held_out_configs(prep, ft.subset)
     if configs.size == 0:
-        ft.gain_over_base = None
-        return None
+        return _decide(ft, None, keep_if_no_gain)
     model = pirnet_model(ft.net, ft.checkpoint, prep, torch.float32)
     g = compare_to_base(errors_per_config(model, prep, configs), measured_on=what, base_label=base_label)
-    g["shrink"] = ft.shrink
-    if g["improves"] or keep_if_no_gain:
-        g["written"] = "the fine-tuned network"
-    else:
-        shrink_head(ft.net, 0.0)
-        g["written"] = "its base (the correction set to zero: no gain was shown)"
-    ft.gain_over_base = g
-    return g
+    return _decide(ft, g, keep_if_no_gain)
+
+
+def withheld_run_errors(job: FinetuneJob, cfg: TrainConfig | None, *, status=None) -> tuple[dict, list[dict]]:
+    """Leave one run out: for each run, a fine-tuning on the others scores every configuration
+    of it (:func:`calib.learning.gain.errors_per_config`). The errors pooled over the runs, and
+    each run's own comparison."""
+    pooled: dict[str, list] = {}
+    per_run = []
+    for i, r in enumerate(job.runs):
+        if status:
+            status(f"leaving out run {i + 1}/{len(job.runs)} ({r.data.name})…")
+        others = [o for j, o in enumerate(job.runs) if j != i]
+        ft = finetune(job.checkpoint, others[0].prep, others[0].subset, cfg, max_survey_move_m=job.max_survey_move_m,
+                      more=[(o.prep, o.subset) for o in others[1:]])
+        e = errors_per_config(pirnet_model(ft.net, ft.checkpoint, r.prep, torch.float32), r.prep,
+                              np.arange(r.prep.n_configs))
+        for k, v in e.items():
+            pooled.setdefault(k, []).append(v)
+        g = compare_to_base(e, measured_on="its configurations", base_label=r.prep.base_name)
+        per_run.append({"data": os.fspath(r.data), "n_configs": g["n_configs"], "position": g["position"],
+                        "field": g["field"], "improves": g["improves"], "shrink": ft.shrink,
+                        "best_epoch": ft.log.best_epoch})
+    return {k: np.concatenate(v) for k, v in pooled.items()}, per_run
 
 
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
                  progress=None, status=None, keep_if_no_gain: bool = False) -> Finetuned:
-    """Fine-tune ``job``, judge it against its base on what it never saw (``evaluate``:
-    :func:`judge`, which resets a network that shows no gain unless ``keep_if_no_gain``; and
-    PIRNet-in-the-Loop and the base alone on the validation configurations, in
-    ``evaluation["validation"]`` and ``evaluation["base_validation"]``) and write the
-    checkpoint, its log and loss curve. ``status(text)`` says what runs after the training."""
+    """Fine-tune ``job`` (every run together), judge it against its base on what it never saw
+    (``evaluate``: one run — :func:`judge` on its configurations outside the subset; several —
+    every run scored by a fine-tuning without it, :func:`withheld_run_errors`; a network that
+    shows no gain is reset to its base unless ``keep_if_no_gain``), score PIRNet-in-the-Loop
+    and the base alone on each run's validation configurations (``evaluation["validation"]``
+    and ``["base_validation"]`` for the first, ``["runs"]`` for each when several), and write
+    the checkpoint, its log and loss curve. ``status(text)`` says what runs besides the
+    final training."""
     ck, prep, sub = job.checkpoint, job.prep, job.subset
-    ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m)
-    if evaluate:
+    several = len(job.runs) > 1
+    pooled = per_run = None
+    if evaluate and several:
+        pooled, per_run = withheld_run_errors(job, cfg, status=status)
+        if status:
+            status("fine-tuning on every run…")
+    ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m,
+                  more=[(r.prep, r.subset) for r in job.runs[1:]])
+    if evaluate and several:
+        g = compare_to_base(pooled, measured_on="withheld runs (each scored by a fine-tuning without it)",
+                            base_label=prep.base_name, n_runs=len(job.runs))
+        g["per_run"] = per_run
+        _decide(ft, g, keep_if_no_gain)
+    elif evaluate:
         if status:
             status("comparing with the base on what training never saw…")
         judge(ft, prep, prep.base_name, keep_if_no_gain=keep_if_no_gain)
-    if evaluate and sub.val:
+    if evaluate and any(r.subset.val for r in job.runs):
         if status:
             status("scoring on the validation configurations…")
-        ft.evaluation = {"validation": evaluate_pirnet(pirnet_model(ft.net, ck, prep, torch.float32), prep, sub.val),
-                         "base_validation": evaluate_pirnet(None, prep, sub.val)}
+        scores = []
+        for r in job.runs:
+            if r.subset.val:
+                model = pirnet_model(ft.net, ck, r.prep, torch.float32)
+                scores.append({"data": os.fspath(r.data), "validation": evaluate_pirnet(model, r.prep, r.subset.val),
+                               "base_validation": evaluate_pirnet(None, r.prep, r.subset.val)})
+        ft.evaluation = {"validation": scores[0]["validation"], "base_validation": scores[0]["base_validation"]}
+        if several:
+            ft.evaluation["runs"] = scores
     files = dict(job.inputs) or input_files(data=job.data)
     data_path, data_sha256 = files.pop("data_path"), files.pop("data_sha256")
-    save_finetuned(job.out, ft, prep, data_path, data_sha256, inputs=files)
+    runs = [{"data_path": os.fspath(r.data), "data_sha256": sha256_file(r.data), "subset": r.subset.to_dict()}
+            for r in job.runs]
+    save_finetuned(job.out, ft, prep, data_path, data_sha256, inputs=files, runs=runs)
     return ft
