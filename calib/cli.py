@@ -1137,6 +1137,24 @@ def study_few_shot(
         console.print(f"wrote the few-shot section of {target}", highlight=False)
 
 
+@study_app.command("paper-recipe")
+@_user_errors
+def study_paper_recipe(
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the simulated runs and paper-recipe.json.")] = Path("out/paper-recipe"),
+    bench: Annotated[Path, typer.Option(help="Simulated bench config (TOML).")] = DEFAULT_BENCH,
+    quick: Annotated[bool, typer.Option(help="20 % and 100 % only (the effects still one by one).")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing paper-recipe.json.")] = False,
+):
+    """Why PIRNet on the point dipole (the paper's recipe) does not beat the dipole LM here: what a
+    residual field can represent at all (the exact residual at the truth), the learning curve at
+    5–100 % with λ 0.1 and 0, and each of the bench's effects alone. About 10 minutes on 2 cores."""
+    from calib.studies.paper_recipe import run_study
+
+    _prepare_outputs((out_dir / "paper-recipe.json", "--out"), overwrite=overwrite)
+    run_study(out_dir, bench=bench, quick=quick, log=lambda s: console.print(s, highlight=False))
+    console.print(f"wrote {out_dir / 'paper-recipe.json'}", highlight=False)
+
+
 # ----------------------------------------------------------------------------------------
 # dynamic tracking
 

@@ -98,6 +98,15 @@ _ROWS = (
     Row("cross_axis_nonlinearity", "outside", (),
         "deliberately unmodelled (procedures/bench/sim-unmodelled.toml): what the diagnosis "
         "must report as unexplained, and what a learned correction has left to learn"),
+    Row("chip_cubic_response", "outside", (),
+        "each chip's own cubic response c_a b_a³ / FS², either sign (procedures/bench/sim-remainder.toml); the "
+        "catalog's saturation is one compression for every sensor"),
+    Row("chip_nonorthogonality", "outside", (),
+        "each chip's axes sheared by a symmetric off-diagonal S_i (sim-remainder.toml); the catalog's "
+        "misalignment is a rotation and its gain diagonal"),
+    Row("magnet_multipole", "outside", (),
+        "a magnetisation stronger on one side: ±ε·m at ±d across the axis, a quadrupole fixed in the body "
+        "(sim-remainder.toml); the catalog's magnet is a dipole, or the uniform finite magnet"),
     Row("sensor_noise", "floor", (), "white noise: the within-burst scatter the floor is made of"),
     Row("adc", "floor", (),
         "quantisation (LSB/√12, in the floor) and hard clipping at full scale (readings with "

@@ -65,6 +65,10 @@ EFFECTS: dict[str, dict[str, Any]] = {
     "saturation": {"knee": 0.1},  # soft compression near full scale: x (1 − knee (x/FS)²)
     # outside the diagnosis' catalog, to check that it reports what it cannot explain:
     "cross_axis_nonlinearity": {"coefficient": 0.05},  # b_a += k b_b b_c / FS, k per sensor
+    # what real benches have and no catalog models (procedures/bench/sim-remainder.toml):
+    "chip_cubic_response": {"sigma": 0.02},  # b_a += c_a b_a³ / FS², c per chip and axis, either sign
+    "chip_nonorthogonality": {"sigma_deg": 0.5},  # each chip's axes sheared: (I + S), S symmetric off-diagonal
+    "magnet_multipole": {"fraction": 0.05, "separation_m": 0.002},  # ±ε·m at ±d off the axis, in the body
 }
 
 #: effects that are on in the default (realistic) bench
@@ -139,7 +143,8 @@ class Plant:
     hidden truth is in attributes, each effect's part on its own (zero or identity when the
     effect is off): ``sensor_displacement``, ``misalignment``, ``array_error`` (a Transform)
     and the resulting ``true_positions`` / ``true_rotations``; ``gain``, ``offset``,
-    ``offset_tempco``, ``cross_axis``; ``moment_factor``, ``magnet_axis_body``,
+    ``offset_tempco``, ``cross_axis``, ``cubic``, ``shear``; ``moment_factor``, ``magnet_axis_body``,
+    ``multipole_fraction``, ``multipole_offset_body``,
     ``magnet_offset_body``; ``background_T``, ``background_drift_T_per_s``.
     :mod:`calib.sim.effects` maps them onto the catalog's parameters.
 
@@ -201,6 +206,10 @@ class Plant:
         drift_dir = rng.normal(size=3)
         drift_dir /= np.linalg.norm(drift_dir)
         cross = rng.normal(scale=e["cross_axis_nonlinearity"]["coefficient"], size=(N, 3))
+        # drawn after every older effect's: a bench file of before keeps its hidden truth
+        cubic = rng.normal(scale=e["chip_cubic_response"]["sigma"], size=(N, 3))
+        shear = rng.normal(scale=math.radians(e["chip_nonorthogonality"]["sigma_deg"]), size=(N, 3))
+        mp_dir = rng.uniform(0.0, 2.0 * math.pi)
         self.sensor_displacement = d_pos if e.on("sensor_position") else np.zeros((N, 3))
         self.misalignment = mis if e.on("sensor_misalignment") else np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
         self.array_error = Transform(arr_R, arr_t) if e.on("array_pose") else Transform()
@@ -217,6 +226,20 @@ class Plant:
         self.magnet_axis_body = _turned(t_axis / np.linalg.norm(t_axis), self.magnet_error_body.rotvec)
         self.magnet_offset_body = (m_off if e.on("magnet_offset") else np.zeros(3)) + self.magnet_error_body.t
         self.cross_axis = cross if e.on("cross_axis_nonlinearity") else np.zeros((N, 3))
+        self.cubic = cubic if e.on("chip_cubic_response") else np.zeros((N, 3))
+        # S_i symmetric with zero diagonal (xy, yz, zx): a shear of the chip's axes, which no
+        # rotation (misalignment) and no per-axis gain can make
+        S = np.zeros((N, 3, 3))
+        if e.on("chip_nonorthogonality"):
+            for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+                S[:, a, b] = S[:, b, a] = shear[:, k]
+        self.shear = S
+        mp = e["magnet_multipole"]
+        # two satellite moments ±ε·m at ±d (body frame, perpendicular to the nominal axis): a
+        # magnetisation stronger on one side of the magnet than the other; the moment and the
+        # centre unchanged, a quadrupole added
+        self.multipole_fraction = float(mp["fraction"]) if e.on("magnet_multipole") else 0.0
+        self.multipole_offset_body = float(mp["separation_m"]) * np.array([math.cos(mp_dir), math.sin(mp_dir), 0.0])
         bg = e["background"]
         self.background_T = np.asarray(bg["field_T"], float) if e.on("background") else np.zeros(3)
         self.background_drift_T_per_s = (drift_dir * bg["drift_T_per_h"] / 3600.0
@@ -350,10 +373,23 @@ class Plant:
         src = np.concatenate([np.broadcast_to(np.asarray(where, float), axis.shape), axis], axis=-1)
         return dipole_field(src, self.true_positions, mag)
 
-    def _static_field(self, mposes: np.ndarray) -> np.ndarray:
+    def _multipole_field(self, mposes: np.ndarray, body_R: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """The field (P, K, 3) at ``points`` of the magnet's non-uniform magnetisation: moments
+        ±ε·m along the axis at ±R_body·d from the magnetic centre."""
+        m = self.magnet.nominal_moment_Am2 * self.moment_factor * self.multipole_fraction
+        d = np.einsum("pij,j->pi", np.asarray(body_R, float).reshape(-1, 3, 3), self.multipole_offset_body)
+        plus = np.concatenate([mposes[:, :3] + d, mposes[:, 3:6]], axis=-1)
+        minus = np.concatenate([mposes[:, :3] - d, mposes[:, 3:6]], axis=-1)
+        return dipole_field(plus, points, m) - dipole_field(minus, points, m)
+
+    def _static_field(self, mposes: np.ndarray, body_R: np.ndarray | None = None) -> np.ndarray:
         """Magnet + what it induces in the static ferromagnetic part, at the real sensors,
-        array frame, room temperature: (P, N, 3)."""
+        array frame, room temperature: (P, N, 3). ``body_R`` (P, 3, 3): the bodies'
+        rotations, for the roll-dependent multipole (None: placed by the shortest arc)."""
         B = self._magnet_field(mposes, self.true_positions)
+        if self.multipole_fraction:
+            R = body_rotation(mposes[:, 3:6]) if body_R is None else body_R
+            B = B + self._multipole_field(mposes, R, self.true_positions)
         if self.effects.on("ferromagnetic"):
             p = self.effects["ferromagnetic"]
             where = np.asarray(p["position_m"], float)
@@ -395,6 +431,10 @@ class Plant:
             out = out * (1.0 - e["saturation"]["knee"] * x * x)
         if e.on("cross_axis_nonlinearity"):
             out = out + self.cross_axis * np.roll(out, -1, axis=-1) * np.roll(out, -2, axis=-1) / fs
+        if e.on("chip_nonorthogonality"):
+            out = out + np.einsum("nab,pnb->pna", self.shear, out)
+        if e.on("chip_cubic_response"):
+            out = out + self.cubic * out ** 3 / fs ** 2
         out = out + self.offset
         if e.on("temperature_drift"):
             out = out + self.offset_tempco * (self.temperature_C(t_s) - e["temperature_drift"]["start_C"])
@@ -407,16 +447,22 @@ class Plant:
             if not self.magnet_present:
                 return self._field(np.zeros((1, self.n_sensors, 3)), None, t_s)[0]
             if self._pose_at is not None and t_s >= self._follow_start_s:
-                mpose = self._true_magnet_poses(*self.body_pose_at(t_s))[None]
-                return self._field(self._static_field(mpose), mpose, t_s)[0]
+                R, t = self.body_pose_at(t_s)
+                mpose = self._true_magnet_poses(R, t)[None]
+                return self._field(self._static_field(mpose, R[None]), mpose, t_s)[0]
             mpose = self.true_magnet_pose()[None]
             if self._static is None:
-                self._static = self._static_field(mpose)
+                self._static = self._static_field(mpose, self._body_R[None])
             return self._field(self._static, mpose, t_s)[0]
 
     def ideal_reading(self, t_s: float) -> np.ndarray:
         """Sensor-model output before noise and ADC (N, 3) tesla, each sensor's own axes."""
         return self._sensor_model(self.field_array_frame(t_s)[None], t_s)[0]
+
+    def field_free_reading(self, t_s: float = 0.0) -> np.ndarray:
+        """The noise-free reading (N, 3) with the magnet off the tool at ``t_s``: what a
+        background capture removes (the background, its induced part, the offsets)."""
+        return self._sensor_model(self._field(np.zeros((1, self.n_sensors, 3)), None, t_s), t_s)[0]
 
     def readings_at(self, poses: np.ndarray, t_s: float = 0.0, *, body_R: np.ndarray | None = None) -> np.ndarray:
         """Noise-free readings (P, N, 3) — :meth:`ideal_reading` at ``t_s`` — with the body
@@ -427,7 +473,7 @@ class Plant:
         poses = np.asarray(poses, float).reshape(-1, 6)
         R = body_rotation(poses[:, 3:6]) if body_R is None else np.asarray(body_R, float).reshape(-1, 3, 3)
         mposes = self._true_magnet_poses(R, poses[:, :3])
-        return self._sensor_model(self._field(self._static_field(mposes), mposes, t_s), t_s)
+        return self._sensor_model(self._field(self._static_field(mposes, R), mposes, t_s), t_s)
 
     def sample_counts(self, t_s: float) -> tuple[np.ndarray, np.ndarray, float]:
         """One frame as the MCU reads it: int16 counts (N, 3), OVL flags (N,), board °C."""
