@@ -231,6 +231,7 @@ def simulate(
     plan: Annotated[Path, typer.Option(help="Collection plan (TOML), or a trajectory (procedures/trajectories/*.toml: a continuous /stream at the sensor's rate, the tracker on its own clock).")] = DEFAULT_PLAN,
     ideal: Annotated[bool, typer.Option(help="Sensor noise and ADC only: the point dipole is exact.")] = False,
     seed: Annotated[Optional[int], typer.Option(min=0, help="Seed of the plant's hidden truth and noise (default: the bench's).")] = None,
+    run: Annotated[int, typer.Option(min=0, max=1000000, help="Which run of the bench: the same hidden truth, its own sensor and tracker noise (0: the bench's first run).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ):
     """Read a collection run straight from the simulated plant (no serial link or robot loop)."""
@@ -244,6 +245,8 @@ def simulate(
     from calib.config.trajectory import is_trajectory_file
 
     if is_trajectory_file(plan):  # a trajectory: a continuous /stream instead of bursts
+        if run:
+            raise UserError("--run is for a collection plan; a trajectory's stream takes --seed")
         _simulate_stream(cfg, plan, out_path, ideal=ideal, seed=seed, overwrite=overwrite)
         return
     p = load_plan(plan)
@@ -252,7 +255,7 @@ def simulate(
     with progress_bar() as bar:
         task = bar.add_task(f"simulating {p.name}", total=p.n_configs)
         simulate_dataset(str(out_path), cfg, p, ideal=ideal, seed=seed, overwrite=overwrite,
-                         progress=lambda i, n: bar.update(task, completed=i))
+                         progress=lambda i, n: bar.update(task, completed=i), run=run)
     console.print(f"wrote {out_path}: {p.n_configs} configurations × {p.samples_per_config} readings"
                   f"{' (ideal: sensor noise and ADC only)' if ideal else ''}")
 

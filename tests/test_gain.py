@@ -111,11 +111,13 @@ def test_a_finetuning_that_shows_no_gain_writes_its_base_and_says_so(ideal_run, 
     assert kg.meta["gain_over_base"]["written"] == "the fine-tuned network"
     assert kg.meta["gain_over_base"]["position"] == g["position"]  # the same training, the same judgement
     assert torch.count_nonzero(kg.net.head.weight) > 0
-    # a subset of every configuration: judged on its validation ones, and the record says so
+    # a subset of every configuration: judged by cross-validation, every configuration scored by a
+    # fine-tuning that never saw it, and the record says so
     r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "1", "--out",
                             str(tmp_path / "all.pt"), "--epochs", "5", "--max-time", "600"])
     assert r.exit_code == 0, r.output
-    assert load_checkpoint(tmp_path / "all.pt").meta["gain_over_base"]["measured_on"].startswith("validation")
+    g = load_checkpoint(tmp_path / "all.pt").meta["gain_over_base"]
+    assert g["measured_on"].startswith("held-out folds (5-fold") and g["n_configs"] == 24
 
 
 @pytest.fixture(scope="module")

@@ -86,13 +86,14 @@ class Bench:
         self.close()
 
 
-def make_plant(cfg: BenchConfig, effects: EffectConfig | None = None, world: SimWorld | None = None) -> Plant:
+def make_plant(cfg: BenchConfig, effects: EffectConfig | None = None, world: SimWorld | None = None,
+               run: int = 0) -> Plant:
     """The plant of the simulated bench ``cfg`` (its effects, or ``effects``), in its true
-    world (:func:`calib.sim.world.sim_world`)."""
+    world (:func:`calib.sim.world.sim_world`); ``run``: which run of the bench (its own noise)."""
     world = world or sim_world(cfg)
     return Plant(cfg.array, cfg.magnet, cfg.sim.effects if effects is None else effects, seed=cfg.sim.seed,
                  range_gauss=cfg.range_gauss, tracker_to_array=world.tracker_to_array,
-                 magnet_error_body=world.magnet_error_body)
+                 magnet_error_body=world.magnet_error_body, run=run)
 
 
 def open_bench(cfg: BenchConfig, faults: SimFaults | None = None) -> Bench:

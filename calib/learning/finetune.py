@@ -543,14 +543,33 @@ def _same_bench(first: Dataset, ds: Dataset, first_path, path) -> None:
                               "one bench together")
 
 
-def held_out_configs(prep: Prepared, sub: Subset) -> tuple[np.ndarray, str]:
-    """The configurations to judge a fine-tuning on, and what they are: those of the run the
-    subset did not select; else (a subset of every configuration) its validation ones."""
+CV_FOLDS = 5  # a subset of every configuration is judged by this many folds by configuration
+
+
+def held_out_configs(prep: Prepared, sub: Subset) -> np.ndarray:
+    """The configurations of the run the subset did not select (empty: it took every one)."""
     seen = set(sub.train) | set(sub.val)
-    rest = np.array([c for c in range(prep.n_configs) if c not in seen], dtype=int)
-    if rest.size:
-        return rest, "held-out configurations"
-    return np.asarray(sub.val, int), "validation configurations (early stopping and the shrinkage saw them)"
+    return np.array([c for c in range(prep.n_configs) if c not in seen], dtype=int)
+
+
+def fold_errors(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None, *, k: int = CV_FOLDS,
+                max_survey_move_m: float | None = None, status=None) -> dict:
+    """A subset of every configuration judged by ``k``-fold cross-validation by configuration:
+    each fold's configurations scored by a fine-tuning on the subset without them (its training
+    and validation configurations outside the fold). The errors pooled over the folds."""
+    rng = np.random.default_rng([0, 31])
+    order = rng.permutation(prep.n_configs)
+    pooled: dict[str, list] = {}
+    for f, fold in enumerate(np.array_split(order, k)):
+        if status:
+            status(f"cross-validating: fold {f + 1}/{k}…")
+        out = set(int(c) for c in fold)
+        part = replace(sub, train=[c for c in sub.train if c not in out], val=[c for c in sub.val if c not in out])
+        ft = finetune(ck, prep, part, cfg, max_survey_move_m=max_survey_move_m)
+        e = errors_per_config(pirnet_model(ft.net, ft.checkpoint, prep, torch.float32), prep, np.sort(fold))
+        for key, v in e.items():
+            pooled.setdefault(key, []).append(v)
+    return {key: np.concatenate(v) for key, v in pooled.items()}
 
 
 def _decide(ft: Finetuned, g: dict | None, keep_if_no_gain: bool) -> dict | None:
@@ -567,16 +586,23 @@ def _decide(ft: Finetuned, g: dict | None, keep_if_no_gain: bool) -> dict | None
     return g
 
 
-def judge(ft: Finetuned, prep: Prepared, base_label: str, *, keep_if_no_gain: bool = False) -> dict | None:
+def judge(ft: Finetuned, prep: Prepared, base_label: str, *, keep_if_no_gain: bool = False,
+          cv: dict | None = None) -> dict | None:
     """Compare ``ft``'s network with its base on the configurations of its run it never saw
-    (:func:`held_out_configs`, :func:`calib.learning.gain.compare_to_base`); without a gain the
-    network is reset to its base (ΔB ≡ 0) unless ``keep_if_no_gain``. The record (also in
+    (:func:`held_out_configs`), or — for a subset of every configuration — on the folds of
+    ``cv`` (:func:`fold_errors`), by :func:`calib.learning.gain.compare_to_base`; without a gain
+    the network is reset to its base (ΔB ≡ 0) unless ``keep_if_no_gain``. The record (also in
     ``ft.gain_over_base``) says what was written."""
-    configs, what = held_out_configs(prep, ft.subset)
-    if configs.size == 0:
-        return _decide(ft, None, keep_if_no_gain)
-    model = pirnet_model(ft.net, ft.checkpoint, prep, torch.float32)
-    g = compare_to_base(errors_per_config(model, prep, configs), measured_on=what, base_label=base_label)
+    configs = held_out_configs(prep, ft.subset)
+    if configs.size:
+        model = pirnet_model(ft.net, ft.checkpoint, prep, torch.float32)
+        g = compare_to_base(errors_per_config(model, prep, configs), measured_on="held-out configurations",
+                            base_label=base_label)
+    elif cv is not None:
+        g = compare_to_base(cv, measured_on=f"held-out folds ({CV_FOLDS}-fold by configuration: each scored by a "
+                                            "fine-tuning without it)", base_label=base_label)
+    else:
+        g = None
     return _decide(ft, g, keep_if_no_gain)
 
 
@@ -606,7 +632,8 @@ def withheld_run_errors(job: FinetuneJob, cfg: TrainConfig | None, *, status=Non
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,
                  progress=None, status=None, keep_if_no_gain: bool = False) -> Finetuned:
     """Fine-tune ``job`` (every run together), judge it against its base on what it never saw
-    (``evaluate``: one run — :func:`judge` on its configurations outside the subset; several —
+    (``evaluate``: one run — :func:`judge` on its configurations outside the subset, or by
+    cross-validation when the subset took every one (:func:`fold_errors`); several —
     every run scored by a fine-tuning without it, :func:`withheld_run_errors`; a network that
     shows no gain is reset to its base unless ``keep_if_no_gain``), score PIRNet-in-the-Loop
     and the base alone on each run's validation configurations (``evaluation["validation"]``
@@ -615,11 +642,15 @@ def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: 
     final training."""
     ck, prep, sub = job.checkpoint, job.prep, job.subset
     several = len(job.runs) > 1
-    pooled = per_run = None
+    pooled = per_run = cv = None
     if evaluate and several:
         pooled, per_run = withheld_run_errors(job, cfg, status=status)
         if status:
             status("fine-tuning on every run…")
+    elif evaluate and held_out_configs(prep, sub).size == 0 and prep.n_configs >= 2 * CV_FOLDS:
+        cv = fold_errors(ck, prep, sub, cfg, max_survey_move_m=job.max_survey_move_m, status=status)
+        if status:
+            status("fine-tuning on every configuration…")
     ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m,
                   more=[(r.prep, r.subset) for r in job.runs[1:]])
     if evaluate and several:
@@ -630,7 +661,7 @@ def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: 
     elif evaluate:
         if status:
             status("comparing with the base on what training never saw…")
-        judge(ft, prep, prep.base_name, keep_if_no_gain=keep_if_no_gain)
+        judge(ft, prep, prep.base_name, keep_if_no_gain=keep_if_no_gain, cv=cv)
     if evaluate and any(r.subset.val for r in job.runs):
         if status:
             status("scoring on the validation configurations…")

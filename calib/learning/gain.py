@@ -19,10 +19,10 @@ its early stopping saw. After a fine-tuning:
    :data:`P_GAIN` and the interval's lower end is above 0; otherwise it does not, and the
    fine-tuning writes its base (the head zeroed: ΔB ≡ 0) unless asked to keep the weights.
 
-Which configurations are held out (:func:`held_out`): those of the run that the subset did not
-select; with none left, the validation configurations (which early stopping and the shrinkage
-used: an optimistic score, and the record says so); with several runs, each run scored by the
-model trained without it.
+Which configurations are held out (:func:`calib.learning.finetune.held_out_configs`): those of
+the run that the subset did not select; with none left, every configuration by 5-fold
+cross-validation (each fold scored by a fine-tuning without it); with several runs, each run
+scored by a fine-tuning without it.
 """
 
 from __future__ import annotations

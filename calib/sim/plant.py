@@ -148,6 +148,9 @@ class Plant:
     ``magnet_offset_body``; ``background_T``, ``background_drift_T_per_s``.
     :mod:`calib.sim.effects` maps them onto the catalog's parameters.
 
+    ``run`` numbers the runs of one bench: the same hidden truth (from ``seed``), each run
+    its own sensor noise (run 0 is the plant as before runs were numbered).
+
     ``magnet_error_body`` is the magnet's hidden registration error in the body frame
     (:mod:`calib.sim.world`): the magnetic centre moves by its translation and the axis turns
     by its rotation's angle (about the rotation's axis made perpendicular to the magnet's, so
@@ -156,7 +159,7 @@ class Plant:
 
     def __init__(self, array: SensorArray, magnet: MagnetSpec, effects: EffectConfig | None = None,
                  *, seed: int = 0, range_gauss: int = 8, tracker_to_array: Transform | None = None,
-                 magnet_error_body: Transform | None = None) -> None:
+                 magnet_error_body: Transform | None = None, run: int = 0) -> None:
         if range_gauss not in QMC5883L_RANGES:
             raise ValueError(f"range_gauss must be 2 or 8, got {range_gauss}")
         if tracker_to_array is not None and not isinstance(tracker_to_array, Transform):
@@ -171,7 +174,8 @@ class Plant:
         self.magnet_error_body = magnet_error_body if magnet_error_body is not None else Transform()
         self._lock = threading.RLock()
         self._draw_truth(np.random.default_rng(seed))
-        self._noise_rng = np.random.default_rng([seed, 1])
+        # run k of the same bench: the same hidden truth, its own noise
+        self._noise_rng = np.random.default_rng([seed, 1] if run == 0 else [seed, 1, int(run)])
         self.time_s = 0.0
         self._body_R = np.eye(3)
         self._body_t = np.array([0.0, 0.0, 0.5])

@@ -47,19 +47,25 @@ def ideal_effects(effects: EffectConfig) -> EffectConfig:
     return replace(effects, enabled=set(effects.enabled) & FLOOR, params=effects.params)
 
 
+def _run_seed(seed: int, stream: int, run: int) -> list[int]:
+    """The seed of one random stream of run ``run`` (0: as before runs were numbered)."""
+    return [seed, stream] if run == 0 else [seed, stream, int(run)]
+
+
 def plant_run(cfg: BenchConfig, plan: Plan, effects: EffectConfig | None = None,
               seed: int | None = None,
-              progress: Callable[[int, int], None] | None = None) -> PlantRun:
-    """Sample a whole plan from a fresh plant (hidden truth from ``seed``)."""
+              progress: Callable[[int, int], None] | None = None, run: int = 0) -> PlantRun:
+    """Sample a whole plan from a fresh plant (hidden truth from ``seed``; ``run``: which run of
+    the bench — the same truth, its own sensor noise, robot repeatability and tracker noise)."""
     seed = cfg.sim.seed if seed is None else seed
     from calib.bench.connect import make_plant  # the one plant of a simulated bench, in its world
 
     cfg_seed = replace(cfg, sim=replace(cfg.sim, seed=seed))
     world = sim_world(cfg_seed)
-    plant = make_plant(cfg_seed, effects, world)
+    plant = make_plant(cfg_seed, effects, world, run=run)
     # the robot places the body through its file registration: really, displaced by this
     robot_error = world.robot_error(cfg)
-    rng = np.random.default_rng([seed, 7])
+    rng = np.random.default_rng(_run_seed(seed, 7, run))
     dt = 1.0 / cfg.rate_hz
     N, S, C = cfg.array.n, plan.samples_per_config, plan.n_configs
 
@@ -135,22 +141,23 @@ def _tracked_body(quat_wxyz: np.ndarray, axis_nominal: np.ndarray, axis_tracked:
 
 def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = False,
                      seed: int | None = None, overwrite: bool = False,
-                     progress: Callable[[int, int], None] | None = None) -> str:
+                     progress: Callable[[int, int], None] | None = None, run: int = 0) -> str:
     if cfg.sim is None:
         raise ValueError("simulation needs a simulated bench config")
     effects = ideal_effects(cfg.sim.effects) if ideal else cfg.sim.effects
     if ideal:  # the file's registrations are the truth
         cfg = replace(cfg, sim=replace(cfg.sim, registration_error={}))
     seed = cfg.sim.seed if seed is None else seed
-    run = plant_run(cfg, plan, effects, seed, progress)
-    rng = np.random.default_rng([seed, 8])
+    run_no = int(run)
+    run = plant_run(cfg, plan, effects, seed, progress, run=run_no)
+    rng = np.random.default_rng(_run_seed(seed, 8, run_no))
     n_trk = 2 * cfg.collect.tracker_window
     # a tracker that does not record its scatter ([sim] record_pose_std = false): no
     # /configs/pose_std, the error is in the poses all the same
     record = cfg.sim.record_pose_std
     attrs = {"bench": f"{cfg.name} (calib simulate{', ideal' if ideal else ''})",
              "magnet_id": cfg.magnet_id, "array_id": cfg.array_id, "plan": plan.name,
-             "sim_seed": seed, "sim_effects": ",".join(sorted(effects.enabled)),
+             "sim_seed": seed, "sim_run": run_no, "sim_effects": ",".join(sorted(effects.enabled)),
              "registration": json.dumps(registration_values(cfg))}
     if record:
         attrs["pose_std_n_samples"] = n_trk
