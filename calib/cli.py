@@ -958,9 +958,10 @@ def finetune(
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Checkpoint to write (default models/<magnet id>.pt); the log (.log.json) and loss curve (.png) go beside it.")] = None,
     epochs: Annotated[Optional[int], typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
     max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
-    lambda_pdiv: Annotated[Optional[float], typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0.1; a no-pdiv model always trains with 0).")] = None,
+    lambda_pdiv: Annotated[Optional[float], typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0: the smoothness prior works against the per-sensor residual benches leave, docs/pirnet.md; 0.1 is the paper's).")] = None,
     evaluate: Annotated[bool, typer.Option(help="Judge the result against its base on the configurations training never saw (and score it on the validation ones); --no-evaluate writes the network unjudged.")] = True,
     keep_if_no_gain: Annotated[bool, typer.Option(help="Write the fine-tuned network even when it shows no gain over its base (default: the base is written, ΔB ≡ 0).")] = False,
+    sensor_linear: Annotated[bool, typer.Option(help="Add the per-sensor linear term (each chip's 3 × 3 response error in its own axes, docs/pirnet.md) to a prior without it; --no-sensor-linear fine-tunes the prior's network as it is.")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the minibatch order.")] = 0,
     physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
@@ -991,7 +992,7 @@ def finetune(
     cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
                                                                      ("lambda_pdiv", lambda_pdiv)) if v is not None})
     job = finetune_job(pretrained, runs, fraction=fraction, subset=subset, out=out_path, physics=physics,
-                       overwrite=overwrite, max_survey_move_m=_mm(max_survey_move_mm))
+                       overwrite=overwrite, max_survey_move_m=_mm(max_survey_move_mm), sensor_linear=sensor_linear)
     if job.made_folder:
         console.print(f"note: made the folder {job.out.parent}", highlight=False)
     if lut_out is not None and lut_grid is None:

@@ -93,6 +93,10 @@ class NetConfig:
     #: magnet-descriptor inputs of the pose branch (a shared prior, pirnet.training.MagnetRange;
     #: 0: a network of one magnet, as every checkpoint before the shared prior)
     n_descriptor: int = 0
+    #: a per-sensor linear term: ΔB_i += W_i B_sim,i, one 3 × 3 matrix per sensor in its own
+    #: axes (zero at the start): each chip's linear response error — gain, axes, shear — that
+    #: the convolutions can form only approximately (False: every checkpoint before it)
+    sensor_linear: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -194,6 +198,8 @@ class PIRNet(nn.Module):
         if cfg.zero_head:
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
+        if cfg.sensor_linear:  # (r, c, 3, 3): sensor (r, c)'s matrix on its scaled B_sim
+            self.sensor_lin = nn.Parameter(torch.zeros(*cfg.grid_shape, 3, 3))
 
     def features(self, b: torch.Tensor, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         """The intermediate maps: ``cnn``, ``phy`` (when used), ``sigma`` (gated) and
@@ -224,7 +230,37 @@ class PIRNet(nn.Module):
         return out
 
     def forward(self, b: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(b, pose)["fusion"])
+        y = self.head(self.features(b, pose)["fusion"])
+        if self.cfg.sensor_linear:
+            y = y + self.sensor_term(b)
+        return y
+
+    def sensor_term(self, b: torch.Tensor) -> torch.Tensor:
+        """The per-sensor linear term (..., 3, r, c) of the scaled input (its B_sim channels):
+        linear in ``b``, so its tangent is the same map on the tangent."""
+        w = SENSOR_LINEAR_SCALE * self.sensor_lin.to(b.dtype)
+        return torch.einsum("rcab,...brc->...arc", w, b[..., :3, :, :])
+
+
+#: the per-sensor term's matrices are ``SENSOR_LINEAR_SCALE × sensor_lin``: a chip's response
+#: error of ~1 % is ~1 in the output's units (κ = 1 %), and Adam's steps are of the learning
+#: rate whatever a parameter's size, so the factor lets the term reach it in as many steps as
+#: the convolutions take to learn theirs
+SENSOR_LINEAR_SCALE = 100.0
+
+
+def with_sensor_linear(net: PIRNet) -> PIRNet:
+    """``net`` with the per-sensor linear term (zero: the same function), its weights copied;
+    ``net`` itself when it has the term already."""
+    if net.cfg.sensor_linear:
+        return net
+    from dataclasses import replace
+
+    out = PIRNet(replace(net.cfg, sensor_linear=True))
+    missing, unexpected = out.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or set(missing) != {"sensor_lin"}:  # pragma: no cover - a network of another layout
+        raise ValueError(f"cannot add the per-sensor term: missing {missing}, unexpected {unexpected}")
+    return out.to(next(net.parameters()).dtype)
 
 
 class ResNetBaseline(nn.Module):

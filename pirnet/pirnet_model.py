@@ -601,6 +601,8 @@ def pirnet_jvp(net: PIRNet, b: torch.Tensor, bt: torch.Tensor, pin: torch.Tensor
         else:
             F = relu(lin(net.mix, both))
     y = lin(net.head, F)
+    if net.cfg.sensor_linear:  # linear in the input: the same map on primal and tangent rows
+        y = y + net.sensor_term(torch.cat([b, bt], dim=0))
     return y[:P], y[P:]
 
 

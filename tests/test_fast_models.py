@@ -145,18 +145,21 @@ def test_finite_size_in_the_core_reaches_the_full_models_poses():
     assert np.abs(without.pose[:, :3] - gt[:, :3]).max() > 100 * np.abs(r.pose[:, :3] - gt[:, :3]).max()
 
 
-def random_head_model(scale, dtype=torch.float64, variant="full", kernel=True):
+def random_head_model(scale, dtype=torch.float64, variant="full", kernel=True, sensor_linear=False):
     torch.manual_seed(3)
-    net = PIRNet(NetConfig(variant=variant, kernel_channels=kernel, **SMALL))
+    net = PIRNet(NetConfig(variant=variant, kernel_channels=kernel, sensor_linear=sensor_linear, **SMALL))
     torch.nn.init.normal_(net.head.weight, std=scale)
     torch.nn.init.normal_(net.head.bias, std=scale)
+    if sensor_linear:
+        torch.nn.init.normal_(net.sensor_lin, std=scale / 100)
     return PIRNetModel(ARR, MOMENT, net, Scaling(), dtype=dtype)
 
 
-@pytest.mark.parametrize("variant", ["full", "no-gate", "no-gate-concat", "no-physics"])
+@pytest.mark.parametrize("variant", ["full", "no-gate", "no-gate-concat", "no-physics", "full+sensor"])
 @pytest.mark.parametrize("kernel", [False, True])
 def test_delta_jacobian_by_linearity_is_jacfwd(variant, kernel):
-    m = random_head_model(5.0, variant=variant, kernel=kernel)
+    sensor = variant.endswith("+sensor")
+    m = random_head_model(5.0, variant=variant.removesuffix("+sensor"), kernel=kernel, sensor_linear=sensor)
     poses = random_poses(np.random.default_rng(6), 5, **WORKSPACE)
     d, J = m.delta_and_jacobian(poses)
     with torch.no_grad():
@@ -164,6 +167,26 @@ def test_delta_jacobian_by_linearity_is_jacfwd(variant, kernel):
     assert np.abs(d).max() > 1e-3 * np.abs(m.base.field(poses)).max()
     np.testing.assert_allclose(d, dr.numpy(), rtol=0, atol=1e-13 * np.abs(d).max())
     np.testing.assert_allclose(J, Jr.numpy(), rtol=0, atol=1e-13 * np.abs(J).max())
+
+
+def test_the_per_sensor_term_is_each_chips_own_linear_map_and_starts_at_zero():
+    """ΔB_i = κ s · W_i (B_sim,i / s) = κ W_i B_sim,i: a chip's 3 × 3 response error in its own
+    axes, whatever the frame; added to a trained network it changes nothing until trained."""
+    from pirnet.network import SENSOR_LINEAR_SCALE, with_sensor_linear
+
+    m = random_head_model(5.0)
+    grown = with_sensor_linear(m.net)
+    poses = random_poses(np.random.default_rng(8), 4, **WORKSPACE)
+    np.testing.assert_array_equal(PIRNetModel(ARR, MOMENT, grown, Scaling()).delta(poses), m.delta(poses))
+    torch.nn.init.zeros_(grown.head.weight)
+    torch.nn.init.zeros_(grown.head.bias)
+    W = np.random.default_rng(9).normal(scale=0.02, size=(5, 5, 3, 3))
+    with torch.no_grad():
+        grown.sensor_lin.copy_(torch.as_tensor(W) / SENSOR_LINEAR_SCALE)
+    lin = PIRNetModel(ARR, MOMENT, grown, Scaling())
+    Bs = m.base.field(poses)  # (P, 25, 3), each sensor in its own axes
+    want = Scaling().delta_rel * np.einsum("nab,pnb->pna", W.reshape(25, 3, 3), Bs)
+    np.testing.assert_allclose(lin.delta(poses), want, rtol=1e-12, atol=1e-20)
 
 
 @pytest.mark.parametrize("base", ["dipole", "physics"])

@@ -41,7 +41,8 @@ def test_the_paired_test_sees_a_real_gain_and_no_gain_in_noise():
 def test_shrinkage_scales_the_correction_and_zero_is_the_base():
     torch.manual_seed(0)
     net = PIRNet(NetConfig(channels=8, stem_channels=4, blocks=1, mlp_hidden=8, kernel_channels=False,
-                           zero_head=False)).double()
+                           zero_head=False, sensor_linear=True)).double()
+    torch.nn.init.normal_(net.sensor_lin, std=0.01)  # the per-sensor term is scaled with the head
     b, pose = torch.randn(6, 3, 5, 5, dtype=torch.float64), torch.randn(6, 6, dtype=torch.float64)
     y = net(b, pose).detach()
     assert shrink_factor(y, 0.5 * y) == pytest.approx(0.5)
@@ -51,6 +52,21 @@ def test_shrinkage_scales_the_correction_and_zero_is_the_base():
     torch.testing.assert_close(net(b, pose), 0.25 * y)
     shrink_head(net, 0.0)
     assert torch.count_nonzero(net(b, pose)) == 0
+
+
+def test_the_held_out_configurations_are_at_positions_training_never_saw():
+    """A plan with two axes per position: the configurations that share a position with a
+    training one are not held out (another axis at a trained place is easier than a new one)."""
+    from types import SimpleNamespace
+
+    from calib.data.subsets import Subset
+    from calib.learning.finetune import held_out_configs, position_groups
+
+    pos = np.repeat(np.array([[0.0, 0, 0.1], [0.02, 0, 0.1], [0.04, 0, 0.1], [0.06, 0, 0.1]]), 2, axis=0)
+    pose = np.c_[pos + np.r_[0, 0, 3e-4][None] * (np.arange(8) % 2)[:, None], np.tile([0, 0, 1.0], (8, 1))]
+    assert list(position_groups(pose)) == [0, 0, 2, 2, 4, 4, 6, 6]
+    prep = SimpleNamespace(n_configs=8, pose=pose)
+    assert list(held_out_configs(prep, Subset([0], [5], 8, "spread", 0.25, 0))) == [2, 3, 6, 7]
 
 
 def test_verdict_line_says_which_base_and_by_how_much():
@@ -98,7 +114,8 @@ def test_a_finetuning_that_shows_no_gain_writes_its_base_and_says_so(ideal_run, 
     ck = load_checkpoint(out)
     g = ck.meta["gain_over_base"]
     assert g["schema"] == "pirnet-gain-over-base/1" and not g["improves"] and g["base"] == "the point dipole"
-    assert g["measured_on"] == "held-out configurations" and g["n_configs"] == 12  # 24 − 12 selected
+    assert g["measured_on"].startswith("held-out configurations (at positions training never saw")
+    assert g["n_configs"] == 12  # 24 − 12 selected, each at its own position
     assert g["written"].startswith("its base") and g["position"]["p"] >= P_GAIN
     assert torch.count_nonzero(ck.net.head.weight) == 0 and torch.count_nonzero(ck.net.head.bias) == 0
     log = json.loads(out.with_suffix(".log.json").read_text())
@@ -110,14 +127,15 @@ def test_a_finetuning_that_shows_no_gain_writes_its_base_and_says_so(ideal_run, 
     kg = load_checkpoint(kept)
     assert kg.meta["gain_over_base"]["written"] == "the fine-tuned network"
     assert kg.meta["gain_over_base"]["position"] == g["position"]  # the same training, the same judgement
-    assert torch.count_nonzero(kg.net.head.weight) > 0
+    trained = kg.meta["shrink"] > 0 and kg.meta["train_log"]["best_epoch"] > 0
+    assert bool(torch.count_nonzero(kg.net.head.weight) > 0) == trained  # the network as trained and shrunk
     # a subset of every configuration: judged by cross-validation, every configuration scored by a
     # fine-tuning that never saw it, and the record says so
     r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "1", "--out",
                             str(tmp_path / "all.pt"), "--epochs", "5", "--max-time", "600"])
     assert r.exit_code == 0, r.output
     g = load_checkpoint(tmp_path / "all.pt").meta["gain_over_base"]
-    assert g["measured_on"].startswith("held-out folds (5-fold") and g["n_configs"] == 24
+    assert g["measured_on"].startswith("held-out folds (5 folds by position") and g["n_configs"] == 24
 
 
 @pytest.fixture(scope="module")

@@ -46,7 +46,7 @@ from pirnet.augmented import Physics
 from pirnet.dipole import dipole_field
 from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
-from pirnet.network import NetConfig, ResNetBaseline, require_grid
+from pirnet.network import NetConfig, PIRNet, ResNetBaseline, require_grid, with_sensor_linear
 from pirnet.pirnet_model import (Checkpoint, CheckpointError, PIRNetModel, check_compatible, load_checkpoint,
                                  save_checkpoint)
 from pirnet.workspace import outside_note
@@ -61,7 +61,13 @@ from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for
 from calib.learning.gain import (compare_to_base, errors_per_config, shrink_factor, shrink_head,
                                  validation_output)
 
-FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.1, patience=150,
+#: the paper's weight of the pseudo-divergence penalty (eq. 5); the fine-tuning default is 0:
+#: the residual a bench leaves is mostly per sensor (gains, axes, a chip's nonlinearity), which
+#: the smoothness prior works against — 0 was better at 20, 50 and 100 % on the dipole once the
+#: magnet is registered, and on the diagnosed physics of sim-remainder.toml (docs/pirnet.md,
+#: "The paper's recipe on our bench"); ``--lambda-pdiv 0.1`` is the paper's setting
+PAPER_LAMBDA_PDIV = 0.1
+FINETUNE_DEFAULTS = TrainConfig(epochs=800, batch_size=32, lr=1e-3, lambda_pdiv=0.0, patience=150,
                                 max_time_s=110.0)
 # budgeted by epochs, not seconds (~2.3 s an epoch at 100 % on one thread): the cosine
 # schedule then runs to its end and the result does not depend on how busy the machine is
@@ -163,7 +169,7 @@ class Finetuned:
 
 def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None = None, *,
              rows: str = "mean", progress=None, max_survey_move_m: float | None = None,
-             more: Sequence[tuple[Prepared, Subset]] = ()) -> Finetuned:
+             more: Sequence[tuple[Prepared, Subset]] = (), sensor_linear: bool = False) -> Finetuned:
     """Fine-tune a copy of ``ck``'s network on ``sub``'s training configurations (and on those
     of each further run of ``more``, each on its own survey; early stopping and the shrinkage
     on every run's validation configurations together).
@@ -173,7 +179,9 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
     configuration, so Σ_s w_s (f − y_s)² = n (f − ȳ)² + const: ``rows="mean"`` (default)
     trains on the burst mean weighted by its count n — the same objective and gradient as
     one row per reading, without the minibatch noise of the readings' own noise and 50×
-    cheaper per epoch. ``rows="samples"`` materialises one row per reading."""
+    cheaper per epoch. ``rows="samples"`` materialises one row per reading. ``sensor_linear``:
+    add the per-sensor linear term (:class:`pirnet.network.NetConfig`) to a network without it
+    (zero at the start: the same model)."""
     if rows not in ("mean", "samples"):
         raise ValueError(f"rows must be 'mean' or 'samples', got {rows!r}")
     import copy
@@ -187,6 +195,9 @@ def finetune(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | Non
     if ck.variant == "no-pdiv":
         cfg = replace(cfg, lambda_pdiv=0.0)
     t0 = time.perf_counter()
+    if sensor_linear and isinstance(ck.net, PIRNet) and not ck.net_config.sensor_linear:
+        grown = with_sensor_linear(ck.net)
+        ck = replace(ck, net=grown, net_config=grown.cfg)
     net = copy.deepcopy(ck.net).float().train()
     kern = ck.net_config.kernel_channels
     train = concat_sets([sample_rows(p, s.train, ck.scaling, kernel=kern) if rows == "samples"
@@ -451,6 +462,7 @@ class FinetuneJob:
     made_folder: bool = False  # the checkpoint's folder did not exist and was made
     inputs: dict = field(default_factory=dict)  # input_files(): data, pretrained, physics, subset
     max_survey_move_m: float | None = None  # the re-survey tolerance (None: pirnet.survey's)
+    sensor_linear: bool = True  # add the per-sensor linear term to a prior without it
 
     @property
     def data(self) -> Path:
@@ -479,7 +491,8 @@ def default_model_path(ds: Dataset) -> Path:
 def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike | Sequence[str | os.PathLike], *,
                  fraction: float | None = None, subset: str | os.PathLike | None = None,
                  out: str | os.PathLike | None = None, physics: str | os.PathLike | None = None,
-                 overwrite: bool = True, max_survey_move_m: float | None = None) -> FinetuneJob:
+                 overwrite: bool = True, max_survey_move_m: float | None = None,
+                 sensor_linear: bool = True) -> FinetuneJob:
     """Read and check what ``calib finetune`` needs: the pretrained PIRNet, the dataset(s)
     (runs of the same array and magnet, each on its own survey), the configurations (one
     run: exactly one of ``subset``, a file from ``calib select``, or ``fraction``, a
@@ -489,7 +502,8 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike | Sequen
     the checkpoint path ``out`` (default :func:`default_model_path`; its folder is created,
     ``job.made_folder`` says so; an existing checkpoint is replaced only with
     ``overwrite``). A prior of another survey of the dataset's array is used on the
-    dataset's survey (``max_survey_move_m``: the tolerance, :mod:`pirnet.survey`)."""
+    dataset's survey (``max_survey_move_m``: the tolerance, :mod:`pirnet.survey`).
+    ``sensor_linear``: add the per-sensor linear term to a prior without it."""
     ck = load_checkpoint(pretrained)
     if ck.kind != "pirnet":
         raise CheckpointError(f"{pretrained}: a {ck.kind} checkpoint cannot be fine-tuned as PIRNet")
@@ -531,7 +545,7 @@ def finetune_job(pretrained: str | os.PathLike, data: str | os.PathLike | Sequen
     out.parent.mkdir(parents=True, exist_ok=True)
     inputs = input_files(data=paths[0], pretrained=pretrained, physics=physics, subset=subset)
     return FinetuneJob(ck, runs, out, "dipole LM" if physics is None else f"LM on {physics}", made, inputs,
-                       max_survey_move_m)
+                       max_survey_move_m, sensor_linear)
 
 
 def _same_bench(first: Dataset, ds: Dataset, first_path, path) -> None:
@@ -543,30 +557,52 @@ def _same_bench(first: Dataset, ds: Dataset, first_path, path) -> None:
                               "one bench together")
 
 
-CV_FOLDS = 5  # a subset of every configuration is judged by this many folds by configuration
+CV_FOLDS = 5  # a subset of every configuration is judged by this many folds
+#: configurations closer than this to one training saw count as seen: the judgement is on
+#: positions the network never saw (another axis at a trained position is easier than a new
+#: place, and a plan with several axes per position would flatter the model otherwise)
+SAME_POSITION_M = 1e-3
+
+
+def position_groups(pose: np.ndarray) -> np.ndarray:
+    """(C,) a group id per configuration: configurations within :data:`SAME_POSITION_M` of each
+    other share one (the first of them names it)."""
+    p = np.asarray(pose, float)[:, :3]
+    gid = np.full(len(p), -1)
+    for i in range(len(p)):
+        if gid[i] < 0:
+            near = (gid < 0) & (np.linalg.norm(p - p[i], axis=1) <= SAME_POSITION_M)
+            gid[near] = i
+    return gid
 
 
 def held_out_configs(prep: Prepared, sub: Subset) -> np.ndarray:
-    """The configurations of the run the subset did not select (empty: it took every one)."""
-    seen = set(sub.train) | set(sub.val)
-    return np.array([c for c in range(prep.n_configs) if c not in seen], dtype=int)
+    """The configurations of the run at positions the subset did not select (empty: none)."""
+    seen = sorted(set(sub.train) | set(sub.val))
+    rest = np.array([c for c in range(prep.n_configs) if c not in set(seen)], dtype=int)
+    if rest.size == 0 or not seen:
+        return rest
+    d = np.linalg.norm(prep.pose[rest, None, :3] - prep.pose[None, seen, :3], axis=-1).min(axis=1)
+    return rest[d > SAME_POSITION_M]
 
 
 def fold_errors(ck: Checkpoint, prep: Prepared, sub: Subset, cfg: TrainConfig | None, *, k: int = CV_FOLDS,
-                max_survey_move_m: float | None = None, status=None) -> dict:
-    """A subset of every configuration judged by ``k``-fold cross-validation by configuration:
-    each fold's configurations scored by a fine-tuning on the subset without them (its training
-    and validation configurations outside the fold). The errors pooled over the folds."""
+                max_survey_move_m: float | None = None, status=None, sensor_linear: bool = True) -> dict:
+    """A subset of (nearly) every configuration judged by ``k``-fold cross-validation, the folds
+    by position (:func:`position_groups`): each fold's configurations scored by a fine-tuning
+    on the subset without any configuration at their positions. The errors pooled."""
+    groups = position_groups(prep.pose)
+    ids = np.unique(groups)
     rng = np.random.default_rng([0, 31])
-    order = rng.permutation(prep.n_configs)
     pooled: dict[str, list] = {}
-    for f, fold in enumerate(np.array_split(order, k)):
+    for f, part_ids in enumerate(np.array_split(rng.permutation(ids), k)):
+        fold = np.flatnonzero(np.isin(groups, part_ids))
         if status:
             status(f"cross-validating: fold {f + 1}/{k}…")
         out = set(int(c) for c in fold)
         part = replace(sub, train=[c for c in sub.train if c not in out], val=[c for c in sub.val if c not in out])
-        ft = finetune(ck, prep, part, cfg, max_survey_move_m=max_survey_move_m)
-        e = errors_per_config(pirnet_model(ft.net, ft.checkpoint, prep, torch.float32), prep, np.sort(fold))
+        ft = finetune(ck, prep, part, cfg, max_survey_move_m=max_survey_move_m, sensor_linear=sensor_linear)
+        e = errors_per_config(pirnet_model(ft.net, ft.checkpoint, prep, torch.float32), prep, fold)
         for key, v in e.items():
             pooled.setdefault(key, []).append(v)
     return {key: np.concatenate(v) for key, v in pooled.items()}
@@ -594,13 +630,14 @@ def judge(ft: Finetuned, prep: Prepared, base_label: str, *, keep_if_no_gain: bo
     the network is reset to its base (ΔB ≡ 0) unless ``keep_if_no_gain``. The record (also in
     ``ft.gain_over_base``) says what was written."""
     configs = held_out_configs(prep, ft.subset)
-    if configs.size:
+    if configs.size >= 2 * CV_FOLDS or (configs.size and cv is None):
         model = pirnet_model(ft.net, ft.checkpoint, prep, torch.float32)
-        g = compare_to_base(errors_per_config(model, prep, configs), measured_on="held-out configurations",
+        g = compare_to_base(errors_per_config(model, prep, configs),
+                            measured_on="held-out configurations (at positions training never saw)",
                             base_label=base_label)
     elif cv is not None:
-        g = compare_to_base(cv, measured_on=f"held-out folds ({CV_FOLDS}-fold by configuration: each scored by a "
-                                            "fine-tuning without it)", base_label=base_label)
+        g = compare_to_base(cv, measured_on=f"held-out folds ({CV_FOLDS} folds by position: each scored by a "
+                                            "fine-tuning that never saw its positions)", base_label=base_label)
     else:
         g = None
     return _decide(ft, g, keep_if_no_gain)
@@ -617,7 +654,7 @@ def withheld_run_errors(job: FinetuneJob, cfg: TrainConfig | None, *, status=Non
             status(f"leaving out run {i + 1}/{len(job.runs)} ({r.data.name})…")
         others = [o for j, o in enumerate(job.runs) if j != i]
         ft = finetune(job.checkpoint, others[0].prep, others[0].subset, cfg, max_survey_move_m=job.max_survey_move_m,
-                      more=[(o.prep, o.subset) for o in others[1:]])
+                      more=[(o.prep, o.subset) for o in others[1:]], sensor_linear=job.sensor_linear)
         e = errors_per_config(pirnet_model(ft.net, ft.checkpoint, r.prep, torch.float32), r.prep,
                               np.arange(r.prep.n_configs))
         for k, v in e.items():
@@ -647,12 +684,13 @@ def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: 
         pooled, per_run = withheld_run_errors(job, cfg, status=status)
         if status:
             status("fine-tuning on every run…")
-    elif evaluate and held_out_configs(prep, sub).size == 0 and prep.n_configs >= 2 * CV_FOLDS:
-        cv = fold_errors(ck, prep, sub, cfg, max_survey_move_m=job.max_survey_move_m, status=status)
+    elif evaluate and held_out_configs(prep, sub).size < 2 * CV_FOLDS and prep.n_configs >= 2 * CV_FOLDS:
+        cv = fold_errors(ck, prep, sub, cfg, max_survey_move_m=job.max_survey_move_m, status=status,
+                         sensor_linear=job.sensor_linear)
         if status:
             status("fine-tuning on every configuration…")
     ft = finetune(ck, prep, sub, cfg, progress=progress, max_survey_move_m=job.max_survey_move_m,
-                  more=[(r.prep, r.subset) for r in job.runs[1:]])
+                  more=[(r.prep, r.subset) for r in job.runs[1:]], sensor_linear=job.sensor_linear)
     if evaluate and several:
         g = compare_to_base(pooled, measured_on="withheld runs (each scored by a fine-tuning without it)",
                             base_label=prep.base_name, n_runs=len(job.runs))

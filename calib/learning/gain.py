@@ -20,9 +20,9 @@ its early stopping saw. After a fine-tuning:
    fine-tuning writes its base (the head zeroed: ΔB ≡ 0) unless asked to keep the weights.
 
 Which configurations are held out (:func:`calib.learning.finetune.held_out_configs`): those of
-the run that the subset did not select; with none left, every configuration by 5-fold
-cross-validation (each fold scored by a fine-tuning without it); with several runs, each run
-scored by a fine-tuning without it.
+the run at positions the subset did not select; with fewer than 10 left, every configuration by
+5-fold cross-validation with folds by position (each fold scored by a fine-tuning that never saw
+its positions); with several runs, each run scored by a fine-tuning without it.
 """
 
 from __future__ import annotations
@@ -56,11 +56,14 @@ def shrink_factor(y: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | No
 
 def shrink_head(net: torch.nn.Module, alpha: float) -> None:
     """Scale PIRNet's output by ``alpha`` in place: the head (a 1×1 convolution, the last
-    layer) is linear, so its weights and bias times α scale ΔB by α; α = 0 is ΔB ≡ 0."""
+    layer) and the per-sensor linear term are linear, so their weights (and the head's bias)
+    times α scale ΔB by α; α = 0 is ΔB ≡ 0."""
     with torch.no_grad():
         net.head.weight.mul_(float(alpha))
         if net.head.bias is not None:
             net.head.bias.mul_(float(alpha))
+        if getattr(net, "sensor_lin", None) is not None:
+            net.sensor_lin.mul_(float(alpha))
 
 
 def validation_output(net, val) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:

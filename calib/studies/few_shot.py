@@ -50,7 +50,7 @@ from calib.data.dataset import read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json, write_text
 from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
-from calib.learning.finetune import (FINETUNE_DEFAULTS, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
+from calib.learning.finetune import (FINETUNE_DEFAULTS, PAPER_LAMBDA_PDIV, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
                                      finetune, pirnet_model, prepare, train_resnet)
 from calib.learning.pretrain import pretrain, source_from_bench
 from calib.sim.simulate import simulate_dataset
@@ -82,7 +82,8 @@ class StudySettings:
     pretrain_epochs: int = 4
     corpus_size: int | None = None
     kernel_channels: bool = True
-    finetune: dict = field(default_factory=lambda: FINETUNE_DEFAULTS.to_dict())
+    # the paper's protocol, λ = 0.1 (the ablation's no-pdiv variant is the one without it)
+    finetune: dict = field(default_factory=lambda: replace(FINETUNE_DEFAULTS, lambda_pdiv=PAPER_LAMBDA_PDIV).to_dict())
     resnet: dict = field(default_factory=lambda: RESNET_DEFAULTS.to_dict())
     loop_dtype: str = "float32"  # the network inside LM; B_sim and the sum stay float64
     threads: int = 1
@@ -90,7 +91,8 @@ class StudySettings:
 
     @classmethod
     def quick_settings(cls, **kw) -> StudySettings:
-        ft = replace(FINETUNE_DEFAULTS, epochs=300, max_time_s=20.0, patience=60).to_dict()
+        ft = replace(FINETUNE_DEFAULTS, lambda_pdiv=PAPER_LAMBDA_PDIV, epochs=300, max_time_s=20.0,
+                     patience=60).to_dict()
         rn = replace(RESNET_DEFAULTS, epochs=60, max_time_s=25.0, patience=15).to_dict()
         base = dict(fractions=(0.05, 0.2, 1.0), randomized_fractions=(0.2,), pretrain_epochs=1,
                     corpus_size=12000, finetune=ft, resnet=rn, physics_fractions=(0.2,),
