@@ -74,7 +74,8 @@ def test_every_plant_effect_has_a_row_and_every_named_catalog_effect_exists():
     # every catalog effect is some plant effect, so the self-test can simulate it
     assert set(catalog_effects(TABLE)) == set(augmented.EFFECTS)
     assert set(ALONE) == {n for n, r in TABLE.items() if r.kind == "model"}
-    assert outside_catalog(TABLE) == ("moving_ferromagnetic", "cross_axis_nonlinearity")
+    assert outside_catalog(TABLE) == ("moving_ferromagnetic", "cross_axis_nonlinearity", "chip_cubic_response",
+                                      "chip_nonorthogonality", "magnet_multipole")
     from calib.config.bench import SimSettings
 
     # every physical setting of the simulated bench outside the plant has a row; the seed, the

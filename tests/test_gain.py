@@ -189,3 +189,34 @@ def test_several_runs_are_fine_tuned_together_and_judged_by_leaving_each_run_out
     # accepting on one of the training runs leaves out what the model saw of it: here all of it
     r = runner.invoke(app, ["accept", str(paths[1]), "--model", str(out), "--out", str(tmp_path / "acc")])
     assert r.exit_code == 2 and "configuration" in r.output, r.output
+
+
+def test_a_chips_sheared_axes_are_learnt_by_the_per_sensor_term_and_the_gain_is_shown(tmp_path):
+    """Something left to learn: each chip's axes sheared (outside every catalog), nothing else
+    but the floor. PIRNet on the dipole with the per-sensor linear term learns it from 16
+    configurations and is judged better on the 16 at positions it never saw."""
+    from dataclasses import replace
+
+    from calib.sim.effects import FLOOR
+    from calib.sim.plant import EffectConfig
+
+    cfg = load_bench()
+    eff = EffectConfig(set(FLOOR) | {"chip_nonorthogonality"}, {"chip_nonorthogonality": {"sigma_deg": 1.5}})
+    cfg = replace(cfg, sim=replace(cfg.sim, effects=eff, registration_error={}))
+    poses = grid_plan_poses((-0.06, 0.06, 4), (-0.06, 0.06, 4), (0.07, 0.11, 2), 1, (30, 150), 8)
+    data = tmp_path / "shear.h5"
+    simulate_dataset(str(data), cfg, Plan("shear-32", poses, samples_per_config=10, background_samples=10), seed=4)
+    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
+    torch.manual_seed(0)
+    pre = tmp_path / "pre.pt"
+    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=cfg.array,
+                    magnet=cfg.magnet)
+    out = tmp_path / "m.pt"
+    r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "0.5", "--out", str(out),
+                            "--max-time", "600"])
+    assert r.exit_code == 0, r.output
+    assert "PIRNet improves on the point dipole by" in r.output
+    ck = load_checkpoint(out)
+    g = ck.meta["gain_over_base"]
+    assert g["improves"] and g["position"]["gain"] > 0.3 and g["field"]["gain"] > 0.3, g
+    assert ck.net_config.sensor_linear and torch.count_nonzero(ck.net.sensor_lin) > 0

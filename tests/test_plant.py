@@ -184,3 +184,62 @@ def test_effects_study_scores_each_effect_under_its_catalog_name():
     assert rows["only magnetization_tilt"]["ori_err_deg"]["mean"] == pytest.approx(5.5, abs=0.3)
     assert rows["noise + ADC only"]["pos_err_mm"]["mean"] < 0.2
     assert rows["all but magnetization_tilt"]["ori_err_deg"]["mean"] < 0.5 * rows["all effects"]["ori_err_deg"]["mean"]
+
+
+# ----------------------------------------------------------------------------- what no catalog models
+
+
+def test_each_chip_has_its_own_cubic_response_of_either_sign():
+    p = plant("chip_cubic_response", chip_cubic_response={"sigma": 0.05})
+    ref = plant()
+    p.set_magnet_pose_array(POSE)
+    ref.set_magnet_pose_array(POSE)
+    b0, b = ref.ideal_reading(0.0), p.ideal_reading(0.0)
+    np.testing.assert_allclose(b - b0, p.cubic * b0 ** 3 / p.full_scale_T ** 2, rtol=1e-9, atol=1e-18)
+    assert (p.cubic > 0).any() and (p.cubic < 0).any() and p.cubic.shape == (25, 3)
+
+
+def test_each_chips_axes_are_sheared_not_turned():
+    p = plant("chip_nonorthogonality", chip_nonorthogonality={"sigma_deg": 1.0})
+    S = p.shear
+    np.testing.assert_array_equal(S, np.swapaxes(S, 1, 2))  # symmetric: no rotation part
+    assert np.all(np.diagonal(S, axis1=1, axis2=2) == 0)  # no gain part
+    assert 0.3 < np.degrees(np.std(S[:, 0, 1])) < 2.0
+    ref = plant()
+    p.set_magnet_pose_array(POSE)
+    ref.set_magnet_pose_array(POSE)
+    b0 = ref.ideal_reading(0.0)
+    np.testing.assert_allclose(p.ideal_reading(0.0), np.einsum("nab,nb->na", np.eye(3) + S, b0), rtol=1e-12)
+
+
+def test_a_non_uniform_magnet_is_a_quadrupole_that_turns_with_the_body():
+    """±ε·m at ±d across the axis: the moment and centre unchanged (its part falls off one
+    power faster than the dipole's), and a turn of the body about the magnet's axis moves it."""
+    from pirnet.pose import rotvec_to_matrix
+    from calib.sim.plant import body_rotation
+
+    p = plant("magnet_multipole")
+    far = np.array([[0.0, 0.0, 0.3, 0.0, 0.0, 1.0]])
+    near = np.array([[0.0, 0.0, 0.06, 0.0, 0.0, 1.0]])
+    rel = []
+    for pose in (near, far):
+        extra = p.readings_at(pose) - dipole_field(pose, ARR.positions, RING.nominal_moment_Am2)
+        rel.append(np.abs(extra).max() / np.abs(dipole_field(pose, ARR.positions, RING.nominal_moment_Am2)).max())
+    assert 1e-3 < rel[0] < 0.05 and rel[1] < 0.4 * rel[0]  # ∝ d/r: five times further, five times weaker
+    R = body_rotation(near[:, 3:])
+    turned = R @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))  # the same axis, another roll
+    a, b = p.readings_at(near, body_R=R), p.readings_at(near, body_R=turned)
+    assert np.abs(a - b).max() > 0.5 * np.abs(a - dipole_field(near, ARR.positions, RING.nominal_moment_Am2)).max()
+
+
+def test_the_remainder_bench_is_the_default_bench_plus_three_effects_outside_the_catalog():
+    from calib.sim.effects import outside_catalog
+
+    rem, default = load_bench("procedures/bench/sim-remainder.toml"), load_bench()
+    added = set(rem.sim.effects.enabled) - set(default.sim.effects.enabled)
+    assert added == {"chip_cubic_response", "chip_nonorthogonality", "magnet_multipole"}
+    assert set(outside_catalog(added)) == added and rem.sim.seed == default.sim.seed
+    # the older effects' hidden truth is the same plant draw (same seed, new draws come after)
+    a, b = Plant(ARR, RING, default.sim.effects, seed=3), Plant(ARR, RING, rem.sim.effects, seed=3)
+    np.testing.assert_array_equal(a.gain, b.gain)
+    np.testing.assert_array_equal(a.sensor_displacement, b.sensor_displacement)

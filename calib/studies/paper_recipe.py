@@ -12,10 +12,14 @@ the recorded poses, as the paper scores:
    exactly right at the truth. What stays is the noise, the tracker's error and the part of
    the residual that no field of the 5-DoF pose can hold.
 2. **The learning curve**: PIRNet on the dipole fine-tuned on 5, 10, 20, 50 and 100 % of the
-   training configurations (``spread`` subsets), with the paper's λ = 0.1 and with λ = 0.
+   training configurations (``spread`` subsets), two recipes (:data:`RECIPES`): the paper's
+   (λ = 0.1, the network as pretrained) and ours (λ = 0, the per-sensor linear term).
 3. **Effect by effect** (:func:`effect_rows`): benches with one of the default bench's
    effects at a time (and the floor); for each, the dipole LM's error, the oracle's and
-   PIRNet's at 20 %: which effects the network learns and which it fails on.
+   PIRNet's at 20 % (both recipes): which effects the network learns and which it fails on.
+4. **The magnet registered**: the bench without the magnet's registration errors
+   (``magnetization_tilt``, ``magnet_offset`` — what ``calib register from-diagnosis`` writes
+   into the bench file), at 20 % and 50 %.
 
 Writes ``<out>/paper-recipe.json`` (schema ``pirnet-paper-recipe/1``) and prints a table per
 experiment. Numbers and the command are in docs/pirnet.md ("The paper's recipe on our bench").
@@ -54,7 +58,9 @@ SCHEMA = "pirnet-paper-recipe/1"
 TEST_PLAN = PROCEDURES_DIR / "plans" / "test-120.toml"
 PRIOR = Path(__file__).resolve().parents[1] / "sim" / "priors" / "sim-plain.pt"
 FRACTIONS = (0.05, 0.1, 0.2, 0.5, 1.0)
-LAMBDAS = (0.1, 0.0)
+#: (name, λ of L_p-div, the per-sensor linear term): the paper's fine-tuning, and ours
+RECIPES = (("paper", 0.1, False), ("ours", 0.0, True))
+REGISTERED_OFF = ("magnetization_tilt", "magnet_offset")
 
 Log = Callable[[str], None]
 
@@ -82,14 +88,16 @@ def dipole_errors(ds: Dataset) -> dict:
     return {"pos_m": position_error(res.pose, prep.pose), "ori_deg": orientation_error_deg(res.pose, prep.pose)}
 
 
-def pirnet_errors(train: Dataset, test: Dataset, fraction: float, lambda_pdiv: float, *, seed: int = 0) -> dict:
+def pirnet_errors(train: Dataset, test: Dataset, fraction: float, lambda_pdiv: float, *, seed: int = 0,
+                  sensor_linear: bool = False) -> dict:
     """PIRNet on the dipole fine-tuned on ``fraction`` of ``train`` (from the shipped prior), in
-    the loop on ``test``."""
+    the loop on ``test`` (the network as trained: no judgement against the base)."""
     prep, tprep = prepare(train), prepare(test)
     tr, va = select(train.pose, fraction, "spread", 0)
     sub = Subset(tr, va, train.n_configs, "spread", fraction, 0)
     ck = load_checkpoint(PRIOR)
-    ft = finetune(ck, prep, sub, replace(FINETUNE_DEFAULTS, lambda_pdiv=lambda_pdiv, seed=seed))
+    ft = finetune(ck, prep, sub, replace(FINETUNE_DEFAULTS, lambda_pdiv=lambda_pdiv, seed=seed),
+                  sensor_linear=sensor_linear)
     model = pirnet_model(ft.net, ft.checkpoint, tprep, torch.float32)
     res, _ = localize_with(DipoleModel(test.array, tprep.moment), tprep)
     from calib.learning.finetune import LOOP_OPTIONS_F32
@@ -113,7 +121,11 @@ def _simulate(cfg, work: Path, name: str) -> tuple[Dataset, Dataset]:
     return read_dataset(str(tr)), read_dataset(str(te))
 
 
-def effect_rows(cfg, work: Path, *, fraction: float = 0.2, lambda_pdiv: float = 0.1, log: Log = print) -> list[dict]:
+def _recipes(train: Dataset, test: Dataset, fraction: float) -> dict:
+    return {name: _summary(pirnet_errors(train, test, fraction, lam, sensor_linear=lin)) for name, lam, lin in RECIPES}
+
+
+def effect_rows(cfg, work: Path, *, fraction: float = 0.2, log: Log = print) -> list[dict]:
     """Experiment 3: one effect of the bench at a time (with the floor)."""
     rows = []
     for name in sorted(set(cfg.sim.effects.enabled) - FLOOR):
@@ -121,16 +133,30 @@ def effect_rows(cfg, work: Path, *, fraction: float = 0.2, lambda_pdiv: float = 
         one = replace(cfg, sim=replace(cfg.sim, effects=eff, registration_error={}))
         train, test = _simulate(one, work, f"only-{name}")
         row = {"effect": name, "dipole": _summary(dipole_errors(test)), "oracle": _summary(oracle_errors(test, one)),
-               "pirnet": _summary(pirnet_errors(train, test, fraction, lambda_pdiv))}
+               "pirnet": _recipes(train, test, fraction)}
         log(f"  {name}: dipole {row['dipole']['pos_err_mm']:.3f} mm, oracle {row['oracle']['pos_err_mm']:.3f} mm, "
-            f"PIRNet {fraction:.0%} {row['pirnet']['pos_err_mm']:.3f} mm")
+            + ", ".join(f"PIRNet {fraction:.0%} ({k}) {v['pos_err_mm']:.3f} mm" for k, v in row["pirnet"].items()))
         rows.append(row)
     return rows
 
 
+def registered_rows(cfg, work: Path, *, fractions=(0.2, 0.5), log: Log = print) -> dict:
+    """Experiment 4: the bench with its magnet registered (no tilt, no offset)."""
+    eff = EffectConfig(set(cfg.sim.effects.enabled) - set(REGISTERED_OFF), cfg.sim.effects.params)
+    reg = replace(cfg, sim=replace(cfg.sim, effects=eff))
+    train, test = _simulate(reg, work, "registered")
+    out = {"without": list(REGISTERED_OFF), "dipole": _summary(dipole_errors(test)), "rows": []}
+    for f in fractions:
+        r = {"fraction": f, **_recipes(train, test, f)}
+        out["rows"].append(r)
+        log(f"  magnet registered, {f:.0%}: dipole {out['dipole']['pos_err_mm']:.3f} mm, "
+            + ", ".join(f"{k} {r[k]['pos_err_mm']:.3f} mm" for k, _, _ in RECIPES))
+    return out
+
+
 def run_study(out: str | os.PathLike, *, bench: str | os.PathLike = DEFAULT_BENCH, quick: bool = False,
               log: Log = print) -> dict:
-    """The three experiments; ``quick``: 20 % and 100 % only, the effects at λ = 0.1 only."""
+    """The four experiments; ``quick``: the learning curve at 20 % and 100 % only."""
     t0 = time.perf_counter()
     out = Path(out)
     work = out / "runs"
@@ -143,14 +169,16 @@ def run_study(out: str | os.PathLike, *, bench: str | os.PathLike = DEFAULT_BENC
         f"{np.mean(orc['pos_m']) * 1e3:.3f} mm")
     curve = []
     for f in ((0.2, 1.0) if quick else FRACTIONS):
-        for lam in LAMBDAS:
-            e = _summary(pirnet_errors(train, test, f, lam))
-            curve.append({"fraction": f, "lambda_pdiv": lam, **e})
-            log(f"  PIRNet on the dipole, {f:.0%}, λ {lam:g}: {e['pos_err_mm']:.3f} mm, {e['ori_err_deg']:.2f}°")
+        for name, lam, lin in RECIPES:
+            e = _summary(pirnet_errors(train, test, f, lam, sensor_linear=lin))
+            curve.append({"fraction": f, "recipe": name, "lambda_pdiv": lam, "sensor_linear": lin, **e})
+            log(f"  PIRNet on the dipole, {f:.0%}, {name}: {e['pos_err_mm']:.3f} mm, {e['ori_err_deg']:.2f}°")
+    registered = registered_rows(cfg, work, log=log)
     effects = effect_rows(cfg, work, log=log)
     doc = {"schema": SCHEMA, "bench_file": os.fspath(bench), "bench_sha256": sha256_file(bench),
            "train_plan": os.fspath(DEFAULT_PLAN), "test_plan": os.fspath(TEST_PLAN), "prior": os.fspath(PRIOR),
-           "dipole": _summary(dip), "oracle": _summary(orc), "curve": curve, "effects": effects,
+           "dipole": _summary(dip), "oracle": _summary(orc), "curve": curve, "registered": registered,
+           "effects": effects,
            "seconds": time.perf_counter() - t0}
     write_json(out / "paper-recipe.json", doc, overwrite=True)
     return doc
