@@ -21,6 +21,15 @@ from pirnet.training import Scaling
 runner = CliRunner()
 
 
+def small_prior(path, cfg):
+    """A small untrained PIRNet (ΔB ≡ 0) for the bench ``cfg``: a prior as plain pretraining leaves it."""
+    net_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
+    torch.manual_seed(0)
+    save_checkpoint(path, PIRNet(net_cfg), kind="pirnet", net_config=net_cfg, scaling=Scaling(), array=cfg.array,
+                    magnet=cfg.magnet)
+    return path
+
+
 def test_the_paired_test_sees_a_real_gain_and_no_gain_in_noise():
     r = np.random.default_rng(1)
     base = 1.0 + r.random(80)
@@ -93,11 +102,7 @@ def ideal_run(tmp_path_factory):
 
     cfg = replace(cfg, sim=replace(cfg.sim, effects=EffectConfig(set(FLOOR), {})))
     simulate_dataset(str(path), cfg, Plan("ideal-24", poses, samples_per_config=6, background_samples=6), seed=3)
-    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
-    torch.manual_seed(0)
-    pre = d / "pre.pt"
-    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=cfg.array,
-                    magnet=cfg.magnet)
+    pre = small_prior(d / "pre.pt", cfg)
     return d, path, pre
 
 
@@ -154,11 +159,7 @@ def three_surveys(tmp_path_factory):
         simulate_dataset(str(p), replace(base, array=arr), Plan(f"r{r}", poses, samples_per_config=4,
                                                                 background_samples=4), seed=5 + r)
         paths.append(p)
-    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
-    torch.manual_seed(0)
-    pre = d / "pre.pt"
-    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=base.array,
-                    magnet=base.magnet)
+    pre = small_prior(d / "pre.pt", base)
     return paths, pre
 
 
@@ -206,11 +207,7 @@ def test_a_chips_sheared_axes_are_learnt_by_the_per_sensor_term_and_the_gain_is_
     poses = grid_plan_poses((-0.06, 0.06, 4), (-0.06, 0.06, 4), (0.07, 0.11, 2), 1, (30, 150), 8)
     data = tmp_path / "shear.h5"
     simulate_dataset(str(data), cfg, Plan("shear-32", poses, samples_per_config=10, background_samples=10), seed=4)
-    ck_cfg = NetConfig(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
-    torch.manual_seed(0)
-    pre = tmp_path / "pre.pt"
-    save_checkpoint(pre, PIRNet(ck_cfg), kind="pirnet", net_config=ck_cfg, scaling=Scaling(), array=cfg.array,
-                    magnet=cfg.magnet)
+    pre = small_prior(tmp_path / "pre.pt", cfg)
     out = tmp_path / "m.pt"
     r = runner.invoke(app, ["finetune", str(data), "--pretrained", str(pre), "--fraction", "0.5", "--out", str(out),
                             "--max-time", "600"])
@@ -220,3 +217,38 @@ def test_a_chips_sheared_axes_are_learnt_by_the_per_sensor_term_and_the_gain_is_
     g = ck.meta["gain_over_base"]
     assert g["improves"] and g["position"]["gain"] > 0.3 and g["field"]["gain"] > 0.3, g
     assert ck.net_config.sensor_linear and torch.count_nonzero(ck.net.sensor_lin) > 0
+
+
+@pytest.mark.slow
+def test_on_the_remainder_bench_pirnet_on_the_physics_cuts_the_held_out_error_and_on_sim_toml_it_is_its_base(tmp_path):
+    """The issue's numbers through the commands (about 3 minutes): on sim-remainder.toml PIRNet
+    fine-tuned at 20 % on the physics diagnosed from the same 20 % cuts the physics LM's error on
+    another run by at least 40 %; on sim.toml it shows no gain and is its base (within 5 %)."""
+    import json as _json
+
+    from calib.config.loader import PROCEDURES_DIR
+
+    prior = str(PROCEDURES_DIR.parent / "calib" / "sim" / "priors" / "sim-plain.pt")
+    errors = {}
+    for bench in ("sim-remainder", "sim"):
+        b = str(PROCEDURES_DIR / "bench" / f"{bench}.toml")
+        tr, te, sub = tmp_path / f"{bench}-train.h5", tmp_path / f"{bench}-test.h5", tmp_path / f"{bench}-sub.json"
+        for out, plan in ((tr, "paper-288"), (te, "test-120")):
+            r = runner.invoke(app, ["simulate", "--bench", b, "--plan", str(PROCEDURES_DIR / "plans" / f"{plan}.toml"),
+                                    "--out", str(out)])
+            assert r.exit_code == 0, r.output
+        assert runner.invoke(app, ["select", str(tr), "--fraction", "0.2", "--out", str(sub)]).exit_code == 0
+        diag = tmp_path / f"diag-{bench}"
+        r = runner.invoke(app, ["diagnose", str(tr), "--subset", str(sub), "--out", str(diag)])
+        assert r.exit_code in (0, 1), r.output
+        model = tmp_path / f"{bench}.pt"
+        r = runner.invoke(app, ["finetune", str(tr), "--pretrained", prior, "--subset", str(sub), "--physics",
+                                str(diag / "physics.json"), "--out", str(model)])
+        assert r.exit_code == 0, r.output
+        for key, args in (("physics", ["--physics", str(diag / "physics.json")]),
+                          ("loop", ["--method", "loop", "--model", str(model)])):
+            r = runner.invoke(app, ["localize", str(te), *args, "--json", "-"])
+            errors[bench, key] = _json.loads(r.stdout[r.stdout.index("{"):])["pos_err_mm"]["mean"]
+    assert errors["sim-remainder", "loop"] <= 0.6 * errors["sim-remainder", "physics"], errors
+    assert errors["sim-remainder", "physics"] >= 2 * errors["sim", "physics"], errors
+    assert errors["sim", "loop"] <= 1.05 * errors["sim", "physics"], errors
