@@ -100,7 +100,7 @@ class Prepared:
 
     @property
     def base_name(self) -> str:
-        """What PIRNet corrects, in words: "the point dipole" or "the physics"."""
+        """What PIRNet corrects, in words: "the point dipole" or "the diagnosed physics"."""
         return "the point dipole" if self.physics is None else "the diagnosed physics"
 
     @property
