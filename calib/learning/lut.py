@@ -527,6 +527,13 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
         out.parent.mkdir(parents=True, exist_ok=True)
     part = partial_path(out)
     notes = list(src.notes)
+    if src.workspace is not None:  # a fixed grid may reach where the model was never made for
+        gx, gy, gz = np.meshgrid(g.x.values, g.y.values, g.z.values, indexing="ij")
+        inside = src.workspace.contains(np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1))
+        if not inside.all():
+            notes.append(f"{int((~inside).sum())} of {inside.size} grid positions lie outside the workspace of the "
+                         f"model ({src.workspace.describe()}, from {src.workspace.source}): its entries there "
+                         "extrapolate; --grid auto lays the table over the workspace")
     if part.exists() and not resume and not overwrite:
         raise OutputError(f"{part}: an unfinished build of {out} exists; pass --resume to continue it or "
                           "--overwrite to start again")
