@@ -15,7 +15,7 @@ from calib.learning.gain import (P_GAIN, paired_gain, shrink_factor, shrink_head
                                  verdict_line)
 from calib.sim.simulate import simulate_dataset
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import Checkpoint, load_checkpoint, save_checkpoint
+from pirnet.pirnet_model import load_checkpoint, save_checkpoint
 from pirnet.training import Scaling
 
 runner = CliRunner()
