@@ -980,9 +980,7 @@ def finetune(
     if datasets and len(datasets) > 1:
         if data is not None:
             raise UserError("give the datasets as DATASET..., without --data")
-        runs = list(datasets)
-        if subset is not None:
-            raise UserError("--subset is for one run; with several runs give --fraction (of each run) or nothing")
+        runs = list(datasets)  # finetune_job refuses --subset with several
     else:
         runs = [_the_dataset(datasets[0] if datasets else None, data, "finetune")]
         if (fraction is None) == (subset is None):
