@@ -749,6 +749,7 @@ def benchmark_paradigms(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
+    max_survey_move_mm: MaxSurveyMoveMm = None,
 ):
     """Accuracy and per-frame latency of every method there is material for, on the same
     held-out data (the paper's Tables II and IV on this machine)."""
@@ -761,7 +762,7 @@ def benchmark_paradigms(
     torch.set_num_threads(threads)
     with _stages("benchmarking…") as say:
         res = bench(data, model=model, lut=lut, physics=physics, resnet=resnet, latency_frames=latency_frames,
-                    progress=lambda name: say(f"benchmarking {name}…"))
+                    progress=lambda name: say(f"benchmarking {name}…"), max_survey_move_m=_mm(max_survey_move_mm))
     t = Table(title=f"{res['n_frames']} frames of {data}; ground truth: {res['ground_truth']}")
     for col in ("method", "position error (mm)", "orientation error (°)", "latency median (ms)", "p95 (ms)",
                 "batched (ms/frame)"):
@@ -1185,6 +1186,7 @@ def track(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="The summary (JSON, pirnet-track-summary/1); - is standard output.")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="A figure of the 3-D trajectory and the per-frame error (PNG).")] = None,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (loop).")] = 1,
+    max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
 ):
     """Track a stream frame by frame at the sensor's rate: warm-started localization, the
@@ -1218,7 +1220,7 @@ def track(
         realtime = True  # the recorded frames, at the times they came
     ds = read_dataset(str(replay))
     sf = prepare_stream(ds)
-    meth = build_method(method, ds, physics=physics, model=model, lut=lut)
+    meth = build_method(method, ds, physics=physics, model=model, lut=lut, max_survey_move_m=_mm(max_survey_move_mm))
     _prepare_outputs((out_path, "--out"), (json_path, "--json"), (plot, "--plot"), overwrite=overwrite)
     for note in sf.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)

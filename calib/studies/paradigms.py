@@ -53,13 +53,14 @@ class Paradigms:
 
 
 def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None,
-                        latency_frames: int = 100, per_sample: bool = False, progress=None) -> dict:
+                        latency_frames: int = 100, per_sample: bool = False, progress=None,
+                        max_survey_move_m: float | None = None) -> dict:
     """``{"methods": {name: {"pos_err_mm": {...}, "ori_err_deg": {...}, "latency_ms": {...},
     ...}}, ...}`` for every method there is material for. ``progress(name)`` is called as
     each method starts."""
     return run_paradigms(read_dataset(str(data)), data=data, model=model, lut=lut, physics=physics,
                          resnet=resnet, latency_frames=latency_frames, per_sample=per_sample,
-                         progress=progress).document
+                         progress=progress, max_survey_move_m=max_survey_move_m).document
 
 
 def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None, resnet=None,
