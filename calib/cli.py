@@ -1150,7 +1150,8 @@ def study_paper_recipe(
 ):
     """Why PIRNet on the point dipole (the paper's recipe) does not beat the dipole LM here: what a
     residual field can represent at all (the exact residual at the truth), the learning curve at
-    5–100 % with λ 0.1 and 0, and each of the bench's effects alone. About 10 minutes on 2 cores."""
+    5–100 % (the paper's fine-tuning and ours), the magnet registered, and each of the bench's
+    effects alone. About 16 minutes on 2 cores."""
     from calib.studies.paper_recipe import run_study
 
     _prepare_outputs((out_dir / "paper-recipe.json", "--out"), overwrite=overwrite)

@@ -44,12 +44,13 @@ from pirnet.pirnet_model import load_checkpoint
 from pirnet.pose import quat_to_matrix
 
 from calib.config.bench import DEFAULT_BENCH, load_bench
-from calib.config.loader import PROCEDURES_DIR
+from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.config.plan import DEFAULT_PLAN, load_plan
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import sha256_file, write_json
 from calib.data.subsets import Subset, select
-from calib.learning.finetune import FINETUNE_DEFAULTS, finetune, localize_with, pirnet_model, prepare
+from calib.learning.finetune import (FINETUNE_DEFAULTS, LOOP_OPTIONS_F32, finetune, localize_with, pirnet_model,
+                                    prepare)
 from calib.sim.effects import FLOOR
 from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
@@ -100,8 +101,6 @@ def pirnet_errors(train: Dataset, test: Dataset, fraction: float, lambda_pdiv: f
                   sensor_linear=sensor_linear)
     model = pirnet_model(ft.net, ft.checkpoint, tprep, torch.float32)
     res, _ = localize_with(DipoleModel(test.array, tprep.moment), tprep)
-    from calib.learning.finetune import LOOP_OPTIONS_F32
-
     res, _ = localize_with(model, tprep, warm=res.pose, options=LOOP_OPTIONS_F32)
     return {"pos_m": position_error(res.pose, tprep.pose), "ori_deg": orientation_error_deg(res.pose, tprep.pose),
             "best_epoch": ft.log.best_epoch, "shrink": ft.shrink, "seconds": ft.seconds}
@@ -158,11 +157,13 @@ def run_study(out: str | os.PathLike, *, bench: str | os.PathLike = DEFAULT_BENC
               log: Log = print) -> dict:
     """The four experiments; ``quick``: the learning curve at 20 % and 100 % only."""
     t0 = time.perf_counter()
+    cfg = load_bench(bench)
+    if cfg.sim is None:
+        raise ProcedureError(f"{bench}: not a simulated bench (kind = \"{cfg.kind}\"): the study simulates its runs")
     out = Path(out)
     work = out / "runs"
     work.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    cfg = load_bench(bench)
     train, test = _simulate(cfg, work, "bench")
     dip, orc = dipole_errors(test), oracle_errors(test, cfg)
     log(f"dipole LM {np.mean(dip['pos_m']) * 1e3:.3f} mm; with the exact residual at the truth "
