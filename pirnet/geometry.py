@@ -34,6 +34,9 @@ class SensorArray:
     ``rotations[i]`` maps vectors from sensor i's own axes to the array frame, so a
     field ``b`` in the array frame reads ``rotations[i].T @ b`` on sensor i.
     ``grid_shape`` is (rows, cols) when the sensors form a regular grid stored row-major.
+    ``labels`` are the sensors' names as the lab wrote them (``"1"`` .. ``"16"`` for a lab
+    that numbers from 1, or any names); everything shown to a user names sensor i by
+    :meth:`label`, never by its 0-based index unless no labels were given.
     """
 
     positions: np.ndarray
@@ -42,6 +45,7 @@ class SensorArray:
     sensor_model: str | None = None
     full_scale_T: float | None = None
     lsb_T: float | None = None
+    labels: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         pos = np.ascontiguousarray(self.positions, dtype=np.float64)
@@ -60,6 +64,17 @@ class SensorArray:
             if gs[0] * gs[1] != pos.shape[0]:
                 raise ValueError(f"grid_shape {gs} does not multiply out to N={pos.shape[0]}")
             object.__setattr__(self, "grid_shape", gs)
+        if self.labels is not None:
+            labels = tuple(str(x) for x in self.labels)
+            if len(labels) != pos.shape[0]:
+                raise ValueError(f"labels: {len(labels)} names for N={pos.shape[0]} sensors")
+            if len(set(labels)) != len(labels):
+                dup = sorted({x for x in labels if labels.count(x) > 1})
+                raise ValueError(f"labels: {dup[0]!r} names more than one sensor")
+            if any(not x.strip() for x in labels):
+                raise ValueError("labels: an empty sensor name")
+            default = tuple(str(i) for i in range(pos.shape[0]))
+            object.__setattr__(self, "labels", None if labels == default else labels)
 
     @classmethod
     def grid(
@@ -81,6 +96,22 @@ class SensorArray:
     @property
     def n(self) -> int:
         return self.positions.shape[0]
+
+    def label(self, i: int) -> str:
+        """Sensor ``i`` (0-based index) as the user names it."""
+        return self.labels[int(i)] if self.labels is not None else str(int(i))
+
+    @property
+    def sensor_names(self) -> list[str]:
+        """Every sensor's :meth:`label`, in index order."""
+        return [self.label(i) for i in range(self.n)]
+
+    def index_of(self, name: str | int) -> int:
+        """The 0-based index of the sensor the user names ``name`` (``ValueError`` if none)."""
+        names = self.sensor_names
+        if str(name) in names:
+            return names.index(str(name))
+        raise ValueError(f"no sensor {str(name)!r} (sensors {names[0]} .. {names[-1]})")
 
     @property
     def rotation_stack(self) -> np.ndarray:

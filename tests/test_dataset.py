@@ -33,7 +33,8 @@ def _rotations() -> np.ndarray:
 def make_array() -> SensorArray:
     base = SensorArray.grid(ROWS, COLS, pitch_m=0.03)
     return SensorArray(positions=base.positions, rotations=_rotations(), grid_shape=(ROWS, COLS),
-                       sensor_model="QMC5883L", full_scale_T=8e-4, lsb_T=8.3e-8)
+                       sensor_model="QMC5883L", full_scale_T=8e-4, lsb_T=8.3e-8,
+                       labels=tuple(f"s{i + 1}" for i in range(N)))
 
 
 MAGNET = MagnetSpec.paper_ring()
@@ -126,6 +127,7 @@ def test_round_trip_preserves_everything(run_file, tmp_path):
     np.testing.assert_array_equal(ds.array.positions, arr.positions)
     np.testing.assert_allclose(ds.array.rotations, _rotations(), atol=0)
     assert ds.array.grid_shape == (ROWS, COLS)
+    assert ds.array.labels == tuple(f"s{i + 1}" for i in range(N)) and ds.array.label(2) == "s3"
     assert (ds.array.sensor_model, ds.array.full_scale_T, ds.array.lsb_T) == ("QMC5883L", 8e-4, 8.3e-8)
     assert ds.magnet.shape == "ring" and ds.magnet.grade == "N45"
     assert (ds.magnet.outer_diameter_m, ds.magnet.inner_diameter_m, ds.magnet.length_m) == (0.010, 0.005, 0.010)
@@ -293,6 +295,11 @@ MALFORMED = {
     "B is text": (lambda f: _replace(f, "configs/B", np.array([b"x"] * 3)), "/configs/B", "dtype"),
     "positions NaN": (lambda f: f["array/positions"].__setitem__((0, 0), np.nan), "/array/positions",
                       "non-finite"),
+    "labels short": (lambda f: _replace(f, "array/labels", np.array([b"a", b"b"])), "/array/labels",
+                     f"expected N = {N}"),
+    "labels twice": (lambda f: _replace(f, "array/labels", np.array([b"a"] * N)), "/array/labels",
+                     "'a' names more than one sensor"),
+    "labels numbers": (lambda f: _replace(f, "array/labels", np.arange(N)), "/array/labels", "not text"),
     "background t": (lambda f: _replace(f, "background/t", np.zeros((2, 3))), "/background/t",
                      "expected"),
 }

@@ -65,6 +65,10 @@ class Dataset:
     ``pose``, ``B``, ``t``, ``valid``, ``pose_std``, ``temperature`` and ``tcp`` are the per-
     configuration datasets of :data:`calib.data.schema.CONFIG` (the optional ones None when
     the file has none); ``extras`` the project's own datasets in ``/configs``.
+    ``survey_rms_m`` (N,) and ``survey_count`` (N,) describe a sensor survey reduced from
+    repeated surveys (a tracker that re-surveys the sensors in every frame): the RMS 3-D
+    distance of each sensor's surveys from the position kept, and how many there were
+    (``/array/survey_rms_m``, ``/array/survey_count``; None when the file has none).
     """
 
     path: str | None
@@ -82,6 +86,8 @@ class Dataset:
     background_t: np.ndarray | None = None
     stream: dict | None = None
     extras: dict = field(default_factory=dict)
+    survey_rms_m: np.ndarray | None = None
+    survey_count: np.ndarray | None = None
 
     @property
     def n_configs(self) -> int:

@@ -64,7 +64,7 @@ class Entry:
     @property
     def kinds(self) -> str:
         """The numpy dtype kinds a reader accepts for this dataset."""
-        return {"float64": "fiu", "float": "f", "bool": "biu"}[self.type]
+        return {"float64": "fiu", "float": "f", "bool": "biu", "str": "OSU"}[self.type]
 
     @property
     def tail(self) -> tuple[str | int, ...]:
@@ -98,6 +98,8 @@ LAYOUT: tuple[Entry, ...] = (
     _a("/array@grid_shape", "int pair", False, "",
        "(rows, cols) of a regular grid; positions are then row-major"),
     _a("/array@sensor_model", "str", False, "", "e.g. QMC5883L"),
+    _d("/array/labels", ("N",), "str", False, "",
+       "each sensor's name as the lab wrote it (e.g. 1..16); 0..N-1 when absent"),
     _a("/array@full_scale_T", "float", False, "T", "readings at or beyond this are saturated"),
     _a("/array@lsb_T", "float", False, "T", "resolution of one count"),
     _g("/magnet", True, "the magnet"),

@@ -162,7 +162,7 @@ class _File:
             self.bad(e.path, "is a group, expected a dataset")
             return None
         if obj.dtype.kind not in e.kinds:
-            want = {"f": "floating-point", "fiu": "numeric", "biu": "bool"}[e.kinds]
+            want = {"f": "floating-point", "fiu": "numeric", "biu": "bool", "OSU": "text"}[e.kinds]
             self.bad(e.path, f"dtype {obj.dtype} is not {want}")
             return None
         if obj.ndim != len(e.shape):
@@ -277,6 +277,26 @@ def _rotations(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, np.ndarray
     return True, rot
 
 
+def _labels(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, tuple[str, ...] | None]:
+    """/array/labels (None when absent): N distinct, non-empty names."""
+    e = entry("/array/labels")
+    d = c.dataset(g, e)
+    if d is None:
+        return e.name not in g, None
+    if N is not None and d.shape[0] != N:
+        c.bad(e.path, f"has {d.shape[0]} names, expected N = {N} (from /array/positions)")
+        return False, None
+    names = tuple(x.decode() if isinstance(x, bytes) else str(x) for x in d[()].tolist())
+    seen = [x for i, x in enumerate(names) if x in names[:i]]
+    if seen:
+        c.bad(e.path, f"{seen[0]!r} names more than one sensor")
+        return False, None
+    if any(not x.strip() for x in names):
+        c.bad(e.path, "an empty sensor name")
+        return False, None
+    return True, names
+
+
 def _grid_shape(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, tuple[int, int] | None]:
     grid = c.attr(g, "grid_shape")
     if grid is _MISSING:
@@ -320,10 +340,12 @@ def check_array(c: _File) -> None:
             ok = False
         else:
             scales[key] = float(v)
+    ok_labels, labels = _labels(c, g, c.N)
+    ok = ok and ok_labels
     if ok:
         try:
             c.parts["array"] = SensorArray(positions=pos, rotations=rot, grid_shape=grid,
-                                           sensor_model=model, **scales)
+                                           sensor_model=model, labels=labels, **scales)
         except ValueError as e:
             c.bad("/array", str(e))
 

@@ -86,6 +86,9 @@ def _write_array(grp: h5py.Group, array: SensorArray) -> None:
         grp.attrs["grid_shape"] = np.asarray(array.grid_shape, dtype=np.int64)
     if array.sensor_model is not None:
         grp.attrs["sensor_model"] = str(array.sensor_model)
+    if array.labels is not None:
+        grp.create_dataset("labels", data=np.array(array.labels, dtype=object),
+                           dtype=h5py.string_dtype())
     for key in ("full_scale_T", "lsb_T"):
         v = getattr(array, key)
         if v is not None:
@@ -180,6 +183,8 @@ def _array_diffs(a: SensorArray, b: SensorArray) -> list[str]:
         d.append("grid_shape")
     if a.sensor_model != b.sensor_model:
         d.append("sensor_model")
+    if a.labels != b.labels:
+        d.append("labels")
     d += [k for k in ("full_scale_T", "lsb_T") if not _close(getattr(a, k), getattr(b, k))]
     return d
 
