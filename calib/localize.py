@@ -45,7 +45,7 @@ from pirnet.workspace import outside_note
 
 from calib.data.dataset import Dataset
 from calib.data.files import atomic_path, sha256_file
-from calib.data.frames import Frames, prepare_frames, register_ground_truth
+from calib.data.frames import Frames, prepare_frames, register_ground_truth, tracker_free_truth
 from calib.messages import one_line
 
 POSES_SCHEMA = "pirnet-poses/1"
@@ -273,6 +273,7 @@ class Localization:
     files: dict = field(default_factory=dict)
     dataset_sha256: str | None = None  # of the dataset's bytes, hashed once
     _files_sha256: dict | None = None
+    tracker_free: np.ndarray | None = None  # (P, 6) a simulated run's noise-free tracker poses
 
     def files_sha256(self) -> dict[str, str]:
         """sha256 of each material file (hashed once: a table can be large)."""
@@ -311,6 +312,9 @@ class Localization:
             "per_sample": bool((self.frames.sample_index >= 0).any()),
             "pos_err_mm": summarize(self.pos_err_m * 1e3),
             "ori_err_deg": summarize(self.ori_err_deg),
+            **({} if self.tracker_free is None else {
+                "pos_err_tracker_free_mm": summarize(position_error(self.pose, self.tracker_free) * 1e3),
+                "tracker_pos_err_mm": summarize(position_error(self.frames.gt, self.tracker_free) * 1e3)}),
             "latency_ms": summarize(self.latency_s * 1e3),
             "flagged_fraction": float(self.flags.mean()) if self.flags.size else 0.0,
             "flagged": {"count": int(self.flags.sum()), "reasons": reason_counts(self.reasons),
@@ -354,13 +358,15 @@ def localize(
     fr = replace(fr, gt=fr.gt.copy(), notes=list(fr.notes) + list(method.notes))
     if method.registration is not None:
         _correct_ground_truth(ds, fr, method.registration)
+    free = tracker_free_truth(ds, fr.config_index, method.registration)
     threads = _torch_threads()
     pose, res, flags = method.solve(fr.B, fr.noise_T, fr.valid, options)
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
     reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0), method.workspace)
     lat = latencies(method, fr, options, latency_frames)
     digest = sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None
-    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files), digest)
+    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files), digest,
+                        tracker_free=free)
 
 
 def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200) -> np.ndarray:

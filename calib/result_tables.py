@@ -20,6 +20,9 @@ def print_summary(out: Console, summary: dict) -> None:
         t.add_column(col, justify="right" if col else "left")
     t.add_row(*_stats_row("position error (mm)", summary["pos_err_mm"]))
     t.add_row(*_stats_row("orientation error (°)", summary["ori_err_deg"]))
+    if "pos_err_tracker_free_mm" in summary:  # a simulated run: the tracker's part apart
+        t.add_row(*_stats_row("vs the noise-free tracker (mm)", summary["pos_err_tracker_free_mm"]))
+        t.add_row(*_stats_row("the tracker's own error (mm)", summary["tracker_pos_err_mm"]))
     if "crlb_pos_mm" in summary:
         t.add_row(*_stats_row("position CRLB (mm)", summary["crlb_pos_mm"]))
     if "residual_rms_uT" in summary:

@@ -61,6 +61,8 @@ class SurveyChange:
     max_move_m: float  # the tolerance of a re-survey
     max_turn_deg: float
     same_id: bool  # both name one array_id
+    move_label: str = ""  # the sensors as the user names them (SensorArray.label)
+    turn_label: str = ""
 
     @property
     def same(self) -> bool:
@@ -73,8 +75,8 @@ class SurveyChange:
         return self.move_m <= self.max_move_m and math.degrees(self.turn_rad) <= self.max_turn_deg
 
     def describe(self) -> str:
-        return (f"sensor {self.move_sensor} moved by {self.move_m * 1e3:.3g} mm, sensor {self.turn_sensor} "
-                f"turned by {math.degrees(self.turn_rad):.2g}°")
+        return (f"sensor {self.move_label or self.move_sensor} moved by {self.move_m * 1e3:.3g} mm, "
+                f"sensor {self.turn_label or self.turn_sensor} turned by {math.degrees(self.turn_rad):.2g}°")
 
     def tolerance(self) -> str:
         return f"{self.max_move_m * 1e3:.3g} mm, {self.max_turn_deg:g}°"
@@ -103,7 +105,7 @@ def survey_change(positions: np.ndarray, rotations: np.ndarray | None, array: Se
     return SurveyChange(float(dist[i]), i, float(turn[j]), j,
                         resurvey_tolerance(pos) if max_move_m is None else float(max_move_m),
                         RESURVEY_MAX_TURN_DEG if max_turn_deg is None else float(max_turn_deg),
-                        bool(id_old and id_new and id_old == id_new))
+                        bool(id_old and id_new and id_old == id_new), array.label(i), array.label(j))
 
 
 def compare_surveys(name: str, positions: np.ndarray, rotations: np.ndarray | None, array: SensorArray, *,

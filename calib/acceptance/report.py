@@ -364,7 +364,8 @@ def diagnosis_section(diag: dict) -> str:
                 + (", still significant" if un.get("significant") else ", not significant (noise)") + ".")
         where = un.get("where") or {}
         if where.get("worst_sensors"):
-            left += f" Worst sensors: {', '.join(str(int(i)) for i in where['worst_sensors'])}."
+            names = where.get("worst_sensor_labels") or [str(int(i)) for i in where["worst_sensors"]]
+            left += f" Worst sensors: {', '.join(names)}."
         bh = where.get("by_height") or []
         if bh:
             worst = max(bh, key=lambda r: (r.get("rms_T") or 0) / max(r.get("floor_T") or 1e-30, 1e-30))

@@ -186,11 +186,11 @@ def check_bench(cfg: BenchConfig, plan: Plan, *, frames: int = 200) -> BenchRepo
         med = float(np.median(noise))
         rep.add("sensor noise (magnet parked)", bool(noise.max() < 5 * med and med < 2e-6),
                 f"median {med * 1e6:.2f} µT, worst {noise.max() * 1e6:.2f} µT "
-                f"(sensor {worst[0]}, axis {'xyz'[worst[1]]})")
+                f"(sensor {cfg.array.label(worst[0])}, axis {'xyz'[worst[1]]})")
         stuck = np.flatnonzero((noise == 0).all(axis=1))
         if stuck.size:
             rep.add("sensors responding", False, f"{stuck.size} sensor(s) with constant output",
-                    f"sensors {stuck.tolist()}")
+                    f"sensors {', '.join(cfg.array.label(i) for i in stuck)}")
         bg = np.linalg.norm(rep.background_T, axis=1)
         rep.add("background field (magnet parked)", bool(bg.max() < 0.5 * fs),
                 f"|B| median {np.median(bg) * 1e6:.1f} µT, max {bg.max() * 1e6:.1f} µT")

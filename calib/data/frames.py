@@ -208,6 +208,23 @@ def prepare_stream(ds: Dataset, *, subtract_background: bool = True) -> StreamFr
                         None if pose_t is None else np.asarray(pose_t, dtype=np.float64), notes)
 
 
+# /configs/tracker_free_pose of a simulated run: the pose a noise-free tracker would record
+# through the file's registrations. Never an input of a method: it splits a simulated run's
+# position error into the tracker's and the method's (calib.localize, docs/sim-bench.md).
+TRACKER_FREE_POSE = "tracker_free_pose"
+
+
+def tracker_free_truth(ds: Dataset, configs: np.ndarray, physics=None) -> np.ndarray | None:
+    """(P, 6) the tracker-free poses of ``ds``'s configurations ``configs`` (a simulated run's
+    :data:`TRACKER_FREE_POSE`, with ``physics``' registration effects applied as to the
+    recorded poses), or None when the file has none."""
+    free = ds.extras.get(TRACKER_FREE_POSE)
+    if free is None:
+        return None
+    poses = np.asarray(free, np.float64)[np.asarray(configs, int)]
+    return poses if physics is None else register_ground_truth(ds, physics, poses, configs)[0]
+
+
 def register_ground_truth(ds: Dataset, physics, poses: np.ndarray, configs: np.ndarray) -> tuple[np.ndarray, str | None]:
     """Apply the diagnosis' registration effects (magnet offset, magnetic axis) to recorded
     body ``poses`` of ``ds``'s configurations ``configs``: the errors are then those of the

@@ -19,8 +19,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from calib.config.bench import BenchConfig, registration_values
-from calib.data.writer import DatasetWriter
 from calib.config.plan import Plan
+from calib.data.frames import TRACKER_FREE_POSE
+from calib.data.writer import DatasetWriter
 from calib.sim.effects import FLOOR
 from calib.sim.plant import EffectConfig, Plant, body_rotation
 from calib.sim.world import sim_world
@@ -168,6 +169,7 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
         w.add_config_dataset("overflow", (plan.samples_per_config, cfg.array.n), np.bool_)
         w.add_config_dataset("target_pose", (6,), np.float64)
         w.add_config_dataset("body_quat_wxyz", (4,), np.float64)
+        w.add_config_dataset(TRACKER_FREE_POSE, (6,), np.float64)
         for k in range(run.background_B.shape[0]):
             w.write_background(run.background_B[k], run.background_t[k])
         std = np.r_[np.full(3, cfg.sim.tracker_noise_m), np.zeros(3)]
@@ -176,5 +178,6 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
                             cfg.sim.tracker_noise_rad, n_trk)
             w.append(pose, run.B[i], run.t[i], pose_std=std if record else None, temperature=run.temperature[i],
                      overflow=run.overflow[i], target_pose=plan.poses[i],
-                     body_quat_wxyz=_tracked_body(run.body_quat[i], run.pose_nominal[i, 3:], pose[3:]))
+                     body_quat_wxyz=_tracked_body(run.body_quat[i], run.pose_nominal[i, 3:], pose[3:]),
+                     **{TRACKER_FREE_POSE: run.pose_nominal[i]})
     return out
