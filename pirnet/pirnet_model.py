@@ -71,6 +71,7 @@ def array_to_dict(a: SensorArray) -> dict:
         "sensor_model": a.sensor_model,
         "full_scale_T": a.full_scale_T,
         "lsb_T": a.lsb_T,
+        "labels": None if a.labels is None else list(a.labels),
     }
 
 
@@ -78,7 +79,8 @@ def array_from_dict(d: dict) -> SensorArray:
     return SensorArray(np.asarray(d["positions_m"], float),
                        None if d.get("rotations") is None else np.asarray(d["rotations"], float),
                        None if d.get("grid_shape") is None else tuple(d["grid_shape"]),
-                       d.get("sensor_model"), d.get("full_scale_T"), d.get("lsb_T"))
+                       d.get("sensor_model"), d.get("full_scale_T"), d.get("lsb_T"),
+                       None if d.get("labels") is None else tuple(d["labels"]))
 
 
 _MAGNET_KEYS = ("shape", "outer_diameter_m", "inner_diameter_m", "length_m", "count", "grade",

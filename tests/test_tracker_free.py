@@ -62,3 +62,4 @@ def test_the_cli_prints_both_errors(patch_run):
     assert doc["pos_err_tracker_free_mm"]["mean"] < doc["pos_err_mm"]["mean"]
     r = CliRunner().invoke(app, ["localize", str(patch_run)])
     assert "vs the noise-free tracker (mm)" in r.output and "the tracker's own error (mm)" in r.output
+
