@@ -287,7 +287,7 @@ def _simulate_stream(cfg, plan: Path, out_path: Path, *, ideal: bool, seed, over
 @_user_errors
 def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check.")]):
     """Check a dataset against the pirnet-calib/1 rules and list every problem."""
-    from calib.data.dataset import validate_file
+    from calib.data.dataset import summary_lines, validate_file
 
     problems = validate_file(str(dataset))
     for p in problems:
@@ -301,8 +301,10 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
     if planned is not None and done is not None and int(done) < int(planned):
         console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {int(done)}/{int(planned)} "
                       "configurations[/] (calib collect --resume continues it)", highlight=False)
-        return
-    console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
+    else:
+        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
+    for line in summary_lines(dataset):
+        console.print(line, highlight=False, soft_wrap=True)
 
 
 class ExportFormat(str, Enum):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -38,6 +39,7 @@ def make_array() -> SensorArray:
 
 
 MAGNET = MagnetSpec.paper_ring()
+SURVEY = (np.linspace(1e-5, 6e-5, N), np.arange(N, dtype=np.int64) + 3)  # rms (m), count per sensor
 
 
 WORKSPACE = {"xy": (-0.02, 0.02), "z": (0.06, 0.10)}  # poses only stored and read back
@@ -60,6 +62,7 @@ def config_data(i: int) -> dict:
 
 def open_writer(path, **kw) -> DatasetWriter:
     kw.setdefault("optional", {"valid", "pose_std", "temperature", "tcp"})
+    kw.setdefault("survey", SURVEY)
     w = DatasetWriter(path, array=make_array(), magnet=MAGNET, n_samples=S, source="sim",
                       attrs={"magnet_id": "ring-07", "array_id": "A5", "note": "test"}, **kw)
     if not kw.get("resume"):
@@ -128,6 +131,8 @@ def test_round_trip_preserves_everything(run_file, tmp_path):
     np.testing.assert_allclose(ds.array.rotations, _rotations(), atol=0)
     assert ds.array.grid_shape == (ROWS, COLS)
     assert ds.array.labels == tuple(f"s{i + 1}" for i in range(N)) and ds.array.label(2) == "s3"
+    assert ds.survey_rms_m.tolist() == SURVEY[0].tolist() and ds.survey_count.dtype == np.int64
+    assert ds.survey_count.tolist() == SURVEY[1].tolist()
     assert (ds.array.sensor_model, ds.array.full_scale_T, ds.array.lsb_T) == ("QMC5883L", 8e-4, 8.3e-8)
     assert ds.magnet.shape == "ring" and ds.magnet.grade == "N45"
     assert (ds.magnet.outer_diameter_m, ds.magnet.inner_diameter_m, ds.magnet.length_m) == (0.010, 0.005, 0.010)
@@ -302,6 +307,18 @@ MALFORMED = {
     "labels numbers": (lambda f: _replace(f, "array/labels", np.arange(N)), "/array/labels", "not text"),
     "background t": (lambda f: _replace(f, "background/t", np.zeros((2, 3))), "/background/t",
                      "expected"),
+    "survey without count": (lambda f: f.__delitem__("array/survey_count"), "/array/survey_count",
+                             "go together"),
+    "survey short": (lambda f: _replace(f, "array/survey_rms_m", np.zeros(N - 1)),
+                     "/array/survey_rms_m", f"expected N = {N}"),
+    "survey negative": (lambda f: f["array/survey_rms_m"].__setitem__(2, -1e-6), "/array/survey_rms_m",
+                        ">= 0"),
+    "survey NaN": (lambda f: f["array/survey_rms_m"].__setitem__(0, np.nan), "/array/survey_rms_m",
+                   "finite"),
+    "survey count 0": (lambda f: f["array/survey_count"].__setitem__(1, 0), "/array/survey_count",
+                       ">= 1"),
+    "survey count float": (lambda f: _replace(f, "array/survey_count", np.ones(N)),
+                           "/array/survey_count", "not integer"),
 }
 
 
@@ -455,7 +472,38 @@ def test_resume_refuses_mismatched_array_magnet_or_samples(run_file):
     with pytest.raises(DatasetError, match="/configs/B: .*samples"):
         DatasetWriter(run_file, array=make_array(), magnet=MAGNET, n_samples=S + 1, source="sim",
                       resume=True)
+    with pytest.raises(DatasetError, match="/array/survey_rms_m: does not match the sensor survey"):
+        DatasetWriter(run_file, array=make_array(), magnet=MAGNET, n_samples=S, source="sim",
+                      resume=True, survey=(SURVEY[0] * 2, SURVEY[1]))
     assert read_dataset(run_file).n_configs == 3  # the file is left as it was
+
+
+def test_calib_validate_prints_the_survey_scatter(run_file):
+    """The RMS over every survey (each sensor's RMS weighted by its count), and the sensor of
+    the largest, named by its label."""
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+
+    r = CliRunner().invoke(app, ["validate", str(run_file)])
+    rms, n = SURVEY
+    total = np.sqrt(np.sum(n * rms ** 2) / np.sum(n)) * 1e3
+    assert r.exit_code == 0 and r.output.splitlines()[-1] == (
+        f"sensor survey: 3 to 8 surveys per sensor, scatter RMS {total:.3f} mm (max 0.060 mm, sensor s6)")
+
+
+def test_writers_refuse_a_survey_scatter_the_format_does_not_allow(tmp_path):
+    """Both writers check /array/survey_rms_m and survey_count before anything lands."""
+    write_run(tmp_path / "run.h5", 1, stream=False)
+    ds = read_dataset(tmp_path / "run.h5")
+    for survey, what in (((SURVEY[0], None), "go together"), ((SURVEY[0][:2], SURVEY[1]), "shape"),
+                         ((-SURVEY[0], SURVEY[1]), ">= 0"), ((SURVEY[0], SURVEY[1] * 0), ">= 1"),
+                         ((SURVEY[0], SURVEY[1] + 0.5), "integers")):
+        with pytest.raises(DatasetError, match=what):
+            write_dataset(tmp_path / "w.h5", replace(ds, survey_rms_m=survey[0], survey_count=survey[1]))
+        with pytest.raises(DatasetError, match=what):
+            open_writer(tmp_path / "d.h5", survey=survey)
+        assert not (tmp_path / "w.h5").exists() and not (tmp_path / "d.h5").exists()
 
 
 def test_the_cli_prints_a_warning_as_one_line(tmp_path):

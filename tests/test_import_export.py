@@ -72,8 +72,11 @@ def assert_same_dataset(a, b, *, extras: bool) -> None:
     assert same(a.array.positions, b.array.positions)
     assert same(a.array.rotation_stack, b.array.rotation_stack)
     assert (a.array.rotations is None) == (b.array.rotations is None)
-    for key in ("grid_shape", "sensor_model", "full_scale_T", "lsb_T"):
+    for key in ("grid_shape", "sensor_model", "full_scale_T", "lsb_T", "labels"):
         assert getattr(a.array, key) == getattr(b.array, key), key
+    for key in ("survey_rms_m", "survey_count"):
+        x, y = getattr(a, key), getattr(b, key)
+        assert (x is None) == (y is None) and (x is None or same(x, y)), key
     assert a.magnet == b.magnet and a.magnet.extras == b.magnet.extras
     assert b.attrs["source"] == "imported" and b.attrs["original_source"] == a.attrs["source"]
     for k, v in a.attrs.items():
@@ -88,7 +91,8 @@ def assert_same_dataset(a, b, *, extras: bool) -> None:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A simulated run as the simulator writes it (float32 readings, no valid, extras) and a
-    richer one: float64 readings, invalid readings one of them NaN, sensor rotations, TCP."""
+    richer one: float64 readings, invalid readings one of them NaN, sensor rotations, TCP,
+    sensor labels and a reduced survey's scatter."""
     from calib.config.bench import load_bench
     from calib.config.plan import Plan, grid_plan_poses
     from calib.sim.simulate import simulate_dataset
@@ -114,8 +118,10 @@ def runs(tmp_path_factory):
               "sensor": np.arange(C, dtype=np.uint8) + 250,  # per configuration; a taken name
               "block": rng.normal(size=(C, 2, 3))}  # per configuration, flattened row-major
     extras["block"][1, 0, 2] = np.nan
-    rich = replace(ds, B=B, valid=valid, array=replace(ds.array, rotations=rot),
-                   tcp=rng.normal(size=(ds.n_configs, 6)), extras=extras)
+    labels = tuple(f"{row}{col}" for row in "ABCDE" for col in range(1, 6))  # the lab's names
+    rich = replace(ds, B=B, valid=valid, array=replace(ds.array, rotations=rot, labels=labels),
+                   tcp=rng.normal(size=(ds.n_configs, 6)), extras=extras,
+                   survey_rms_m=rng.uniform(0, 8e-5, N), survey_count=rng.integers(1, 64, N))
     rich.pose[0, 0] = -0.0  # a negative zero survives too
     rich_path = d / "rich.h5"
     write_dataset(rich_path, rich)
@@ -131,7 +137,7 @@ def runs(tmp_path_factory):
 def write_v73(path: Path, mat_v5: Path) -> None:
     """The variables of a v5 file as MATLAB v7.3 writes them: HDF5 with a 512-byte MATLAB
     header, every array column-major (its dimensions reversed), MATLAB_class attributes,
-    structs as groups, char as uint16."""
+    structs as groups, char as uint16, cells as references into #refs#."""
     variables = loadmat(mat_v5, squeeze_me=False, struct_as_record=True)
     logical = {name for name, _, cls in whosmat(mat_v5) if cls == "logical"}
 
@@ -146,6 +152,16 @@ def write_v73(path: Path, mat_v5: Path) -> None:
             codes = np.array([[ord(c) for c in str(v.reshape(-1)[0])]], dtype=np.uint16)
             ds = g.create_dataset(name, data=codes.T)
             ds.attrs["MATLAB_class"] = np.bytes_("char")
+            return
+        if v.dtype.kind == "O":  # a cell: references to its elements in #refs#
+            refs = g.file.require_group("#refs#")
+            cells = np.empty(v.shape, dtype=h5py.ref_dtype)
+            for idx, x in np.ndenumerate(v):
+                key = f"c{len(refs)}"
+                put(refs, key, x)
+                cells[idx] = refs[key].ref
+            ds = g.create_dataset(name, data=np.ascontiguousarray(cells.T))
+            ds.attrs["MATLAB_class"] = np.bytes_("cell")
             return
         cls = "logical" if name in logical else {"f8": "double", "f4": "single", "i8": "int64",
                                                   "u1": "uint8"}[v.dtype.str[1:]]
@@ -189,11 +205,14 @@ def test_export_import_round_trip_is_bitwise(runs, which, fmt, layout):
     assert_same_dataset(a, b, extras=True)
     if which == "rich":
         assert np.isnan(b.B[1, 2, 3, 0]) and not b.valid[1, 2] and b.B.dtype == np.float64
+        assert b.array.label(0) == "A1" and b.survey_count.dtype == np.int64
     else:  # the project's own datasets: per sensor (bool), per configuration (float, int)
         want = {"overflow": ((4, 3, 25), bool), "target_pose": ((4, 6), np.float64),
                 "body_quat_wxyz": ((4, 4), np.float64)}
         if which == "collect":
             want.update(retakes=((4,), np.int64), lost_frames=((4,), np.int64))
+        else:  # a simulated run records the pose a noise-free tracker would have given
+            want.update(tracker_free_pose=((4, 6), np.float64))
         assert {k: (v.shape, v.dtype) for k, v in b.extras.items()} == want
         assert b.extras["body_quat_wxyz"].any() and b.extras["target_pose"][:, 2].min() > 0
     assert not any("not exported" in n for n in summary.notes)
@@ -226,7 +245,8 @@ def test_shipped_mappings_read_the_exports(runs):
         assert same(a.array.positions, b.array.positions)  # 5 × 5 at 40 mm, exactly
         assert b.magnet.nominal_moment_Am2 == a.magnet.nominal_moment_Am2  # N45 Br·V/µ0
         if fmt == "csv":  # long-csv.toml names the simulator's own datasets too
-            assert set(b.extras) == set(a.extras) == {"overflow", "target_pose", "body_quat_wxyz"}
+            assert set(b.extras) == set(a.extras) == {"overflow", "target_pose", "body_quat_wxyz",
+                                                      "tracker_free_pose"}
             assert all(same(a.extras[k], b.extras[k]) for k in a.extras)
 
 
@@ -644,7 +664,10 @@ def test_patch16_run_with_a_per_run_survey_imports_with_single_readings(tmp_path
     table, arr, pose, B, moment = _patch_run(tmp_path, rng)
     s = import_table(table, IMPORT_DIR / "patch16-example.toml", tmp_path / "run07.h5")
     assert (s.C, s.S, s.N, s.K, s.background_samples) == (63, 1, 16, 1, 48 // 16)
+    assert s.survey == "sensor survey: one survey per sensor (no scatter measured)"
     b = read_dataset(tmp_path / "run07.h5")
+    assert b.survey_count.tolist() == [1] * 16 and b.survey_rms_m.tolist() == [0.0] * 16
+    assert b.array.labels == tuple(str(i) for i in range(1, 17))  # index_base = 1
     np.testing.assert_allclose(b.array.positions, arr.positions, atol=1e-12)
     np.testing.assert_allclose(b.pose[:, :3], pose[:, :3], atol=1e-12)
     np.testing.assert_allclose(b.pose[:, 3:], pose[:, 3:], atol=1e-7)  # quaternions to 17 digits
@@ -686,8 +709,8 @@ def test_survey_columns_in_a_long_table_give_exact_positions(tmp_path):
     assert (s.C, s.S, s.N) == (5, 1, 3) and b.B.shape == (5, 1, 3, 3)
     assert b.array.positions.tolist() == [[float(x + "e-3") for x in r] for r in survey_mm]
     assert b.t[:, 0].tolist() == [0.0, 2.0, 4.0, 6.0, 8.0]
-    # a survey that moves during the run is refused
-    rows[7][-3] = "-12.0"
+    # a survey that moves during the run is refused (1.3 mm: 1.04 mm from the mean of the 5)
+    rows[7][-3] = "-11.0"
     write_csv(table, header, rows)
     with pytest.raises(DatasetError, match=r"sensors\.survey\.tol_m"):
         import_table(table, mapping, tmp_path / "moved.h5")

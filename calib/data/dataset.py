@@ -208,10 +208,37 @@ def load_open(name: str, f: h5py.File, *, warn: bool) -> Dataset:
     p = found.parts
     cfg = p["configs"]
     bg = p.get("background")
+    survey = p.get("survey") or (None, None)
     return Dataset(path=name, attrs=p["attrs"], array=p["array"], magnet=p["magnet"],
                    background_B=None if bg is None else bg[0],
                    background_t=None if bg is None else bg[1], stream=p.get("stream"),
-                   extras=cfg["extras"], **{k: cfg.get(k) for k in CONFIG_NAMES})
+                   extras=cfg["extras"], survey_rms_m=survey[0], survey_count=survey[1],
+                   **{k: cfg.get(k) for k in CONFIG_NAMES})
+
+
+def survey_line(ds: Dataset) -> str | None:
+    """The sensor survey's scatter in one line (None without one), e.g. ``sensor survey: 63
+    surveys per sensor, scatter RMS 0.021 mm (max 0.081 mm, sensor 10)``: the RMS over every
+    survey, and the sensor with the largest RMS, named by its label."""
+    if ds.survey_rms_m is None:
+        return None
+    rms, n = np.asarray(ds.survey_rms_m, np.float64), np.asarray(ds.survey_count, np.int64)
+    lo, hi = int(n.min()), int(n.max())
+    if hi == 1:
+        return "sensor survey: one survey per sensor (no scatter measured)"
+    many = f"{lo} surveys" if lo == hi else f"{lo} to {hi} surveys"
+    total = float(np.sqrt(np.sum(n * rms ** 2) / np.sum(n)))
+    worst = int(np.argmax(rms))
+    return (f"sensor survey: {many} per sensor, scatter RMS {total * 1e3:.3f} mm (max "
+            f"{rms[worst] * 1e3:.3f} mm, sensor {ds.array.label(worst)})")
+
+
+def summary_lines(path: Any) -> list[str]:
+    """What ``calib validate`` says of a valid file beyond its validity (its sensor survey)."""
+    with open_checked(path) as f:
+        ds = load_open(path_name(path), f, warn=False)
+    line = survey_line(ds)
+    return [] if line is None else [line]
 
 
 def read_dataset(path: Any) -> Dataset:

@@ -24,7 +24,8 @@ Beside the export, ``<out>.mapping.toml`` is the import mapping that reads it ba
 written into it, through :mod:`tomlkit` with a comment on what each table holds. Numbers are
 written with ``repr`` (the shortest text that reads back as the same double; float32 values as
 their exact float64 value), so export → import gives the dataset back bit for bit: B, t,
-valid, pose, pose_std, temperature, tcp, background, array positions, rotations and
+valid, pose, pose_std, temperature, tcp, background, array positions, rotations, labels
+(``sensors.names``), survey scatter (``sensors.survey_rms_m``, ``survey_count``) and
 attributes, magnet and the project's per-configuration datasets. Not exported: ``/stream``
 and datasets in ``/configs`` that are not per configuration; the summary's notes say so.
 """
@@ -152,12 +153,16 @@ def _common_tables(ds: Dataset, notes: list[str]) -> tuple[dict, dict, dict]:
     magnet.update(count=int(mg.count), grade=mg.grade, remanence_T=mg.remanence_T,
                   moment_Am2=float(mg.nominal_moment_Am2))
     a = ds.array
-    sensors = {"count": a.n, "grid_shape": None if a.grid_shape is None else list(a.grid_shape),
-               "sensor_model": a.sensor_model, "full_scale_T": a.full_scale_T, "lsb_T": a.lsb_T}
+    sensors = {"count": a.n, "names": None if a.labels is None else list(a.labels),
+               "grid_shape": None if a.grid_shape is None else list(a.grid_shape),
+               "sensor_model": a.sensor_model, "full_scale_T": a.full_scale_T, "lsb_T": a.lsb_T,
+               "survey_rms_m": ds.survey_rms_m, "survey_count": ds.survey_count}
     return attrs, magnet, sensors
 
 
 Part = tuple[str, dict, str, dict]  # table name, its keys, a comment on it, comments on keys
+SENSOR_NOTES = {"names": "the sensors' labels (/array/labels)",
+                "survey_count": "the survey the positions were reduced from: RMS scatter (m), count"}
 
 
 def _mapping_text(ds: Dataset, out: Path, parts: list[Part], notes: list[str]) -> str:
@@ -393,7 +398,7 @@ def _csv_mapping(ds: Dataset, out: Path, layout: str, extras: list[_Extra], note
          {"dtype": "the readings' float type in the dataset"}),
         ("sensors", _sensor_table(ds, notes, **sensors),
          "sensor positions (array frame, m) and rotations (row-major)",
-         {"index_base": "sensors are numbered from 0"}),
+         dict(SENSOR_NOTES, index_base="sensors are numbered from 0")),
         ("pose", pose, "magnet pose: centre (m) and unit magnetization axis", {}),
         ("configs", configs, "a configuration per config id; sample orders its readings" +
          ("\n[configs.extras.*]: the project's own datasets (per configuration, reading or "
@@ -419,6 +424,8 @@ def _matlab_struct(d: dict, notes: list[str], what: str) -> dict:
             name = "x_" + name
         name = name[:63]
         x = _exportable_attr(v)
+        if x is None and isinstance(v, list) and all(isinstance(e, str) for e in v):
+            x = np.array(v, dtype=object)  # a cell array of names
         if x is None or name in out:
             notes.append(f"{what} {k!r} left out of meta (not a MATLAB field)")
             continue
@@ -472,7 +479,8 @@ def _mat_mapping(ds: Dataset, out: Path, extras: dict, notes: list[str]) -> str:
         ("field", {"variable": "B", "unit": "T",
                    "dtype": "float32" if ds.B.dtype == np.float32 else "float64"},
          "B: C × S × N × 3, tesla, sensor axes", {"dtype": "the readings' float type in the dataset"}),
-        ("sensors", _sensor_table(ds, notes, **sensors), "positions: N × 3 (m), rotations: N × 3 × 3", {}),
+        ("sensors", _sensor_table(ds, notes, **sensors), "positions: N × 3 (m), rotations: N × 3 × 3",
+         SENSOR_NOTES),
         ("pose", pose, "pose: C × 6 = centre (m) and unit magnetization axis", {})]
     cfg: dict[str, Any] = {"tcp": "tcp" if ds.tcp is not None else None}
     if extras:

@@ -11,7 +11,8 @@ poses; a number is a fixed size. A dataset's type is one of
 
 * ``float64``: any numeric type is accepted and read as float64;
 * ``float``: a floating-point type, kept as stored (readings: float32 or float64);
-* ``bool``: bool, or integers that are all 0 or 1, read as bool.
+* ``bool``: bool, or integers that are all 0 or 1, read as bool;
+* ``int64``: an integer type, read as int64.
 
 ``required`` is within the entry's group: a group's datasets are checked only when the group
 is there, and a group's own entry says whether the group must be.
@@ -64,7 +65,7 @@ class Entry:
     @property
     def kinds(self) -> str:
         """The numpy dtype kinds a reader accepts for this dataset."""
-        return {"float64": "fiu", "float": "f", "bool": "biu", "str": "OSU"}[self.type]
+        return {"float64": "fiu", "float": "f", "bool": "biu", "str": "OSU", "int64": "iu"}[self.type]
 
     @property
     def tail(self) -> tuple[str | int, ...]:
@@ -100,6 +101,10 @@ LAYOUT: tuple[Entry, ...] = (
     _a("/array@sensor_model", "str", False, "", "e.g. QMC5883L"),
     _d("/array/labels", ("N",), "str", False, "",
        "each sensor's name as the lab wrote it (e.g. 1..16); 0..N-1 when absent"),
+    _d("/array/survey_rms_m", ("N",), "float64", False, "m",
+       "RMS 3-D distance of each sensor's repeated surveys from the position kept (with survey_count)"),
+    _d("/array/survey_count", ("N",), "int64", False, "",
+       "how many surveys each sensor's position was reduced from (>= 1; with survey_rms_m)"),
     _a("/array@full_scale_T", "float", False, "T", "readings at or beyond this are saturated"),
     _a("/array@lsb_T", "float", False, "T", "resolution of one count"),
     _g("/magnet", True, "the magnet"),

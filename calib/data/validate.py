@@ -162,7 +162,8 @@ class _File:
             self.bad(e.path, "is a group, expected a dataset")
             return None
         if obj.dtype.kind not in e.kinds:
-            want = {"f": "floating-point", "fiu": "numeric", "biu": "bool", "OSU": "text"}[e.kinds]
+            want = {"f": "floating-point", "fiu": "numeric", "biu": "bool", "OSU": "text",
+                    "iu": "integer"}[e.kinds]
             self.bad(e.path, f"dtype {obj.dtype} is not {want}")
             return None
         if obj.ndim != len(e.shape):
@@ -199,7 +200,7 @@ def read_as(e: Entry, values: Any) -> np.ndarray:
     """Values of a dataset (already checked against ``e``) as the reader returns them."""
     if e.type == "float":
         return np.asarray(values)
-    return np.asarray(values, dtype=bool if e.type == "bool" else np.float64)
+    return np.asarray(values, dtype={"bool": bool, "int64": np.int64}.get(e.type, np.float64))
 
 
 # --------------------------------------------------------------------------------------
@@ -297,6 +298,45 @@ def _labels(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, tuple[str, ..
     return True, names
 
 
+def survey_problem(rms: np.ndarray, count: np.ndarray) -> tuple[str, str] | None:
+    """What is wrong with a sensor survey's scatter (N values each, shapes already checked):
+    ``(HDF5 path, what)``, or None."""
+    if not (np.isfinite(rms).all() and (rms >= 0).all()):
+        return "/array/survey_rms_m", "must be finite distances >= 0 (m)"
+    if not (count >= 1).all():
+        return "/array/survey_count", "must be >= 1 (the surveys of each sensor)"
+    return None
+
+
+def _survey(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, tuple[np.ndarray, np.ndarray] | None]:
+    """/array/survey_rms_m and /array/survey_count (None when both are absent): both or
+    neither, N values each."""
+    er, ec = entry("/array/survey_rms_m"), entry("/array/survey_count")
+    if er.name not in g and ec.name not in g:
+        return True, None
+    if (er.name in g) != (ec.name in g):
+        missing = ec if er.name in g else er
+        c.bad(missing.path, "missing: /array/survey_rms_m and /array/survey_count go together")
+        return False, None
+    got = []
+    for e in (er, ec):
+        d = c.dataset(g, e)
+        if d is None:
+            return False, None
+        if N is not None and d.shape[0] != N:
+            c.bad(e.path, f"has {d.shape[0]} values, expected N = {N} (from /array/positions)")
+            return False, None
+        got.append(read_as(e, d[()]))
+    if got[0].shape != got[1].shape:
+        c.bad(ec.path, f"has {got[1].size} values, but /array/survey_rms_m has {got[0].size}")
+        return False, None
+    problem = survey_problem(*got)
+    if problem:
+        c.bad(*problem)
+        return False, None
+    return True, (got[0], got[1])
+
+
 def _grid_shape(c: _File, g: h5py.Group, N: int | None) -> tuple[bool, tuple[int, int] | None]:
     grid = c.attr(g, "grid_shape")
     if grid is _MISSING:
@@ -341,7 +381,8 @@ def check_array(c: _File) -> None:
         else:
             scales[key] = float(v)
     ok_labels, labels = _labels(c, g, c.N)
-    ok = ok and ok_labels
+    ok_survey, c.parts["survey"] = _survey(c, g, c.N)
+    ok = ok and ok_labels and ok_survey
     if ok:
         try:
             c.parts["array"] = SensorArray(positions=pos, rotations=rot, grid_shape=grid,

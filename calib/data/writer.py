@@ -49,7 +49,7 @@ from calib.data.schema import (
     sizes_of,
     unmarked_nonfinite,
 )
-from calib.data.validate import inspect_file
+from calib.data.validate import inspect_file, survey_problem
 from pirnet.geometry import MagnetSpec, SensorArray
 
 _BACKGROUND = entries("background", "dataset")
@@ -95,6 +95,25 @@ def _write_array(grp: h5py.Group, array: SensorArray) -> None:
             grp.attrs[key] = float(v)
 
 
+def _write_survey(name: str, grp: h5py.Group, survey: tuple[Any, Any] | None) -> None:
+    """/array/survey_rms_m and /array/survey_count (both or neither), checked."""
+    if survey is None or all(x is None for x in survey):
+        return
+    if any(x is None for x in survey):
+        raise DatasetError(f"{name}: /array/survey_rms_m: survey_rms_m and survey_count go together")
+    N = grp["positions"].shape[0]
+    rms = _as(name, "/array/survey_rms_m", survey[0], (N,), np.float64)
+    count = np.asarray(survey[1])
+    if count.dtype.kind not in "iu":
+        raise DatasetError(f"{name}: /array/survey_count: must be integers, got {count.dtype}")
+    count = _as(name, "/array/survey_count", count, (N,), np.int64)
+    problem = survey_problem(rms, count)
+    if problem:
+        raise DatasetError(f"{name}: {problem[0]}: {problem[1]}")
+    grp.create_dataset("survey_rms_m", data=rms)
+    grp.create_dataset("survey_count", data=count)
+
+
 def _write_magnet(name: str, grp: h5py.Group, magnet: MagnetSpec) -> None:
     try:
         moment = float(magnet.nominal_moment_Am2)
@@ -116,12 +135,14 @@ def _write_magnet(name: str, grp: h5py.Group, magnet: MagnetSpec) -> None:
 
 
 def _start_file(name: str, f: h5py.File, array: SensorArray, magnet: MagnetSpec,
-                attrs: dict, n_complete: int) -> h5py.Group:
-    """Root attributes, /array and /magnet of a new file; returns the empty /configs."""
+                attrs: dict, n_complete: int, survey: tuple[Any, Any] | None = None) -> h5py.Group:
+    """Root attributes, /array (with the sensor survey's scatter, ``(rms_m, count)``) and
+    /magnet of a new file; returns the empty /configs."""
     f.attrs["schema"] = SCHEMA
     _set_attrs(name, f, "/", attrs)
     f.attrs[N_COMPLETE] = n_complete
     _write_array(f.create_group("array"), array)
+    _write_survey(name, f["array"], survey)
     _write_magnet(name, f.create_group("magnet"), magnet)
     return f.create_group("configs")
 
@@ -172,6 +193,12 @@ def _close(a: float | None, b: float | None) -> bool:
     return math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
 
 
+def _same_values(a: Any, b: Any) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def _array_diffs(a: SensorArray, b: SensorArray) -> list[str]:
     d = []
     if a.positions.shape != b.positions.shape or not np.allclose(a.positions, b.positions,
@@ -213,8 +240,11 @@ class DatasetWriter:
     datasets are declared with :meth:`add_config_dataset` before the first append. A declared
     dataset must then be given to every :meth:`append` (``valid`` defaults to all True).
 
+    ``survey = (rms_m, count)``: the scatter of the sensor survey the array's positions were
+    reduced from (``/array/survey_rms_m``, ``/array/survey_count``).
+
     ``resume=True`` reopens an existing file (or creates it when absent), checks that array,
-    magnet, source and ``n_samples`` match, truncates rows of an interrupted configuration and
+    magnet, survey, source and ``n_samples`` match, truncates rows of an interrupted configuration and
     continues at :attr:`n_written`; the file's optional datasets are used whatever
     ``optional`` says, but asking for one the file lacks is refused. ``resume=False`` on an
     existing file is refused unless ``overwrite=True``.
@@ -223,7 +253,7 @@ class DatasetWriter:
     def __init__(self, path: Any, *, array: SensorArray, magnet: MagnetSpec, n_samples: int,
                  source: str, attrs: dict | None = None, resume: bool = False,
                  dtype: Any = np.float32, optional: set[str] | frozenset = frozenset(),
-                 overwrite: bool = False) -> None:
+                 overwrite: bool = False, survey: tuple[Any, Any] | None = None) -> None:
         self.path = path_name(path)
         self._name = self.path
         self._f: h5py.File | None = None
@@ -244,6 +274,7 @@ class DatasetWriter:
             if key in attrs:
                 raise DatasetError(f"{self._name}: /@{key}: set by the writer, not through attrs")
         self.array, self.magnet, self.S = array, magnet, int(n_samples)
+        self.survey = survey
         self.N = array.n
         self._extra: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
         exists = os.path.exists(self.path)
@@ -267,7 +298,7 @@ class DatasetWriter:
         try:
             with atomic_path(self.path, overwrite=overwrite) as tmp:
                 with h5py.File(tmp, "w") as f:
-                    g = _start_file(self._name, f, self.array, self.magnet, root, 0)
+                    g = _start_file(self._name, f, self.array, self.magnet, root, 0, self.survey)
                     for e in CONFIG:
                         if e.required or e.name in optional:
                             _per_config(g, e.name, self._tail(e), numpy_dtype(e, dtype))
@@ -290,6 +321,10 @@ class DatasetWriter:
         if ds.n_samples != self.S:
             raise DatasetError(f"{name}: /configs/B: file has {ds.n_samples} samples per "
                                f"configuration, this run {self.S}; refusing to resume")
+        given = (None, None) if self.survey is None else self.survey
+        if not all(_same_values(a, b) for a, b in zip((ds.survey_rms_m, ds.survey_count), given)):
+            raise DatasetError(f"{name}: /array/survey_rms_m: does not match the sensor survey of "
+                               "this run; refusing to resume")
         if ds.attrs.get("source") != source:
             raise DatasetError(f"{name}: /@source: file says {ds.attrs.get('source')!r}, this "
                                f"run {source!r}; refusing to resume")
@@ -532,7 +567,7 @@ class DatasetWriter:
 def _write_whole(name: str, f: h5py.File, ds: Dataset, attrs: dict, B: np.ndarray) -> None:
     """Every group of ``ds`` into the new file ``f`` (B already floating-point)."""
     C = B.shape[0]
-    g = _start_file(name, f, ds.array, ds.magnet, attrs, C)
+    g = _start_file(name, f, ds.array, ds.magnet, attrs, C, (ds.survey_rms_m, ds.survey_count))
 
     def put(grp: h5py.Group, key: str, arr: np.ndarray) -> None:
         if arr.ndim >= 1:

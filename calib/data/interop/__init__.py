@@ -1,8 +1,8 @@
 """Other labs' recordings into ``pirnet-calib/1`` and back out (``calib import`` / ``calib export``).
 
 * :mod:`calib.data.interop.units` — unit names and exact power-of-ten conversion;
-* :mod:`calib.data.interop.tables` — CSV/TSV and MATLAB ``.mat`` (v5, v7.3) into named columns
-  or whole arrays;
+* :mod:`calib.data.interop.tables` — CSV/TSV and MATLAB ``.mat`` (v5, v7.3; MATLAB tables,
+  timetables and strings through mat-io) into named columns or whole arrays;
 * :mod:`calib.data.interop.specs` — the parts of a validated mapping
   (:class:`~calib.data.interop.specs.Mapping` and its tables, one dataclass each);
 * :mod:`calib.data.interop.mapping` — the mapping TOML (``procedures/import/*.toml``) parsed

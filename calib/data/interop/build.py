@@ -72,6 +72,22 @@ def _sensor_count(m: Mapping, what: str, n: int, N: int, key: str) -> None:
                              "sensor count mismatch)")
 
 
+def _survey_scatter(m: Mapping, raw: Raw, notes: list[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each sensor's survey scatter and count: measured from [sensors.survey] (the rule kept
+    noted), or as the mapping gives them (an export's), or None."""
+    s = m.sensors
+    if raw.survey is not None:
+        sv = s.survey
+        kept = ("the mean of each sensor's surveys" if sv.reduce == "mean" else
+                "the first survey of each sensor")
+        if raw.survey.count.max() > 1:
+            notes.append(f"sensor positions: {kept} (sensors.survey.reduce = {sv.reduce!r}); a survey "
+                         f"beyond {sv.tol_m * 1e3:g} mm or {sv.tol_deg:g}° of it is refused "
+                         "(sensors.survey.tol_m, tol_deg)")
+        return raw.survey.rms_m, raw.survey.count
+    return s.survey_rms_m, s.survey_count
+
+
 def build_dataset(m: Mapping, raw: Raw, attrs: dict) -> tuple[Dataset, list[str]]:
     """The dataset (``source = "imported"``) and the notes on what was done."""
     notes: list[str] = []
@@ -120,9 +136,11 @@ def build_dataset(m: Mapping, raw: Raw, attrs: dict) -> tuple[Dataset, list[str]
         rotations = table_rot
     try:
         array = SensorArray(positions=pos, rotations=rotations, grid_shape=s.grid_shape,
-                            sensor_model=s.sensor_model, full_scale_T=s.full_scale_T, lsb_T=s.lsb_T)
+                            sensor_model=s.sensor_model, full_scale_T=s.full_scale_T, lsb_T=s.lsb_T,
+                            labels=[m.sensor_label(i) for i in range(N)])
     except ValueError as e:
         raise m.fail("sensors.grid_shape", str(e)) from None
+    rms, count = _survey_scatter(m, raw, notes)
     below = int((pose[:, 2] <= 0).sum())
     if below:
         notes.append(f"{below} configuration(s) have the magnet at z <= 0 (below the sensor plane?)")
@@ -137,7 +155,8 @@ def build_dataset(m: Mapping, raw: Raw, attrs: dict) -> tuple[Dataset, list[str]
     ds = Dataset(path=None, attrs=attrs, array=array, magnet=m.magnet, pose=pose, B=B, t=raw.t,
                  valid=raw.valid, pose_std=pose_std, temperature=raw.temperature, tcp=raw.tcp,
                  background_B=None if raw.bg_B is None else raw.bg_B.astype(bg_dtype),
-                 background_t=raw.bg_t, extras=dict(raw.extras))
+                 background_t=raw.bg_t, extras=dict(raw.extras), survey_rms_m=rms,
+                 survey_count=count)
     if not np.isfinite(pose).all():
         raise DatasetError(f"{m.file}: pose: non-finite magnet pose after conversion")
     return ds, notes

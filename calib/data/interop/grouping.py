@@ -24,11 +24,22 @@ from pirnet.pose import axis_angle_between, rotation_angle
 
 from calib.data.dataset import DatasetError
 from calib.data.interop.mapping import Mapping, Orientation
-from calib.data.interop.orient import OrientationError, magnet_axes, rotations
+from calib.data.interop.orient import OrientationError, magnet_axes, mean_rotation, rotations
 from calib.data.interop.tables import Column, DataTable
 
 _TRUE = {"1", "true", "yes", "y", "t", "valid", "ok"}
 _FALSE = {"0", "false", "no", "n", "f", "invalid", ""}
+
+
+@dataclass
+class Survey:
+    """Sensor positions (N, 3) m and rotations (N, 3, 3) or None reduced from repeated surveys,
+    the RMS 3-D distance (m) of each sensor's surveys from the position kept, and their count."""
+
+    positions: np.ndarray
+    rotations: np.ndarray | None
+    rms_m: np.ndarray
+    count: np.ndarray
 
 
 @dataclass
@@ -46,6 +57,7 @@ class Raw:
     bg_t: np.ndarray | None = None
     positions: np.ndarray | None = None  # (N, 3) from the table (survey or variable)
     rotations: np.ndarray | None = None  # (N, 3, 3) from the table
+    survey: Survey | None = None  # the sensor survey the positions were reduced from
     extras: dict = field(default_factory=dict)
     n_rows: int = 0
     n_frames: int = 0
@@ -111,7 +123,19 @@ class _Reader:
         return out
 
     def indices(self, name: str, key: str) -> np.ndarray:
-        """Sensor index column → 0-based integers."""
+        """Sensor index column → 0-based integers: numbers counted from ``index_base``; with
+        ``sensors.names``, a column of text (not numbers) holding those names."""
+        col = self.col(name, key)
+        names = self.m.sensors.names
+        if names is not None and not col.numeric:
+            index = {x: i for i, x in enumerate(names)}
+            labels = col.labels()
+            out = np.fromiter((index.get(x, -1) for x in labels), dtype=np.int64, count=len(labels))
+            bad = np.flatnonzero(out < 0)
+            if bad.size:
+                raise self.bad(int(bad[0]), f"{key}; sensors.names", f"column {name!r}: sensor "
+                                                                     f"{labels[bad[0]]!r} is not one of sensors.names")
+            return out
         v = self.numbers(name, key)
         bad = np.flatnonzero(~np.isfinite(v) | (v != np.round(v)))
         if bad.size:
@@ -185,11 +209,11 @@ def _pattern_columns(r: _Reader, pattern: str, axes: tuple[str, ...], key: str,
 
 def _per_row(m: Mapping, r: _Reader, background_table: bool) -> dict:
     """The per-row columns every layout shares (time, valid, temperature, flags, ids). A
-    background table needs only the field (and the time column when the mapping names one);
-    validity and temperature are not part of a background capture."""
+    background table needs only the field (and the time column when it has it: without one it
+    is a constant background); validity and temperature are not part of a background capture."""
     rd, out = m.readings, {}
     has = r.tab.columns.__contains__
-    if rd.time is not None:
+    if rd.time is not None and (not background_table or has(rd.time)):  # else: a constant background
         out["t"] = r.numbers(rd.time, "readings.time")  # in time_unit: scaled after the origin
     if rd.valid is not None and not background_table:
         out["valid"] = r.flags(rd.valid, "readings.valid")
@@ -236,17 +260,18 @@ def frames_of(m: Mapping, tab: DataTable, N_hint: int | None, *, background_tabl
     """The frames of one long or wide table, the sensor count N, and per-row pose columns."""
     r = _Reader(m, tab)
     f = m.field
+    exp10 = m.background_exp10 if background_table else f.exp10
     if m.table.layout == "wide":
         names = _pattern_columns(r, f.pattern, f.axes, "field.pattern", N_hint)
         N = len(names)
-        B = np.stack([r.stack(c, "field.pattern", f.exp10) for c in names], axis=1)  # (R, N, 3)
+        B = np.stack([r.stack(c, "field.pattern", exp10) for c in names], axis=1)  # (R, N, 3)
         R = B.shape[0]
         rows = _per_row(m, r, background_table)
         row_frame = np.arange(R)
         first = np.arange(R)
         F = R
     else:
-        Bc = r.stack(f.columns, "field.columns", f.exp10)  # (R, 3)
+        Bc = r.stack(f.columns, "field.columns", exp10)  # (R, 3)
         R = Bc.shape[0]
         if m.sensors.index is not None:
             sensor = r.indices(m.sensors.index, "sensors.index")
@@ -258,7 +283,7 @@ def frames_of(m: Mapping, tab: DataTable, N_hint: int | None, *, background_tabl
             over = np.flatnonzero(sensor >= N)
             if over.size:
                 i = int(over[0])
-                raise r.bad(i, "sensors.index", f"sensor {sensor[i] + m.sensors.index_base}, but the "
+                raise r.bad(i, "sensors.index", f"sensor {m.sensor_label(sensor[i])}, but the "
                                                 f"mapping has {N} sensors (sensor count mismatch)")
         else:
             N = N_hint if N_hint is not None else 1
@@ -280,15 +305,15 @@ def frames_of(m: Mapping, tab: DataTable, N_hint: int | None, *, background_tabl
         dup = np.flatnonzero(slot[order][1:] == slot[order][:-1])
         if dup.size:
             a, b = sorted((int(order[dup[0]]), int(order[dup[0] + 1])))
-            raise r.bad(b, "sensors.index", f"duplicate sensor {sensor[b] + m.sensors.index_base} in "
+            raise r.bad(b, "sensors.index", f"duplicate sensor {m.sensor_label(sensor[b])} in "
                                             f"one frame (also at {tab.row_label(a)})")
         count = np.bincount(row_frame, minlength=F)
         short = np.flatnonzero(count != N)
         if short.size:
             fr = int(short[0])
             rows_f = np.flatnonzero(row_frame == fr)
-            have = set((sensor[rows_f] + m.sensors.index_base).tolist())
-            miss = [i for i in range(m.sensors.index_base, m.sensors.index_base + N) if i not in have]
+            have = set(sensor[rows_f].tolist())
+            miss = [m.sensor_label(i) for i in range(N) if i not in have]
             raise r.bad(int(rows_f[0]), "sensors.index", f"frame has {count[fr]} of {N} sensors "
                                                          f"(sensor count mismatch; missing "
                                                          f"{', '.join(map(str, miss[:5]))})")
@@ -354,12 +379,13 @@ def row_poses(m: Mapping, r: _Reader, rows: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def agree(dev: np.ndarray, rows: list[int], tol: float, what: str, key: str, r: _Reader,
-          label: str) -> None:
-    """Refuse deviations ``dev`` (of rows of one group, from its first row) beyond ``tol``."""
+          label: str, ref: str | None = None) -> None:
+    """Refuse deviations ``dev`` (of rows of one group, from ``ref``: by default its first
+    row) beyond ``tol``."""
     beyond = np.flatnonzero(np.asarray(dev) > tol)
     if beyond.size:
         k = int(beyond[0])
-        raise r.bad(rows[k], key, f"{label}: {what} differs from {r.tab.row_label(rows[0])} by "
+        raise r.bad(rows[k], key, f"{label}: {what} differs from {ref or r.tab.row_label(rows[0])} by "
                                   f"{dev[k]:.4g}, beyond {tol:g}")
 
 
@@ -373,14 +399,20 @@ def _rot_angle(R: np.ndarray, R0: np.ndarray) -> np.ndarray:
     return np.degrees(rotation_angle(np.einsum("ji,mjk->mik", R0, R)))
 
 
-def survey(m: Mapping, tab: DataTable, N: int, rows_frame: np.ndarray | None = None
-           ) -> tuple[np.ndarray, np.ndarray | None, list[str]]:
-    """Surveyed sensor positions (N, 3) m and rotations (N, 3, 3) or None, from a survey table
-    (a row per sensor survey) or the main table's per-row columns; repeated surveys of one
-    sensor must agree within ``tol_m`` / ``tol_deg`` (the first is kept)."""
+def _kept(values: np.ndarray, reduce: str) -> np.ndarray:
+    """The value kept of one sensor's surveys (m, ...): the first, or their mean (bit for bit
+    the surveyed value when they are all the same); rotations by their chordal mean."""
+    if reduce == "first" or (values == values[0]).all():
+        return values[0]
+    return mean_rotation(values) if values.ndim == 3 else values.mean(axis=0)
+
+
+def survey(m: Mapping, tab: DataTable, N: int) -> Survey:
+    """The sensor survey from a survey table (a row per sensor survey) or the main table's
+    per-row columns: each sensor's surveys reduced by ``sensors.survey.reduce`` (their mean,
+    or the first), a survey farther than ``tol_m`` / ``tol_deg`` from the one kept refused."""
     sv = m.sensors.survey
     r = _Reader(m, tab)
-    notes: list[str] = []
     key = "sensors.survey"
     if sv.position_pattern is not None:  # wide main table: a column per sensor and axis
         names = _pattern_columns(r, sv.position_pattern, ("x", "y", "z"), f"{key}.position_pattern", N)
@@ -390,8 +422,9 @@ def survey(m: Mapping, tab: DataTable, N: int, rows_frame: np.ndarray | None = N
         pos_rows = P.reshape(-1, 3)
         rot_rows = None
     else:
-        idx_col = sv.index if sv.table is not None else m.sensors.index
-        idx_key = f"{key}.index" if sv.table is not None else "sensors.index"
+        own = sv.table is not None or sv.variable is not None
+        idx_col = sv.index if own else m.sensors.index
+        idx_key = f"{key}.index" if own else "sensors.index"
         pos_rows = r.stack(sv.position, f"{key}.position", m.sensors.exp10)
         rows = np.arange(pos_rows.shape[0])
         if idx_col is None:
@@ -406,29 +439,25 @@ def survey(m: Mapping, tab: DataTable, N: int, rows_frame: np.ndarray | None = N
         out = np.flatnonzero((sensor < 0) | (sensor >= N))
         if out.size:
             i = int(out[0])
-            raise r.bad(i, idx_key, f"sensor {sensor[i] + m.sensors.index_base}, but the mapping has "
+            raise r.bad(i, idx_key, f"sensor {m.sensor_label(sensor[i])}, but the mapping has "
                                     f"{N} sensors (sensor count mismatch)")
-    positions = np.full((N, 3), np.nan)
-    rots = None if rot_rows is None else np.full((N, 3, 3), np.nan)
-    spread_m, spread_deg = 0.0, 0.0
+    got = Survey(np.full((N, 3), np.nan), None if rot_rows is None else np.full((N, 3, 3), np.nan),
+                 np.zeros(N), np.zeros(N, dtype=np.int64))
+    rule = f"{key}.reduce = {sv.reduce!r}"
     for s in range(N):
+        label = f"sensor {m.sensor_label(s)}"
         mine = np.flatnonzero((sensor == s) & np.isfinite(pos_rows).all(axis=1))
         if not mine.size:
-            raise DatasetError(f"{tab.path}: no survey of sensor {s + m.sensors.index_base} "
-                               f"({key}.position)")
-        p = pos_rows[mine]
-        d = np.linalg.norm(p - p[0], axis=1)
-        agree(d, [int(rows[i]) for i in mine], sv.tol_m, "surveyed position (m)",
-              f"{key}.tol_m", r, f"sensor {s + m.sensors.index_base}")
-        spread_m = max(spread_m, float(d.max()))
-        positions[s] = p[0]
+            raise DatasetError(f"{tab.path}: no survey of {label} ({key}.position)")
+        at = [int(rows[i]) for i in mine]
+        ref = f"the mean of its {mine.size} surveys" if sv.reduce == "mean" else None
+        got.positions[s] = _kept(pos_rows[mine], sv.reduce)
+        d = np.linalg.norm(pos_rows[mine] - got.positions[s], axis=1)
+        agree(d, at, sv.tol_m, "surveyed position (m)", f"{key}.tol_m; {rule}", r, label, ref)
+        got.rms_m[s] = np.sqrt(np.mean(d ** 2))
+        got.count[s] = mine.size
         if rot_rows is not None:
-            a = _rot_angle(rot_rows[mine], rot_rows[mine[0]])
-            agree(a, [int(rows[i]) for i in mine], sv.tol_deg, "surveyed orientation (deg)",
-                  f"{key}.tol_deg", r, f"sensor {s + m.sensors.index_base}")
-            spread_deg = max(spread_deg, float(a.max()))
-            rots[s] = rot_rows[mine[0]]
-    if spread_m > 0 or spread_deg > 0:
-        notes.append(f"repeated sensor surveys differ by up to {spread_m * 1e3:.3g} mm, "
-                     f"{spread_deg:.3g}°; the first of each sensor is used")
-    return positions, rots, notes
+            got.rotations[s] = _kept(rot_rows[mine], sv.reduce)
+            a = _rot_angle(rot_rows[mine], got.rotations[s])
+            agree(a, at, sv.tol_deg, "surveyed orientation (deg)", f"{key}.tol_deg; {rule}", r, label, ref)
+    return got

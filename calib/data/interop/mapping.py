@@ -21,8 +21,9 @@ import numpy as np
 from calib.config.loader import Table, load_toml_extending
 from calib.data.interop.orient import CONVENTIONS, ROTATIONS, axes_matrix, signed_axis
 from calib.data.interop.orient import OrientationError, rotations as to_rotations
-from calib.data.interop.specs import (CAPTURES, DEFAULT_BACKGROUND_VALUES, EXTRA_DTYPES, EXTRA_PER,
-                                      GROUPINGS, LAYOUTS, RESERVED_ATTRS, SENSOR_ROTATION_TOL,
+from calib.data.interop.specs import (BACKGROUND_ROWS, CAPTURES, DEFAULT_BACKGROUND_VALUES,
+                                      EXTRA_DTYPES, EXTRA_PER, GROUPINGS, LAYOUTS, RESERVED_ATTRS,
+                                      SENSOR_ROTATION_TOL, SURVEY_REDUCE, SURVEY_TOLERANCES,
                                       BackgroundSpec, ConfigSpec, ExtraSpec, FieldSpec, Mapping,
                                       Orientation, PoseSpec, ReadingSpec, SensorSpec, SurveySpec,
                                       TableSpec)
@@ -151,7 +152,7 @@ def _orientation(t: Table, layout: str, *, need_full: bool = False) -> Orientati
 
 
 def _table(t: Table) -> TableSpec:
-    t.unknown({"layout", "format", "delimiter", "struct", "frame", "comment", "skip_rows"})
+    t.unknown({"layout", "format", "delimiter", "struct", "frame", "comment", "skip_rows", "variable"})
     layout = t.get("layout", str, choices=LAYOUTS)
     fmt = t.get("format", str, None, choices=FORMATS)
     delim = t.get("delimiter", str, None)
@@ -162,8 +163,11 @@ def _table(t: Table) -> TableSpec:
         if fmt == "mat":
             raise t.fail("delimiter", "a .mat file has no delimiter")
     _only(t, ("long",), layout, "frame")
+    _only(t, ("long", "wide"), layout, "variable")
+    _exclusive(t, "struct", "variable")
     return TableSpec(layout, fmt, delim, _opt_str(t, "struct"), _opt_str(t, "frame"),
-                     t.get("comment", str, ""), t.get("skip_rows", int, 0, lo=0))
+                     t.get("comment", str, ""), t.get("skip_rows", int, 0, lo=0),
+                     _opt_str(t, "variable"))
 
 
 def _field(t: Table, layout: str) -> FieldSpec:
@@ -184,12 +188,14 @@ def _field(t: Table, layout: str) -> FieldSpec:
 
 
 def _survey(t: Table, layout: str) -> SurveySpec:
-    t.unknown({"table", "index", "position", "position_pattern", "orientation", "columns",
-               "matrix_order", "angle_unit", "unit_tol", "tol_m", "tol_deg"})
+    t.unknown({"table", "variable", "index", "position", "position_pattern", "orientation",
+               "columns", "matrix_order", "angle_unit", "unit_tol", "reduce", "tol_m", "tol_deg"})
     if layout == "arrays":
         raise t.fail("table", "layout = arrays takes sensors.positions_variable, not a survey")
     table = _template(t, "table")
-    if table is None:
+    variable = _opt_str(t, "variable")
+    own = table is not None or variable is not None  # a survey table of its own
+    if not own:
         _only(t, ("long",), layout, "position", "index")
         _only(t, ("wide",), layout, "position_pattern")
     elif "position_pattern" in t.data:
@@ -199,22 +205,65 @@ def _survey(t: Table, layout: str) -> SurveySpec:
     pattern = _pattern(t, "position_pattern")
     if pos is None and pattern is None:
         raise t.fail("position", "missing (the columns of the surveyed sensor positions)")
-    if table is not None and "index" not in t.data:
+    if own and "index" not in t.data:
         raise t.fail("index", "missing (the survey table's sensor index column)")
     orient = None
     if "orientation" in t.data:
-        if table is None and layout == "wide":
+        if not own and layout == "wide":
             raise t.fail("orientation", "per-frame sensor orientations need layout = long or a "
                                         "survey table")
         orient = _orientation(t, "long", need_full=True)
-    return SurveySpec(table, _opt_str(t, "index"), pos, pattern, orient,
-                      t.get("tol_m", float, 1e-6, lo=0.0), t.get("tol_deg", float, 0.01, lo=0.0))
+    reduce = t.get("reduce", str, "mean", choices=SURVEY_REDUCE)
+    tol_m, tol_deg = SURVEY_TOLERANCES[reduce]
+    return SurveySpec(table, _opt_str(t, "index"), pos, pattern, orient, reduce,
+                      t.get("tol_m", float, tol_m, lo=0.0), t.get("tol_deg", float, tol_deg, lo=0.0),
+                      variable)
+
+
+def _sensor_names(t: Table) -> tuple[str, ...] | None:
+    if "names" not in t.data:
+        return None
+    v = t.data["names"]
+    if not isinstance(v, list) or not v or not all(isinstance(x, str) and x.strip() for x in v):
+        raise t.fail("names", f"expected a list of sensor names (non-empty strings), got {v!r}")
+    names = tuple(x.strip() for x in v)
+    twice = [x for i, x in enumerate(names) if x in names[:i]]
+    if twice:
+        raise t.fail("names", f"{twice[0]!r} names more than one sensor")
+    return names
+
+
+def _survey_scatter(t: Table) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``survey_rms_m`` and ``survey_count``: a reduced survey's scatter, as calib export
+    writes it beside inline positions."""
+    given = [k for k in ("survey_rms_m", "survey_count") if k in t.data]
+    if not given:
+        return None, None
+    if len(given) == 1:
+        other = "survey_count" if given[0] == "survey_rms_m" else "survey_rms_m"
+        raise t.fail(other, "missing (survey_rms_m and survey_count go together)")
+    if "survey" in t.data:
+        raise t.fail("survey_rms_m", "[sensors.survey] measures the scatter itself; keep one")
+    rms, count = t.data["survey_rms_m"], t.data["survey_count"]
+    if not (isinstance(rms, list) and rms and all(_is_number(x) and math.isfinite(x) and x >= 0
+                                                  for x in rms)):
+        raise t.fail("survey_rms_m", f"expected a list of finite distances >= 0 (m), got {rms!r}")
+    if not (isinstance(count, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1
+                                            for x in count)):
+        raise t.fail("survey_count", f"expected a list of survey counts >= 1, got {count!r}")
+    if len(count) != len(rms):
+        raise t.fail("survey_count", f"{len(count)} counts, but survey_rms_m has {len(rms)} values")
+    return np.asarray(rms, dtype=np.float64), np.asarray(count, dtype=np.int64)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def _sensors(t: Table, layout: str) -> SensorSpec:
-    t.unknown({"count", "index", "index_base", "unit", "positions", "grid_shape", "pitch", "axes",
-               "rotations", "positions_variable", "rotations_variable", "survey", "sensor_model",
-               "full_scale_T", "lsb_T"})
+    t.unknown({"count", "index", "index_base", "names", "unit", "positions", "grid_shape", "pitch",
+               "axes", "rotations", "positions_variable", "rotations_variable", "survey",
+               "survey_rms_m", "survey_count", "sensor_model", "full_scale_T", "lsb_T"})
     count = t.get("count", int, None, lo=1)
     _only(t, ("long",), layout, "index")
     if layout == "long" and "index" not in t.data and count != 1:
@@ -285,7 +334,8 @@ def _sensors(t: Table, layout: str) -> SensorSpec:
     return SensorSpec(count, _opt_str(t, "index"), t.get("index_base", int, 0), exp10, positions,
                       grid, pitch, rot, _opt_str(t, "positions_variable"),
                       _opt_str(t, "rotations_variable"), survey, _opt_str(t, "sensor_model"),
-                      _pos_float(t, "full_scale_T"), _pos_float(t, "lsb_T"))
+                      _pos_float(t, "full_scale_T"), _pos_float(t, "lsb_T"), _sensor_names(t),
+                      *_survey_scatter(t))
 
 
 def _pose(t: Table, layout: str) -> PoseSpec:
@@ -426,26 +476,35 @@ def _flag_values(t: Table) -> tuple:
 
 
 def _background(t: Table, layout: str) -> BackgroundSpec:
-    t.unknown({"column", "values", "table", "capture", "frames", "variable", "time_variable", "dtype"})
+    t.unknown({"column", "values", "table", "capture", "frames", "variable", "time_variable", "dtype",
+               "unit", "rows"})
     _only(t, ("long", "wide"), layout, "column", "values", "table", "capture", "frames")
-    _only(t, ("arrays",), layout, "variable", "time_variable")
+    _only(t, ("arrays",), layout, "time_variable")
     _exclusive(t, "column", "table")
+    _exclusive(t, "column", "variable")
     if "values" in t.data and "column" not in t.data:
         raise t.fail("values", "only with background.column")
+    if "unit" in t.data and not t.data.keys() & {"table", "variable"}:
+        raise t.fail("unit", "only with background.table or background.variable (flagged rows "
+                             "are in field.unit)")
+    if "rows" in t.data and "variable" not in t.data:
+        raise t.fail("rows", "only with background.variable (a 3 × N or N × 3 matrix)")
     capture = t.get("capture", str, "same", choices=CAPTURES)
     if capture == "every" and "frames" not in t.data:
         raise t.fail("frames", 'missing (capture = "every" needs the frames per capture)')
     if capture != "every" and "frames" in t.data:
         raise t.fail("frames", 'only with capture = "every"')
-    if layout == "arrays" and ("variable" in t.data) != ("time_variable" in t.data):
-        k = "time_variable" if "variable" in t.data else "variable"
-        raise t.fail(k, "missing (background.variable and background.time_variable go together)")
-    if layout != "arrays" and not t.data.keys() & {"column", "table"} and t.data:
-        raise t.fail("column", "missing (background rows need a flag column or a table)")
+    if "time_variable" in t.data and "variable" not in t.data:
+        raise t.fail("variable", "missing (background.time_variable gives the times of "
+                                 "background.variable)")
+    if layout != "arrays" and not t.data.keys() & {"column", "table", "variable"} and t.data:
+        raise t.fail("column", "missing (background rows need a flag column, a table or a variable)")
+    exp10 = _unit(t, "unit", FIELD_UNITS)[0] if "unit" in t.data else None
     return BackgroundSpec(_opt_str(t, "column"), _flag_values(t), _template(t, "table"), capture,
                           t.get("frames", int, None, lo=1), _opt_str(t, "variable"),
                           _opt_str(t, "time_variable"),
-                          t.get("dtype", str, None, choices=("float64", "float32")))
+                          t.get("dtype", str, None, choices=("float64", "float32")), exp10,
+                          t.get("rows", str, None, choices=BACKGROUND_ROWS))
 
 
 def _readings(t: Table) -> ReadingSpec:

@@ -14,7 +14,8 @@ matrix     9       rotation matrix, row-major R11 R12 R13 R21 ... (``column``: M
 
 Rotations are active and map the body's axes to the table's frame: the body's magnetic axis
 (``magnetic_axis``, e.g. ``+z`` or ``-x``) becomes ``R @ a``. The conversions are those of
-:mod:`pirnet.pose`; nothing here re-derives a rotation. Problems raise
+:mod:`pirnet.pose`; nothing here re-derives a rotation (:func:`mean_rotation` averages a
+sensor's repeated surveys). Problems raise
 :class:`OrientationError` with the row index, for the caller to word.
 """
 
@@ -107,6 +108,15 @@ def rotations(convention: str, raw: np.ndarray, *, tol: float, angle_unit: str =
                                                f"reflection, not a rotation ({bad.size} such rows)")
         return R
     raise ValueError(f"{convention!r} gives no rotation")
+
+
+def mean_rotation(R: np.ndarray) -> np.ndarray:
+    """The chordal mean of rotations (M, 3, 3): their element-wise mean projected back onto
+    SO(3), i.e. the rotation nearest it in the Frobenius norm (SVD, the sign of the last
+    singular direction chosen so the determinant is +1)."""
+    U, _, Vt = np.linalg.svd(np.mean(R, axis=0))
+    d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
 
 
 def magnet_axes(convention: str, raw: np.ndarray, magnetic_axis: np.ndarray | None, *,

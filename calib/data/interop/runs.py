@@ -14,6 +14,7 @@ same (one reading per configuration, or a table that repeats the pose), their me
 from __future__ import annotations
 
 import difflib
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from calib.data.interop.extras import array_extras, table_extras
 from calib.data.interop.grouping import Frames, Raw, _angle, frames_of, row_poses, survey
 from calib.data.interop.mapping import Mapping
 from calib.data.interop.orient import OrientationError, magnet_axes
-from calib.data.interop.tables import DataTable
+from calib.data.interop.tables import DataTable, matlab_class
 from calib.data.interop.units import scale_values
 
 
@@ -77,8 +78,57 @@ def _time_origin(m: Mapping, t: np.ndarray, bg_t: np.ndarray | None, source: str
     return t, bg_t, source
 
 
+def constant_background(m: Mapping, M: np.ndarray, N: int, where: str) -> tuple[np.ndarray, str]:
+    """A background kept as one reading per sensor and no time, a 3 × N or N × 3 matrix
+    (``where`` names it; ``background.rows`` says which, needed when N = 3): the (1, 1, N, 3)
+    capture in tesla, and a note on it."""
+    b, key = m.background, "background.variable"
+    if not isinstance(M, np.ndarray) or M.ndim != 2 or M.dtype.kind not in "biuf":
+        shape = f" of shape {M.shape}" if isinstance(M, np.ndarray) else ""
+        captures = "; K × S' × N × 3 captures need background.time_variable" if np.ndim(M) == 4 else ""
+        raise DatasetError(f"{where}: a MATLAB {matlab_class(M)}{shape}, not a 3 × {N} or {N} × 3 "
+                           f"matrix of numbers ({key}{captures})")
+    fits = {"axes": (3, N), "sensors": (N, 3)}
+    have = "{} × {}".format(*M.shape)
+    if b.rows is not None and M.shape != fits[b.rows]:
+        raise DatasetError(f"{where}: is {have}, but background.rows = {b.rows!r} says "
+                           "{} × {} for {} sensors (background.rows)".format(*fits[b.rows], N))
+    rows = b.rows or next((k for k, shape in fits.items() if shape == M.shape), None)
+    if rows is None:
+        raise DatasetError(f"{where}: is {have}; a background of {N} sensors is 3 × {N} (a row per "
+                           f"axis) or {N} × 3 (a row per sensor) ({key})")
+    if b.rows is None and N == 3:
+        raise m.fail("background.rows", f"{where} is 3 × 3 and there are 3 sensors: say whether its "
+                                        'rows are the axes x, y, z ("axes") or the sensors ("sensors")')
+    B = scale_values(M.T if rows == "axes" else M, m.background_exp10)
+    bad = np.flatnonzero(~np.isfinite(B).all(axis=1))
+    if bad.size:
+        raise DatasetError(f"{where}: sensor {m.sensor_label(int(bad[0]))}: missing or non-finite "
+                           f"background value ({key})")
+    return B[None, None], (f"background: {where}, {have}, one reading per sensor and no time: "
+                           "one capture of one reading at t = 0")
+
+
+def _timeless_background(m: Mapping, path: str, fr: Frames) -> tuple[np.ndarray, str]:
+    """A background table without the time column: one reading of each sensor, at t = 0."""
+    F = fr.B.shape[0]
+    if F != 1:
+        raise DatasetError(f"{path}: {F} background frames and no time column {m.readings.time!r} "
+                           "(readings.time): a background without time is one reading of each sensor")
+    bad = np.flatnonzero(~np.isfinite(fr.B[0]).all(axis=1))
+    if bad.size:
+        raise DatasetError(f"{path}: sensor {m.sensor_label(int(bad[0]))}: missing background value "
+                           "(background readings must be complete)")
+    return fr.B[None], (f"background: {path}, one reading per sensor and no time column: one "
+                        "capture of one reading at t = 0")
+
+
 def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = None,
+                   bg_matrix: tuple[str, np.ndarray] | None = None,
                    survey_tab: DataTable | None = None, N_hint: int | None = None) -> Raw:
+    """The run of a long or wide table; its background from flagged rows, ``bg_tab`` or the
+    constant matrix ``bg_matrix`` (where it is, its values); its survey from ``survey_tab``
+    or its own columns."""
     fr, N, ctx = frames_of(m, tab, N_hint)
     r = ctx["reader"]
     notes: list[str] = []
@@ -176,9 +226,13 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
     bg_idx = np.flatnonzero(fr.background)
     if bg_idx.size:
         bg_sets.append((fr, bg_idx, t_fr))
+    constant = None if bg_matrix is None else constant_background(m, bg_matrix[1], N, bg_matrix[0])
     if bg_tab is not None:
-        bfr, Nb, _ = frames_of(m, bg_tab, N, background_table=True)
-        bg_sets.append((bfr, np.arange(bfr.B.shape[0]), _frame_times(m, bfr)))
+        bfr, _, _ = frames_of(m, bg_tab, N, background_table=True)
+        if bfr.t is None and m.readings.time is not None:
+            constant = _timeless_background(m, bg_tab.path, bfr)
+        else:
+            bg_sets.append((bfr, np.arange(bfr.B.shape[0]), _frame_times(m, bfr)))
     caps_B, caps_t = [], []
     b = m.background
     for bset, idx, tt in bg_sets:
@@ -204,14 +258,15 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
         time_source = (f"frame index in the table × {m.readings.period_s!r} s "
                        "(the table has no time column)")
     t, bg_t, time_source = _time_origin(m, t, bg_t, time_source)
+    if constant is not None:  # at t = 0 as stated, whatever the run's time origin
+        (bg_B, note), bg_t = constant, np.zeros((1, 1))
+        notes.append(note)
     raw = Raw(B=B, t=t, pose=pose, valid=valid, temperature=temperature, pose_std=pose_std, tcp=tcp,
               bg_B=bg_B, bg_t=bg_t, extras=extras, n_rows=ctx["rows"], n_frames=F,
               time_source=time_source, notes=notes)
-    sv = m.sensors.survey
-    if sv is not None:
-        stab = survey_tab if sv.table is not None else tab
-        raw.positions, raw.rotations, more = survey(m, stab, N)
-        notes.extend(more)
+    if m.sensors.survey is not None:
+        raw.survey = survey(m, tab if survey_tab is None else survey_tab, N)
+        raw.positions, raw.rotations = raw.survey.positions, raw.survey.rotations
     return raw
 
 
@@ -220,16 +275,21 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
 # --------------------------------------------------------------------------------------
 
 
-def array_variable(m: Mapping, variables: dict, name: str, key: str, path: str, shape: tuple,
-         kinds: str = "biuf") -> np.ndarray:
-    """A variable with the given shape (None entries: any size); MATLAB drops trailing
-    singleton dimensions, so they are put back."""
+def mat_variable(m: Mapping, variables: dict, name: str, key: str, path: str) -> Any:
+    """The variable ``name`` (mapping key ``key``); a missing one refused with close matches."""
     if name not in variables:
         near = difflib.get_close_matches(name, list(variables), n=3, cutoff=0.5)
         raise m.fail(key, f"no variable {name!r} in {path}" + (
             f" (close matches: {', '.join(map(repr, near))})" if near else
             f" (variables: {', '.join(map(repr, list(variables)[:8]))})"))
-    v = variables[name]
+    return variables[name]
+
+
+def array_variable(m: Mapping, variables: dict, name: str, key: str, path: str, shape: tuple,
+         kinds: str = "biuf") -> np.ndarray:
+    """A variable with the given shape (None entries: any size); MATLAB drops trailing
+    singleton dimensions, so they are put back."""
+    v = mat_variable(m, variables, name, key, path)
     if not isinstance(v, np.ndarray) or v.dtype.kind not in kinds:
         raise DatasetError(f"{path}: {name}: not a numeric array ({key})")
     if v.ndim < len(shape):
@@ -280,13 +340,20 @@ def raw_from_arrays(m: Mapping, variables: dict, path: str, N_hint: int | None) 
         raw.pose_std = np.concatenate([scale_values(std[:, :3], p.exp10), std[:, 3:]], axis=1)
     if m.configs.tcp is not None:
         raw.tcp = array_variable(m, variables, m.configs.tcp, "configs.tcp", path, (C, 6)).astype(np.float64)
-    if b.variable is not None:
+    constant = None
+    if b.time_variable is not None:
         bB = array_variable(m, variables, b.variable, "background.variable", path, (None, None, N, 3), "f")
-        raw.bg_B = scale_values(bB, f.exp10) if f.exp10 else bB.astype(np.float64)
+        raw.bg_B = scale_values(bB, m.background_exp10)
         raw.bg_t = array_variable(m, variables, b.time_variable, "background.time_variable", path,
                                   bB.shape[:2]).astype(np.float64)
+    elif b.variable is not None:  # no times: a constant 3 × N or N × 3 matrix
+        constant = constant_background(m, mat_variable(m, variables, b.variable, "background.variable",
+                                                       path), N, f"{path}: {b.variable}")
     raw.extras = array_extras(m, variables, path, C)
     raw.t, raw.bg_t, raw.time_source = _time_origin(m, raw.t, raw.bg_t, raw.time_source)
+    if constant is not None:
+        (raw.bg_B, note), raw.bg_t = constant, np.zeros((1, 1))
+        raw.notes.append(note)
     s = m.sensors
     if s.positions_variable is not None:
         raw.positions = scale_values(array_variable(m, variables, s.positions_variable,

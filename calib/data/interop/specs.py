@@ -20,6 +20,11 @@ CAPTURES = ("same", "all", "every")
 RESERVED_ATTRS = ("schema", "source", "n_complete")
 DEFAULT_BACKGROUND_VALUES = (1.0, "true", "yes")
 SENSOR_ROTATION_TOL = 1e-6  # what the format demands of /array/rotations
+SURVEY_REDUCE = ("mean", "first")
+# sensors.survey.tol_m / tol_deg by rule: "mean" refuses an outlier survey (a tracker's scatter
+# passes), "first" demands repeated surveys that agree (the rule before surveys were reduced)
+SURVEY_TOLERANCES = {"mean": (5e-4, 1.0), "first": (1e-6, 0.01)}
+BACKGROUND_ROWS = ("axes", "sensors")  # a background matrix: 3 × N (a row per axis) or N × 3
 
 EXTRA_PER = ("configuration", "reading", "sensor")
 EXTRA_DTYPES = ("float64", "float32", "int64", "int32", "int16", "int8", "uint64", "uint32",
@@ -48,6 +53,7 @@ class TableSpec:
     frame: str | None = None
     comment: str = ""
     skip_rows: int = 0
+    variable: str | None = None  # .mat: the MATLAB table (or timetable) variable
 
 
 @dataclass(frozen=True)
@@ -68,8 +74,10 @@ class SurveySpec:
     position: tuple[str, str, str] | None = None
     position_pattern: str | None = None
     orientation: Orientation | None = None
-    tol_m: float = 1e-6
-    tol_deg: float = 0.01
+    reduce: str = "mean"  # the position kept from repeated surveys: their mean, or the first
+    tol_m: float = SURVEY_TOLERANCES["mean"][0]  # a survey farther from the kept one is refused
+    tol_deg: float = SURVEY_TOLERANCES["mean"][1]
+    variable: str | None = None  # .mat: the MATLAB table holding the survey
 
 
 @dataclass(frozen=True)
@@ -88,6 +96,9 @@ class SensorSpec:
     sensor_model: str | None = None
     full_scale_T: float | None = None
     lsb_T: float | None = None
+    names: tuple[str, ...] | None = None  # the sensors' labels, as the lab writes them
+    survey_rms_m: np.ndarray | None = None  # (N,) a reduced survey's scatter, inline (export)
+    survey_count: np.ndarray | None = None  # (N,) int64
 
 
 @dataclass(frozen=True)
@@ -144,9 +155,13 @@ class BackgroundSpec:
     table: str | None = None
     capture: str = "same"
     frames: int | None = None
+    # arrays: the K × S' × N × 3 variable (with time_variable); long, wide: a MATLAB table;
+    # any layout: a constant 3 × N / N × 3 matrix (one reading per sensor, no time)
     variable: str | None = None
     time_variable: str | None = None
     dtype: str | None = None  # None: field.dtype
+    exp10: int | None = None  # a background table's or variable's unit; None: field.unit
+    rows: str | None = None  # a background matrix's rows: "axes" (3 × N) or "sensors" (N × 3)
 
 
 @dataclass(frozen=True)
@@ -180,3 +195,15 @@ class Mapping:
 
     def fail(self, key: str, what: str) -> ProcedureError:
         return ProcedureError(f"{self.file}: {key}: {what}")
+
+    def sensor_label(self, i: int) -> str:
+        """Sensor ``i`` (0-based) as the lab names it: ``sensors.names``, else its number
+        counted from ``sensors.index_base``."""
+        names = self.sensors.names
+        if names is not None and 0 <= i < len(names):
+            return names[i]
+        return str(int(i) + self.sensors.index_base)
+
+    @property
+    def background_exp10(self) -> int:
+        return self.field.exp10 if self.background.exp10 is None else self.background.exp10
