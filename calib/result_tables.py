@@ -55,20 +55,26 @@ def print_runs(out: Console, rows: list[dict]) -> None:
 
 
 def print_diagnosis(out: Console, r: dict, title: str) -> None:
-    """The effects table and verdict of `calib diagnose`."""
+    """The effects table and verdict of `calib diagnose` (the verdict's words are report.html's,
+    :func:`calib.diagnosis.report.verdict_lines`)."""
+    from calib.diagnosis.report import headline, verdict_lines
+
     fin = r["final"]
-    t = Table(title=title, caption="p, explained, held-out RMS: each effect fitted alone on the point dipole; "
-                                   "selected: significant at its step of the selection (report.html says how)")
-    for col in ("effect", "verdict", "p alone", "explained", "held-out RMS after (µT)", "confounded with"):
+    t = Table(title=title, caption="p at selection: at the step of the selection that took it; p alone, explained, "
+                                   "held-out RMS: each effect fitted alone on the point dipole (report.html says how)")
+    for col in ("effect", "verdict", "p at selection", "p alone", "explained alone", "held-out RMS after alone (µT)",
+                "confounded with"):
         t.add_column(col, justify="left" if col in ("effect", "verdict", "confounded with") else "right",
                      no_wrap=col == "verdict")
     for e in r["effects"]:
         # the word is the report's own (calib.diagnosis.engine.VERDICTS), as report.html shows it
         word = escape(e["verdict"])
         if not e["applicable"]:
-            t.add_row(e["name"], word, "", "", "", e["why_not"])
+            t.add_row(e["name"], word, "", "", "", "", e["why_not"])
             continue
-        t.add_row(e["name"], f"[green]{word}[/]" if e["verdict"] == "selected" else word, f"{e['p']:.1g}",
+        at = e["p_at_selection"]
+        t.add_row(e["name"], f"[green]{word}[/]" if e["verdict"] == "selected" else word,
+                  "" if at is None else f"{at:.1g} (step {e['selected_at_step']})", f"{e['p']:.1g}",
                   f"{e['explained_fraction'] * 100:.1f} %",
                   f"{e['heldout_rms_after_T'] * 1e6:.3g}", ", ".join(e["confounded_with"]))
     out.print(t)
@@ -77,6 +83,6 @@ def print_diagnosis(out: Console, r: dict, title: str) -> None:
               f"position error {fin['pose_error_before_mm']['mean']:.3f} → {fin['pose_error_after_mm']['mean']:.3f} mm; "
               f"orientation {fin['orientation_error_before_deg']['mean']:.2f} → "
               f"{fin['orientation_error_after_deg']['mean']:.2f}°")
-    un = r["unexplained"]
-    out.print(f"left over: {un['ratio_to_floor']:.2f}× the floor, "
-              f"{'still significant' if un['significant'] else 'not significant'}")
+    passed, head, _ = headline(r)
+    out.print(f"{'PASS' if passed else 'FAIL'} {head}", highlight=False, soft_wrap=True)
+    out.print(f"left over: {verdict_lines(r)[1]}", highlight=False, soft_wrap=True)

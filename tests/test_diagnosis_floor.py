@@ -165,18 +165,26 @@ def test_tracker_error_from_the_option_the_bench_or_the_file(tmp_path):
 
 
 def test_the_report_says_measured_only_when_measured_and_never_contradicts_itself():
+    from calib.diagnosis.data import BURSTS, TO_MEASURE_NOISE, NoiseSource, assumed_noise
+    from pirnet.geometry import SensorArray
+
+    assumed = assumed_noise(SensorArray.grid(2, 2, 0.02, sensor_model="QMC5883L")).to_json()
+    test = {"family": 0, "correction": "holm", "level": 1e-4, "ratio_above": 1.2}
     rep = {"floor_parts_T": {"sensor_noise": 3.5e-7, "tracker_pose": 0.0}, "noise_floor_T": 3.5e-7,
-           "noise_measured": False, "tracker_sigma_m": {"value": None, "source": "file"}, "selected": [],
-           "unexplained": {"significant": True, "ratio_to_floor": 123.89}}
+           "noise_source": assumed, "tracker_sigma_m": {"value": None, "source": "file"}, "selected": [],
+           "unexplained": {"significant": True, "status": "unexplained", "pooled_significant": True,
+                           "ratio_to_floor": 123.89, "p": 1e-9, "regions": [], "region_test": test}}
     s = floor_sentence(rep)
-    assert "assumed from the sensor model" in s and "measured" not in s.replace("cannot be measured", "")
+    assert "assumed: the QMC5883L's typical noise" in s and TO_MEASURE_NOISE in s
+    assert "measured" not in s.replace(TO_MEASURE_NOISE, "").replace("nothing measured or declared it", "")
     verdict, left = verdict_lines(rep)
     assert "within the noise floor" not in verdict and "124× the noise floor" in verdict
     assert "still significant" in left
-    rep["noise_measured"] = True
+    rep["noise_source"] = NoiseSource("bursts", 2.5e-7, BURSTS).to_json()
     rep["tracker_sigma_m"] = {"value": 2.1e-4, "source": "estimated"}
     rep["floor_parts_T"]["tracker_pose"] = 2e-6
-    rep["unexplained"] = {"significant": False, "ratio_to_floor": 0.97}
+    rep["unexplained"] = {"significant": False, "status": "at_floor", "pooled_significant": False,
+                          "ratio_to_floor": 0.97, "p": 0.3, "regions": [], "region_test": test}
     assert "measured from the scatter" in floor_sentence(rep) and "estimated from the data" in floor_sentence(rep)
     assert "0.21 mm per axis" in floor_sentence(rep)
     verdict, left = verdict_lines(rep)

@@ -24,7 +24,7 @@ from calib.config.bench import load_bench  # noqa: E402
 from calib.config.plan import Plan, grid_plan_poses  # noqa: E402
 from calib.data.dataset import read_dataset  # noqa: E402
 from calib.diagnosis import report  # noqa: E402
-from calib.diagnosis.engine import diagnose  # noqa: E402
+from calib.diagnosis.engine import P_SIGNIFICANT, diagnose  # noqa: E402
 from calib.diagnosis.files import write_outputs  # noqa: E402
 from calib.diagnosis.selftest import BASE  # noqa: E402
 from calib.reports import inspect_page, review_problems, screenshot  # noqa: E402
@@ -104,6 +104,25 @@ def test_the_headline_is_the_reports_own_numbers(diagnosed):
     # the worst sensors named are the ones with the largest held-out residual
     per = np.asarray(un["where"]["per_sensor_rms_T"])
     assert set(worst) == set(np.argsort(per)[-len(worst):])
+
+
+def test_a_selected_effect_shows_the_p_of_the_step_that_selected_it(diagnosed):
+    """"p alone" is the effect on the point dipole at the first step; an effect selected later
+    is significant on top of those before it: the table shows that step's p beside "selected"."""
+    rep = diagnosed["pass"][0].report
+    html = report.effects_table(rep).replace(' class="num"', "")  # the cells, whatever their alignment
+    assert "<th>p at selection</th><th>p alone (first step)</th>" in html
+    by_name = {e["name"]: e for e in rep["effects"]}
+    for step in rep["steps"]:
+        eff = by_name[step["added"]]
+        assert eff["verdict"] == "selected" and eff["selected_at_step"] == step["step"]
+        assert eff["p_at_selection"] == step["p"] < P_SIGNIFICANT
+        assert (f"<td>{eff['name']}</td><td>selected</td><td>{step['p']:.1g} (step {step['step']})</td>"
+                f"<td>{eff['p']:.1g}</td>") in html
+    for eff in rep["effects"]:
+        if eff["verdict"] != "selected":
+            assert eff["p_at_selection"] is None
+            assert f"<td>{eff['name']}</td><td>{eff['verdict']}</td><td>—</td>" in html
 
 
 # -- in the browser ----------------------------------------------------------------------------

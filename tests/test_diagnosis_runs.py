@@ -97,9 +97,47 @@ def test_the_cli_writes_the_per_run_table_into_the_report(joint_cli, three_runs)
     out, output = joint_cli
     html = (out / "report.html").read_text()
     assert "Each run withheld" in html and "leaving one run out" in html
+    # the three runs are one survey: no deformation, no move, each with its unit and its frame
+    assert "survey deformed" in html and "<td>none: the same survey</td><td>0 µm, 0°</td>" in html
+    assert "common array frame (given, not built from each run" in html
     for p in three_runs:
         assert str(p) in html
     assert "each run withheld" in output  # the printed table
+
+
+def test_the_survey_against_run_1_is_given_in_frames_where_it_means_something():
+    """A patch moved by 15 µm and turned by 0.05° between runs in the tracker's frame, its
+    sensor "6" bent by 40 µm: the deformation (after the best rigid alignment) names that
+    sensor in any frame; the rigid move is given where the files share their frame, and is
+    not where each run's array frame is built from its own survey (there every run's sensors
+    are centred, so their array-frame positions show ~0 however far the patch moved)."""
+    from types import SimpleNamespace
+
+    from calib.diagnosis.runs import RIGID_OWN, survey_comparison
+    from pirnet.rigid import Transform
+
+    arr = SensorArray.grid(4, 4, 0.018, labels=tuple(str(i + 1) for i in range(16)))
+    bent = arr.positions.copy()
+    bent[5, 2] += 40e-6
+    T = Transform.from_rotvec([0.0, 0.0, np.radians(0.05)], [15e-6, 0.0, 0.0])
+    runs = [SimpleNamespace(array=arr, attrs={}), SimpleNamespace(array=replace(arr, positions=T.apply(bent)), attrs={})]
+    rows, frames = survey_comparison(runs)
+    assert rows[0]["deformation_max_m"] < 1e-12 and rows[0]["rigid_move_m"] < 1e-12
+    r = rows[1]
+    assert rows[0]["same_survey"] and not r["same_survey"]
+    assert r["deformation_max_sensor"] == "6" and 0.8 * 40e-6 < r["deformation_max_m"] < 40e-6
+    assert int(np.argmax(r["deformation_m"])) == 5 and len(r["deformation_m"]) == 16
+    centroid_move = np.linalg.norm(T.apply(bent).mean(axis=0) - arr.positions.mean(axis=0))
+    assert r["rigid_move_m"] == pytest.approx(centroid_move, rel=1e-6) and 14e-6 < r["rigid_move_m"] < 16e-6
+    assert r["rigid_turn_deg"] == pytest.approx(0.05, rel=0.05)
+    assert frames["rigid"].startswith("the array's rigid move") and "Kabsch" in frames["deformation"]
+    # each run in an array frame built from its own survey: centred, so no rigid move to give
+    own = [SimpleNamespace(array=replace(a.array, positions=a.array.positions - a.array.positions.mean(axis=0)),
+                           attrs={"import_frame": "built from the sensor positions"}) for a in runs]
+    assert np.linalg.norm(own[1].array.positions.mean(axis=0) - own[0].array.positions.mean(axis=0)) < 1e-12
+    rows2, frames2 = survey_comparison(own)
+    assert rows2[1]["rigid_move_m"] is None and frames2["rigid"] == RIGID_OWN
+    assert rows2[1]["deformation_max_m"] == pytest.approx(r["deformation_max_m"], rel=1e-6)
 
 
 def test_runs_of_another_array_or_magnet_are_refused_in_one_line(three_runs, tmp_path):
@@ -168,7 +206,12 @@ def test_runs_with_their_own_surveys_share_the_gain_and_keep_their_geometry(tmp_
     res = diagnose_jointly(dss, candidates=("sensor_gain", "sensor_position", "array_pose", "moment_scale"))
     rep = res.report
     assert "sensor_gain" in rep["selected"] and "sensor_position" not in rep["selected"]
-    assert rep["survey_change_from_run_1_m"][0] == 0.0 and min(rep["survey_change_from_run_1_m"][1:]) > 2e-3
+    sv = rep["survey_vs_run_1"]
+    assert sv[0]["deformation_max_m"] < 1e-12 and sv[0]["rigid_move_m"] < 1e-12
+    # 1.5 mm per sensor and axis at random: mostly a deformation, in a frame the files share
+    assert min(s["deformation_max_m"] for s in sv[1:]) > 2e-3
+    assert rep["survey_frames"]["rigid"].startswith("the array's rigid move from run 1")
+    assert all(s["rigid_move_m"] is not None for s in sv)
     for row in rep["runs"]:
         assert row["heldout_rms_after_T"] < 1.5 * row["noise_floor_T"], row
         # LM on each withheld run's own survey with the gains fitted on the other runs

@@ -10,9 +10,12 @@ The noise floor of each burst-mean reading is *measured*:
   file says how many tracker samples it summarises (``pose_std_n_samples``). Near the
   array this term dominates: the field changes by ~25 µT per mm at 60 mm.
 
-With one reading per configuration the scatter cannot be measured; the floor then uses a
-stated estimate — the sensor model's typical noise (QMC5883L: 0.25 µT per reading, else
-2 LSB) and the quantisation step — and the report says so.
+With one reading per configuration the scatter within bursts cannot be measured; it is then
+measured from the background captures' scatter (the magnet away: the sensors' own noise)
+where they hold at least :data:`MIN_BACKGROUND_READINGS` readings of every sensor axis, and
+otherwise *assumed* (:class:`NoiseSource`, which says from what): the sensor model's typical
+noise (QMC5883L: 0.25 µT per reading), else two LSB of the file's ``/array@lsb_T``, else the
+simulated plant's default sensor noise, each with the quantisation step.
 
 Where the file has no ``/configs/pose_std`` the tracker's error per axis, σ_t, comes from
 ``--tracker-sigma-mm`` (source "option"), the bench file's ``[tracker] sigma_m`` ("bench"), or
@@ -37,10 +40,107 @@ from pirnet.augmented import Context
 from pirnet.dipole import dipole_field_and_jacobian
 
 from calib.data.dataset import Dataset
-from calib.data.frames import prepare_readings
+from calib.data.frames import pooled_sigma, prepare_readings
 
-#: typical RMS noise of one reading, when it cannot be measured (per axis, tesla)
+#: typical RMS noise of one reading from the sensor's datasheet, when it cannot be measured
+#: (per axis, tesla)
 TYPICAL_NOISE_T = {"QMC5883L": 2.5e-7}
+#: the fewest readings of every sensor axis in the background captures whose scatter
+#: measures the noise where the configurations have one reading each
+MIN_BACKGROUND_READINGS = 10
+#: what would replace an assumed noise figure by a measured one
+TO_MEASURE_NOISE = (f"record ≥ 2 readings per configuration, or a background capture of ≥ "
+                    f"{MIN_BACKGROUND_READINGS} readings, to measure it")
+#: sensor_model values that declare nothing
+UNDECLARED_MODELS = ("", "unknown")
+
+
+#: how the noise of a run with bursts is known
+BURSTS = "measured from the scatter of the readings within bursts"
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+@dataclass(frozen=True)
+class NoiseSource:
+    """Where the floor's σ of one reading comes from: ``kind`` "bursts" or "background"
+    (measured from a scatter), or "sensor model", "lsb", "default" (assumed); ``sigma_T`` its
+    RMS over sensor axes (T per reading); ``about`` says it in words, for the report."""
+
+    kind: str
+    sigma_T: float
+    about: str
+
+    @property
+    def measured(self) -> bool:
+        return self.kind in ("bursts", "background")
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "measured": self.measured, "sigma_T": self.sigma_T, "about": self.about,
+                "to_measure": None if self.measured else TO_MEASURE_NOISE}
+
+
+def assumed_noise(array) -> NoiseSource:
+    """The σ of one reading (per axis) assumed for ``array`` when nothing measured it: the
+    sensor model's typical noise (:data:`TYPICAL_NOISE_T`), else two LSB, else the simulated
+    plant's default sensor noise; each with the quantisation step LSB/√12."""
+    from calib.sim.plant import EFFECTS
+
+    model = array.sensor_model or ""
+    lsb = array.lsb_T or 0.0
+    declared = model.strip().lower() not in UNDECLARED_MODELS
+    which = (f"sensor_model {model!r}, for which calib/diagnosis/data.py has no typical noise" if declared else
+             f"a sensor_model {model!r} (no sensor model declared)" if model else "no sensor model declared")
+    quant = f", with the quantisation step of /array@lsb_T ({lsb * 1e6:.3g} µT)" if lsb else ""
+    typical = TYPICAL_NOISE_T.get(model)
+    if typical is not None:
+        kind, est = "sensor model", typical
+        about = f"the {model}'s typical noise, {typical * 1e6:.3g} µT (its datasheet){quant}"
+    elif lsb:
+        kind, est = "lsb", 2.0 * lsb
+        about = f"two counts of /array@lsb_T, {est * 1e6:.3g} µT, for {which}{quant}"
+    else:
+        kind, est = "default", float(EFFECTS["sensor_noise"]["sigma_T"])
+        about = (f"the default sensor noise of calib/sim/plant.py, {est * 1e6:.3g} µT, for {which} and no "
+                 "/array@lsb_T")
+    return NoiseSource(kind, float(np.hypot(est, lsb / np.sqrt(12.0))), about)
+
+
+def background_sigma(ds: Dataset) -> tuple[np.ndarray | None, int]:
+    """σ of one reading per sensor and axis (N, 3) from the scatter of the background captures
+    (:func:`calib.data.frames.pooled_sigma`), and the fewest readings of a sensor axis behind
+    it; None where they hold fewer than :data:`MIN_BACKGROUND_READINGS` of some sensor axis, or
+    a sensor axis whose readings never vary (below one count: bounded, not measured)."""
+    if ds.background_B is None:
+        return None, 0
+    bgB = np.asarray(ds.background_B, dtype=np.float64)
+    ok = np.isfinite(bgB)
+    n = int(ok.reshape(-1, *bgB.shape[2:]).sum(axis=0).min())
+    sigma, _ = pooled_sigma(bgB, ok)
+    if sigma is None or n < MIN_BACKGROUND_READINGS or not (sigma > 1e-14).all():
+        return None, n
+    return sigma, n
+
+
+def marker_sigma(ds: Dataset) -> float | None:
+    """The per-axis σ of one surveyed marker from the file's repeated sensor surveys
+    (``survey_rms_m``: each sensor's RMS 3-D distance from the position kept, over
+    ``survey_count`` surveys): √(mean RMS² · n/(n − 1) / 3) over the sensors surveyed at
+    least twice; None where the file has no such surveys."""
+    if ds.survey_rms_m is None:
+        return None
+    rms = np.asarray(ds.survey_rms_m, dtype=np.float64)
+    if ds.survey_count is None:  # how many is not said: no small-sample correction
+        ok, dof = np.isfinite(rms), np.ones(rms.shape)
+    else:
+        n = np.asarray(ds.survey_count, dtype=np.float64)
+        ok = np.isfinite(rms) & (n >= 2)
+        dof = np.where(ok, n / np.maximum(n - 1.0, 1.0), 1.0)  # the RMS about their own mean
+    if not ok.any():
+        return None
+    return float(np.sqrt(np.mean(rms[ok] ** 2 * dof[ok]) / 3.0))
 
 
 @dataclass
@@ -56,7 +156,7 @@ class DiagnosisData:
     folds: list[tuple[np.ndarray, np.ndarray]]  # (train, held-out) configuration indices
     sigma_bg: np.ndarray | None = None  # (N, 3) error of the subtracted background mean
     notes: list[str] = field(default_factory=list)
-    noise_measured: bool = True
+    noise_source: NoiseSource = field(default_factory=lambda: NoiseSource("bursts", math.nan, BURSTS))
     temperature_kind: str | None = None  # "temperature" or "time" (the drift's variable)
     count: np.ndarray | None = None  # (C, N, 3) readings behind each burst mean
     # the tracker's error: G (C, N, 3, K) = ∂B/∂p · σ_p per pose component, so that the pose
@@ -65,10 +165,28 @@ class DiagnosisData:
     J_pos: np.ndarray | None = None  # (C, N, 3, 3) ∂B/∂position at the recorded poses
     tracker_sigma_m: float | None = None  # per axis; None where the file's pose_std is used per configuration
     tracker_source: str = "file"  # file, option, bench or estimated
+    marker_sigma_m: float | None = None  # per-axis σ of one surveyed marker (:func:`marker_sigma`)
 
     @property
     def n_configs(self) -> int:
         return self.B.shape[0]
+
+    @property
+    def noise_measured(self) -> bool:
+        return self.noise_source.measured
+
+    def background_offsets(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The error of the subtracted background mean — one offset per sensor axis, shared by
+        every configuration it was subtracted from: (C,) which mean each configuration's is,
+        and (C, N, 3) its σ; None where no background mean was subtracted."""
+        if self.sigma_bg is None:
+            return None
+        return np.zeros(self.n_configs, dtype=int), np.broadcast_to(self.sigma_bg, self.B.shape)
+
+    def nearest_sensor_m(self) -> np.ndarray:
+        """(C,) the distance from each configuration's magnet to the nearest sensor (m)."""
+        d = np.linalg.norm(self.pose[:, None, :3] - self.ds.array.positions[None], axis=-1)
+        return d.min(axis=1)
 
     def floor_rms(self, idx=None) -> float:
         """RMS over configurations, sensors and axes of the floor (the residual of a perfect
@@ -91,22 +209,26 @@ class DiagnosisData:
         return replace(self, sigma=sigma, w=np.where(used, 1.0 / sigma, 0.0), sigma_pose=np.sqrt(var_pose),
                        pose_G=G, tracker_sigma_m=float(sigma_m), tracker_source=source or self.tracker_source)
 
-    def chi2_full(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def chi2_full(self, r: np.ndarray, per_sensor: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """χ² of each configuration's residual r (C, N, 3) under its full covariance
         D_c + G_c G_cᵀ (the pose error shared by its readings), and the number of readings
-        used: under the floor χ²_c / k_c has mean 1, whatever the tracker's share."""
+        used: under the floor χ²_c / k_c has mean 1, whatever the tracker's share.
+        ``per_sensor``: (C, N) each, of each sensor's readings under their own block of that
+        covariance (the marginal of those readings)."""
         C = self.n_configs
-        used = (self.w > 0).reshape(C, -1)
-        dinv = np.where(used, 1.0 / self.sigma_noise.reshape(C, -1) ** 2, 0.0)
-        rr = np.where(used, r.reshape(C, -1), 0.0)
+        shape = (C * r.shape[1], 3) if per_sensor else (C, r[0].size)
+        used = (self.w > 0).reshape(shape)
+        dinv = np.where(used, 1.0 / self.sigma_noise.reshape(shape) ** 2, 0.0)
+        rr = np.where(used, r.reshape(shape), 0.0)
         chi = np.sum(rr**2 * dinv, axis=1)
         if self.pose_G is not None:
-            G = self.pose_G.reshape(C, used.shape[1], -1)
+            G = self.pose_G.reshape(*shape, -1)
             A = np.einsum("cmk,cm,cml->ckl", G, dinv, G)
             b = np.einsum("cmk,cm,cm->ck", G, dinv, rr)
             eye = np.eye(A.shape[-1])[None]
             chi = chi - np.einsum("ck,ck->c", b, np.linalg.solve(A + eye, b[..., None])[..., 0])
-        return chi, used.sum(axis=1)
+        k = used.sum(axis=1)
+        return (chi.reshape(C, -1), k.reshape(C, -1)) if per_sensor else (chi, k)
 
     def localize(self, model, idx: np.ndarray) -> np.ndarray:
         """Poses (len(idx), 6) by LM on the burst means of configurations ``idx``: on the
@@ -169,17 +291,20 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0, tracker_sigma_m: floa
                      "the residual (the 'background' and 'sensor_offset' effects can take them)")
     C, N = ds.n_configs, ds.n_sensors
     cnt, bg, sig1 = r.count, r.background_T, r.sigma_T
-    measured = sig1 is not None
-    if not measured:
-        typical = TYPICAL_NOISE_T.get(ds.array.sensor_model or "", None)
-        lsb = ds.array.lsb_T or 0.0
-        est = typical if typical is not None else 2.0 * lsb
-        if not est:
-            est = 2.5e-7
-        sig1 = np.full((N, 3), float(np.hypot(est, lsb / np.sqrt(12.0))))
-        notes.append(f"one reading per configuration: the noise is not measured; the floor uses "
-                     f"{sig1[0, 0] * 1e6:.2f} µT per reading (the sensor model's typical noise and "
-                     "its quantisation step)")
+    if sig1 is not None:
+        noise = NoiseSource("bursts", _rms(sig1), BURSTS)
+    else:
+        sig1, n_bg = background_sigma(ds)
+        if sig1 is not None:
+            noise = NoiseSource("background", _rms(sig1), f"measured from the scatter of the background "
+                                                          f"captures ({n_bg} readings of each sensor axis)")
+            notes.append(f"one reading per configuration: the noise is {noise.about}")
+        else:
+            noise = assumed_noise(ds.array)
+            sig1 = np.full((N, 3), noise.sigma_T)
+            notes.append(f"one reading per configuration and no background capture of ≥ {MIN_BACKGROUND_READINGS} "
+                         f"readings: the noise is not measured; the floor assumes {noise.sigma_T * 1e6:.3g} µT per "
+                         f"reading, {noise.about}; {TO_MEASURE_NOISE}")
     sig_noise = sig1[None] / np.sqrt(np.maximum(cnt, 1))
     # tracker pose uncertainty through the field gradient
     _, J = dipole_field_and_jacobian(ds.pose, ds.array.positions, ds.magnet.nominal_moment_Am2,
@@ -237,6 +362,6 @@ def prepare(ds: Dataset, *, folds: int = 3, seed: int = 0, tracker_sigma_m: floa
     parts = [np.sort(order[i::k]) for i in range(k)]
     split = [(np.sort(np.concatenate(parts[:i] + parts[i + 1:])), parts[i]) for i in range(k)]
     d = DiagnosisData(ds, r.B_mean, w, sigma, sig_noise, sig_pose, r.pose, ctx,
-                      split, sigma_bg, notes, measured, temp_kind, cnt, G, J[..., :3].copy(),
-                      None, source)
+                      split, sigma_bg, notes, noise, temp_kind, cnt, G, J[..., :3].copy(),
+                      None, source, marker_sigma(ds))
     return d.with_tracker_sigma(tracker_sigma_m, source) if tracker_sigma_m is not None else d

@@ -22,10 +22,15 @@
    or, among significant effects confounded with it that do ≥ 90 % as well, the one with the
    fewest parameters. It stops when nothing is significant or the held-out residual reaches
    the floor. The selected physics, refitted on every configuration, goes to physics.json.
+4. What is left: the held-out residual's χ² per reading against 1, pooled and per region
+   (height bands, bands of distance to the nearest sensor, each sensor; Holm over the
+   regions), each against its own floor (:func:`unexplained_regions`); ``unexplained.status``
+   says whether anything is significant (:func:`unexplained_status`, docs/diagnosis.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Callable
@@ -38,7 +43,7 @@ from pirnet.metrics import orientation_error_deg, position_error, summarize
 
 from calib.data.dataset import Dataset
 from calib.data.files import sha256_file
-from calib.diagnosis.data import DiagnosisData, estimate_tracker_sigma, prepare
+from calib.diagnosis.data import TO_MEASURE_NOISE, DiagnosisData, estimate_tracker_sigma, prepare
 from calib.diagnosis.fit import applicable, column_space, fit, max_canonical_correlation, residual
 
 SCHEMA = "pirnet-diagnosis/1"
@@ -52,6 +57,16 @@ PARSIMONY = 0.9
 MAX_STEPS = 8
 UNEXPLAINED_RATIO = 1.2
 AT_FLOOR = 1.10  # the floor's own uncertainty (background, pose terms) is a few per cent
+#: what is left is also judged region by region: the held-out configurations in halves and in
+#: thirds of their heights and of their distances to the nearest sensor, and each sensor's
+#: readings; one family, Holm-corrected at P_SIGNIFICANT
+REGION_SPLITS = (2, 3)
+#: an estimated tracker error above this many times the per-axis scatter of one surveyed
+#: marker (the file's repeated sensor surveys) is implausible: a note says so
+MARKER_PLAUSIBLE = 3.0
+#: ``unexplained.status``: nothing significant; significant, but the residual within
+#: UNEXPLAINED_RATIO of the floor (the floor's own uncertainty); significant and above it
+UNEXPLAINED_STATUS = ("at_floor", "within_floor_uncertainty", "unexplained")
 
 SEPARATE = {
     frozenset({"moment_scale", "sensor_gain"}):
@@ -175,6 +190,120 @@ def signed_rank_p(u: np.ndarray) -> float:
     if u.size < 2:
         return 1.0
     return float(wilcoxon(u, alternative="greater").pvalue)
+
+
+def holm(p) -> np.ndarray:
+    """Holm's step-down adjusted p-values of a family of tests: each one is significant at a
+    family-wise level α when its adjusted p is below α."""
+    p = np.asarray(p, float)
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
+    out = np.empty(p.size)
+    out[order] = adj
+    return out
+
+
+def offset_free(d: DiagnosisData, r: np.ndarray) -> tuple[DiagnosisData, np.ndarray]:
+    """The data and held-out residual ``r`` (C, N, 3) the test of what is left is taken on:
+    the error of a subtracted background mean is one offset per sensor axis shared by every
+    configuration it was subtracted from, not noise independent from one configuration to the
+    next, so each sensor axis' (inverse-variance weighted) mean over those configurations is
+    taken out of ``r`` and that error out of the sensor noise (unchanged where no background
+    was subtracted). Otherwise a sensor whose background mean happens to be 3σ off makes all
+    its configurations' χ² exceed 1 together."""
+    bo = d.background_offsets()
+    if bo is None:
+        return d, r
+    group, s_bg = bo
+    used = d.w > 0
+    out = r.copy()
+    for g in np.unique(group):
+        m = group == g
+        w2 = np.where(used[m], d.w[m] ** 2, 0.0)
+        mean = (w2 * r[m]).sum(axis=0) / np.maximum(w2.sum(axis=0), 1e-300)
+        out[m] = np.where(used[m], r[m] - mean, r[m])
+    noise = np.sqrt(np.maximum(d.sigma_noise**2 - s_bg**2, 1e-30))
+    return dataclasses.replace(d, sigma_noise=noise), out
+
+
+def left_over(d: DiagnosisData, r: np.ndarray, chi: np.ndarray, k: np.ndarray, configs: np.ndarray,
+              sensor: int | None = None) -> dict:
+    """The held-out residual ``r`` (C, N, 3) of the configurations ``configs`` (a (C,) mask) —
+    of one sensor's readings where ``sensor`` is given — against their own floor: its RMS, the
+    floor's and its parts', their ratio, and the test of what is left: each configuration's χ²
+    per reading (``chi``, ``k``: of the region's readings under their full covariance, one
+    per configuration of ``configs``, of :func:`offset_free`'s residual) against 1, one-sided
+    signed-rank."""
+    sl = (configs, slice(None)) if sensor is None else (configs, sensor)
+    used = d.w[sl] > 0
+
+    def rms(x):
+        return float(np.sqrt(np.mean(x[sl][used] ** 2))) if used.any() else 0.0
+
+    rms_T, floor = rms(r), rms(d.sigma)
+    keep = k > 0
+    return {"n": int(keep.sum()), "rms_T": rms_T, "floor_T": floor,
+            "floor_parts_T": {"sensor_noise": rms(d.sigma_noise), "tracker_pose": rms(d.sigma_pose)},
+            "ratio": rms_T / floor if floor > 0 else math.inf,
+            "chi2_per_reading": float(chi.sum() / max(int(k.sum()), 1)),
+            "p": signed_rank_p(chi[keep] / k[keep] - 1.0)}
+
+
+def _bands(v: np.ndarray) -> list[np.ndarray]:
+    """Masks of the halves and thirds (:data:`REGION_SPLITS`) of ``v`` by its quantiles, each
+    band once (ties at a quantile can make a third a half), none that is every value."""
+    out: list[np.ndarray] = []
+    for k in REGION_SPLITS:
+        edges = np.unique(np.quantile(v, np.linspace(0, 1, k + 1)))
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            m = (v >= lo) & ((v <= hi) if hi == edges[-1] else (v < hi))
+            if 2 <= m.sum() < v.size and not any(np.array_equal(m, o) for o in out):
+                out.append(m)
+    return out
+
+
+def unexplained_regions(d: DiagnosisData, r: np.ndarray) -> list[dict]:
+    """What is left, region by region (:data:`REGION_SPLITS`): the held-out configurations by
+    height band and by band of distance to the nearest sensor, and each sensor's readings;
+    each with :func:`left_over`, its Holm-adjusted p over the regions (``p_holm``) and
+    whether it is significant: ``p_holm`` < P_SIGNIFICANT and its residual above
+    UNEXPLAINED_RATIO × its own floor."""
+    d0, r0 = offset_free(d, r)
+    chi, k = d0.chi2_full(r0)
+    chi_s, k_s = d0.chi2_full(r0, per_sensor=True)
+    arr = d.ds.array
+    out = []
+    for kind, v in (("height", d.pose[:, 2]), ("distance_to_nearest_sensor", d.nearest_sensor_m())):
+        for m in _bands(v):
+            out.append({"kind": kind, "range_m": [float(v[m].min()), float(v[m].max())], "sensor": None,
+                        "sensor_label": None, **left_over(d, r, chi[m], k[m], m)})
+    every = np.ones(d.n_configs, dtype=bool)
+    for i in range(arr.n):
+        out.append({"kind": "sensor", "range_m": None, "sensor": i, "sensor_label": arr.label(i),
+                    **left_over(d, r, chi_s[:, i], k_s[:, i], every, i)})
+    adj = holm([g["p"] for g in out])
+    for g, pa in zip(out, adj):
+        g["p_holm"] = float(pa)
+        g["significant"] = bool(pa < P_SIGNIFICANT and g["ratio"] > UNEXPLAINED_RATIO)
+    return out
+
+
+def region_order(g: dict) -> tuple[float, float]:
+    """The order of regions by significance: the smallest Holm-adjusted p first, then the
+    largest ratio to the floor."""
+    return g["p_holm"], -g["ratio"]
+
+
+def unexplained_status(pooled: dict, regions: list[dict]) -> str:
+    """:data:`UNEXPLAINED_STATUS` of what is left: "unexplained" where the pooled test or a
+    region is significant (p, Holm-adjusted for a region, below P_SIGNIFICANT and the residual
+    above UNEXPLAINED_RATIO × its floor); "within_floor_uncertainty" where a p is below
+    P_SIGNIFICANT but only the ratio guard clears it; else "at_floor"."""
+    if pooled["significant"] or any(g["significant"] for g in regions):
+        return "unexplained"
+    if pooled["p"] < P_SIGNIFICANT or any(g["p_holm"] < P_SIGNIFICANT for g in regions):
+        return "within_floor_uncertainty"
+    return "at_floor"
 
 
 def score(current: list[Physics], selected: list[str], effect: str, d: DiagnosisData) -> Score:
@@ -405,6 +534,12 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
         d.notes.append(f"no pose_std: the tracker's position error is estimated from the data, "
                        f"{d.tracker_sigma_m * 1e3:.3g} mm per axis (passes: "
                        f"{', '.join(f'{x * 1e3:.3g}' for x in estimates)} mm)")
+        if d.marker_sigma_m is not None and d.tracker_sigma_m > MARKER_PLAUSIBLE * d.marker_sigma_m:
+            d.notes.append(f"the estimated tracker error, {d.tracker_sigma_m * 1e3:.3g} mm per axis, is "
+                           f"{d.tracker_sigma_m / d.marker_sigma_m:.2g}× the scatter of one surveyed marker "
+                           f"({d.marker_sigma_m * 1e3:.3g} mm per axis, from the file's repeated sensor surveys), "
+                           "which bounds a rigid body's error: it has likely absorbed something else (an "
+                           "unmodelled effect near the sensors, or sensor noise above the assumed)")
     else:
         sel = _select(d, base, usable, say)
     corr, confounded, single, selected, current = (
@@ -422,25 +557,39 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
     # covariance (the pose error shared by its readings) per reading, against 1: a one-sided
     # signed-rank test over configurations, and more than UNEXPLAINED_RATIO × the floor
     r_raw = _cv(current, d, lambda m, idx: _raw_residual(m, d, idx))
-    used = d.w > 0
-    chi_full, k_used = d.chi2_full(r_raw)
+    d0, r0 = offset_free(d, r_raw)
+    chi_full, k_used = d0.chi2_full(r0)
     per_c = chi_full / np.maximum(k_used, 1)
     n = per_c.size
     t_left = float((per_c.mean() - 1.0) / (per_c.std(ddof=1) / math.sqrt(n))) if n > 1 and per_c.std() > 0 else 0.0
-    p_left = signed_rank_p(per_c - 1.0)
-    ratio = rms_after / floor if floor > 0 else math.inf
-    left_where = where_cv(current, d)
-    left_sig = bool(p_left < P_SIGNIFICANT and ratio > UNEXPLAINED_RATIO)
-    part_noise = float(np.sqrt(np.mean(d.sigma_noise[used] ** 2)))
-    part_pose = float(np.sqrt(np.mean(d.sigma_pose[used] ** 2)))
+    pooled = left_over(d, r_raw, chi_full, k_used, np.ones(d.n_configs, dtype=bool))
+    pooled["significant"] = bool(pooled["p"] < P_SIGNIFICANT and pooled["ratio"] > UNEXPLAINED_RATIO)
+    p_left, ratio = pooled["p"], pooled["ratio"]
+    regions = unexplained_regions(d, r_raw)
+    status = unexplained_status(pooled, regions)
+    left_sig = status == "unexplained"
+    flagged = sorted((g for g in regions if g["significant"]), key=region_order)
+    if flagged and not d.noise_measured:
+        # one reading per configuration: a noise σ' per reading instead of the assumed one adds
+        # σ'² − σ² to every reading's variance; the region's excess says how large σ' would be
+        g = flagged[0]
+        implied = math.sqrt(g["floor_parts_T"]["sensor_noise"] ** 2 + max(g["rms_T"] ** 2 - g["floor_T"] ** 2, 0.0))
+        d.notes.append(f"the noise is assumed ({d.noise_source.sigma_T * 1e6:.3g} µT per reading, "
+                       f"{d.noise_source.about}): a sensor noise of {implied * 1e6:.3g} µT per reading would "
+                       f"account for what is left in the most significant region; {TO_MEASURE_NOISE}")
+    left_where = where_residual(r_raw, d)
+    part_noise, part_pose = pooled["floor_parts_T"]["sensor_noise"], pooled["floor_parts_T"]["tracker_pose"]
     worst = np.argsort(left_where["per_sensor_rms_T"])[::-1][:3]
+    at_step = {st["added"]: st["p"] for st in sel.steps}
+    labels = ds.array.sensor_names
 
     effects_out = []
     for e in candidates:
         if e in skipped:
             effects_out.append({"name": e, "applicable": False, "why_not": skipped[e],
                                 "verdict": verdict(False, False, False), "selected": False,
-                                "selected_at_step": None, "significant": False, "explained_fraction": 0.0,
+                                "selected_at_step": None, "p_at_selection": None, "significant": False,
+                                "explained_fraction": 0.0,
                                 "heldout_rms_before_T": rms_before, "heldout_rms_after_T": rms_before,
                                 "params": None, "confounded_with": []})
             continue
@@ -449,6 +598,7 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
         effects_out.append({
             "name": e, "applicable": True, "verdict": verdict(True, e in selected, s.significant),
             "selected_at_step": selected.index(e) + 1 if e in selected else None,
+            "p_at_selection": at_step.get(e),
             "significant": s.significant, "t": s.t, "p": s.p,
             "n_params": s.n_params, "explained_fraction": s.explained,
             "heldout_rms_before_T": s.rms_before_T, "heldout_rms_after_T": s.rms_after_T,
@@ -463,12 +613,19 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
         "dataset": ds.path,
         "dataset_sha256": sha256_file(ds.path) if ds.path and os.path.isfile(ds.path) else None,
         "n_configs": d.n_configs, "folds": len(d.folds), "n_heldout": d.n_configs,
+        "sensor_labels": labels,
         "noise_floor_T": floor,
         "noise_measured": d.noise_measured,
+        "noise_source": d.noise_source.to_json(),
         "floor_parts_T": {"sensor_noise": part_noise, "tracker_pose": part_pose},
         "tracker_sigma_m": {
             "value": d.tracker_sigma_m, "source": d.tracker_source,
             "estimates": estimates,
+            # the per-axis scatter of one surveyed marker (the file's repeated sensor surveys): an
+            # upper bound on a rigid body's error, not a measurement of it
+            "survey_marker_sigma_m": d.marker_sigma_m,
+            "plausible_against_survey": (None if d.marker_sigma_m is None or d.tracker_source != "estimated"
+                                         else bool(d.tracker_sigma_m <= MARKER_PLAUSIBLE * d.marker_sigma_m)),
             "about": {"file": "the file's /configs/pose_std, per configuration (value: null)",
                       "option": "calib diagnose --tracker-sigma-mm", "bench": "the bench file's [tracker] sigma_m",
                       "estimated": "maximum likelihood from the held-out residual after the selected "
@@ -486,13 +643,18 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
             "registration_corrected": [e for e in selected if e in REGISTRATION_EFFECTS],
         },
         "unexplained": {
-            "significant": left_sig, "ratio_to_floor": ratio, "t": t_left, "p": p_left,
-            "chi2_per_reading": float(chi_full.sum() / max(int(k_used.sum()), 1)),
+            "significant": left_sig, "status": status, "pooled_significant": pooled["significant"],
+            "ratio_to_floor": ratio, "t": t_left, "p": p_left,
+            "chi2_per_reading": pooled["chi2_per_reading"],
+            "regions": regions,
+            "region_test": {"family": len(regions), "correction": "holm", "level": P_SIGNIFICANT,
+                            "ratio_above": UNEXPLAINED_RATIO},
             # the held-out residual's mean square, split into what the floor explains (the
             # sensor noise, the tracker) and the excess over it
             "attributed_T": {"sensor_noise": part_noise, "tracker_pose": part_pose,
                              "excess": float(math.sqrt(max(rms_after**2 - floor**2, 0.0)))},
             "where": {"worst_sensors": [int(i) for i in worst],
+                      "worst_sensor_labels": [labels[int(i)] for i in worst],
                       "per_sensor_rms_T": left_where["per_sensor_rms_T"],
                       "per_axis_rms_T": left_where["per_axis_rms_T"],
                       "by_height": left_where["by_height"],
@@ -509,18 +671,15 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
                    "unexplained": "each held-out configuration's χ² under its full covariance (sensor noise "
                                   "and the tracker's error through the field gradient) per reading, "
                                   f"one-sided signed-rank test of > 1 at p < {P_SIGNIFICANT:g}, and a held-out "
-                                  f"residual above {UNEXPLAINED_RATIO}× the floor",
+                                  f"residual above {UNEXPLAINED_RATIO}× the floor; pooled, and per region (halves "
+                                  "and thirds of the heights and of the distances to the nearest sensor, each "
+                                  "sensor: its readings under their own covariance) against the region's own "
+                                  f"floor, Holm-corrected over the {len(regions)} regions",
                    "p_significant": P_SIGNIFICANT,
                    "confounded_if_canonical_correlation_at_least": CONFOUND_CORR,
                    "folds": len(d.folds), "seed": seed},
     }
     return DiagnosisResult(report, final, d, before, after, gap_where, left_where)
-
-
-def where_cv(models: list[Physics], d: DiagnosisData) -> dict:
-    """:func:`where` of the held-out residuals (each configuration by its fold's model)."""
-    r = _cv(models, d, lambda m, idx: _raw_residual(m, d, idx))
-    return where_residual(r, d)
 
 
 def _params_summary(effect: str, x: np.ndarray) -> dict | list:

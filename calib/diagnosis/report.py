@@ -2,11 +2,16 @@
 builders (:mod:`calib.reports.html`: the page, its sections, tables, embedded figures and the
 verdict banner), so that it looks like, and is checked like, every other report.
 
-- **The verdict first** (:func:`headline`): PASS when what is left is not significant
-  (``unexplained.significant`` false) — "the gap is explained: … selected; held-out residual
-  6.11 → 0.21 µT (floor 0.188 µT)" — FAIL otherwise — "a gap remains unexplained: 0.9 µT
-  left, 1.9× the floor, at sensors 4, 7, 1". Every number is a field of the diagnosis'
-  report dict (``diagnosis.json``), formatted, never recomputed.
+- **The verdict first** (:func:`headline`): PASS only when nothing that is left is
+  significant, pooled or in any region (``unexplained.status`` "at_floor") — "the gap is
+  explained: … selected; held-out residual 6.11 → 0.21 µT (floor 0.188 µT)"; FAIL otherwise
+  — "a gap remains unexplained: 0.9 µT left, 1.9× the floor, at sensors 5, 8, 2", or in one
+  region, "a gap remains unexplained at height 42–60 mm: 3.44 µT vs floor 1.58 µT, 2.18×, p
+  1e-09", or, where a p is significant but the residual is within the ratio guard ("within_
+  floor_uncertainty"), "the residual is 1.05× the floor: significant (p 3e-06) but within the
+  floor's own uncertainty (up to 1.2×)". Sensors are named by their labels (the lab's own
+  numbering, ``/array/labels``). Every number is a field of the diagnosis' report dict
+  (``diagnosis.json``), formatted, never recomputed.
 - **The figures** are built as matplotlib :class:`~matplotlib.figure.Figure` objects by
   :func:`figures` (one builder each, so that a test can look at the axes) and embedded by
   :func:`render`. Every map — the residual per sensor and the pose error over the workspace —
@@ -22,7 +27,7 @@ import os
 
 import numpy as np
 
-from calib.diagnosis.engine import DiagnosisResult
+from calib.diagnosis.engine import DiagnosisResult, region_order
 from calib.reports.html import Raw, esc, figure, figure_uri, page, section, table, verdict_banner
 
 #: the colours of a sensor's value text on the magma map: white on the dark part, black on the light
@@ -32,6 +37,8 @@ HEIGHT_GAP_M = 1e-3
 #: more distinct heights than this are binned into HEIGHT_BINS quantile bands
 MAX_HEIGHT_PANELS = 6
 HEIGHT_BINS = 4
+#: the significant regions the verdict's "what is left" names (the most significant first)
+MAX_REGIONS_SAID = 3
 
 
 # -- numbers as the page shows them ------------------------------------------------------------
@@ -56,72 +63,148 @@ def _pm(stats: dict, fmt: str) -> str:
     return f"{stats['mean']:{fmt}} ± {stats['std']:{fmt}}"
 
 
-def _sensor_list(idx) -> str:
-    return ", ".join(str(int(i)) for i in idx)
+def _sensor_list(labels) -> str:
+    return ", ".join(str(x) for x in labels)
+
+
+def _p(p) -> str:
+    return f"{p:.1g}"
+
+
+def _length(m) -> str:
+    """A length in m as µm below a millimetre (to the nanometre), else mm (3 significant digits)."""
+    return f"{round(m * 1e6, 3):.3g} µm" if abs(m) < 1e-3 else f"{m * 1e3:.3g} mm"
+
+
+def region_name(g: dict) -> str:
+    """A region of ``unexplained.regions`` in words: "height 42–60 mm", "10–25 mm from the
+    nearest sensor", "sensor 10" (its label)."""
+    if g["kind"] == "sensor":
+        return f"sensor {g['sensor_label']}"
+    lo, hi = (x * 1e3 for x in g["range_m"])
+    span = f"{lo:.0f}–{hi:.0f} mm"
+    return f"height {span}" if g["kind"] == "height" else f"{span} from the nearest sensor"
+
+
+def _flagged(un: dict, key: str) -> list[dict]:
+    """The regions flagged by ``key`` ("significant", or "p_holm" below the level), most
+    significant first."""
+    level = un["region_test"]["level"]
+    rows = [g for g in un["regions"] if (g["significant"] if key == "significant" else g["p_holm"] < level)]
+    return sorted(rows, key=region_order)
+
+
+def region_sentence(g: dict) -> str:
+    """One region's excess: "at height 42–60 mm: 3.44 µT vs floor 1.58 µT, 2.18×, p 1e-09"."""
+    return (f"at {region_name(g)}: {_uT(g['rms_T'])} µT vs floor {_uT(g['floor_T'])} µT, {_times(g['ratio'])}, "
+            f"p {_p(g['p_holm'])}")
 
 
 # -- the sentences -------------------------------------------------------------------------------
 
 def floor_sentence(rep: dict) -> str:
-    """What the floor is made of, and which parts were measured, assumed or estimated."""
+    """What the floor is made of, and which parts were measured, assumed (from what, and
+    what would measure it) or estimated; and, where the file has repeated sensor surveys,
+    the marker scatter they show beside the tracker's error."""
     parts = rep["floor_parts_T"]
+    src = rep["noise_source"]
     tr = rep.get("tracker_sigma_m") or {"source": "file", "value": None}
-    noise = (f"sensor noise {parts['sensor_noise'] * 1e6:.3g} µT per burst mean, measured from the scatter "
-             "within bursts" if rep["noise_measured"] else
-             f"sensor noise {parts['sensor_noise'] * 1e6:.3g} µT per reading, assumed from the sensor model "
-             "(one reading per configuration: the scatter cannot be measured)")
+    per = "burst mean" if src["kind"] == "bursts" else "reading"
+    noise = (f"sensor noise {_uT(parts['sensor_noise'])} µT per {per}, {src['about']}" if src["measured"] else
+             f"sensor noise {_uT(parts['sensor_noise'])} µT per reading, assumed: {src['about']} "
+             f"(nothing measured or declared it; {src['to_measure']})")
     how = {"file": "from the file's /configs/pose_std",
            "option": "as given by --tracker-sigma-mm",
            "bench": "from the bench file's [tracker] sigma_m",
            "estimated": "estimated from the data (the file does not say it)"}[tr["source"]]
     sig = f" ({tr['value'] * 1e3:.3g} mm per axis)" if tr.get("value") is not None else ""
-    return (f"The noise floor ({rep['noise_floor_T'] * 1e6:.3g} µT RMS): {noise}; and the tracker's pose "
-            f"error{sig}, {how}, through the field gradient: {parts['tracker_pose'] * 1e6:.3g} µT RMS.")
+    marker = tr.get("survey_marker_sigma_m")
+    survey = ""
+    if marker is not None:
+        survey = (f" The file's repeated sensor surveys scatter by {marker * 1e3:.3g} mm per axis per marker: "
+                  "a rigid body of several markers is tracked at least that well, so this bounds the tracker's "
+                  "error from above without measuring it")
+        if tr.get("plausible_against_survey") is False:
+            survey += f"; the estimate is {tr['value'] / marker:.2g}× that, implausibly large"
+        survey += "."
+    return (f"The noise floor ({_uT(rep['noise_floor_T'])} µT RMS): {noise}; and the tracker's pose "
+            f"error{sig}, {how}, through the field gradient: {_uT(parts['tracker_pose'])} µT RMS.{survey}")
+
+
+def within_sentence(rep: dict) -> str:
+    """What is significant but within the floor's own uncertainty (``unexplained.status``
+    "within_floor_uncertainty"): the pooled residual, or the most significant region."""
+    un = rep["unexplained"]
+    guard, level = _times(un["region_test"]["ratio_above"]), un["region_test"]["level"]
+    if un["p"] < level:
+        return (f"the residual is {_times(un['ratio_to_floor'])} the floor: significant (p {_p(un['p'])}) but "
+                f"within the floor's own uncertainty (up to {guard})")
+    g = _flagged(un, "p_holm")[0]
+    return (f"at {region_name(g)} the residual is {_times(g['ratio'])} its floor: significant (p {_p(g['p_holm'])}) "
+            f"but within the floor's own uncertainty (up to {guard})")
 
 
 def verdict_lines(rep: dict) -> tuple[str, str]:
     """The verdict (which effects were found) and what is left, as plain text, never at odds
-    with each other."""
+    with each other (nor with the banner: "at the floor" only where nothing is significant)."""
     un = rep["unexplained"]
     ratio = un["ratio_to_floor"]
+    status = un["status"]
+    regions = _flagged(un, "significant")
     if rep["selected"]:
         verdict = "selected, in order: " + ", ".join(rep["selected"])
-    elif un["significant"]:
+    elif un["pooled_significant"]:
         verdict = (f"no catalog effect is significant, but the residual is {_times(ratio)} the noise floor and "
                    "significantly above it")
+    elif status == "unexplained":
+        verdict = (f"no catalog effect is significant, but the residual is significantly above the floor "
+                   f"{region_sentence(regions[0])}")
+    elif status == "within_floor_uncertainty":
+        verdict = f"no catalog effect is significant; {within_sentence(rep)}"
     else:
         verdict = "nothing significant: the data agree with the point dipole within the noise floor"
-    if un["significant"]:
-        left = (f"still significant ({_times(ratio)} the floor) — an effect outside the catalog, or "
-                "one it cannot separate")
+    if status == "unexplained":
+        where = (f" ({_times(ratio)} the floor)" if un["pooled_significant"] else "")
+        more = [region_sentence(g) for g in regions[:MAX_REGIONS_SAID]]
+        rest = len(regions) - len(more)
+        left = (f"still significant{where} — an effect outside the catalog, or one it cannot separate"
+                + (f"; {'; '.join(more)}" if more else "")
+                + (f"; and {rest} more region{'s' if rest > 1 else ''} (the table of regions)" if rest > 0 else ""))
+    elif status == "within_floor_uncertainty":
+        left = within_sentence(rep)
     else:
         tr = rep["floor_parts_T"]["tracker_pose"]
         share = (tr**2 / rep["noise_floor_T"] ** 2) if rep["noise_floor_T"] > 0 else 0.0
-        left = (f"not significant ({_times(ratio)} the floor): the residual is at the floor"
+        left = (f"not significant ({_times(ratio)} the floor, nor in any region): the residual is at the floor"
                 + (f", {share * 100:.0f} % of whose variance is the tracker's pose error" if share >= 0.05 else ""))
     return verdict, left
 
 
 def headline(rep: dict) -> tuple[bool, str, str]:
-    """The verdict banner's ``(passed, headline, detail)``: passed when what is left is not
-    significant (``unexplained.significant`` false). The headline says it in one line, from
-    the report's own fields: what was selected and how far the held-out residual fell, or how
-    much is left, how many times the floor, and at which sensors (the worst three, by index
-    into the array); the detail adds the pose errors before → after."""
+    """The verdict banner's ``(passed, headline, detail)``: passed only when nothing that is
+    left is significant (``unexplained.status`` "at_floor": no p below the level, pooled or in
+    a region). The headline says it in one line, from the report's own fields: what was
+    selected and how far the held-out residual fell; or how much is left, how many times the
+    floor, and at which sensors (the worst three, by label); or the region where it is left;
+    or that a p is significant but the residual within the floor's own uncertainty. The
+    detail adds the pose errors before → after."""
     fin, un = rep["final"], rep["unexplained"]
     sel = rep["selected"]
     before, after, floor = fin["heldout_rms_before_T"], fin["heldout_rms_after_T"], rep["noise_floor_T"]
-    passed = not un["significant"]
+    passed = un["status"] == "at_floor"
     if passed and sel:
         head = (f"the gap is explained: {', '.join(sel)} selected; held-out residual {_uT(before)} → "
                 f"{_uT(after)} µT (floor {_uT(floor)} µT)")
     elif passed:
         head = (f"no gap: the data agree with the point dipole within the noise floor; held-out residual "
                 f"{_uT(before)} µT (floor {_uT(floor)} µT)")
+    elif un["pooled_significant"]:
+        head = (f"a gap remains unexplained: {_uT(after)} µT left, {_times(un['ratio_to_floor'])} the floor, "
+                f"at sensors {_sensor_list(un['where']['worst_sensor_labels'])}")
+    elif un["status"] == "unexplained":
+        head = f"a gap remains unexplained {region_sentence(_flagged(un, 'significant')[0])}"
     else:
-        worst = (un.get("where") or {}).get("worst_sensors") or []
-        head = (f"a gap remains unexplained: {_uT(after)} µT left, {_times(un['ratio_to_floor'])} the floor"
-                + (f", at sensors {_sensor_list(worst)}" if worst else ""))
+        head = within_sentence(rep)
     pe_b, pe_a = fin["pose_error_before_mm"], fin["pose_error_after_mm"]
     or_b, or_a = fin["orientation_error_before_deg"], fin["orientation_error_after_deg"]
     if sel:
@@ -162,44 +245,79 @@ def summary_table(rep: dict) -> str:
     return table(["", "point dipole", "after the selected effects"], rows, cls="summary")
 
 
+def _survey_cells(sv: dict) -> list[str]:
+    """A run's survey against run 1's: its deformation (after the best rigid alignment) and
+    its rigid move (where the files share a frame)."""
+    deform = ("—" if sv["deformation_max_m"] is None else "none: the same survey" if sv["same_survey"] else
+              f"{_length(sv['deformation_max_m'])} (sensor {sv['deformation_max_sensor']})")
+    rigid = ("—" if sv["rigid_move_m"] is None else
+             f"{_length(sv['rigid_move_m'])}, {sv['rigid_turn_deg']:.2g}°")
+    return [deform, rigid]
+
+
 def runs_section(rep: dict) -> str:
     """The per-run table of a joint diagnosis ('' for one dataset)."""
     if not rep.get("runs"):
         return ""
-    moved = rep.get("survey_change_from_run_1_m") or [0.0] * len(rep["runs"])
+    surveys = rep["survey_vs_run_1"]
     rows = [[r["run"], Raw(f"<code>{esc(os.path.basename(str(r['dataset'])))}</code>"), r["n_configs"],
-             f"{mv * 1e3:.2f}",
+             *_survey_cells(sv),
              f"{_uT(r['heldout_rms_before_T'])} → {_uT(r['heldout_rms_after_T'])}", _uT(r["noise_floor_T"]),
              f"{r['pose_error_before_mm']['mean']:.3f} → {r['pose_error_after_mm']['mean']:.3f}",
              f"{r['orientation_error_before_deg']['mean']:.2f} → {r['orientation_error_after_deg']['mean']:.2f}"]
-            for r, mv in zip(rep["runs"], moved)]
+            for r, sv in zip(rep["runs"], surveys)]
+    frames = rep["survey_frames"]
     return section("Each run withheld",
                    "<p>Each run predicted by the physics selected and fitted on the other runs (before: the "
                    "point dipole). Position and orientation: dipole-LM (before) and LM on that physics (after), "
                    "mean over the run's configurations; the runs' files are named above.</p>"
+                   f"<p>The survey against run 1's. <b>Deformation</b>: {esc(frames['deformation'])}. "
+                   f"<b>Rigid move</b>: {esc(frames['rigid'])}.</p>"
                    # the numeric columns do not wrap (their headers neither): short header lines
                    # leave the file's name its room
-                   + table(["run", "dataset", "configurations", Raw("survey moved<br>vs run 1 (mm)"),
-                            Raw("held-out<br>RMS (µT)"), "floor (µT)", Raw("position<br>error (mm)"),
-                            Raw("orientation<br>error (°)")], rows),
+                   + table(["run", "dataset", "configurations", Raw("survey deformed<br>vs run 1 (largest)"),
+                            Raw("survey rigid move<br>vs run 1"), Raw("held-out<br>RMS (µT)"), "floor (µT)",
+                            Raw("position<br>error (mm)"), Raw("orientation<br>error (°)")], rows),
                    id="runs")
 
 
+def regions_table(rep: dict) -> str:
+    """What is left, region by region (``unexplained.regions``): the held-out residual against
+    the region's own floor and its parts, the ratio, the test's p and its Holm-adjusted p."""
+    un = rep["unexplained"]
+    test = un["region_test"]
+    rows = [[region_name(g), g["n"], _uT(g["rms_T"]), _uT(g["floor_T"]), _uT(g["floor_parts_T"]["sensor_noise"]),
+             _uT(g["floor_parts_T"]["tracker_pose"]), _ratio(g["ratio"]), _p(g["p"]), _p(g["p_holm"]),
+             "yes" if g["significant"] else "no"] for g in un["regions"]]
+    return (f"<p>What is left, judged region by region as the whole is (each configuration's χ² per reading "
+            f"under its full covariance against 1, one-sided signed-rank; a sensor's readings under their own "
+            f"block of it), against the region's own floor: the halves and thirds of the heights and of the "
+            f"distances to the nearest sensor, and each sensor. Significant: the p Holm-adjusted over the "
+            f"{test['family']} regions below {test['level']:g} and the residual above {_times(test['ratio_above'])} "
+            f"the region's floor. Pooled: {_uT(rep['final']['heldout_rms_after_T'])} µT against "
+            f"{_uT(rep['noise_floor_T'])} µT, p {_p(un['p'])}.</p>\n"
+            + table(["region", "configurations", "held-out RMS (µT)", "floor (µT)", "of which sensor noise (µT)",
+                     "of which tracker (µT)", "ratio", "p", "p (Holm)", "significant"], rows, cls="regions"))
+
+
 def effects_table(rep: dict) -> str:
-    """One row per candidate effect: its verdict word (the one the printed table shows), its
-    test alone, and what it is confounded with; below it, why each effect that does not apply
-    does not."""
+    """One row per candidate effect: its verdict word (the one the printed table shows), the p
+    at the step that selected it, its test alone at the first step, and what it is
+    confounded with; below it, why each effect that does not apply does not."""
     rows, why = [], []
     for eff in rep["effects"]:
         if not eff["applicable"]:
-            rows.append([eff["name"], eff["verdict"], "—", "—", "—", "—", "—"])
+            rows.append([eff["name"], eff["verdict"], "—", "—", "—", "—", "—", "—"])
             why.append(f"<li><b>{esc(eff['name'])}</b>: {esc(eff['why_not'])}</li>")
             continue
-        rows.append([eff["name"], eff["verdict"], f"{eff['p']:.1g}", f"{eff['explained_fraction'] * 100:.1f} %",
+        at = eff["p_at_selection"]
+        rows.append([eff["name"], eff["verdict"],
+                     "—" if at is None else f"{_p(at)} (step {eff['selected_at_step']})", _p(eff["p"]),
+                     f"{eff['explained_fraction'] * 100:.1f} %",
                      _uT(eff["heldout_rms_before_T"]), _uT(eff["heldout_rms_after_T"]),
                      ", ".join(eff["confounded_with"]) or "—"])
-    out = table(["effect", "verdict", "p alone", "explained", "RMS before (µT)", "RMS after (µT)", "confounded with"],
-                rows, cls="effects")
+    out = table(["effect", "verdict", "p at selection", "p alone (first step)", "explained alone",
+                 "RMS before (µT)", "RMS after alone (µT)", "confounded with"], rows, cls="effects")
     if why:
         out += f"<p>Not applicable to these data:</p><ul>{''.join(why)}</ul>\n"
     return out
@@ -252,8 +370,9 @@ def _map_axes(ax, xlim, ylim) -> None:
 
 def _sensor_panel(ax, arr, values_uT, vmax: float, title: str, outline=()):
     """One sensor map: each sensor a square at its (x, y), coloured by its value (µT), the value
-    written in its centre (the text's gid: "sensor K") and its index K in the corner; the
-    sensors of ``outline`` framed."""
+    written in its centre (the text's gid: "sensor K", K its index) and its label
+    (:meth:`SensorArray.label`, the lab's own name) in the corner; the sensors of ``outline``
+    (indices) framed."""
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Rectangle
 
@@ -268,7 +387,8 @@ def _sensor_panel(ax, arr, values_uT, vmax: float, title: str, outline=()):
         col = "w" if v < _DARK_BELOW * vmax else "k"  # a sensor never read (NaN) is drawn blank
         ax.text(x, y, f"{v:.2g}" if math.isfinite(v) else "no data", ha="center", va="center", color=col,
                 fontsize=8, gid=f"sensor {k}")
-        ax.text(x - 0.42 * cx, y + 0.42 * cy, str(k), ha="left", va="top", color=col, fontsize=6.5, alpha=0.85)
+        ax.text(x - 0.42 * cx, y + 0.42 * cy, arr.label(k), ha="left", va="top", color=col, fontsize=6.5,
+                alpha=0.85, gid=f"label {k}")
     for k in outline:
         x, y = pos[int(k)]
         ax.add_patch(Rectangle((x - w / 2, y - h / 2), w, h, fill=False, edgecolor="tab:cyan", lw=2.2))
@@ -294,7 +414,7 @@ def sensor_map_figure(arr, before_T, after_T, worst=()):
         cells = _sensor_panel(ax, arr, vals, max(vmax, 1e-6), title, frame)
         fig.colorbar(cells, ax=ax, label="residual RMS (µT)", shrink=0.9, pad=0.02)
     axes[1].set_ylabel("")
-    fig.suptitle("residual RMS per sensor (number in the corner: the sensor's index)", fontsize=10)
+    fig.suptitle("residual RMS per sensor (in the corner: the sensor's label)", fontsize=10)
     return fig
 
 
@@ -441,7 +561,7 @@ def render(res: DiagnosisResult) -> str:
     fin = rep["final"]
     passed, head, detail = headline(rep)
     verdict, left = verdict_lines(rep)
-    worst = rep["unexplained"].get("where", {}).get("worst_sensors") or []
+    worst = rep["unexplained"]["where"]["worst_sensor_labels"]
 
     top = (verdict_banner(passed, head, detail) + scope_paragraph(rep) + summary_table(rep)
            + f"<p><b>Verdict:</b> {esc(verdict)}. <b>What is left:</b> {esc(left)}.</p>\n")
@@ -458,9 +578,12 @@ def render(res: DiagnosisResult) -> str:
              + figure(uris["pose"], "point-dipole LM position error over the workspace, per height",
                       "Point-dipole LM position error over the workspace: each dot a configuration at its recorded "
                       "x, y (one panel per height; grey crosses: the sensors), one colour scale to the 95th "
-                      "percentile."))
+                      "percentile.")
+             + "<h3>What is left, region by region</h3>\n" + regions_table(rep))
     which = (f"<p>Each effect fitted alone on the training configurations, scored on the held-out ones "
-             f"(p: the one-sided signed-rank test's p-value; diagnosis.json also keeps the t-statistic of the "
+             f"(p alone: the one-sided signed-rank test's p-value at the first step, the effect on the point "
+             f"dipole; p at selection: the same test at the step of the greedy selection that took it, on top of "
+             f"the effects selected before it; diagnosis.json also keeps the t-statistic of the "
              f"χ² decrease for comparison. An effect is significant when the one-sided signed-rank test of each "
              f"configuration's χ² decrease, as a fraction of its own χ², gives p &lt; "
              f"{rep['method'].get('p_significant', 1e-3):g} and at least 2 % of the excess over the floor is "

@@ -32,10 +32,12 @@ import numpy as np
 
 from pirnet.augmented import EFFECTS, Context, Physics
 from pirnet.geometry import SensorArray
+from pirnet.rigid import Transform, fit_rigid, transform_error
+from pirnet.survey import survey_change
 
 from calib.data.dataset import Dataset, DatasetError
 from calib.data.files import sha256_file
-from calib.diagnosis.data import DiagnosisData, prepare
+from calib.diagnosis.data import DiagnosisData, NoiseSource, prepare
 from calib.diagnosis.engine import DiagnosisResult, _stats, diagnose_data
 from calib.diagnosis.files import identifier, magnet_fingerprint, same_magnet
 
@@ -124,6 +126,17 @@ class RunsData(DiagnosisData):
     def run_configs(self, r: int) -> np.ndarray:
         return np.flatnonzero(self.run == r)
 
+    def background_offsets(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each run subtracted its own background mean: the groups are the runs."""
+        if all(p.sigma_bg is None for p in self.runs):
+            return None
+        sig = [np.broadcast_to(p.sigma_bg if p.sigma_bg is not None else 0.0, p.B.shape) for p in self.runs]
+        return self.run, np.concatenate(sig)
+
+    def nearest_sensor_m(self) -> np.ndarray:
+        """(C,) the distance from each configuration's magnet to the nearest sensor of its run."""
+        return np.concatenate([p.nearest_sensor_m() for p in self.runs])
+
     def localize(self, model, idx: np.ndarray) -> np.ndarray:
         """LM per run, on that run's array (the point dipole when ``model`` is None)."""
         idx = np.asarray(idx)
@@ -147,6 +160,17 @@ def _merge_notes(parts: list[DiagnosisData], names: list[str]) -> list[str]:
         who = "every run" if len(rs) == len(parts) else ", ".join(names[r] for r in rs)
         out.append(f"{who}: {n}")
     return out
+
+
+def _noise_source(parts: list[DiagnosisData], names: list[str]) -> NoiseSource:
+    """The runs' noise: where they all know it the same way, that way; else each run's way
+    (the kind of the first run whose noise is assumed, if one is). ``sigma_T``: over the runs."""
+    srcs = [p.noise_source for p in parts]
+    sigma = float(np.sqrt(np.mean([s.sigma_T**2 for s in srcs])))
+    if all(s.kind == srcs[0].kind and s.about == srcs[0].about for s in srcs):
+        return dataclasses.replace(srcs[0], sigma_T=sigma)
+    kind = next((s.kind for s in srcs if not s.measured), srcs[0].kind)
+    return NoiseSource(kind, sigma, "; ".join(f"{n}: {s.about}" for n, s in zip(names, srcs)))
 
 
 def _context(parts: list[DiagnosisData], run: np.ndarray, notes: list[str]) -> RunContext:
@@ -191,8 +215,11 @@ def combine(parts: list[DiagnosisData], names: list[str]) -> RunsData:
     # one offset shared by the runs absorbs the mean of their background-mean errors
     sigma_bg = (np.sqrt(np.sum(np.stack(bg) ** 2, axis=0)) / len(bg)) if all(b is not None for b in bg) else None
     folds = [(np.flatnonzero(run != r), np.flatnonzero(run == r)) for r in range(len(parts))]
+    markers = [p.marker_sigma_m for p in parts if p.marker_sigma_m is not None]
     base = dataclasses.replace(parts[0], ctx=ctx, folds=folds, sigma_bg=sigma_bg, notes=notes,
-                               noise_measured=all(p.noise_measured for p in parts), **kw)
+                               noise_source=_noise_source(parts, names),
+                               marker_sigma_m=float(np.sqrt(np.mean(np.square(markers)))) if markers else None,
+                               **kw)
     return RunsData(**{f.name: getattr(base, f.name) for f in dataclasses.fields(DiagnosisData)},
                     runs=parts, run=run, paths=names)
 
@@ -224,6 +251,51 @@ def per_run_table(res: DiagnosisResult, d: RunsData) -> list[dict]:
     return rows
 
 
+#: what each number of :func:`survey_comparison` is, in which frame
+DEFORMATION_FRAME = ("each sensor's distance from run 1's after the best rigid alignment of the run's survey onto "
+                     "run 1's (Kabsch): how the array changed shape, in any frame")
+RIGID_SHARED = ("the array's rigid move from run 1 (its centroid's displacement, and its turn) in the files' "
+                "common array frame (given, not built from each run's survey)")
+RIGID_OWN = ("not known: each run's array frame is built from its own survey (root attribute import_frame), and "
+             "the files do not record the transform from the tracker's frame they were surveyed in, so the array's "
+             "move between runs is not in them")
+
+
+def survey_comparison(datasets: Sequence[Dataset]) -> tuple[list[dict], dict]:
+    """Each run's survey against run 1's, one row per run, and what the numbers mean
+    (``{"deformation": …, "rigid": …}``). The deformation is each sensor's distance after
+    the best rigid alignment (:func:`pirnet.rigid.fit_rigid`; the largest, with its sensor's
+    label and the largest turn of a sensor's axes, by :func:`pirnet.survey.survey_change`, whose
+    ``same`` says whether the aligned surveys are one): meaningful in any frame. The rigid move is given only where the runs share one frame — no
+    file's array frame built from its own survey (``import_frame``): a frame built from each
+    survey centres every run's sensors, so comparing them there shows ~0 whatever moved."""
+    first = datasets[0].array
+    shared = not any(ds.attrs.get("import_frame") for ds in datasets)
+    rows = []
+    for r, ds in enumerate(datasets):
+        arr = ds.array
+        row = {"run": r + 1, "deformation_m": None, "deformation_max_m": None, "deformation_max_sensor": None,
+               "turn_after_alignment_deg": None, "same_survey": None, "rigid_move_m": None, "rigid_turn_deg": None}
+        try:
+            fit = fit_rigid(arr.positions, first.positions)
+        except ValueError:  # fewer than 3 sensors, or collinear: no rigid alignment
+            rows.append(row)
+            continue
+        R = fit.transform.R
+        aligned = SensorArray(fit.transform.apply(arr.positions),
+                              None if arr.rotations is None else np.einsum("ij,njk->nik", R, arr.rotations))
+        ch = survey_change(first.positions, first.rotations, aligned)
+        row.update({"deformation_m": fit.residuals_m.tolist(), "deformation_max_m": ch.move_m,
+                    "deformation_max_sensor": first.label(ch.move_sensor),
+                    "turn_after_alignment_deg": float(np.degrees(ch.turn_rad)), "same_survey": ch.same})
+        if shared:  # the rigid move of the array from run 1 to run r: the inverse of the alignment
+            move, turn = transform_error(fit.transform.inverse(), Transform.identity(),
+                                         first.positions.mean(axis=0))
+            row.update({"rigid_move_m": move, "rigid_turn_deg": float(np.degrees(turn))})
+        rows.append(row)
+    return rows, {"deformation": DEFORMATION_FRAME, "rigid": RIGID_SHARED if shared else RIGID_OWN}
+
+
 def diagnose_jointly(datasets: Sequence[Dataset], *, seed: int = 0, candidates: tuple[str, ...] = EFFECTS,
                      progress: Callable[[str], None] | None = None, **prepare_kw) -> DiagnosisResult:
     """Diagnose several runs of one bench jointly, validated by leaving one run out.
@@ -249,9 +321,7 @@ def diagnose_jointly(datasets: Sequence[Dataset], *, seed: int = 0, candidates: 
     rep["n_runs"] = len(datasets)
     # the engine may return the data with the tracker's error estimated into the floor
     rep["runs"] = per_run_table(res, res.data if isinstance(res.data, RunsData) else d)
-    moved = [float(np.max(np.linalg.norm(ds.array.positions - first.array.positions, axis=1)))
-             for ds in datasets]
-    rep["survey_change_from_run_1_m"] = moved
+    rep["survey_vs_run_1"], rep["survey_frames"] = survey_comparison(datasets)
     rep["method"]["folds"] = f"leave one run out ({len(datasets)} runs)"
     rep["method"]["runs"] = ("joint fit, one set of parameters for every run; each run on its own surveyed "
                              "array; geometry effects are corrections to each run's survey")
@@ -260,4 +330,4 @@ def diagnose_jointly(datasets: Sequence[Dataset], *, seed: int = 0, candidates: 
 
 
 __all__ = ["RunContext", "RunsPhysics", "RunsData", "check_same_hardware", "combine", "diagnose_jointly",
-           "per_run_table"]
+           "per_run_table", "survey_comparison"]
