@@ -113,7 +113,7 @@ def test_the_survey_against_run_1_is_given_in_frames_where_it_means_something():
     are centred, so their array-frame positions show ~0 however far the patch moved)."""
     from types import SimpleNamespace
 
-    from calib.diagnosis.runs import RIGID_OWN, survey_comparison
+    from calib.diagnosis.runs import RIGID_OWN, RIGID_TABLE, survey_comparison
     from pirnet.rigid import Transform
 
     arr = SensorArray.grid(4, 4, 0.018, labels=tuple(str(i + 1) for i in range(16)))
@@ -138,6 +138,13 @@ def test_the_survey_against_run_1_is_given_in_frames_where_it_means_something():
     rows2, frames2 = survey_comparison(own)
     assert rows2[1]["rigid_move_m"] is None and frames2["rigid"] == RIGID_OWN
     assert rows2[1]["deformation_max_m"] == pytest.approx(r["deformation_max_m"], rel=1e-6)
+    # ... unless each file records the transform its frame was built with (calib import does)
+    for a, b in zip(own, runs):
+        a.attrs["import_frame_matrix"] = Transform(np.eye(3), -b.array.positions.mean(axis=0)).matrix
+    rows3, frames3 = survey_comparison(own)
+    assert rows3[1]["rigid_move_m"] == pytest.approx(r["rigid_move_m"], rel=1e-6)
+    assert rows3[1]["rigid_turn_deg"] == pytest.approx(r["rigid_turn_deg"], rel=1e-6)
+    assert frames3["rigid"] == RIGID_TABLE
 
 
 def test_runs_of_another_array_or_magnet_are_refused_in_one_line(three_runs, tmp_path):

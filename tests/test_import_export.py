@@ -684,8 +684,11 @@ def test_patch16_run_with_a_per_run_survey_imports_with_single_readings(tmp_path
     write_csv(wider, ["sensor", "sx", "sy", "sz"],
               [[n + 1, *(to_tracker.apply(spos[n]) * 1e3)] for n in range(16)])
     import_table(table, IMPORT_DIR / "patch16-example.toml", tmp_path / "w.h5", survey_path=wider)
-    np.testing.assert_allclose(read_dataset(tmp_path / "w.h5").array.positions,
-                               SensorArray.grid(4, 4, pitch_m=0.017).positions, atol=1e-12)
+    w = read_dataset(tmp_path / "w.h5")
+    np.testing.assert_allclose(w.array.positions, SensorArray.grid(4, 4, pitch_m=0.017).positions, atol=1e-12)
+    # the frame it was built with is recorded: the table's survey (mm, tracker) → the array frame
+    built = Transform.from_matrix(w.attrs["import_frame_matrix"])
+    np.testing.assert_allclose(built.apply(to_tracker.apply(spos)), w.array.positions, atol=1e-12)
 
 
 def test_survey_columns_in_a_long_table_give_exact_positions(tmp_path):

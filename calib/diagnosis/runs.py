@@ -256,8 +256,11 @@ DEFORMATION_FRAME = ("each sensor's distance from run 1's after the best rigid a
                      "run 1's (Kabsch): how the array changed shape, in any frame")
 RIGID_SHARED = ("the array's rigid move from run 1 (its centroid's displacement, and its turn) in the files' "
                 "common array frame (given, not built from each run's survey)")
+RIGID_TABLE = ("the array's rigid move from run 1 (its centroid's displacement, and its turn) in the frame of the "
+               "tables the runs were imported from (the tracker's), through each file's import_frame_matrix")
 RIGID_OWN = ("not known: each run's array frame is built from its own survey (root attribute import_frame), and "
-             "the files do not record the transform from the tracker's frame they were surveyed in, so the array's "
+             "not every file records the transform from the tracker's frame it was surveyed in "
+             "(import_frame_matrix, written by calib import since it builds frames), so the array's "
              "move between runs is not in them")
 
 
@@ -271,6 +274,8 @@ def survey_comparison(datasets: Sequence[Dataset]) -> tuple[list[dict], dict]:
     survey centres every run's sensors, so comparing them there shows ~0 whatever moved."""
     first = datasets[0].array
     shared = not any(ds.attrs.get("import_frame") for ds in datasets)
+    to_table = [_table_frame(ds) for ds in datasets]
+    tracked = not shared and all(T is not None for T in to_table)
     rows = []
     for r, ds in enumerate(datasets):
         arr = ds.array
@@ -292,8 +297,22 @@ def survey_comparison(datasets: Sequence[Dataset]) -> tuple[list[dict], dict]:
             move, turn = transform_error(fit.transform.inverse(), Transform.identity(),
                                          first.positions.mean(axis=0))
             row.update({"rigid_move_m": move, "rigid_turn_deg": float(np.degrees(turn))})
+        elif tracked:  # the same, with both surveys taken back to the tracker's frame
+            one, this = to_table[0].apply(first.positions), to_table[r].apply(arr.positions)
+            move, turn = transform_error(fit_rigid(one, this).transform, Transform.identity(), one.mean(axis=0))
+            row.update({"rigid_move_m": move, "rigid_turn_deg": float(np.degrees(turn))})
         rows.append(row)
-    return rows, {"deformation": DEFORMATION_FRAME, "rigid": RIGID_SHARED if shared else RIGID_OWN}
+    rigid = RIGID_SHARED if shared else RIGID_TABLE if tracked else RIGID_OWN
+    return rows, {"deformation": DEFORMATION_FRAME, "rigid": rigid}
+
+
+def _table_frame(ds: Dataset) -> Transform | None:
+    """The array frame → the frame of the table ``ds`` was imported from, when the import
+    built the frame and recorded it (root attribute ``import_frame_matrix``, 4 × 4)."""
+    M = ds.attrs.get("import_frame_matrix")
+    if M is None or np.shape(M) != (4, 4):
+        return None
+    return Transform.from_matrix(np.asarray(M, float)).inverse()
 
 
 def diagnose_jointly(datasets: Sequence[Dataset], *, seed: int = 0, candidates: tuple[str, ...] = EFFECTS,

@@ -129,7 +129,8 @@ def build_dataset(m: Mapping, raw: Raw, attrs: dict) -> tuple[Dataset, list[str]
                      f"\"from_sensors\"): origin {np.round(T.inverse().t * 1e3, 3).tolist()} mm "
                      "in the table's frame")
         attrs = dict(attrs, import_frame="built from the sensor positions: centroid, plane "
-                                         "normal towards the magnet, x along the first grid index")
+                                         "normal towards the magnet, x along the first grid index",
+                     import_frame_matrix=T.matrix)  # 4 × 4, the table's frame → the array frame
     if board is not None:
         rotations = np.broadcast_to(board, (N, 3, 3)).copy()
     else:
