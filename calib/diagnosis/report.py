@@ -110,8 +110,13 @@ def floor_sentence(rep: dict) -> str:
     src = rep["noise_source"]
     tr = rep.get("tracker_sigma_m") or {"source": "file", "value": None}
     per = "burst mean" if src["kind"] == "bursts" else "reading"
-    noise = (f"sensor noise {_uT(parts['sensor_noise'])} µT per {per}, {src['about']}" if src["measured"] else
-             f"sensor noise {_uT(parts['sensor_noise'])} µT per reading, assumed: {src['about']} "
+    # the floor's part also holds the error of the subtracted background mean (and, for bursts,
+    # is per mean): where that makes it differ from the source's σ of one reading, say so
+    with_bg = (f" (with the error of the subtracted background mean; {_uT(src['sigma_T'])} µT per reading alone)"
+               if src["kind"] != "bursts" and abs(parts["sensor_noise"] - src["sigma_T"]) > 0.01 * src["sigma_T"]
+               else "")
+    noise = (f"sensor noise {_uT(parts['sensor_noise'])} µT per {per}{with_bg}, {src['about']}" if src["measured"] else
+             f"sensor noise {_uT(parts['sensor_noise'])} µT per reading{with_bg}, assumed: {src['about']} "
              f"(nothing measured or declared it; {src['to_measure']})")
     how = {"file": "from the file's /configs/pose_std",
            "option": "as given by --tracker-sigma-mm",
