@@ -7,6 +7,8 @@ Every case runs the command line; every refusal is one line naming the file and 
 
 from __future__ import annotations
 
+import html
+import json
 import math
 import warnings
 from decimal import Decimal
@@ -710,3 +712,43 @@ def test_an_export_keeps_the_labels_and_the_survey_scatter(tmp_path):
 
     names = loadmat(tmp_path / "e.mat")["meta"]["array"][0, 0]["names"][0, 0]  # a 16 × 1 cell
     assert names.shape == (N, 1) and [str(x[0]) for x in names[:, 0]] == list(a.array.labels)
+
+
+# ----------------------------------------------------------------------------- the user's path
+
+
+def test_the_labs_table_goes_from_import_to_a_diagnosis_in_its_own_words(tmp_path):
+    """The whole path of the issue: the lab's MATLAB table imported as it is, then diagnosed:
+    the report and diagnosis.json name sensors 1..16 as the lab does, the repeated surveys'
+    scatter is reported beside the tracker's error, the noise is called assumed with its
+    source, and two such runs are compared in the tracker's frame (the second moved 0.5 mm)."""
+    lab = Patch()
+    out = {}
+    for name, shift in (("run1", 0.0), ("run2", 0.5)):
+        moved = Patch()
+        moved.pos_mm = lab.pos_mm + np.array([shift, 0.0, 0.0])
+        moved.spos_mm = lab.spos_mm + np.array([shift, 0.0, 0.0])
+        code, lines = calib("import", moved.save(tmp_path / f"{name}.mat"), "--mapping", MAPPING,
+                            "--out", tmp_path / f"{name}.h5")
+        assert code == 0, lines
+        out[name] = tmp_path / f"{name}.h5"
+    code, lines = calib("diagnose", out["run1"], out["run2"], "--out", tmp_path / "d")
+    assert code == 0, lines
+    rep = json.loads((tmp_path / "d" / "diagnosis.json").read_text())
+    labels = [str(i) for i in range(1, 17)]
+    assert rep["sensor_labels"] == labels
+    assert set(rep["unexplained"]["where"]["worst_sensor_labels"]) <= set(labels)
+    assert [g["sensor_label"] for g in rep["unexplained"]["regions"] if g["kind"] == "sensor"] == labels
+    marker = rep["tracker_sigma_m"]["survey_marker_sigma_m"]
+    assert marker == pytest.approx(0.03e-3, rel=0.2)  # the surveys' 0.03 mm per axis
+    assert not rep["noise_source"]["measured"] and rep["noise_source"]["to_measure"]
+    page = html.unescape((tmp_path / "d" / "report.html").read_text())
+    assert "assumed" in page and "bounds the tracker's error from above" in page
+    worst = rep["unexplained"]["where"]["worst_sensor_labels"]
+    assert f"worst sensors ({', '.join(worst)})" in page
+    # run 2 is the same patch 0.5 mm further along the tracker's x: its own array frame hides
+    # the move, the import's recorded frame gives it back
+    second = rep["survey_vs_run_1"][1]
+    assert second["rigid_move_m"] == pytest.approx(0.5e-3, abs=2e-6)
+    assert second["deformation_max_m"] < 1e-9 and second["deformation_max_sensor"] in labels
+    assert "tracker's" in rep["survey_frames"]["rigid"]
