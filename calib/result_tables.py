@@ -60,24 +60,30 @@ def print_diagnosis(out: Console, r: dict, title: str) -> None:
     from calib.diagnosis.report import headline, verdict_lines
 
     fin = r["final"]
-    t = Table(title=title, caption="p at selection: at the step of the selection that took it; p alone, explained, "
-                                   "held-out RMS: each effect fitted alone on the point dipole (report.html says how)")
-    for col in ("effect", "verdict", "p at selection", "p alone", "explained alone", "held-out RMS after alone (µT)",
-                "confounded with"):
-        t.add_column(col, justify="left" if col in ("effect", "verdict", "confounded with") else "right",
-                     no_wrap=col == "verdict")
+    t = Table(title=title, caption="p: of a selected effect at the step that took it (the order of 'selected' "
+                                   "below), else fitted alone on the point dipole, as are explained and RMS after "
+                                   "(report.html says how)")
+    for col in ("effect", "verdict", "p", "explained", "RMS after (µT)"):
+        t.add_column(col, justify="left" if col in ("effect", "verdict") else "right", no_wrap=True)
+    pairs, why_not = {}, []
     for e in r["effects"]:
         # the word is the report's own (calib.diagnosis.engine.VERDICTS), as report.html shows it
         word = escape(e["verdict"])
         if not e["applicable"]:
-            t.add_row(e["name"], word, "", "", "", "", e["why_not"])
+            t.add_row(e["name"], word, "", "", "")
+            why_not.append(f"{e['name']} ({e['why_not']})")
             continue
-        at = e["p_at_selection"]
-        t.add_row(e["name"], f"[green]{word}[/]" if e["verdict"] == "selected" else word,
-                  "" if at is None else f"{at:.1g} (step {e['selected_at_step']})", f"{e['p']:.1g}",
-                  f"{e['explained_fraction'] * 100:.1f} %",
-                  f"{e['heldout_rms_after_T'] * 1e6:.3g}", ", ".join(e["confounded_with"]))
+        selected = e["selected_at_step"] is not None
+        t.add_row(e["name"], f"[green]{word}[/]" if selected else word,
+                  f"{e['p_at_selection'] if selected else e['p']:.1g}", f"{e['explained_fraction'] * 100:.1f} %",
+                  f"{e['heldout_rms_after_T'] * 1e6:.3g}")
+        pairs.update({tuple(sorted((e["name"], o))): None for o in e["confounded_with"]})
     out.print(t)
+    if pairs:
+        out.print("confounded (one explains what the other does): "
+                  + ", ".join(f"{a} ~ {b}" for a, b in pairs), highlight=False)
+    if why_not:
+        out.print(f"not applicable: {'; '.join(why_not)}", highlight=False)
     out.print(f"noise floor {r['noise_floor_T'] * 1e6:.3g} µT; selected: {', '.join(r['selected']) or 'nothing'}")
     out.print(f"held-out residual {fin['heldout_rms_before_T'] * 1e6:.3g} → {fin['heldout_rms_after_T'] * 1e6:.3g} µT; "
               f"position error {fin['pose_error_before_mm']['mean']:.3f} → {fin['pose_error_after_mm']['mean']:.3f} mm; "
