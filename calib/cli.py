@@ -15,9 +15,9 @@ import math
 import os
 import sys
 from dataclasses import replace
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import numpy as np
 import typer
@@ -81,9 +81,6 @@ def _user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from pirnet.network import GridError
-        from pirnet.pirnet_model import CheckpointError
-
         from calib.config.loader import ProcedureError
         from calib.data.dataset import DatasetError
         from calib.data.files import OutputError
@@ -92,6 +89,8 @@ def _user_errors(fn):
         from calib.learning.lut import LUTError
         from calib.localize import MethodError
         from calib.register import RegistrationError
+        from pirnet.network import GridError
+        from pirnet.pirnet_model import CheckpointError
 
         _made_folders.clear()
         try:
@@ -106,7 +105,7 @@ def _user_errors(fn):
 
 
 #: the re-survey tolerance of a model, table or physics used on another survey of its array
-MaxSurveyMoveMm = Annotated[Optional[float], typer.Option(
+MaxSurveyMoveMm = Annotated[float | None, typer.Option(
     min=0.0, max=1000.0, help="How far (mm) a sensor of a re-surveyed array may have moved from the survey a "
     "model, table or physics was fitted on (default: a quarter of the smallest sensor spacing; docs/pirnet.md, "
     "'One array, several surveys').")]
@@ -230,7 +229,7 @@ def simulate(
     bench: Annotated[Path, typer.Option(help="Simulated bench config (TOML).")] = DEFAULT_BENCH,
     plan: Annotated[Path, typer.Option(help="Collection plan (TOML), or a trajectory (procedures/trajectories/*.toml: a continuous /stream at the sensor's rate, the tracker on its own clock).")] = DEFAULT_PLAN,
     ideal: Annotated[bool, typer.Option(help="Sensor noise and ADC only: the point dipole is exact.")] = False,
-    seed: Annotated[Optional[int], typer.Option(min=0, help="Seed of the plant's hidden truth and noise (default: the bench's).")] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seed of the plant's hidden truth and noise (default: the bench's).")] = None,
     run: Annotated[int, typer.Option(min=0, max=1000000, help="Which run of the bench: the same hidden truth, its own sensor and tracker noise (0: the bench's first run).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ):
@@ -307,12 +306,12 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
         console.print(line, highlight=False, soft_wrap=True)
 
 
-class ExportFormat(str, Enum):
+class ExportFormat(StrEnum):
     csv = "csv"
     mat = "mat"
 
 
-class ExportLayout(str, Enum):
+class ExportLayout(StrEnum):
     long = "long"
     wide = "wide"
 
@@ -323,8 +322,8 @@ def import_cmd(
     table: Annotated[Path, typer.Argument(help="Another lab's recording: CSV/TSV or MATLAB .mat (v5 or v7.3).")],
     mapping: Annotated[Path, typer.Option(help="What the table's columns mean (TOML; examples in procedures/import/).")],
     out_path: Annotated[Path, typer.Option("--out", help="Dataset to write (HDF5, pirnet-calib/1).")],
-    background: Annotated[Optional[Path], typer.Option(help="A separate table of background readings (overrides the mapping's).")] = None,
-    survey: Annotated[Optional[Path], typer.Option(help="A separate sensor-survey table for this run (overrides the mapping's).")] = None,
+    background: Annotated[Path | None, typer.Option(help="A separate table of background readings (overrides the mapping's).")] = None,
+    survey: Annotated[Path | None, typer.Option(help="A separate sensor-survey table for this run (overrides the mapping's).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing file.")] = False,
 ):
     """Convert another lab's table into a validated pirnet-calib/1 dataset (source "imported")."""
@@ -344,8 +343,8 @@ def import_cmd(
 def export_cmd(
     dataset: Annotated[Path, typer.Argument(help="Dataset to export (HDF5, pirnet-calib/1).")],
     out_path: Annotated[Path, typer.Option("--out", help="Table to write: .csv or .mat; its import mapping goes beside it (OUT.mapping.toml).")],
-    fmt: Annotated[Optional[ExportFormat], typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays); default: from the --out name (.csv, .mat).")] = None,
-    layout: Annotated[Optional[ExportLayout], typer.Option(help="CSV only: long (a row per sensor reading, the default) or wide (a row per frame).")] = None,
+    fmt: Annotated[ExportFormat | None, typer.Option("--format", help="csv (one row per reading or per frame) or mat (MATLAB v5 arrays); default: from the --out name (.csv, .mat).")] = None,
+    layout: Annotated[ExportLayout | None, typer.Option(help="CSV only: long (a row per sensor reading, the default) or wide (a row per frame).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing files.")] = False,
 ):
     """Write a dataset as a CSV or MATLAB table, with the mapping that imports it back unchanged."""
@@ -368,13 +367,13 @@ def export_cmd(
 def localize(
     dataset: Annotated[Path, typer.Argument(help="Dataset to localize (pirnet-calib/1).")],
     method: Annotated[str, typer.Option(help="lm (point-dipole LM), physics (LM on the diagnosed physics; --physics), loop (PIRNet-in-the-Loop; --model), lut (dipole LM + PIRNet-LUT; --lut), resnet (data-driven baseline; --resnet).")] = "lm",
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (--method physics).")] = None,
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
-    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
-    resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet (--method resnet).")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose (--method physics).")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
+    lut: Annotated[Path | None, typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
+    resnet: Annotated[Path | None, typer.Option(help="ResNet checkpoint from calib train-resnet (--method resnet).")] = None,
     lut_inverse: Annotated[bool, typer.Option(help="With --method lut: the inverse lookup (the table is keyed by the true pose; docs/lut.md) instead of the paper's direct one.")] = False,
-    out_path: Annotated[Optional[Path], typer.Option("--out", help="Write the poses (HDF5).")] = None,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the summary (JSON, schema pirnet-localize/1); - writes it to standard output, the table then to standard error.")] = None,
+    out_path: Annotated[Path | None, typer.Option("--out", help="Write the poses (HDF5).")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary (JSON, schema pirnet-localize/1); - writes it to standard output, the table then to standard error.")] = None,
     per_sample: Annotated[bool, typer.Option(help="Localize every reading, not the burst means.")] = False,
     estimate_background: Annotated[bool, typer.Option(help="Fit a uniform background field per frame (LM methods).")] = False,
     estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
@@ -383,11 +382,11 @@ def localize(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out or --json file.")] = False,
 ):
     """Localize every configuration and print its errors against the ground truth."""
-    from pirnet import lm
-
     from calib.data.dataset import read_dataset
     from calib.data.files import is_stdout
-    from calib.localize import build_method, localize as run, write_poses
+    from calib.localize import build_method, write_poses
+    from calib.localize import localize as run
+    from pirnet import lm
 
     # a --physics without --method is the augmented model, as before the methods existed
     if physics is not None and method == "lm":
@@ -429,15 +428,15 @@ def localize(
 def collect(
     out_path: Annotated[Path, typer.Option("--out", help="Dataset to write (HDF5, pirnet-calib/1), e.g. datasets/<magnet>-<date>.h5.")],
     bench: Annotated[Path, typer.Option(help="Bench config (TOML).")] = DEFAULT_BENCH,
-    plan: Annotated[Optional[Path], typer.Option(help="Collection plan (TOML; default procedures/plans/paper-288.toml; with --resume, the plan the run was collected with).")] = None,
+    plan: Annotated[Path | None, typer.Option(help="Collection plan (TOML; default procedures/plans/paper-288.toml; with --resume, the plan the run was collected with).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted run in --out (its plan is taken from the file).")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out (a new run).")] = False,
 ):
     """Move, settle, record a burst with the tracker pose, check it, and write it — for every
     configuration of the plan. Ctrl-C or a fault stops cleanly and keeps what was collected."""
-    from calib.config.bench import load_bench
     from calib.bench.collect import collect as run
     from calib.bench.devices.robot.envelope import EnvelopeError
+    from calib.config.bench import load_bench
     from calib.config.plan import load_plan
 
     if resume and overwrite:
@@ -508,20 +507,21 @@ def collect(
 @app.command()
 @_user_errors
 def diagnose(
-    datasets: Annotated[Optional[list[Path]], typer.Argument(metavar="DATASET", help="Dataset(s) to diagnose (pirnet-calib/1); several runs of one bench are fitted jointly and validated by leaving one run out.")] = None,
-    out_dir: Annotated[Optional[Path], typer.Option("--out", help="Folder for diagnosis.json, physics.json, report.html (--self-test: self-test.json); default reports/<first DATASET's name>/diagnosis; made if missing; files there are replaced only with --overwrite.")] = None,
-    folds: Annotated[Optional[int], typer.Option(min=2, max=1000, help="Cross-validation folds by configuration (default 3; each held out fold needs at least 2 configurations). Several runs: the folds are the runs, so not with several DATASETs.")] = None,
+    datasets: Annotated[list[Path] | None, typer.Argument(metavar="DATASET", help="Dataset(s) to diagnose (pirnet-calib/1); several runs of one bench are fitted jointly and validated by leaving one run out.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Folder for diagnosis.json, physics.json, report.html (--self-test: self-test.json); default reports/<first DATASET's name>/diagnosis; made if missing; files there are replaced only with --overwrite.")] = None,
+    folds: Annotated[int | None, typer.Option(min=2, max=1000, help="Cross-validation folds by configuration (default 3; each held out fold needs at least 2 configurations). Several runs: the folds are the runs, so not with several DATASETs.")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the split into folds.")] = 0,
-    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
-    tracker_sigma_mm: Annotated[Optional[float], typer.Option("--tracker-sigma-mm", min=0.0, max=10.0, help="The tracker's position error per axis (mm) of a recorded pose, where the file has no /configs/pose_std (default: from --bench, else estimated from the data).")] = None,
-    bench: Annotated[Optional[Path], typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
+    subset: Annotated[Path | None, typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
+    tracker_sigma_mm: Annotated[float | None, typer.Option("--tracker-sigma-mm", min=0.0, max=10.0, help="The tracker's position error per axis (mm) of a recorded pose, where the file has no /configs/pose_std (default: from --bench, else estimated from the data).")] = None,
+    bench: Annotated[Path | None, typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
     self_test: Annotated[bool, typer.Option("--self-test", help="Check the diagnosis on simulated data whose effect is withheld.")] = False,
     quick: Annotated[bool, typer.Option(help="With --self-test: fewer, smaller cases.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace the outputs that exist in --out.")] = False,
 ):
     """Where the sim-to-real gap lies, which unmodelled effect causes it, and how far it
     shrinks once that effect is modelled."""
-    from calib.diagnosis.run import DiagnoseError, diagnose_dataset, self_test as run_self_test
+    from calib.diagnosis.run import DiagnoseError, diagnose_dataset
+    from calib.diagnosis.run import self_test as run_self_test
 
     made_folder = _say_made_folder
     stages = _stages
@@ -629,8 +629,8 @@ def bench_check(
 def bench_effects(
     bench: Annotated[Path, typer.Option(help="Simulated bench config (TOML).")] = DEFAULT_BENCH,
     plan: Annotated[Path, typer.Option(help="Collection plan (TOML).")] = DEFAULT_PLAN,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the rows (JSON, schema pirnet-effects/1; - is standard output).")] = None,
-    markdown: Annotated[Optional[Path], typer.Option(help="Write the table (Markdown; - is standard output).")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the rows (JSON, schema pirnet-effects/1; - is standard output).")] = None,
+    markdown: Annotated[Path | None, typer.Option(help="Write the table (Markdown; - is standard output).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json or --markdown file.")] = False,
 ):
     """How much each simulated effect contributes to the point-dipole LM error: every effect,
@@ -668,7 +668,7 @@ def bench_effects(
 @benchmark_app.command("solver")
 @_user_errors
 def benchmark_solver(
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     frames: Annotated[int, typer.Option(min=1, max=10000000, help="Frames for the batched throughput.")] = 20000,
     single: Annotated[int, typer.Option(min=1, max=1000000, help="Frames timed one by one (ours and scipy).")] = 300,
@@ -717,7 +717,7 @@ def _print_solver_table(res: dict) -> None:
 @benchmark_app.command("lut")
 @_user_errors
 def benchmark_lut_cmd(
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     shards: Annotated[int, typer.Option(min=1, max=561, help="Shards of the paper grid timed per executor.")] = 2,
     ray: Annotated[bool, typer.Option(help="Also time the Ray executor (needs the cluster extra).")] = True,
@@ -741,13 +741,13 @@ def benchmark_lut_cmd(
 @benchmark_app.command("paradigms")
 @_user_errors
 def benchmark_paradigms(
-    dataset: Annotated[Optional[Path], typer.Argument(metavar="DATASET", help="Held-out dataset (configurations no model was trained on).")] = None,
-    data: Annotated[Optional[Path], typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
-    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut: PIRNet-LUT.")] = None,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: the physics LM.")] = None,
-    resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet.")] = None,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    dataset: Annotated[Path | None, typer.Argument(metavar="DATASET", help="Held-out dataset (configurations no model was trained on).")] = None,
+    data: Annotated[Path | None, typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
+    lut: Annotated[Path | None, typer.Option(help="Lookup table from calib lut: PIRNet-LUT.")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose: the physics LM.")] = None,
+    resnet: Annotated[Path | None, typer.Option(help="ResNet checkpoint from calib train-resnet.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
     latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
@@ -769,7 +769,7 @@ def benchmark_paradigms(
     for col in ("method", "position error (mm)", "orientation error (°)", "latency median (ms)", "p95 (ms)",
                 "batched (ms/frame)"):
         t.add_column(col, justify="left" if col == "method" else "right")
-    for name, r in res["methods"].items():
+    for r in res["methods"].values():
         t.add_row(r["name"], f"{r['pos_err_mm']['mean']:.3f} ± {r['pos_err_mm']['std']:.3f}",
                   f"{r['ori_err_deg']['mean']:.3f} ± {r['ori_err_deg']['std']:.3f}",
                   f"{r['latency_ms']['median']:.3f}", f"{r['latency_ms']['p95']:.3f}",
@@ -781,14 +781,14 @@ def benchmark_paradigms(
 @app.command("lut")
 @_user_errors
 def lut_cmd(
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (calib finetune); its base is the physics it was fine-tuned on, else the point dipole.")] = None,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: alone, the table of the diagnosed physics itself; with --model, it must be the physics the model was fine-tuned on.")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint (calib finetune); its base is the physics it was fine-tuned on, else the point dipole.")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose: alone, the table of the diagnosed physics itself; with --model, it must be the physics the model was fine-tuned on.")] = None,
     grid: Annotated[Path, typer.Option(help="Grid file (procedures/lut/*.toml), or auto[:STEP_MM[,STEP_DEG]]: the model's workspace at 10 mm and 10° (or the steps given; docs/lut.md).")] = Path("procedures/lut/paper.toml"),
-    out_path: Annotated[Optional[Path], typer.Option("--out", help="Table to write (HDF5, pirnet-lut/1); default luts/<model or physics file name>.h5. An unfinished build stays as <out>.partial.")] = None,
+    out_path: Annotated[Path | None, typer.Option("--out", help="Table to write (HDF5, pirnet-lut/1); default luts/<model or physics file name>.h5. An unfinished build stays as <out>.partial.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue <out>.partial: compute only the shards it lacks.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing table (or start a partial one again).")] = False,
-    ray: Annotated[Optional[str], typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (pip install -e '.[cluster]').")] = None,
-    batch: Annotated[Optional[int], typer.Option(min=1, help="Poses per network call (default 256; a resume must use the same).")] = None,
+    ray: Annotated[str | None, typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (pip install -e '.[cluster]').")] = None,
+    batch: Annotated[int | None, typer.Option(min=1, help="Poses per network call (default 256; a resume must use the same).")] = None,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads in this process (default 1: more help only on an idle machine and slow a build many-fold on a busy one, docs/lut.md; --ray auto uses every core, one thread per task).")] = 1,
 ):
     """Build a magnet's PIRNet-LUT (paper §II-C): for every grid pose, the corrected model's field
@@ -865,28 +865,33 @@ def _train_progress(bar: Progress, task, what: str):
 @_user_errors
 def pretrain(
     out_path: Annotated[Path, typer.Option("--out", help="Checkpoint to write (.pt).")] = Path("models/pretrained.pt"),
-    bench: Annotated[Optional[Path], typer.Option(help="Bench config whose array, magnet and noise the corpus is for (default: the simulated bench).")] = None,
-    like: Annotated[Optional[list[Path]], typer.Option(help="Take the array, the magnet, the measured noise and the workspace (the poses' range with a margin) from this dataset instead; repeat it for several runs of one bench.")] = None,
-    workspace: Annotated[Optional[Path], typer.Option(help="Workspace file (procedures/workspaces/*.toml): the box of magnet positions the corpus covers and the network is scaled for (default: --like's data, else the paper's box).")] = None,
+    bench: Annotated[Path | None, typer.Option(help="Bench config whose array, magnet and noise the corpus is for (default: the simulated bench).")] = None,
+    like: Annotated[list[Path] | None, typer.Option(help="Take the array, the magnet, the measured noise and the workspace (the poses' range with a margin) from this dataset instead; repeat it for several runs of one bench.")] = None,
+    workspace: Annotated[Path | None, typer.Option(help="Workspace file (procedures/workspaces/*.toml): the box of magnet positions the corpus covers and the network is scaled for (default: --like's data, else the paper's box).")] = None,
     corpus: Annotated[str, typer.Option(help="'plain' (dipole + noise of one reading, the paper's), 'randomized' (random plant truths), 'inventory' (random plant truths × random magnets with their finite-size fields: one shared prior for every magnet of the array, docs/pirnet.md) or 'inventory-plain' (those magnets, noise only).")] = "plain",
     magnets: Annotated[int, typer.Option(min=1, max=100000, help="With an inventory corpus: how many magnets to draw from the range.")] = 72,
-    max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default: none, the epochs decide).")] = None,
+    max_time: Annotated[float | None, typer.Option(min=1.0, help="Wall-clock budget in seconds (default: none, the epochs decide).")] = None,
     variant: Annotated[str, typer.Option(help="Network: full, no-physics, no-gate, no-gate-concat, no-pdiv.")] = "full",
-    epochs: Annotated[Optional[int], typer.Option(min=1, max=100000, help="Passes over the corpus (default 6).")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, max=100000, help="Passes over the corpus (default 6).")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the corpus noise, the split and the weights.")] = 0,
     kernel_channels: Annotated[bool, typer.Option(help="Also feed the unit-axis dipole fields to the CNN branch (docs/pirnet.md); --no-kernel-channels is the paper's input, B_sim only.")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1 is fastest on a busy 2-core machine).")] = 1,
-    corpus_size: Annotated[Optional[int], typer.Option(hidden=True, help="Train on a random subset of the corpus (tests).")] = None,
+    corpus_size: Annotated[int | None, typer.Option(hidden=True, help="Train on a random subset of the corpus (tests).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint.")] = False,
 ):
     """Pretrain PIRNet on the simulated corpus: 58 320 dipole samples over x, y ∈ [−80, 80] mm,
     z ∈ [60, 140] mm (9 × 9 × 5 positions × 144 axes), with the noise of one reading."""
     import torch
 
+    from calib.learning.pretrain import (
+        CORPORA,
+        PRETRAIN_DEFAULTS,
+        save_pretrained,
+        source_from_bench,
+        source_from_dataset,
+    )
+    from calib.learning.pretrain import pretrain as run
     from pirnet.network import VARIANTS
-
-    from calib.learning.pretrain import CORPORA, PRETRAIN_DEFAULTS, pretrain as run, save_pretrained, source_from_bench, \
-        source_from_dataset
 
     if bench is not None and like is not None:
         raise UserError("give either --bench or --like, not both")
@@ -953,23 +958,23 @@ def select_cmd(
 @app.command()
 @_user_errors
 def finetune(
-    datasets: Annotated[Optional[list[Path]], typer.Argument(metavar="DATASET...", help="Dataset(s) of the bench to adapt to (pirnet-calib/1): one run, or several runs of one bench (each on its own survey; judged by leaving whole runs out).")] = None,
+    datasets: Annotated[list[Path] | None, typer.Argument(metavar="DATASET...", help="Dataset(s) of the bench to adapt to (pirnet-calib/1): one run, or several runs of one bench (each on its own survey; judged by leaving whole runs out).")] = None,
     pretrained: Annotated[Path, typer.Option(help="Pretrained checkpoint (calib pretrain; its default --out).")] = Path("models/pretrained.pt"),
-    data: Annotated[Optional[Path], typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
-    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0); of each run when several (default there: all of them).")] = None,
-    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select (one run).")] = None,
-    out_path: Annotated[Optional[Path], typer.Option("--out", help="Checkpoint to write (default models/<magnet id>.pt); the log (.log.json) and loss curve (.png) go beside it.")] = None,
-    epochs: Annotated[Optional[int], typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
-    max_time: Annotated[Optional[float], typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
-    lambda_pdiv: Annotated[Optional[float], typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0: the smoothness prior works against the per-sensor residual benches leave, docs/pirnet.md; 0.1 is the paper's).")] = None,
+    data: Annotated[Path | None, typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
+    fraction: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0); of each run when several (default there: all of them).")] = None,
+    subset: Annotated[Path | None, typer.Option(help="Subset file from calib select (one run).")] = None,
+    out_path: Annotated[Path | None, typer.Option("--out", help="Checkpoint to write (default models/<magnet id>.pt); the log (.log.json) and loss curve (.png) go beside it.")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, max=1000000, help="Maximum epochs (default 800; early stopping usually ends sooner).")] = None,
+    max_time: Annotated[float | None, typer.Option(min=1.0, help="Wall-clock budget in seconds (default 110).")] = None,
+    lambda_pdiv: Annotated[float | None, typer.Option(min=0.0, max=1000.0, help="Weight λ of the pseudo-divergence penalty (default 0: the smoothness prior works against the per-sensor residual benches leave, docs/pirnet.md; 0.1 is the paper's).")] = None,
     evaluate: Annotated[bool, typer.Option(help="Judge the result against its base on the configurations training never saw (and score it on the validation ones); --no-evaluate writes the network unjudged.")] = True,
     keep_if_no_gain: Annotated[bool, typer.Option(help="Write the fine-tuned network even when it shows no gain over its base (default: the base is written, ΔB ≡ 0).")] = False,
     sensor_linear: Annotated[bool, typer.Option(help="Add the per-sensor linear term (each chip's 3 × 3 response error in its own axes, docs/pirnet.md) to a prior without it; --no-sensor-linear fine-tunes the prior's network as it is.")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the minibatch order.")] = 0,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
-    lut_grid: Annotated[Optional[Path], typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml, or auto[:STEP_MM[,STEP_DEG]] over the model's workspace) from the new checkpoint, as calib lut does.")] = None,
-    lut_out: Annotated[Optional[Path], typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose (best on the same subset): PIRNet corrects that physics instead of the point dipole, and its registration effects correct the recorded poses.")] = None,
+    lut_grid: Annotated[Path | None, typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml, or auto[:STEP_MM[,STEP_DEG]] over the model's workspace) from the new checkpoint, as calib lut does.")] = None,
+    lut_out: Annotated[Path | None, typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
     max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint (its log and plot with it) and --lut-out table.")] = False,
 ):
@@ -1079,14 +1084,14 @@ def _print_gain(gain: dict | None, evaluated: bool) -> None:
 @_user_errors
 def train_resnet_cmd(
     out_path: Annotated[Path, typer.Option("--out", help="ResNet checkpoint to write; its log (.log.json) goes beside it.")],
-    dataset: Annotated[Optional[Path], typer.Argument(metavar="DATASET", help="Dataset to train on (pirnet-calib/1).")] = None,
-    fraction: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0).")] = None,
-    subset: Annotated[Optional[Path], typer.Option(help="Subset file from calib select.")] = None,
-    epochs: Annotated[Optional[int], typer.Option(min=1, max=100000, help="Maximum epochs (default 50).")] = None,
+    dataset: Annotated[Path | None, typer.Argument(metavar="DATASET", help="Dataset to train on (pirnet-calib/1).")] = None,
+    fraction: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="Use this share (0 < F ≤ 1) of the configurations (a 'spread' subset, seed 0).")] = None,
+    subset: Annotated[Path | None, typer.Option(help="Subset file from calib select.")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, max=100000, help="Maximum epochs (default 50).")] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the weights and the minibatch order.")] = 0,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint.")] = False,
-    data: Annotated[Optional[Path], typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
+    data: Annotated[Path | None, typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
 ):
     """Train the data-driven ResNet baseline (readings → pose, no physics) on a few
     configurations, for calib localize --method resnet and calib benchmark paradigms."""
@@ -1119,9 +1124,9 @@ def study_few_shot(
     bench: Annotated[Path, typer.Option(help="Simulated bench config (TOML).")] = DEFAULT_BENCH,
     work: Annotated[Path, typer.Option(help="Folder for the simulated runs and few-shot.json.")] = Path("out/few-shot"),
     figure: Annotated[Path, typer.Option(help="Figure to write (PNG).")] = Path("docs/figures/few-shot.png"),
-    results: Annotated[Optional[Path], typer.Option(help="Markdown file whose few-shot section to write (default docs/results.md; skipped with --quick unless given).")] = None,
+    results: Annotated[Path | None, typer.Option(help="Markdown file whose few-shot section to write (default docs/results.md; skipped with --quick unless given).")] = None,
     quick: Annotated[bool, typer.Option(help="A reduced run (small corpus, short training, fewer fractions): minutes, for checks.")] = False,
-    seed: Annotated[Optional[int], typer.Option(min=0, help="Plant seed (default: the bench's).")] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Plant seed (default: the bench's).")] = None,
     kernel_channels: Annotated[bool, typer.Option(help="PIRNet with the unit-axis dipole fields as extra input channels (--no-kernel-channels: B_sim only, the paper's input).")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
 ):
@@ -1164,7 +1169,7 @@ def study_paper_recipe(
 # ----------------------------------------------------------------------------------------
 # dynamic tracking
 
-class TrackFilter(str, Enum):
+class TrackFilter(StrEnum):
     none = "none"
     kalman = "kalman"
 
@@ -1172,22 +1177,22 @@ class TrackFilter(str, Enum):
 @app.command()
 @_user_errors
 def track(
-    replay: Annotated[Optional[Path], typer.Option(help="A recording with a /stream (calib simulate --plan TRAJECTORY.toml, or a live recording of calib track --bench).")] = None,
-    bench: Annotated[Optional[Path], typer.Option(help="Live: the bench that drives --plan while the array streams.")] = None,
-    plan: Annotated[Optional[Path], typer.Option(help="Live: the trajectory (procedures/trajectories/*.toml).")] = None,
-    record: Annotated[Optional[Path], typer.Option(help="Live: where the recording goes (HDF5, pirnet-calib/1 with /stream).")] = None,
+    replay: Annotated[Path | None, typer.Option(help="A recording with a /stream (calib simulate --plan TRAJECTORY.toml, or a live recording of calib track --bench).")] = None,
+    bench: Annotated[Path | None, typer.Option(help="Live: the bench that drives --plan while the array streams.")] = None,
+    plan: Annotated[Path | None, typer.Option(help="Live: the trajectory (procedures/trajectories/*.toml).")] = None,
+    record: Annotated[Path | None, typer.Option(help="Live: where the recording goes (HDF5, pirnet-calib/1 with /stream).")] = None,
     method: Annotated[str, typer.Option(help="lm (point-dipole LM), physics (--physics), loop (PIRNet-in-the-Loop; --model), lut (--lut).")] = "lm",
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose (--method physics).")] = None,
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
-    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose (--method physics).")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint (--method loop).")] = None,
+    lut: Annotated[Path | None, typer.Option(help="Lookup table from calib lut (--method lut).")] = None,
     filter_: Annotated[TrackFilter, typer.Option("--filter", help="kalman: the adaptive Kalman filter after the solver (constant velocity, the axis on the sphere, innovation gating).")] = TrackFilter.none,
     bss: Annotated[bool, typer.Option("--bss", help="Remove interference by blind source separation (FastICA) before the solver.")] = False,
     reject_interfered: Annotated[bool, typer.Option("--reject-interfered", help="Anti-interference: leave out the sensors a soft-magnetic instrument distorts (their residual stands out) and solve again.")] = False,
     realtime: Annotated[bool, typer.Option(help="Replay at the recorded times: frames the solver cannot keep up with are dropped and counted.")] = False,
-    rate_hz: Annotated[Optional[float], typer.Option("--rate-hz", min=1.0, max=10000.0, help="With --realtime: replay at this rate instead of the recorded times.")] = None,
-    out_path: Annotated[Optional[Path], typer.Option("--out", help="The tracked poses (HDF5, pirnet-track/1), one row per frame.")] = None,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="The summary (JSON, pirnet-track-summary/1); - is standard output.")] = None,
-    plot: Annotated[Optional[Path], typer.Option(help="A figure of the 3-D trajectory and the per-frame error (PNG).")] = None,
+    rate_hz: Annotated[float | None, typer.Option("--rate-hz", min=1.0, max=10000.0, help="With --realtime: replay at this rate instead of the recorded times.")] = None,
+    out_path: Annotated[Path | None, typer.Option("--out", help="The tracked poses (HDF5, pirnet-track/1), one row per frame.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="The summary (JSON, pirnet-track-summary/1); - is standard output.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="A figure of the 3-D trajectory and the per-frame error (PNG).")] = None,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (loop).")] = 1,
     max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
@@ -1360,12 +1365,12 @@ def _record_live(bench: Path, plan: Path, record: Path, *, overwrite: bool) -> P
 @benchmark_app.command("tracking")
 @_user_errors
 def benchmark_tracking_cmd(
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint of the default bench: the loop's rate and the best paradigm under interference.")] = None,
-    lut: Annotated[Optional[Path], typer.Option(help="Lookup table (default: a coarse one built from the shipped prior, for its rate).")] = None,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json of the default bench: the physics LM.")] = None,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
-    figures: Annotated[Optional[Path], typer.Option(help="Folder for the figures (tracking-interference.png, tracking-withdrawal.png).")] = None,
-    seed: Annotated[Optional[int], typer.Option(min=0, help="Seed of the simulated plant and streams (default the bench's: the bench --model and --physics were made on).")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint of the default bench: the loop's rate and the best paradigm under interference.")] = None,
+    lut: Annotated[Path | None, typer.Option(help="Lookup table (default: a coarse one built from the shipped prior, for its rate).")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json of the default bench: the physics LM.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    figures: Annotated[Path | None, typer.Option(help="Folder for the figures (tracking-interference.png, tracking-withdrawal.png).")] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seed of the simulated plant and streams (default the bench's: the bench --model and --physics were made on).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file and figures.")] = False,
 ):
     """Dynamic tracking on simulated streams: sustained rate per method on one core, frames
@@ -1410,15 +1415,15 @@ def benchmark_tracking_cmd(
 @_user_errors
 def accept(
     dataset: Annotated[Path, typer.Argument(metavar="DATASET", help="Validation run (pirnet-calib/1): configurations the model, table, physics and ResNet were not trained on (those they saw are left out, and said).")],
-    criteria: Annotated[Optional[Path], typer.Option(help="Acceptance criteria (TOML; default procedures/acceptance/default.toml).")] = None,
-    out_dir: Annotated[Optional[Path], typer.Option("--out", help="Folder for acceptance.json, report.html (and report.pdf); default reports/<magnet id>/.")] = None,
-    model: Annotated[Optional[Path], typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
-    lut: Annotated[Optional[Path], typer.Option(help="Lookup table from calib lut: PIRNet-LUT (direct and inverse).")] = None,
-    physics: Annotated[Optional[Path], typer.Option(help="physics.json from calib diagnose: the LM on the diagnosed physics.")] = None,
-    resnet: Annotated[Optional[Path], typer.Option(help="ResNet checkpoint from calib train-resnet: the data-driven baseline.")] = None,
-    method: Annotated[Optional[str], typer.Option(help="The method the verdict is for (lm, physics, loop, lut, lut_inverse, resnet; default: the criteria file's, 'auto' = the most refined one given).")] = None,
-    diagnosis: Annotated[Optional[Path], typer.Option(help="diagnosis.json from calib diagnose: its summary goes in the report.")] = None,
-    study: Annotated[Optional[Path], typer.Option(help="few-shot.json from calib study few-shot: the few-shot curve goes in the report.")] = None,
+    criteria: Annotated[Path | None, typer.Option(help="Acceptance criteria (TOML; default procedures/acceptance/default.toml).")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Folder for acceptance.json, report.html (and report.pdf); default reports/<magnet id>/.")] = None,
+    model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
+    lut: Annotated[Path | None, typer.Option(help="Lookup table from calib lut: PIRNet-LUT (direct and inverse).")] = None,
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose: the LM on the diagnosed physics.")] = None,
+    resnet: Annotated[Path | None, typer.Option(help="ResNet checkpoint from calib train-resnet: the data-driven baseline.")] = None,
+    method: Annotated[str | None, typer.Option(help="The method the verdict is for (lm, physics, loop, lut, lut_inverse, resnet; default: the criteria file's, 'auto' = the most refined one given).")] = None,
+    diagnosis: Annotated[Path | None, typer.Option(help="diagnosis.json from calib diagnose: its summary goes in the report.")] = None,
+    study: Annotated[Path | None, typer.Option(help="few-shot.json from calib study few-shot: the few-shot curve goes in the report.")] = None,
     pdf: Annotated[bool, typer.Option(help="Also print the report to report.pdf (headless Chromium).")] = False,
     latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1: the latency a tracker on this machine sees; more slow a busy 2-core machine many-fold).")] = 1,
@@ -1514,7 +1519,7 @@ def demo(
     """The whole calibration workflow on the simulated bench, each step the command you would
     type: collect a training and a validation run, select a few-shot subset, diagnose it,
     pretrain (or use the shipped prior), fine-tune on the diagnosed physics, build a coarse
-    LUT, accept. About 5–8 minutes on 2 cores; at the end, the verdict and where everything went."""
+    LUT, accept. About 1½–2 minutes on 2 cores with the shipped prior; at the end, the verdict and where everything went."""
     import time
 
     from calib.demo import SHIPPED_PRIOR, existing_outputs, plan_steps
@@ -1594,7 +1599,7 @@ register_app = typer.Typer(help="The bench's registrations: measure them, check 
 app.add_typer(register_app, name="register")
 
 _REG_BENCH = Annotated[Path, typer.Option(help="Bench config (TOML) whose registration is measured.")]
-_REG_OUT = Annotated[Optional[Path], typer.Option("--out", help="The new bench file to write (TOML: the bench file with the new registration, comments and layout kept).")]
+_REG_OUT = Annotated[Path | None, typer.Option("--out", help="The new bench file to write (TOML: the bench file with the new registration, comments and layout kept).")]
 _REG_IN_PLACE = Annotated[bool, typer.Option("--in-place", help="Replace --bench itself, after a backup beside it (<file>.bak-<UTC time>).")]
 _REG_OVERWRITE = Annotated[bool, typer.Option(help="Replace an existing --out.")]
 _REG_MAX_RMS = Annotated[float, typer.Option("--max-rms-mm", min=0.001, max=20.0, help="Refuse a fit whose RMS residual is over this (mm).")]
@@ -1669,7 +1674,7 @@ def register_robot_array(
     out_path: _REG_OUT = None,
     in_place: _REG_IN_PLACE = False,
     overwrite: _REG_OVERWRITE = False,
-    fiducials: Annotated[Optional[Path], typer.Option(help="The array's fiducials (TOML with a \\[fiducials] table; default: the bench file's).")] = None,
+    fiducials: Annotated[Path | None, typer.Option(help="The array's fiducials (TOML with a \\[fiducials] table; default: the bench file's).")] = None,
     max_rms_mm: _REG_MAX_RMS = 0.5,
 ):
     """The array in the robot base: touch each fiducial with the robot's probe, fit, write
@@ -1699,8 +1704,8 @@ def register_tracker_array(
     out_path: _REG_OUT = None,
     in_place: _REG_IN_PLACE = False,
     overwrite: _REG_OVERWRITE = False,
-    method: Annotated[Optional[str], typer.Option(help="probe: the tracker's pointer on each fiducial; hand-eye: the robot carries the tracked body through poses (default: probe when \\[tracker] probe_id is set).")] = None,
-    fiducials: Annotated[Optional[Path], typer.Option(help="The array's fiducials for --method probe (TOML with a \\[fiducials] table; default: the bench file's).")] = None,
+    method: Annotated[str | None, typer.Option(help="probe: the tracker's pointer on each fiducial; hand-eye: the robot carries the tracked body through poses (default: probe when \\[tracker] probe_id is set).")] = None,
+    fiducials: Annotated[Path | None, typer.Option(help="The array's fiducials for --method probe (TOML with a \\[fiducials] table; default: the bench file's).")] = None,
     poses: Annotated[int, typer.Option(min=4, max=200, help="Poses of --method hand-eye.")] = 15,
     max_tilt_deg: Annotated[float, typer.Option(min=5.0, max=80.0, help="Largest tool tilt of --method hand-eye (deg; within the envelope's).")] = 30.0,
     samples: Annotated[int, typer.Option(min=10, max=100000, help="Tracker samples averaged at each point or pose.")] = 100,

@@ -32,7 +32,6 @@ from calib.config.loader import PROCEDURES_DIR
 #: corpus, seed 0), shipped so the demo need not spend minutes pretraining; its
 #: ``.log.json`` beside it says how it was made.
 SHIPPED_PRIOR = Path(__file__).resolve().parent / "sim" / "priors" / "sim-plain.pt"
-DEFAULT_OUT = Path("demo")
 
 
 @dataclass

@@ -38,15 +38,14 @@ from dataclasses import dataclass, field, replace
 import h5py
 import numpy as np
 
-from pirnet import lm
-from pirnet.forward import DipoleModel, ForwardModel
-from pirnet.metrics import orientation_error_deg, position_error, summarize
-from pirnet.workspace import outside_note
-
 from calib.data.dataset import Dataset
 from calib.data.files import atomic_path, sha256_file
 from calib.data.frames import Frames, prepare_frames, register_ground_truth, tracker_free_truth
 from calib.messages import one_line
+from pirnet import lm
+from pirnet.forward import DipoleModel, ForwardModel
+from pirnet.metrics import orientation_error_deg, position_error, summarize
+from pirnet.workspace import outside_note
 
 POSES_SCHEMA = "pirnet-poses/1"
 SUMMARY_SCHEMA = "pirnet-localize/1"  # the --json summary

@@ -42,13 +42,12 @@ from types import SimpleNamespace
 import h5py
 import numpy as np
 
+from calib.data.files import atomic_path, sha256_file
+from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Method, quality
 from pirnet import lm
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.tracking.bss import InterferenceSeparator, SeparatorConfig
 from pirnet.tracking.filter import FilterConfig, PoseFilter
-
-from calib.data.files import atomic_path, sha256_file
-from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Method, quality
 
 TRACK_SCHEMA = "pirnet-track/1"
 SUMMARY_SCHEMA = "pirnet-track-summary/1"

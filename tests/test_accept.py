@@ -11,10 +11,10 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import needs_browser
 from typer.testing import CliRunner
 
-from calib.acceptance.criteria import (DEFAULT_CRITERIA, ProcedureError, load_criteria,
-                                       resolve_method)
+from calib.acceptance.criteria import DEFAULT_CRITERIA, ProcedureError, load_criteria, resolve_method
 from calib.acceptance.report import field_correction, height_groups, write_report
 from calib.acceptance.run import AcceptanceError, held_out_configs, run_acceptance
 from calib.cli import app
@@ -27,7 +27,6 @@ from calib.data.subsets import select_dataset, write_subset
 from calib.localize import localize
 from calib.reports.browser import inspect_page, print_pdf, review_problems
 from calib.sim.simulate import simulate_dataset
-from helpers import needs_browser
 from pirnet.dipole import dipole_field
 
 runner = CliRunner()

@@ -318,7 +318,9 @@ def _uart_at_wrong_baud(data: bytes, tx_baud: int, rx_baud: int) -> bytes:
         if not lows.size:
             return bytes(out)
         start = int(pos) + lows[0]
-        sample = lambda k: bits[min(len(bits) - 1, int(start + (k + 0.5) * step))]  # noqa: E731
+        def sample(k, start=start):
+            return bits[min(len(bits) - 1, int(start + (k + 0.5) * step))]
+
         out.append(sum(int(sample(1 + i)) << i for i in range(8)))
         pos = start + 9.5 * step  # middle of the stop bit, then look for the next start bit
 

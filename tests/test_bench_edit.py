@@ -6,7 +6,7 @@ import os
 import re
 import shutil
 import tomllib
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
@@ -279,8 +279,8 @@ def test_in_place_keeps_a_backup_each_time(tmp_path):
     e.set("array", "rate_hz", 50.0)
     b1 = e.write_in_place()
     assert b1.parent == d and re.fullmatch(r"sim\.toml\.bak-\d{8}T\d{6}Z", b1.name), b1.name
-    stamp = datetime.strptime(b1.name[-16:], "%Y%m%dT%H%M%SZ").replace(tzinfo=timezone.utc)
-    assert abs((datetime.now(timezone.utc) - stamp).total_seconds()) < 60
+    stamp = datetime.strptime(b1.name[-16:], "%Y%m%dT%H%M%SZ").replace(tzinfo=UTC)
+    assert abs((datetime.now(UTC) - stamp).total_seconds()) < 60
     assert b1.read_bytes() == SIM.read_bytes()
     assert load_bench(path).rate_hz == 50.0
     e.set("array", "rate_hz", 60.0)  # the same editor again: the file it wrote is its new original
@@ -326,7 +326,7 @@ def test_a_file_tomlkit_cannot_parse_is_named_with_its_line(tmp_path):
 
 def test_a_record_is_a_table_with_a_comment_and_a_toml_datetime(tmp_path):
     d = copy(tmp_path, SIM)
-    when = datetime(2026, 5, 1, 12, 30, 5, tzinfo=timezone.utc)
+    when = datetime(2026, 5, 1, 12, 30, 5, tzinfo=UTC)
     e = BenchFileEdit(d / "sim.toml")
     e.set("robot", "array_in_base", [-0.4, 0.001, 0.05, 0.0, 0.0, 0.002])
     e.set_record("robot_array", {
@@ -381,7 +381,7 @@ def test_a_parent_record_with_keys_the_new_one_lacks_is_refused(tmp_path):
 
 def test_a_record_loads_with_the_real_bench_loader(tmp_path):
     d = copy(tmp_path, SIM)
-    when = datetime(2026, 5, 1, 12, 30, 5, tzinfo=timezone.utc)
+    when = datetime(2026, 5, 1, 12, 30, 5, tzinfo=UTC)
     e = BenchFileEdit(d / "sim.toml")
     e.set_record("robot_array", {"date": when, "method": "fiducials", "rms_m": 4e-5, "worst_m": 7e-5,
                                  "worst_point": "F2", "n_points": 4})

@@ -18,15 +18,15 @@ import pytest
 from typer.testing import CliRunner
 
 import calib.bench.collect as collect_mod
-from calib.bench.connect import SimFaults
-from calib.config.bench import DEFAULT_BENCH, load_bench
-from calib.cli import app
 from calib.bench.collect import EXTRA_DATASETS, collect, plan_digest
+from calib.bench.connect import SimFaults
+from calib.bench.devices.robot.envelope import EnvelopeError
+from calib.cli import app
+from calib.config.bench import DEFAULT_BENCH, load_bench
+from calib.config.plan import Plan, grid_plan_poses
 from calib.data.dataset import DatasetError, read_dataset
 from calib.data.frames import prepare_frames
-from calib.bench.devices.robot.envelope import EnvelopeError
 from calib.localize import localize
-from calib.config.plan import Plan, grid_plan_poses
 
 runner = CliRunner()
 

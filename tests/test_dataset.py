@@ -9,14 +9,13 @@ from dataclasses import replace
 import h5py
 import numpy as np
 import pytest
+from helpers import random_poses
 
 from calib.data.dataset import Dataset, DatasetError, IncompleteDataWarning, read_dataset, validate_file
 from calib.data.frames import prepare_frames
 from calib.data.schema import CONFIG, LAYOUT, SCHEMA, entry, sizes_of
 from calib.data.writer import DatasetWriter, write_dataset
 from pirnet.geometry import MagnetSpec, SensorArray
-
-from helpers import random_poses
 
 S = 4  # samples per configuration
 ROWS, COLS = 2, 3

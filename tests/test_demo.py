@@ -6,12 +6,12 @@ import json
 import os
 
 import pytest
+from helpers import needs_browser
 from typer.testing import CliRunner
 
 from calib.cli import app
 from calib.demo import SHIPPED_PRIOR, plan_steps
 from calib.reports.browser import inspect_page, review_problems
-from helpers import needs_browser
 from pirnet.pirnet_model import load_checkpoint
 
 runner = CliRunner()

@@ -5,6 +5,7 @@ import re
 
 import numpy as np
 import pytest
+from helpers import random_poses
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -15,8 +16,6 @@ from calib.diagnosis.selftest import run_self_test
 from pirnet.augmented import Context, Physics
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian
 from pirnet.geometry import MagnetSpec, SensorArray
-
-from helpers import random_poses
 
 ARR = SensorArray.grid(3, 3, 0.05, full_scale_T=8e-4)
 RING = MagnetSpec.paper_ring()

@@ -145,8 +145,8 @@ def test_tracker_error_from_the_option_the_bench_or_the_file(tmp_path):
     d = prepare(ds, tracker_sigma_m=load_bench(bench).tracker_sigma_m, tracker_source="bench")
     assert d.tracker_source == "bench" and d.tracker_sigma_m == pytest.approx(1.5e-4)
     assert d.floor_rms() > prepare(ds).floor_rms()
-    from calib.diagnosis.run import tracker_error
     from calib.config.loader import ProcedureError
+    from calib.diagnosis.run import tracker_error
 
     assert tracker_error(None, bench) == {"tracker_sigma_m": 1.5e-4, "tracker_source": "bench"}
     assert tracker_error(3e-4, bench)["tracker_source"] == "option"

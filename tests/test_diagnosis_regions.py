@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_significance import noise_only_run
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -26,7 +27,6 @@ from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
 from calib.sim.effects import FLOOR
 from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
-from test_significance import noise_only_run
 
 runner = CliRunner()
 #: the far-half excess: a field smooth in the magnet's position, another phase per sensor and

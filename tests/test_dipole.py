@@ -4,12 +4,10 @@ import magpylib as magpy
 import numpy as np
 import pytest
 import torch
+from helpers import random_poses, random_rotations
 
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from pirnet.geometry import MagnetSpec, SensorArray
-
-from helpers import random_poses, random_rotations
-
 
 WORKSPACE = {"z": (0.02, 0.14)}  # down to 2 cm above the array: the near field too
 

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from calib.diagnosis.selftest import cases
-from calib.sim.effects import (KINDS, OUTSIDE_PLANT, TABLE, approximation_bound_T, catalog_context,
-                               catalog_effects, catalog_physics, outside_catalog)
+from calib.sim.effects import (
+    KINDS,
+    OUTSIDE_PLANT,
+    TABLE,
+    approximation_bound_T,
+    catalog_context,
+    catalog_effects,
+    catalog_physics,
+    outside_catalog,
+)
 from calib.sim.plant import EFFECTS, RENAMED, EffectConfig, Plant
 from pirnet import augmented
 from pirnet.geometry import MagnetSpec, SensorArray

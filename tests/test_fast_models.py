@@ -5,6 +5,7 @@ acceptance rule."""
 import numpy as np
 import pytest
 import torch
+from helpers import random_poses, random_rotations
 
 from pirnet import lm
 from pirnet.augmented import Physics
@@ -13,8 +14,6 @@ from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import PIRNetModel
 from pirnet.training import Scaling
-
-from helpers import random_poses, random_rotations
 
 ARR = SensorArray.grid(5, 5, 0.04)
 RING = MagnetSpec.paper_ring()

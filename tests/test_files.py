@@ -8,8 +8,7 @@ import stat
 import numpy as np
 import pytest
 
-from calib.data.files import (OutputError, atomic_path, check_output, json_safe, sha256_file,
-                              write_json, write_text)
+from calib.data.files import OutputError, atomic_path, check_output, json_safe, sha256_file, write_json, write_text
 
 
 def test_atomic_path_publishes_only_a_finished_file(tmp_path):

@@ -9,20 +9,36 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from calib.config.bench import load_bench
 from calib.cli import app
-from calib.data.dataset import Dataset
-from calib.learning.finetune import (FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare)
-from calib.learning.pretrain import (CORPUS_GRID, RANDOMIZED_EFFECTS, Pretrained, Source, corpus_poses,
-                                     make_corpus, random_plant, save_pretrained, source_from_bench)
+from calib.config.bench import load_bench
 from calib.config.plan import DEFAULT_PLAN, Plan, grid_plan_poses, load_plan
-from calib.sim.simulate import simulate_dataset
+from calib.data.dataset import Dataset
 from calib.data.subsets import SubsetError, read_subset, select, select_dataset, write_subset
+from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare
+from calib.learning.pretrain import (
+    CORPUS_GRID,
+    RANDOMIZED_EFFECTS,
+    Pretrained,
+    Source,
+    corpus_poses,
+    make_corpus,
+    random_plant,
+    save_pretrained,
+    source_from_bench,
+)
+from calib.sim.simulate import simulate_dataset
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import (FORMAT, Checkpoint, CheckpointError, PIRNetModel, check_compatible,
-                                 load_checkpoint, save_checkpoint)
+from pirnet.pirnet_model import (
+    FORMAT,
+    Checkpoint,
+    CheckpointError,
+    PIRNetModel,
+    check_compatible,
+    load_checkpoint,
+    save_checkpoint,
+)
 from pirnet.training import Scaling, TrainConfig, TrainLog
 
 runner = CliRunner()
@@ -278,8 +294,8 @@ def test_tiny_finetune_learns_a_gain_and_improves_the_loop():
 
 def test_resnet_reading_split_trains_and_scores_disjoint_readings():
     """The seen-pose protocol: the first readings train, the last ones are scored."""
-    from calib.learning.finetune import reading_means, resnet_scaling, train_resnet
     from calib.data.subsets import Subset
+    from calib.learning.finetune import reading_means, resnet_scaling, train_resnet
     from pirnet.training import TrainConfig
 
     prep = prepare(gain_dataset(n_configs=6, samples=5))

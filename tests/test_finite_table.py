@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import random_axes, random_poses
 
 from pirnet import lm
 from pirnet.augmented import Physics, finite_size_correction
@@ -13,8 +14,6 @@ from pirnet.dipole import dipole_field
 from pirnet.finite_magnet import finite_magnet_field
 from pirnet.finite_table import circumscribed_radius, finite_table
 from pirnet.geometry import MagnetSpec, SensorArray
-
-from helpers import random_axes, random_poses
 
 RING = MagnetSpec.paper_ring()
 STACK = MagnetSpec.paper_capsule()

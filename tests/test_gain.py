@@ -11,8 +11,7 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses
-from calib.learning.gain import (P_GAIN, paired_gain, shrink_factor, shrink_head, significant,
-                                 verdict_line)
+from calib.learning.gain import P_GAIN, paired_gain, shrink_factor, shrink_head, significant, verdict_line
 from calib.sim.simulate import simulate_dataset
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import load_checkpoint, save_checkpoint
@@ -96,9 +95,10 @@ def ideal_run(tmp_path_factory):
     cfg = load_bench()
     poses = grid_plan_poses((-0.06, 0.06, 4), (-0.06, 0.06, 3), (0.07, 0.12, 2), 1, (30, 150), 5)
     path = d / "ideal.h5"
-    from calib.sim.plant import EffectConfig
-    from calib.sim.effects import FLOOR
     from dataclasses import replace
+
+    from calib.sim.effects import FLOOR
+    from calib.sim.plant import EffectConfig
 
     cfg = replace(cfg, sim=replace(cfg.sim, effects=EffectConfig(set(FLOOR), {})))
     simulate_dataset(str(path), cfg, Plan("ideal-24", poses, samples_per_config=6, background_samples=6), seed=3)

@@ -944,7 +944,7 @@ def test_datasets_that_are_not_per_configuration_are_named_in_the_notes(runs, tm
         out = tmp_path / f"lut.{fmt}"
         s = export_dataset(src, out)
         assert [n for n in s.notes if "lut" in n] == [
-            f"/configs/lut not exported (not a numeric per-configuration array"
+            "/configs/lut not exported (not a numeric per-configuration array"
             + (")" if fmt == "csv" else " with a MATLAB-legal name)")]
         import_table(out, mapping_path_for(out), tmp_path / f"lut-{fmt}.h5")
         b = read_dataset(tmp_path / f"lut-{fmt}.h5")

@@ -375,8 +375,9 @@ def test_a_background_without_time_is_one_capture_of_one_reading(tmp_path, form)
         table = tmp_path / "wide.csv"
         head = ["cfg", *[f"B{n}_{a}" for n in range(1, 17) for a in "xyz"], "px", "py", "pz", "qx",
                 "qy", "qz", "qw", "t"]
-        frame = lambda c: [c, *lab.B_mT[lab.cfg == c][np.argsort(lab.sensor[lab.cfg == c])].reshape(-1),
-                           *lab.pos_mm[c * N], *lab.q[c * N], lab.t_s[c * N]]
+        def frame(c):
+            return [c, *lab.B_mT[lab.cfg == c][np.argsort(lab.sensor[lab.cfg == c])].reshape(-1),
+                                   *lab.pos_mm[c * N], *lab.q[c * N], lab.t_s[c * N]]
         table.write_text(",".join(head) + "\n" + "".join(",".join(map(repr, map(float, frame(c)))) + "\n"
                                                          for c in range(3)))
         (tmp_path / "wide_bg.csv").write_text(",".join(head[1:49]) + "\n" + ",".join(map(repr, bg_mT.reshape(-1).tolist())))
@@ -444,7 +445,7 @@ def test_background_refusals(tmp_path, case):
                 "3 × 3 for 3 sensors (background.rows)")
         if case == "3 × 3":  # and once the rows are declared, either way round
             for rows_are, first in (("axes", [0.0, 3e-3, 6e-3]), ("sensors", [0.0, 1e-3, 2e-3])):
-                m2 = mapping(tmp_path, lambda d: d["background"].__setitem__("rows", rows_are), base=m,
+                m2 = mapping(tmp_path, lambda d, r=rows_are: d["background"].__setitem__("rows", r), base=m,
                              name="m2.toml")
                 code, lines = calib("import", table, "--mapping", m2, "--out", tmp_path / f"{rows_are}.h5")
                 assert code == 0, lines

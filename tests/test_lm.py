@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
+from helpers import random_axes, random_poses, random_rotations
 
 from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
-
-from helpers import random_axes, random_poses, random_rotations
 
 MOMENT = MagnetSpec.paper_ring().nominal_moment_Am2
 SIGMA = 2e-7

@@ -17,16 +17,32 @@ from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.data.files import OutputError
 from calib.diagnosis.files import PHYSICS_SCHEMA, magnet_fingerprint
 from calib.learning import lut as job
-from calib.learning.lut import (LUTError, build_lut, gain_physics, load_grid, model_from_spec, model_spec,
-                                partial_path, perturbed_pirnet)
+from calib.learning.lut import (
+    LUTError,
+    build_lut,
+    gain_physics,
+    load_grid,
+    model_from_spec,
+    model_spec,
+    partial_path,
+    perturbed_pirnet,
+)
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
-from pirnet.lut import (FLAG_ANGLE, FLAG_ENTRY, FLAG_OUTSIDE, STATUS_NOT_CONVERGED, STATUS_OK, Axis, LookupTable,
-                        LUTGrid, compute_entries)
+from pirnet.lut import (
+    FLAG_ANGLE,
+    FLAG_ENTRY,
+    FLAG_OUTSIDE,
+    STATUS_NOT_CONVERGED,
+    STATUS_OK,
+    Axis,
+    LookupTable,
+    LUTGrid,
+    compute_entries,
+)
 from pirnet.pirnet_model import save_checkpoint
-from pirnet.pose import (angles_to_axis, axis_to_angles, quat_angle, quat_mul, quat_slerp, quat_to_matrix,
-                         rotvec_to_quat)
+from pirnet.pose import angles_to_axis, axis_to_angles, quat_angle, quat_mul, quat_slerp, quat_to_matrix, rotvec_to_quat
 
 runner = CliRunner()
 BENCH = load_bench(DEFAULT_BENCH)

@@ -9,18 +9,24 @@ import torch
 from typer.testing import CliRunner
 
 from calib.cli import app
+from calib.config.plan import grid_plan_poses
 from calib.data.dataset import Dataset
 from calib.data.subsets import Subset
 from calib.learning.finetune import finetune, pirnet_model, prepare, save_finetuned
-from calib.learning.pretrain import (RANDOMIZED_EFFECTS, Source, make_corpus, pretrain, random_magnet,
-                                     save_pretrained)
-from calib.config.plan import grid_plan_poses
+from calib.learning.pretrain import RANDOMIZED_EFFECTS, Source, make_corpus, pretrain, random_magnet, save_pretrained
 from pirnet.dipole import dipole_field
 from pirnet.finite_magnet import finite_magnet_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import (FORMAT, Checkpoint, CheckpointError, PIRNetModel, check_compatible,
-                                 load_checkpoint, save_checkpoint)
+from pirnet.pirnet_model import (
+    FORMAT,
+    Checkpoint,
+    CheckpointError,
+    PIRNetModel,
+    check_compatible,
+    load_checkpoint,
+    save_checkpoint,
+)
 from pirnet.training import MagnetRange, Scaling, TrainConfig
 
 runner = CliRunner()

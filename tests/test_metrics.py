@@ -9,10 +9,9 @@ import time
 
 import numpy as np
 import pytest
+from helpers import unit
 
 from pirnet import metrics as M
-
-from helpers import unit
 
 
 @pytest.fixture
@@ -122,7 +121,7 @@ def frechet_bruteforce(a, b):
     """Reference: the recursive definition of Eiter & Mannila, memoised."""
     a, b = np.asarray(a, float), np.asarray(b, float)
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def c(i, j):
         d = float(np.linalg.norm(a[i] - b[j]))
         if i == 0 and j == 0:

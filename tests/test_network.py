@@ -3,16 +3,14 @@
 import numpy as np
 import pytest
 import torch
+from helpers import random_poses, random_rotations
 
 from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
-from pirnet.network import (VARIANTS, GridError, NetConfig, PIRNet, ResNetBaseline, grid_flat, grid_image,
-                            require_grid)
+from pirnet.network import VARIANTS, GridError, NetConfig, PIRNet, ResNetBaseline, grid_flat, grid_image, require_grid
 from pirnet.pirnet_model import PIRNetModel
 from pirnet.training import Scaling, kernel_fields, pdiv_penalty, pseudo_divergence, resnet_loss
-
-from helpers import random_poses, random_rotations
 
 MOMENT = MagnetSpec.paper_ring().nominal_moment_Am2
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)

@@ -9,11 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from pirnet.augmented import Physics
-from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import save_checkpoint
-from pirnet.training import Scaling, TrainConfig
-
 from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import Plan, grid_plan_poses, load_plan
@@ -22,6 +17,10 @@ from calib.data.files import sha256_file, write_json
 from calib.data.subsets import select_dataset, write_subset
 from calib.diagnosis.files import physics_file_document
 from calib.sim.simulate import simulate_dataset
+from pirnet.augmented import Physics
+from pirnet.network import NetConfig, PIRNet
+from pirnet.pirnet_model import save_checkpoint
+from pirnet.training import Scaling, TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_NET = dict(channels=8, stem_channels=4, blocks=1, mlp_hidden=8, kernel_channels=False)

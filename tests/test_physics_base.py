@@ -6,25 +6,24 @@ import json
 import numpy as np
 import pytest
 import torch
+from helpers import random_poses
 from typer.testing import CliRunner
 
-from calib.config.bench import load_bench
 from calib.cli import app
-from calib.data.dataset import read_dataset
-from calib.data.frames import prepare_frames
-from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
+from calib.config.bench import load_bench
 from calib.config.loader import ProcedureError, load_toml_extending
 from calib.config.plan import Plan, grid_plan_poses
+from calib.data.dataset import read_dataset
+from calib.data.frames import prepare_frames
+from calib.data.subsets import Subset
+from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
 from calib.sim.simulate import simulate_dataset
 from calib.studies.few_shot import UNMODELLED_BENCH
-from calib.data.subsets import Subset
 from pirnet.augmented import Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import Checkpoint, PIRNetModel, load_checkpoint
 from pirnet.training import Scaling, TrainConfig, fit_pirnet
-
-from helpers import random_poses
 
 runner = CliRunner()
 ARRAY = SensorArray.grid(5, 5, 0.04)

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import random_axes, random_poses
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -19,8 +20,6 @@ from calib.diagnosis.files import PhysicsFileError, physics_file_document, physi
 from pirnet.augmented import EFFECT_KINDS, Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.pose import rotvec_to_matrix
-
-from helpers import random_axes, random_poses
 
 runner = CliRunner()
 PATCH = SensorArray.grid(4, 4, 0.02, sensor_model="MMC5983", full_scale_T=8e-4)  # the 4 × 4 patch, 20 mm pitch

@@ -215,8 +215,8 @@ def test_each_chips_axes_are_sheared_not_turned():
 def test_a_non_uniform_magnet_is_a_quadrupole_that_turns_with_the_body():
     """±ε·m at ±d across the axis: the moment and centre unchanged (its part falls off one
     power faster than the dipole's), and a turn of the body about the magnet's axis moves it."""
-    from pirnet.pose import rotvec_to_matrix
     from calib.sim.plant import body_rotation
+    from pirnet.pose import rotvec_to_matrix
 
     p = plant("magnet_multipole")
     far = np.array([[0.0, 0.0, 0.3, 0.0, 0.0, 1.0]])

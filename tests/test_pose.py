@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from helpers import unit
 from scipy.spatial.transform import Rotation
 
 from pirnet import pose as P
-
-from helpers import unit
 
 torch = pytest.importorskip("torch")
 

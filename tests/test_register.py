@@ -21,10 +21,6 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pirnet.rigid import transform_error
-from pirnet.pose import axis_angle_between, rotation_angle, rotvec_to_matrix
-from pirnet.rigid import Transform
-
 from calib.bench.check import registration_checks
 from calib.bench.connect import make_plant, open_bench
 from calib.cli import app
@@ -32,6 +28,8 @@ from calib.config.bench import load_bench, registration_values
 from calib.config.loader import PROCEDURES_DIR
 from calib.diagnosis.files import PHYSICS_SCHEMA
 from calib.sim.world import sim_world
+from pirnet.pose import axis_angle_between, rotation_angle, rotvec_to_matrix
+from pirnet.rigid import Transform, transform_error
 
 runner = CliRunner()
 BENCH_DIR = PROCEDURES_DIR / "bench"
@@ -118,7 +116,7 @@ def test_robot_array_finds_the_hidden_error_and_writes_a_new_file_that_keeps_the
         if line.lstrip().startswith("#"):
             assert line in text
     rec = tomllib.loads(text)["registrations"]["robot_array"]
-    assert (dt.datetime.now(dt.timezone.utc) - rec["date"]).total_seconds() < 600
+    assert (dt.datetime.now(dt.UTC) - rec["date"]).total_seconds() < 600
     assert rec["n_points"] == 5 and len(rec["points_base_m"]) == 5 and rec["rms_m"] < 2e-4
     # the simulated world did not move with the new registration
     w0, w1 = sim_world(load_bench(MISREG)), sim_world(load_bench(b1))

@@ -19,8 +19,22 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from calib.data.files import OutputError  # noqa: E402
-from calib.reports import (BrowserError, Raw, esc, figure, figure_uri, find_browser, inspect_page,  # noqa: E402
-                           page, print_pdf, review_problems, screenshot, section, table, verdict_banner)
+from calib.reports import (  # noqa: E402
+    BrowserError,
+    Raw,
+    esc,
+    figure,
+    figure_uri,
+    find_browser,
+    inspect_page,
+    page,
+    print_pdf,
+    review_problems,
+    screenshot,
+    section,
+    table,
+    verdict_banner,
+)
 
 PASS_GREEN = np.array([0x1B, 0x7F, 0x3B]) / 255  # the verdict banner's pass colour (html.py's --pass)
 

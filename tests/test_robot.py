@@ -7,10 +7,9 @@ import os
 
 import numpy as np
 import pytest
+from fake_rtde import FakeURController
+from helpers import random_rotations, unit
 from scipy.spatial.transform import Rotation
-
-from pirnet.pose import axis_angle_between
-from pirnet.rigid import Transform, fit_rigid
 
 from calib.bench.devices.robot.base import Robot, execute_plan
 from calib.bench.devices.robot.envelope import (
@@ -32,8 +31,8 @@ from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, tcp_for_magne
 from calib.bench.devices.robot.sim import SimRobot
 from calib.bench.devices.robot.ur import URRobot
 from calib.config.devices import RobotGeometry, SafetyEnvelope
-from fake_rtde import FakeURController
-from helpers import random_rotations, unit
+from pirnet.pose import axis_angle_between
+from pirnet.rigid import Transform, fit_rigid
 
 # --------------------------------------------------------------------------------------
 # fixtures

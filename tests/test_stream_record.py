@@ -14,6 +14,7 @@ import threading
 
 import numpy as np
 import pytest
+from fake_rtde import FakeURController
 from typer.testing import CliRunner
 
 import calib.bench.stream as stream_mod
@@ -28,7 +29,6 @@ from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.trajectory import load_trajectory
 from calib.data.dataset import read_dataset, validate_file
-from fake_rtde import FakeURController
 
 LAG_S = 0.023
 RATE_HZ = 200.0

@@ -12,9 +12,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pirnet.pose import quat_angle, quat_conj, quat_mul, quat_to_matrix
-from pirnet.rigid import Transform
-
 from calib.bench.devices.tracker import nokov
 from calib.bench.devices.tracker.base import (
     RigidBodySample,
@@ -30,6 +27,8 @@ from calib.bench.devices.tracker.registration import average_magnet_pose, magnet
 from calib.bench.devices.tracker.replay import CSV_COLUMNS, ReplayTracker, read_csv, record_csv
 from calib.bench.devices.tracker.sim import SimTracker
 from calib.config.devices import Registration
+from pirnet.pose import quat_angle, quat_conj, quat_mul, quat_to_matrix
+from pirnet.rigid import Transform
 
 
 def quat_about(axis, angle):

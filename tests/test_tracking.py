@@ -57,7 +57,8 @@ def test_filter_halves_the_jitter_of_a_static_hold():
     raw_jitter, filt_jitter = frame_jitter_m(r.pose[100:]), frame_jitter_m(filt[100:])
     assert filt_jitter <= 0.5 * raw_jitter, (filt_jitter, raw_jitter)
     # and it is nearer the truth, not merely smoother
-    err = lambda p: np.linalg.norm(p[100:, :3] - HOLD[:3], axis=1).mean()
+    def err(p):
+        return np.linalg.norm(p[100:, :3] - HOLD[:3], axis=1).mean()
     assert err(filt) < 0.8 * err(r.pose)
 
 
@@ -294,7 +295,8 @@ def test_separation_recovers_a_known_interferer():
     corr = abs(np.corrcoef(info.sources[:, info.removed[0]], amp)[0, 1])
     assert corr > 0.95
     assert np.linalg.norm(info.interference - Bi) < 0.3 * np.linalg.norm(Bi)
-    err = lambda X: np.linalg.norm(lm.solve(MODEL, X, noise_T=SIGMA).pose[:, :3] - pos, axis=1).mean()
+    def err(X):
+        return np.linalg.norm(lm.solve(MODEL, X, noise_T=SIGMA).pose[:, :3] - pos, axis=1).mean()
     assert err(clean) < 0.3 * err(B)
     # streaming: frames pass unchanged until a window is in, then the learnt removal applies
     s2 = InterferenceSeparator(SeparatorConfig(), MODEL, noise_T=SIGMA)

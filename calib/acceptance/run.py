@@ -29,14 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pirnet.pirnet_model import software_versions
-
 from calib.acceptance.criteria import METRICS, SIMPLEST_FIRST, Criteria, display, resolve_method
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
 from calib.studies.paradigms import Paradigms, run_paradigms
+from pirnet.pirnet_model import software_versions
 
 SCHEMA = "pirnet-acceptance/1"
 
@@ -329,7 +328,7 @@ def provenance(data, criteria: Criteria, *, model=None, lut=None, physics=None, 
     out.update({"bench": bench_attributes(ds),
                 "software": software_versions(),
                 "machine": machine or {},
-                "date": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
+                "date": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
                 "command": command})
     return out
 

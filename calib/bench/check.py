@@ -14,14 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pirnet.forward import DipoleModel
-from pirnet.rigid import Transform
-
 from calib.bench.connect import open_bench
-from calib.config.bench import BenchConfig
 from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+from calib.config.bench import BenchConfig
 from calib.config.plan import Plan
 from calib.config.registrations import REGISTRATIONS
+from pirnet.forward import DipoleModel
+from pirnet.rigid import Transform
 
 
 @dataclass

@@ -18,26 +18,25 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import h5py
 import numpy as np
 
-from pirnet.pose import matrix_to_quat, quat_to_matrix
-
 from calib.bench.connect import Bench, SimFaults, open_bench
-from calib.config.bench import BenchConfig, registration_values
-from calib.data.dataset import DatasetError
-from calib.data.writer import DatasetWriter
 from calib.bench.devices.array_link import ArrayLinkError, Burst
-from calib.messages import one_line
 from calib.bench.devices.robot.envelope import plan_tcp_targets
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError, TrackerLost, average_pose
 from calib.bench.devices.tracker.registration import average_magnet_pose
+from calib.config.bench import BenchConfig, registration_values
 from calib.config.plan import Plan
+from calib.data.dataset import DatasetError
+from calib.data.writer import DatasetWriter
+from calib.messages import one_line
+from pirnet.pose import matrix_to_quat, quat_to_matrix
 
 EXTRA_DATASETS = {
     "overflow": ((None, None), np.bool_),  # (S, N): the sensor's OVL flag on that reading

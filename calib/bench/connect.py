@@ -12,7 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from calib.config.bench import BenchConfig
 from calib.bench.devices.array_link import ArrayLink
 from calib.bench.devices.firmware_emulator import FirmwareEmulator
 from calib.bench.devices.robot.sim import SimRobot
@@ -20,6 +19,7 @@ from calib.bench.devices.robot.ur import URRobot
 from calib.bench.devices.tracker.nokov import NokovTracker
 from calib.bench.devices.tracker.qualisys import QualisysTracker
 from calib.bench.devices.tracker.sim import SimTracker
+from calib.config.bench import BenchConfig
 from calib.sim.plant import EffectConfig, Plant
 from calib.sim.world import SimWorld, sim_world
 

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
-
 from calib.config.devices import Registration, RobotGeometry, SafetyEnvelope
-from calib.config.registrations import REGISTRATIONS, Fiducials, RegistrationRecord, parse_fiducials, parse_records
-from calib.sim.plant import EFFECTS, DEFAULT_ON, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
+from calib.config.registrations import REGISTRATIONS, Fiducials, RegistrationRecord, parse_fiducials, parse_records
+from calib.sim.plant import DEFAULT_ON, EFFECTS, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
+from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
 DEFAULT_BENCH = PROCEDURES_DIR / "bench" / "sim.toml"
 

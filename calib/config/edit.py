@@ -34,7 +34,7 @@ import re
 import shutil
 import tomllib
 from collections.abc import Callable, Mapping
-from datetime import date, datetime, time, timedelta, timezone
+from datetime import UTC, date, datetime, time, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ from tomlkit.container import OutOfOrderTableProxy
 from tomlkit.exceptions import ParseError, TOMLKitError
 from tomlkit.items import AoT, Comment, InlineTable, Item, Null, Table, Whitespace
 
-from calib.config.loader import ProcedureError, merge_tables, load_toml_extending
+from calib.config.loader import ProcedureError, load_toml_extending, merge_tables
 from calib.data.files import OutputError, atomic_path, check_output
 
 #: Significant digits a float keeps when written (see the module docstring).
@@ -457,7 +457,7 @@ class BenchFileEdit:
             raise ProcedureError(f"{self.path}: changed since it was read; run again")
 
     def _backup(self, suffix: str | None) -> Path:
-        suffix = suffix if suffix is not None else ".bak-" + datetime.now(timezone.utc).strftime(BACKUP_STAMP)
+        suffix = suffix if suffix is not None else ".bak-" + datetime.now(UTC).strftime(BACKUP_STAMP)
         base = self.path.name + suffix
         for n in range(10_000):
             cand = self.path.with_name(base if n == 0 else f"{base}-{n}")

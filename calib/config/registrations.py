@@ -97,7 +97,7 @@ class RegistrationRecord:
     data: dict = field(default_factory=dict)
 
     def age_days(self, now: dt.datetime | None = None) -> float:
-        now = now or dt.datetime.now(dt.timezone.utc)
+        now = now or dt.datetime.now(dt.UTC)
         return (now - self.date).total_seconds() / 86400.0
 
 
@@ -115,9 +115,9 @@ def parse_records(t: Table) -> dict[str, RegistrationRecord]:
         if not isinstance(date, dt.datetime):
             raise r.fail("date", "expected a TOML date-time (e.g. 2026-12-16T14:05:00Z)")
         if date.tzinfo is None:
-            date = date.replace(tzinfo=dt.timezone.utc)
+            date = date.replace(tzinfo=dt.UTC)
 
-        def num(key: str) -> float | None:
+        def num(key: str, r=r) -> float | None:
             v = r.data.get(key)
             if v is None:
                 return None

@@ -12,9 +12,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pirnet.workspace import Workspace
-
 from calib.config.loader import PROCEDURES_DIR, load_toml_extending
+from pirnet.workspace import Workspace
 
 DEFAULT_WORKSPACE = PROCEDURES_DIR / "workspaces" / "paper.toml"
 

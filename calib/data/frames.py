@@ -25,9 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pirnet.augmented import REGISTRATION_EFFECTS, Context
-
 from calib.data.dataset import Dataset, DatasetError
+from pirnet.augmented import REGISTRATION_EFFECTS, Context
 
 SATURATION_MARGIN = 0.999  # a reading at ≥ 99.9 % of full scale is treated as clipped
 

@@ -28,8 +28,16 @@ from calib.data.interop.build import build_dataset
 from calib.data.interop.grouping import Raw
 from calib.data.interop.mapping import Mapping, load_mapping
 from calib.data.interop.runs import array_variable, mat_variable, raw_from_arrays, raw_from_table
-from calib.data.interop.tables import (DataTable, MatTable, format_of, mat_table, matlab_class,
-                                       pick_table, read_csv, read_variables)
+from calib.data.interop.tables import (
+    DataTable,
+    MatTable,
+    format_of,
+    mat_table,
+    matlab_class,
+    pick_table,
+    read_csv,
+    read_variables,
+)
 from calib.data.interop.units import scale_values
 from calib.data.writer import write_dataset
 

@@ -23,8 +23,6 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
-
 from calib.data.schema import (
     AXIS_TOL,
     CONFIG,
@@ -45,6 +43,7 @@ from calib.data.schema import (
     unmarked_nonfinite,
 )
 from calib.messages import one_line
+from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
 _MISSING = object()
 

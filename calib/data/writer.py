@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import h5py
@@ -57,7 +57,7 @@ _STREAM = {e.name: e for e in entries("stream", "dataset")}
 
 
 def _now_iso() -> str:
-    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+    return datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 def _refuse_existing(path: str) -> DatasetError:

@@ -36,11 +36,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pirnet.augmented import Context
-from pirnet.dipole import dipole_field_and_jacobian
-
 from calib.data.dataset import Dataset
 from calib.data.frames import pooled_sigma, prepare_readings
+from pirnet.augmented import Context
+from pirnet.dipole import dipole_field_and_jacobian
 
 #: typical RMS noise of one reading from the sensor's datasheet, when it cannot be measured
 #: (per axis, tesla)

@@ -38,13 +38,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pirnet.augmented import EFFECTS, REGISTRATION_EFFECTS, Physics
-from pirnet.metrics import orientation_error_deg, position_error, summarize
-
 from calib.data.dataset import Dataset
 from calib.data.files import sha256_file
 from calib.diagnosis.data import TO_MEASURE_NOISE, DiagnosisData, estimate_tracker_sigma, prepare
 from calib.diagnosis.fit import applicable, column_space, fit, max_canonical_correlation, residual
+from pirnet.augmented import EFFECTS, REGISTRATION_EFFECTS, Physics
+from pirnet.metrics import orientation_error_deg, position_error, summarize
 
 SCHEMA = "pirnet-diagnosis/1"
 T_SIGNIFICANT = 3.5  # reported for comparison; significance is the rank test's P_SIGNIFICANT
@@ -523,7 +522,7 @@ def diagnose_data(d: DiagnosisData, base: Physics, *, seed: int = 0,
         # selected physics, and the selection again with it, until σ_t settles
         for _ in range(TRACKER_PASSES):
             sel = _select(d, base, usable, say, at_floor=False)
-            s_t = estimate_tracker_sigma(_cv(sel.current, d, lambda m, idx: _raw_residual(m, d, idx)), d)
+            s_t = estimate_tracker_sigma(_cv(sel.current, d, lambda m, idx, d=d: _raw_residual(m, d, idx)), d)
             estimates.append(s_t)
             if d.tracker_sigma_m is not None and abs(s_t - d.tracker_sigma_m) <= TRACKER_SETTLED * d.tracker_sigma_m:
                 break

@@ -10,14 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pirnet.augmented import EFFECT_KINDS, Physics, survey_effects
-from pirnet.geometry import MagnetSpec, SensorArray
-from pirnet.survey import SurveyMismatch, compare_surveys
-
 from calib.data.dataset import Dataset
 from calib.data.files import json_safe, json_text, sha256_file, write_text
 from calib.diagnosis.engine import DiagnosisResult
 from calib.diagnosis.report import render
+from pirnet.augmented import EFFECT_KINDS, Physics, survey_effects
+from pirnet.geometry import MagnetSpec, SensorArray
+from pirnet.survey import SurveyMismatch, compare_surveys
 
 PHYSICS_SCHEMA = "pirnet-physics/1"
 

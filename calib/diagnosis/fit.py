@@ -15,9 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pirnet.augmented import PER_SENSOR, Physics, n_params
-
 from calib.diagnosis.data import DiagnosisData
+from pirnet.augmented import PER_SENSOR, Physics, n_params
 
 #: central-difference step per effect (parameter units)
 FD_STEP = {
@@ -188,7 +187,7 @@ def fit(base: Physics, effects: list[str], d: DiagnosisData, idx: np.ndarray,
         return Fit(phys, cost, 0)
     lam = 1e-6
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
         A, g = normal_equations(phys, free, d, idx, r)
         D = np.maximum(np.diag(A), 1e-30)
         improved = False

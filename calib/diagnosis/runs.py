@@ -30,16 +30,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pirnet.augmented import EFFECTS, Context, Physics
-from pirnet.geometry import SensorArray
-from pirnet.rigid import Transform, fit_rigid, transform_error
-from pirnet.survey import survey_change
-
 from calib.data.dataset import Dataset, DatasetError
 from calib.data.files import sha256_file
 from calib.diagnosis.data import DiagnosisData, NoiseSource, prepare
 from calib.diagnosis.engine import DiagnosisResult, _stats, diagnose_data
 from calib.diagnosis.files import identifier, magnet_fingerprint, same_magnet
+from pirnet.augmented import EFFECTS, Context, Physics
+from pirnet.geometry import SensorArray
+from pirnet.rigid import Transform, fit_rigid, transform_error
+from pirnet.survey import survey_change
 
 #: per-configuration arrays of :class:`DiagnosisData` (first axis: configurations)
 PER_CONFIG = ("B", "w", "sigma", "sigma_noise", "sigma_pose", "pose", "count")

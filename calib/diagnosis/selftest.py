@@ -24,8 +24,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pirnet.geometry import MagnetSpec
-
 from calib.config.bench import BenchConfig, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import Plan, grid_plan_poses, load_plan
@@ -33,6 +31,7 @@ from calib.diagnosis.engine import diagnose
 from calib.sim.effects import FLOOR, catalog_effects, outside_catalog
 from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
+from pirnet.geometry import MagnetSpec
 
 BASE = FLOOR | {"background"}  # the geomagnetic field, removed by background captures
 PASS_FLOOR_RATIO = 1.5
@@ -209,8 +208,8 @@ def truth_residual_rms(cfg: BenchConfig, seed: int, d) -> float:
     (:func:`calib.sim.effects.catalog_physics`) at the recorded poses, minus the burst
     means — the sensor noise and the tracker's error. The background and the sensor offsets
     are left out: the background capture removes them."""
-    from calib.sim.effects import catalog_physics
     from calib.bench.connect import make_plant
+    from calib.sim.effects import catalog_physics
 
     plant = make_plant(replace(cfg, sim=replace(cfg.sim, seed=seed)))
     truth = catalog_physics(plant)

@@ -41,25 +41,39 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from calib.data.dataset import Dataset, read_dataset
+from calib.data.files import atomic_path, check_output, sha256_file, write_json
+from calib.data.frames import prepare_readings, register_ground_truth
+from calib.data.subsets import Subset, SubsetError, check_subset_matches, read_subset, select_dataset
+from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for_dataset
+from calib.learning.gain import compare_to_base, errors_per_config, shrink_factor, shrink_head, validation_output
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.dipole import dipole_field
 from pirnet.forward import DipoleModel, ForwardModel
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.network import NetConfig, PIRNet, ResNetBaseline, require_grid, with_sensor_linear
-from pirnet.pirnet_model import (Checkpoint, CheckpointError, PIRNetModel, check_compatible, load_checkpoint,
-                                 save_checkpoint)
+from pirnet.pirnet_model import (
+    Checkpoint,
+    CheckpointError,
+    PIRNetModel,
+    check_compatible,
+    load_checkpoint,
+    save_checkpoint,
+)
+from pirnet.training import (
+    FieldSet,
+    Scaling,
+    TrainConfig,
+    TrainLog,
+    field_set,
+    fit_pirnet,
+    fit_resnet,
+    kernel_fields,
+    pose_set,
+    predict_pose,
+)
 from pirnet.workspace import outside_note
-from pirnet.training import (FieldSet, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet,
-                             fit_resnet, kernel_fields, pose_set, predict_pose)
-
-from calib.data.dataset import Dataset, read_dataset
-from calib.data.files import atomic_path, check_output, sha256_file, write_json
-from calib.data.frames import prepare_readings, register_ground_truth
-from calib.data.subsets import Subset, SubsetError, check_subset_matches, read_subset, select_dataset
-from calib.diagnosis.files import fitted_on_configs, fitted_on_file, physics_for_dataset
-from calib.learning.gain import (compare_to_base, errors_per_config, shrink_factor, shrink_head,
-                                 validation_output)
 
 #: the paper's weight of the pseudo-divergence penalty (eq. 5); the fine-tuning default is 0:
 #: the residual a bench leaves is mostly per sensor (gains, axes, a chip's nonlinearity), which

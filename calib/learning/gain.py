@@ -121,9 +121,8 @@ def field_rms_per_config(prep, model, configs) -> np.ndarray:
 def errors_per_config(model, prep, configs) -> dict:
     """Position error (m) of LM on the base and of PIRNet-in-the-Loop (``model``), and the
     field residual (T) of each, per configuration of ``configs``."""
-    from pirnet.forward import DipoleModel
-
     from calib.learning.finetune import LOOP_OPTIONS, LOOP_OPTIONS_F32, localize_with
+    from pirnet.forward import DipoleModel
 
     c = np.asarray(configs, int)
     res, _ = localize_with(DipoleModel(prep.ds.array, prep.moment), prep, c)

@@ -25,24 +25,42 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from calib.config.loader import PROCEDURES_DIR, ProcedureError, load_toml_extending
+from calib.data.files import OutputError, atomic_path, check_output, publish, sha256_file
+from calib.data.frames import SATURATION_MARGIN
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
-from pirnet.lut import (BUILD_OPTIONS, DEFAULT_BATCH, DSETS, SCHEMA, STATUS_NOT_COMPUTED, STATUS_OK, Axis, LookupTable, LUTGrid,
-                        ShardResult, compute_shard)
-from pirnet.pirnet_model import (CheckpointError, PIRNetModel, array_from_dict, array_to_dict, load_checkpoint,
-                                 magnet_from_dict, magnet_to_dict, software_versions)
-
-from calib.config.loader import PROCEDURES_DIR, ProcedureError, load_toml_extending
-from calib.data.files import OutputError, atomic_path, check_output, publish, sha256_file
-from calib.data.frames import SATURATION_MARGIN
+from pirnet.lut import (
+    BUILD_OPTIONS,
+    DEFAULT_BATCH,
+    DSETS,
+    SCHEMA,
+    STATUS_NOT_COMPUTED,
+    STATUS_OK,
+    Axis,
+    LookupTable,
+    LUTGrid,
+    ShardResult,
+    compute_shard,
+)
+from pirnet.pirnet_model import (
+    CheckpointError,
+    PIRNetModel,
+    array_from_dict,
+    array_to_dict,
+    load_checkpoint,
+    magnet_from_dict,
+    magnet_to_dict,
+    software_versions,
+)
 
 PAPER_GRID = PROCEDURES_DIR / "lut" / "paper.toml"
 COARSE_GRID = PROCEDURES_DIR / "lut" / "coarse.toml"
@@ -314,7 +332,7 @@ def partial_path(out: str | os.PathLike) -> Path:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+    return datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 def _identity(grid: LUTGrid, src: Source, clip_T: float | None, options: lm.LMOptions, batch: int) -> dict:
@@ -696,10 +714,9 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
     """
     import torch
 
-    from pirnet.metrics import orientation_error_deg, position_error
-
     from calib.config.bench import DEFAULT_BENCH, load_bench
     from calib.data.files import sha256_file
+    from pirnet.metrics import orientation_error_deg, position_error
 
     bench = DEFAULT_BENCH if bench is None else bench
     cfg = load_bench(bench)
@@ -839,7 +856,7 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
                         "direct_single_vs_lm_single": direct_1 / lm_single,
                         "inverse_single_vs_lm_single": inverse_1 / lm_single,
                         "single_adds_at_most_0_1_ms": bool(max(direct_1, inverse_1) <= 1e-4)}
-        del T
+        T = None  # the mapped file is released before its folder goes
 
         # ---- accuracy: the grid's angles (the paper's resolution) over a sub-box, held-out poses inside it
         if not accuracy:
@@ -869,7 +886,7 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
             row["inverse_vs_direct_pos"] = row["inverse"]["pos_err_mm"]["mean"] / row["direct"]["pos_err_mm"]["mean"]
             row["direct_vs_lm_pos"] = row["direct"]["pos_err_mm"]["mean"] / row["lm"]["pos_err_mm"]["mean"]
             acc[name] = row
-            del T
+            T = None  # the mapped file is released before its folder goes
         res["accuracy"] = acc
     finally:
         import shutil

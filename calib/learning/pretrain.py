@@ -59,16 +59,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from calib.config.plan import fibonacci_directions
+from calib.data.files import atomic_path, sha256_file
+from calib.sim.plant import EFFECTS, EffectConfig, Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet, require_grid
 from pirnet.pirnet_model import magnet_to_dict, save_checkpoint
 from pirnet.training import MagnetRange, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
 from pirnet.workspace import Workspace
-
-from calib.data.files import atomic_path, sha256_file
-from calib.sim.plant import EFFECTS, EffectConfig, Plant
-from calib.config.plan import fibonacci_directions
 
 #: the corpus grid's counts; its box is the source's workspace (the paper's by default)
 CORPUS_COUNTS = {"n_xy": 9, "n_z": 5, "n_axes": 144}

@@ -19,14 +19,12 @@ import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pirnet.network import NetConfig
-from pirnet.pirnet_model import save_checkpoint
-
 from calib.data.dataset import read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json
 from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
 from calib.learning.finetune import RESNET_DEFAULTS, evaluate_resnet, log_paths, prepare, resnet_scaling, train_resnet
-
+from pirnet.network import NetConfig
+from pirnet.pirnet_model import save_checkpoint
 
 LOG_SCHEMA = "pirnet-resnet-log/1"  # <out>.log.json
 

@@ -15,15 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.handeye import HandEyeFit, fit_hand_eye
-from pirnet.pose import rotvec_to_matrix
-from pirnet.rigid import Transform, fit_rigid
-
 from calib.bench.devices.robot.envelope import tcp_targets
 from calib.bench.devices.tracker.base import average_pose
 from calib.config.bench import BenchConfig
 from calib.register import RegistrationError
 from calib.register.touch import Touched
+from pirnet.handeye import HandEyeFit, fit_hand_eye
+from pirnet.pose import rotvec_to_matrix
+from pirnet.rigid import Transform, fit_rigid
 
 #: touched fiducials whose RMS distance from their best-fit line is under this (m) are
 #: refused as collinear: with a touch error of ~0.05 mm the rotation about that line would be

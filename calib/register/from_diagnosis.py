@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pirnet.pose import rotvec_to_matrix
-from pirnet.rigid import Transform
-
 from calib.config.bench import BenchConfig, registration_values
 from calib.data.files import read_json_document, sha256_file
 from calib.diagnosis.files import PHYSICS_SCHEMA
 from calib.register import RegistrationError
 from calib.register.outcome import Outcome, body_magnet_outcome, tracker_array_outcome
+from pirnet.pose import rotvec_to_matrix
+from pirnet.rigid import Transform
 
 #: a recorded registration this close to the bench file's is the same (values written to 10
 #: significant digits read back within this)

@@ -26,12 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import axis_angle_between
-from pirnet.rigid import Transform, transform_error
-
 from calib.config.bench import BenchConfig
 from calib.config.edit import BenchFileEdit, short_float
 from calib.config.registrations import REGISTRATIONS
+from pirnet.pose import axis_angle_between
+from pirnet.rigid import Transform, transform_error
 
 
 @dataclass
@@ -154,7 +153,7 @@ def write_bench(cfg: BenchConfig, outcomes: list[Outcome], *, out: Path | None, 
     ``in_place`` the same file after a backup. Returns (the file written, the backup)."""
     edit = BenchFileEdit(cfg.path)
     pin_sim_world(edit, cfg)
-    now = (now or dt.datetime.now(dt.timezone.utc)).replace(microsecond=0)
+    now = (now or dt.datetime.now(dt.UTC)).replace(microsecond=0)
     applied = [o.apply(edit) for o in outcomes]  # every value before any record: new tables stay in place
     for o, (value, before) in zip(outcomes, applied):
         rec = {"date": now, "command": command_line(), "method": o.method, "what": REGISTRATIONS[o.name][0],

@@ -14,8 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import axis_angle_between
-
 from calib.bench.connect import open_for_registration
 from calib.bench.devices.robot.envelope import EnvelopeError
 from calib.bench.devices.robot.faults import RobotFault
@@ -26,6 +24,7 @@ from calib.register import RegistrationError
 from calib.register.fits import fit_loop, fit_points, hand_eye_targets, record_hand_eye
 from calib.register.outcome import Outcome, robot_array_outcome, tracker_array_outcome
 from calib.register.touch import PromptOperator, touch_with_pointer, touch_with_robot
+from pirnet.pose import axis_angle_between
 
 
 def _operator(bench, ask: Callable[[str], str] | None) -> Any:

@@ -22,11 +22,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from pirnet.rigid import Transform
-
 from calib.bench.devices.tracker.base import RigidBodySample, average_pose
 from calib.config.registrations import Fiducials
 from calib.register import RegistrationError
+from pirnet.rigid import Transform
 
 #: a pointer read with a tip scatter above this (RMS, m) was moving: read again (held still,
 #: the tip scatters by the tracker's own noise, 0.1–0.3 mm for an optical system at 1–2 m)

@@ -27,10 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.sim.plant import Plant, body_rotation
 from pirnet.augmented import Context, Physics
 from pirnet.pose import matrix_to_rotvec
-
-from calib.sim.plant import Plant, body_rotation
 
 KINDS = ("model", "floor", "outside")
 

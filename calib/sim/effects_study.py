@@ -16,16 +16,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from pirnet import lm
-from pirnet.forward import DipoleModel
-from pirnet.metrics import orientation_error_deg, position_error, summarize
-
 from calib.config.bench import BenchConfig
 from calib.config.plan import Plan
 from calib.data.files import sha256_file
 from calib.sim.effects import FLOOR
 from calib.sim.plant import EffectConfig
 from calib.sim.simulate import plant_run
+from pirnet import lm
+from pirnet.forward import DipoleModel
+from pirnet.metrics import orientation_error_deg, position_error, summarize
 
 BASE = FLOOR  # noise + ADC: on in every scenario
 SCHEMA = "pirnet-effects/1"  # ``calib bench effects --json``

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pirnet.pose import matrix_to_quat, matrix_to_rotvec, rotvec_to_matrix
-
 from calib.bench.connect import Bench
 from calib.bench.devices.tracker.sim import SimTracker
+from pirnet.pose import matrix_to_quat, matrix_to_rotvec, rotvec_to_matrix
 
 #: the TCP (and the pointer) pointing straight down at the array: x along the array's x
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])

@@ -30,7 +30,6 @@ each frame has its own time (its position changes the field frame by frame).
 from __future__ import annotations
 
 import json
-
 import os
 from collections.abc import Callable
 from dataclasses import replace

@@ -26,10 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.config.bench import BenchConfig
 from pirnet.pose import rotvec_to_matrix
 from pirnet.rigid import Transform
-
-from calib.config.bench import BenchConfig
 
 
 @dataclass(frozen=True)

@@ -41,8 +41,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pirnet.network import NetConfig
-
 from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import DEFAULT_PLAN, Plan, load_plan
@@ -50,10 +48,21 @@ from calib.data.dataset import read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json, write_text
 from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
-from calib.learning.finetune import (FINETUNE_DEFAULTS, PAPER_LAMBDA_PDIV, RESNET_DEFAULTS, Prepared, evaluate_pirnet, evaluate_resnet,
-                                     finetune, pirnet_model, prepare, train_resnet)
+from calib.learning.finetune import (
+    FINETUNE_DEFAULTS,
+    PAPER_LAMBDA_PDIV,
+    RESNET_DEFAULTS,
+    Prepared,
+    evaluate_pirnet,
+    evaluate_resnet,
+    finetune,
+    pirnet_model,
+    prepare,
+    train_resnet,
+)
 from calib.learning.pretrain import pretrain, source_from_bench
 from calib.sim.simulate import simulate_dataset
+from pirnet.network import NetConfig
 
 TEST_PLAN = PROCEDURES_DIR / "plans" / "test-120.toml"
 UNMODELLED_BENCH = PROCEDURES_DIR / "bench" / "sim-unmodelled.toml"

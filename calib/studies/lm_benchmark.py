@@ -18,15 +18,14 @@ import time
 import numpy as np
 import torch
 
+from calib.data.dataset import read_dataset
+from calib.data.frames import prepare_frames
 from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error
 from pirnet.network import NetConfig, build
 from pirnet.pirnet_model import PIRNetModel
 from pirnet.training import Scaling
-
-from calib.data.dataset import read_dataset
-from calib.data.frames import prepare_frames
 
 #: the acceptance rule before issue 11: a start is accepted only below the χ² threshold
 ABSOLUTE_ONLY = lm.LMOptions(residual_accept=0.0, agree_rtol=0.0)
@@ -133,7 +132,7 @@ def benchmark_models(dataset: str, physics: str | None = None, *, n_single: int 
     out["loop_relinearise"] = _time_model(models["loop"], fr, n_single, sigma, rng, options=RELINEARISE,
                                           threads=torch_threads)
     ref = out["lm"]
-    for name, r in out.items():
+    for r in out.values():
         for k in ("batched_ms_per_frame", "single_cold_ms", "single_warm_ms"):
             r[k.replace("_ms", "").replace("_per_frame", "") + "_over_lm"] = r[k] / ref[k]
     lo, lr = out["loop"], out["loop_relinearise"]

@@ -23,12 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pirnet import lm
-
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import sha256_file
 from calib.data.frames import prepare_frames
 from calib.localize import METHODS, Localization, Method, build_method, latencies, localize
+from pirnet import lm
 
 
 def _machine() -> dict:
@@ -125,7 +124,7 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
         out["methods"][key] = row
         locs[key], built[key] = loc, m
     base = out["methods"]["lm"]
-    for name, row in out["methods"].items():
+    for row in out["methods"].values():
         row["pos_err_ratio_to_lm"] = row["pos_err_mm"]["mean"] / base["pos_err_mm"]["mean"]
         row["latency_ratio_to_lm"] = row["latency_ms"]["median"] / base["latency_ms"]["median"]
     out["notes"] = list(fr.notes)

@@ -20,15 +20,14 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
+from calib.config.bench import DEFAULT_BENCH, load_bench
+from calib.data.files import sha256_file
 from pirnet import lm
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec
 from pirnet.pose import axis_to_angles
 from pirnet.seed import SeedGrid
-
-from calib.config.bench import DEFAULT_BENCH, load_bench
-from calib.data.files import sha256_file
 
 SCHEMA = "pirnet-solver-benchmark/1"
 

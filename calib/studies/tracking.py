@@ -28,11 +28,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pirnet.metrics import frechet_distance, position_error, track_length
-from pirnet.tracking.bss import SeparatorConfig
-from pirnet.tracking.clock import estimate_lag, poses_at
-from pirnet.tracking.filter import FilterConfig
-
 from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.trajectory import load_trajectory
@@ -42,6 +37,10 @@ from calib.data.frames import StreamFrames, prepare_stream
 from calib.localize import METHODS, build_method
 from calib.sim.stream import moving_interval, simulate_stream
 from calib.tracking import RejectConfig, frame_jitter_m, track_stream
+from pirnet.metrics import frechet_distance, position_error, track_length
+from pirnet.tracking.bss import SeparatorConfig
+from pirnet.tracking.clock import estimate_lag, poses_at
+from pirnet.tracking.filter import FilterConfig
 
 SCHEMA = "pirnet-tracking-benchmark/1"
 MAX_LAG_UNCERTAINTY_S = 0.010  # a lag estimate less certain than this is not applied
@@ -132,8 +131,8 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
     streams["interference"] = _stream(work / "interference.h5", icfg, trajs["interference"], seed)
     ds_any = read_dataset(str(work / "circle.h5"))
     if lut is None:
-        from calib.learning.lut import build_lut
         from calib.demo import SHIPPED_PRIOR
+        from calib.learning.lut import build_lut
 
         say("building a coarse table from the shipped prior (for the LUT's rate)")
         lut = work / "prior-coarse.h5"

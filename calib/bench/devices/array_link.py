@@ -47,7 +47,7 @@ class ArrayLinkError(Exception):
     :meth:`ArrayLink.read_burst` to the :class:`Burst` of frames read before the failure.
     """
 
-    def __init__(self, message: str, *, port: str = "", kind: str = "", partial: "Burst | None" = None):
+    def __init__(self, message: str, *, port: str = "", kind: str = "", partial: Burst | None = None):
         super().__init__(message)
         self.port = port
         self.kind = kind
@@ -101,7 +101,7 @@ class Burst:
         return int(self.seq.shape[0])
 
     @classmethod
-    def from_frames(cls, frames: list[Frame], n_sensors: int = 0) -> "Burst":
+    def from_frames(cls, frames: list[Frame], n_sensors: int = 0) -> Burst:
         if frames:
             n_sensors = frames[0].n_sensors
         k = len(frames)
@@ -158,7 +158,7 @@ class ArrayLink:
 
     def __init__(
         self,
-        port: "str | serial.SerialBase",
+        port: str | serial.SerialBase,
         baudrate: int = 921600,
         n_sensors: int | None = None,
         timeout_s: float = 1.0,
@@ -191,7 +191,7 @@ class ArrayLink:
         except Exception:  # closing a vanished port may fail again; nothing left to do
             pass
 
-    def __enter__(self) -> "ArrayLink":
+    def __enter__(self) -> ArrayLink:
         return self
 
     def __exit__(self, *exc) -> None:

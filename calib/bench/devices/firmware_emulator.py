@@ -119,7 +119,7 @@ class FirmwareEmulator:
         """Pull the cable: the writer closes the master side at its next frame slot."""
         self._vanish_now.set()
 
-    def start(self) -> "FirmwareEmulator":
+    def start(self) -> FirmwareEmulator:
         if self._thread is not None:
             raise RuntimeError("emulator already started")
         self._thread = threading.Thread(target=self._run, name=f"firmware-emulator {self.port}", daemon=True)
@@ -140,7 +140,7 @@ class FirmwareEmulator:
             self._thread.join()
         self._close_fds()
 
-    def __enter__(self) -> "FirmwareEmulator":
+    def __enter__(self) -> FirmwareEmulator:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:

@@ -20,12 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import axis_angle_between, rotation_angle
-
 from calib.data.dataset import DatasetError
 from calib.data.interop.mapping import Mapping, Orientation
 from calib.data.interop.orient import OrientationError, magnet_axes, mean_rotation, rotations
 from calib.data.interop.tables import Column, DataTable
+from pirnet.pose import axis_angle_between, rotation_angle
 
 _TRUE = {"1", "true", "yes", "y", "t", "valid", "ok"}
 _FALSE = {"0", "false", "no", "n", "f", "invalid", ""}

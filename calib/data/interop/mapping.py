@@ -19,17 +19,34 @@ from typing import Any
 import numpy as np
 
 from calib.config.loader import Table, load_toml_extending
-from calib.data.interop.orient import CONVENTIONS, ROTATIONS, axes_matrix, signed_axis
-from calib.data.interop.orient import OrientationError, rotations as to_rotations
-from calib.data.interop.specs import (BACKGROUND_ROWS, CAPTURES, DEFAULT_BACKGROUND_VALUES,
-                                      EXTRA_DTYPES, EXTRA_PER, GROUPINGS, LAYOUTS, RESERVED_ATTRS,
-                                      SENSOR_ROTATION_TOL, SURVEY_REDUCE, SURVEY_TOLERANCES,
-                                      BackgroundSpec, ConfigSpec, ExtraSpec, FieldSpec, Mapping,
-                                      Orientation, PoseSpec, ReadingSpec, SensorSpec, SurveySpec,
-                                      TableSpec)
+from calib.data.interop.orient import CONVENTIONS, ROTATIONS, OrientationError, axes_matrix, signed_axis
+from calib.data.interop.orient import rotations as to_rotations
+from calib.data.interop.specs import (
+    BACKGROUND_ROWS,
+    CAPTURES,
+    DEFAULT_BACKGROUND_VALUES,
+    EXTRA_DTYPES,
+    EXTRA_PER,
+    GROUPINGS,
+    LAYOUTS,
+    RESERVED_ATTRS,
+    SENSOR_ROTATION_TOL,
+    SURVEY_REDUCE,
+    SURVEY_TOLERANCES,
+    BackgroundSpec,
+    ConfigSpec,
+    ExtraSpec,
+    FieldSpec,
+    Mapping,
+    Orientation,
+    PoseSpec,
+    ReadingSpec,
+    SensorSpec,
+    SurveySpec,
+    TableSpec,
+)
 from calib.data.interop.tables import FORMATS
-from calib.data.interop.units import (ANGLE_UNITS, FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS,
-                                      TIME_UNITS, scale_values)
+from calib.data.interop.units import ANGLE_UNITS, FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS, TIME_UNITS, scale_values
 from calib.data.schema import CONFIG_NAMES
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec
 
@@ -562,7 +579,7 @@ def _magnet(t: Table) -> MagnetSpec:
         raise t.fail(key, str(e)) from None
     if moment is None:
         try:
-            spec.nominal_moment_Am2
+            _ = spec.nominal_moment_Am2  # raises for a magnet whose moment cannot be known
         except ValueError:
             raise t.fail("moment_Am2", "missing: give moment_Am2, remanence_T or a known grade "
                                        "(moment = Br·V/µ0)") from None

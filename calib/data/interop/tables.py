@@ -549,12 +549,3 @@ def mat_table(path: str | os.PathLike, variables: dict[str, Any], struct: str | 
             _matrix_columns(columns, key, v)
     return DataTable(name, columns, unreadable=objects)
 
-
-def read_table(path: str | os.PathLike, fmt: str, *, delimiter: str | None = None,
-               comment: str = "", skip_rows: int = 0, struct: str | None = None,
-               mapping_file: str = "") -> DataTable:
-    """A CSV/TSV or ``.mat`` file as named columns (see the module doc)."""
-    if fmt == "mat":
-        return mat_table(path, read_variables(path), struct, mapping_file)
-    return read_csv(path, delimiter=delimiter, comment=comment, skip_rows=skip_rows,
-                    mapping_file=mapping_file, tsv=(fmt == "tsv"))

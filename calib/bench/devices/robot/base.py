@@ -11,6 +11,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from calib.bench.devices.robot.envelope import EnvelopeError, check_motion, check_targets, plan_tcp_targets
+from calib.bench.devices.robot.faults import RobotFault
+from calib.config.devices import RobotGeometry, SafetyEnvelope
 from pirnet.pose import (
     matrix_to_quat,
     matrix_to_rotvec,
@@ -20,10 +23,6 @@ from pirnet.pose import (
     rotvec_to_matrix,
     rotvec_to_quat,
 )
-
-from calib.bench.devices.robot.envelope import EnvelopeError, check_motion, check_targets, plan_tcp_targets
-from calib.bench.devices.robot.faults import RobotFault
-from calib.config.devices import RobotGeometry, SafetyEnvelope
 
 #: the rate a trajectory is sampled at for the arm: a UR e-series controller's (500 Hz); a
 #: CB-series controller (125 Hz) takes every fourth target

@@ -15,11 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import matrix_to_quat, quat_slerp, quat_to_matrix
-from pirnet.rigid import Transform
-
 from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, tcp_for_magnet, tcp_tilt_deg, to_array
 from calib.config.devices import RIGID_TOL, RobotGeometry, SafetyEnvelope
+from pirnet.pose import matrix_to_quat, quat_slerp, quat_to_matrix
+from pirnet.rigid import Transform
 
 _POS_TOL_M = 1e-9  # numerical slack of the envelope comparisons
 _ANG_TOL_DEG = 1e-9
@@ -104,7 +103,9 @@ def _summarise(violations: Sequence[Violation]) -> str:
             g[1] = v.value
     parts = []
     for (q, rel, lim, unit, seg), (n, worst) in groups.items():
-        f = (lambda x: f"{x:.1f}°") if unit == "deg" else (lambda x: f"{x:.1f} {unit}")
+        def f(x: float, unit: str = unit) -> str:
+            return f"{x:.1f}°" if unit == "deg" else f"{x:.1f} {unit}"
+
         parts.append(f"{n} {'moves' if seg else 'targets'} with {q} {rel} {f(lim)} (worst {f(worst)})")
     return ", ".join(parts)
 

@@ -23,10 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from calib.config.devices import RobotGeometry
 from pirnet.pose import axis_angle_between, quat_between, quat_to_matrix, rotvec_to_matrix
 from pirnet.rigid import Transform
-
-from calib.config.devices import RobotGeometry
 
 _E_X = np.array([1.0, 0.0, 0.0])
 _E_Y = np.array([0.0, 1.0, 0.0])

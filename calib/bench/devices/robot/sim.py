@@ -10,13 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import matrix_to_rotvec, quat_slerp, quat_to_rotvec, rotvec_to_matrix, rotvec_to_quat
-
 from calib.bench.devices.robot.base import FollowResult, ServoPath, check_path, stop_requested
 from calib.bench.devices.robot.envelope import check_move, checked_motion
 from calib.bench.devices.robot.faults import ConnectionLost, ProtectiveStop, RobotFault
 from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, tcp_for_magnet, to_array, to_base
 from calib.config.devices import RobotGeometry, SafetyEnvelope, number
+from pirnet.pose import matrix_to_rotvec, quat_slerp, quat_to_rotvec, rotvec_to_matrix, rotvec_to_quat
+
 
 class SimRobot:
     """A simulated arm with the :class:`Robot` interface, for the simulated bench and tests.

@@ -9,9 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import rotation_angle, rotvec_to_matrix
-
-from calib.messages import one_line
 from calib.bench.devices.robot.base import FollowResult, ServoPath, check_path, stop_requested
 from calib.bench.devices.robot.envelope import check_move, checked_motion
 from calib.bench.devices.robot.faults import (
@@ -23,6 +20,8 @@ from calib.bench.devices.robot.faults import (
     RobotFault,
 )
 from calib.config.devices import RobotGeometry, SafetyEnvelope, integer, number
+from calib.messages import one_line
+from pirnet.pose import rotation_angle, rotvec_to_matrix
 
 # RTDE ``safety_mode`` (getSafetyMode), as in UR's RTDE guide / ur_dashboard_msgs SafetyMode.
 SAFETY_MODES = {

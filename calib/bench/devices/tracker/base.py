@@ -18,10 +18,9 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from pirnet.pose import quat_angle, quat_canonical, quat_conj, quat_mul, quat_to_matrix
-
-from calib.messages import one_line
 from calib.config.devices import integer, number
+from calib.messages import one_line
+from pirnet.pose import quat_angle, quat_canonical, quat_conj, quat_mul, quat_to_matrix
 
 DEFAULT_LOST_AFTER_S = 0.5
 

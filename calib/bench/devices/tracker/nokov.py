@@ -8,8 +8,6 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import quat_canonical
-
 from calib.bench.devices.tracker.base import (
     DEFAULT_LOST_AFTER_S,
     RigidBodySample,
@@ -18,6 +16,7 @@ from calib.bench.devices.tracker.base import (
     invalid_sample,
 )
 from calib.bench.devices.tracker.stream import DEFAULT_BUFFER_LEN, StreamingTracker
+from pirnet.pose import quat_canonical
 
 #: Import name of NOKOV's Python SDK (ctypes wrapper ``nokovsdk.py`` in package ``nokov``,
 #: distributed with XINGYING as a wheel, e.g. ``nokovpy-3.0.1-py3-none-any.whl``; not on PyPI).

@@ -12,8 +12,6 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import matrix_to_quat
-
 from calib.bench.devices.tracker.base import (
     DEFAULT_LOST_AFTER_S,
     RigidBodySample,
@@ -22,6 +20,7 @@ from calib.bench.devices.tracker.base import (
     invalid_sample,
 )
 from calib.bench.devices.tracker.stream import DEFAULT_BUFFER_LEN, StreamingTracker
+from pirnet.pose import matrix_to_quat
 
 #: Import name of Qualisys' RT client (``pip install qtm-rt``; tested against the 3.1.0 API).
 QTM_RT_MODULE = "qtm_rt"

@@ -9,8 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from pirnet.pose import quat_canonical, quat_mul, rotvec_to_quat
-
 from calib.bench.devices.tracker.base import (
     DEFAULT_LOST_AFTER_S,
     RigidBodySample,
@@ -21,6 +19,7 @@ from calib.bench.devices.tracker.base import (
     lost_error,
 )
 from calib.config.devices import Registration, integer, number
+from pirnet.pose import quat_canonical, quat_mul, rotvec_to_quat
 
 
 class SimTracker(TrackerBase):

@@ -6,7 +6,6 @@ import threading
 import time
 from collections import deque
 
-from calib.messages import one_line
 from calib.bench.devices.tracker.base import (
     DEFAULT_LOST_AFTER_S,
     RigidBodySample,
@@ -17,6 +16,7 @@ from calib.bench.devices.tracker.base import (
     lost_error,
 )
 from calib.config.devices import integer, number
+from calib.messages import one_line
 
 DEFAULT_BUFFER_LEN = 8192  # ~21 s at 380 fps
 
