@@ -26,6 +26,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from calib.errors import CalibError, UserError
 from calib.result_tables import print_diagnosis, print_runs, print_summary
 
 app = typer.Typer(
@@ -72,34 +73,23 @@ console = Console(stderr=True)
 out = Console()
 
 
-class UserError(Exception):
-    """A problem the user can fix; shown as one line."""
-
-
 def _user_errors(fn):
-    """Turn the errors a user can fix into one line on stderr and exit code 2."""
+    """Turn the errors a user can fix (:class:`calib.errors.CalibError`, and the checkpoint and
+    grid errors of ``pirnet``, which cannot derive from it) into one line on stderr and their
+    exit code (2)."""
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from calib.config.loader import ProcedureError
-        from calib.data.dataset import DatasetError
-        from calib.data.files import OutputError
-        from calib.data.subsets import SubsetError
-        from calib.diagnosis.files import PhysicsFileError
-        from calib.learning.lut import LUTError
-        from calib.localize import MethodError
-        from calib.register import RegistrationError
         from pirnet.network import GridError
         from pirnet.pirnet_model import CheckpointError
 
         _made_folders.clear()
         try:
             return fn(*a, **kw)
-        except (DatasetError, ProcedureError, UserError, CheckpointError, SubsetError, GridError,
-                PhysicsFileError, OutputError, MethodError, LUTError, RegistrationError) as e:
+        except (CalibError, CheckpointError, GridError) as e:
             _remove_empty_made_folders()
             console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            raise typer.Exit(getattr(e, "exit_code", 2)) from None
 
     return wrapper
 

@@ -41,6 +41,7 @@ import numpy as np
 from calib.data.dataset import Dataset
 from calib.data.files import atomic_path, sha256_file
 from calib.data.frames import Frames, prepare_frames, register_ground_truth, tracker_free_truth
+from calib.errors import CalibError
 from calib.messages import one_line
 from pirnet import lm
 from pirnet.forward import DipoleModel, ForwardModel
@@ -107,7 +108,7 @@ def reason_counts(reasons: np.ndarray) -> dict:
     return {name: int(((reasons & bit) != 0).sum()) for name, bit in QUALITY.items() if ((reasons & bit) != 0).any()}
 
 
-class MethodError(ValueError):
+class MethodError(CalibError, ValueError):
     """A method asked for without what it needs, or given what does not fit the data."""
 
 

@@ -218,3 +218,25 @@ def test_a_folder_made_for_an_output_is_taken_back_when_an_input_is_malformed(tm
     r = runner.invoke(app, ["accept", str(bad), "--out", str(keep / "a" / "b")])
     assert r.exit_code == 2 and "not an HDF5 file" in r.output
     assert keep.is_dir() and list(keep.iterdir()) == []
+
+
+def test_every_error_a_user_can_act_on_has_the_one_base():
+    """The command line catches one class (calib.errors.CalibError) and exits with its code:
+    each step's errors derive from it, so none escapes as a traceback."""
+    from calib.acceptance.run import AcceptanceError
+    from calib.config.loader import ProcedureError
+    from calib.data.dataset import DatasetError
+    from calib.data.files import OutputError
+    from calib.data.subsets import SubsetError
+    from calib.diagnosis.files import PhysicsFileError
+    from calib.diagnosis.run import DiagnoseError
+    from calib.errors import CalibError, UserError
+    from calib.learning.lut import LUTError
+    from calib.localize import MethodError
+    from calib.register import RegistrationError
+
+    for cls in (AcceptanceError, ProcedureError, DatasetError, OutputError, SubsetError, PhysicsFileError,
+                DiagnoseError, UserError, LUTError, MethodError, RegistrationError):
+        assert issubclass(cls, CalibError) and cls.exit_code == 2, cls
+    # those that were ValueErrors still are, for the callers that catch them as such
+    assert all(issubclass(c, ValueError) for c in (AcceptanceError, SubsetError, DiagnoseError, MethodError))

@@ -32,6 +32,7 @@ import numpy as np
 from calib.acceptance.criteria import METRICS, SIMPLEST_FIRST, Criteria, display, resolve_method
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
+from calib.errors import CalibError
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
 from calib.studies.paradigms import Paradigms, run_paradigms
@@ -40,7 +41,7 @@ from pirnet.pirnet_model import software_versions
 SCHEMA = "pirnet-acceptance/1"
 
 
-class AcceptanceError(ValueError):
+class AcceptanceError(CalibError, ValueError):
     """An acceptance that cannot be run as asked (no configuration left to validate on, a
     method without its material, …); the message is one line."""
 

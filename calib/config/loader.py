@@ -14,10 +14,12 @@ from typing import Any
 
 import numpy as np
 
+from calib.errors import CalibError
+
 PROCEDURES_DIR = Path(__file__).resolve().parents[2] / "procedures"
 
 
-class ProcedureError(Exception):
+class ProcedureError(CalibError):
     """A procedure file that cannot be used; the message is one line."""
 
 

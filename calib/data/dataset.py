@@ -31,11 +31,12 @@ import numpy as np
 
 from calib.data.schema import CONFIG_NAMES
 from calib.data.validate import hdf5_reason, inspect_file
+from calib.errors import CalibError
 from calib.messages import one_line
 from pirnet.geometry import MagnetSpec, SensorArray
 
 
-class DatasetError(Exception):
+class DatasetError(CalibError):
     """A dataset file that cannot be used, or a write that would produce one.
 
     The message is one line naming the file path, the HDF5 path inside it and what is wrong,

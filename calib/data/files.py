@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from calib.errors import CalibError
 
-class OutputError(Exception):
+
+class OutputError(CalibError):
     """An output path that cannot be written (exists, folder missing, not a file); one line."""
 
 

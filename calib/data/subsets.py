@@ -28,12 +28,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from calib.data.files import read_json_document, sha256_file, write_json
+from calib.errors import CalibError
 
 SCHEMA = "pirnet-subset/1"
 STRATEGIES = ("random", "spread")
 
 
-class SubsetError(ValueError):
+class SubsetError(CalibError, ValueError):
     """A subset request or file that cannot be used (one line)."""
 
 

@@ -14,6 +14,7 @@ from calib.data.dataset import Dataset
 from calib.data.files import json_safe, json_text, sha256_file, write_text
 from calib.diagnosis.engine import DiagnosisResult
 from calib.diagnosis.report import render
+from calib.errors import CalibError
 from pirnet.augmented import EFFECT_KINDS, Physics, survey_effects
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.survey import SurveyMismatch, compare_surveys
@@ -21,7 +22,7 @@ from pirnet.survey import SurveyMismatch, compare_surveys
 PHYSICS_SCHEMA = "pirnet-physics/1"
 
 
-class PhysicsFileError(Exception):
+class PhysicsFileError(CalibError):
     """A physics.json that cannot be used (with this dataset); one line."""
 
 

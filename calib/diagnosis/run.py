@@ -18,6 +18,7 @@ from calib.data.subsets import check_subset_matches, read_subset
 from calib.diagnosis.engine import DiagnosisResult, diagnose
 from calib.diagnosis.files import OUTPUT_FILES, write_outputs
 from calib.diagnosis.selftest import run_self_test
+from calib.errors import CalibError
 
 #: what ``calib diagnose --self-test`` writes into ``--out``
 SELF_TEST_FILES = ("self-test.json",)
@@ -27,7 +28,7 @@ MIN_PER_FOLD = 2
 MIN_FOLDS = 2
 
 
-class DiagnoseError(ValueError):
+class DiagnoseError(CalibError, ValueError):
     """An option of ``calib diagnose`` that does not fit the data (one line)."""
 
 

@@ -34,6 +34,7 @@ import numpy as np
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, load_toml_extending
 from calib.data.files import OutputError, atomic_path, check_output, publish, sha256_file
 from calib.data.frames import SATURATION_MARGIN
+from calib.errors import CalibError
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
@@ -71,7 +72,7 @@ RAY_HINT = "pip install -e '.[cluster]'"
 Progress = Callable[[int, int], None]  # (entries done, entries in the table)
 
 
-class LUTError(Exception):
+class LUTError(CalibError):
     """A table that cannot be built or resumed as asked; one line."""
 
 

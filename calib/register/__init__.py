@@ -9,7 +9,9 @@ the bench file (docs/registration.md).
   bench file (values, the record, the before/after).
 """
 
+from calib.errors import CalibError
 
-class RegistrationError(Exception):
+
+class RegistrationError(CalibError):
     """A registration that cannot be made or must not be written (too few points,
     collinear, a residual over the threshold, a diagnosis of other data); one line."""
