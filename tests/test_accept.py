@@ -15,7 +15,7 @@ from helpers import needs_browser
 from typer.testing import CliRunner
 
 from calib.acceptance.criteria import DEFAULT_CRITERIA, ProcedureError, load_criteria, resolve_method
-from calib.acceptance.report import field_correction, height_groups, write_report
+from calib.acceptance.report import field_correction, write_report
 from calib.acceptance.run import AcceptanceError, held_out_configs, run_acceptance
 from calib.cli import app
 from calib.config.bench import load_bench
@@ -26,6 +26,7 @@ from calib.data.frames import prepare_frames
 from calib.data.subsets import select_dataset, write_subset
 from calib.localize import localize
 from calib.reports.browser import inspect_page, print_pdf, review_problems
+from calib.reports.heights import height_groups
 from calib.sim.simulate import simulate_dataset
 from pirnet.dipole import dipole_field
 

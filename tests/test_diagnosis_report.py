@@ -28,6 +28,7 @@ from calib.diagnosis.engine import P_SIGNIFICANT, diagnose  # noqa: E402
 from calib.diagnosis.files import write_outputs  # noqa: E402
 from calib.diagnosis.selftest import BASE  # noqa: E402
 from calib.reports import inspect_page, review_problems, screenshot  # noqa: E402
+from calib.reports.heights import height_groups  # noqa: E402
 from calib.sim.plant import EffectConfig  # noqa: E402
 from calib.sim.simulate import simulate_dataset  # noqa: E402
 from pirnet.geometry import SensorArray  # noqa: E402
@@ -248,7 +249,7 @@ def test_every_map_has_x_across_and_y_up(diagnosed, case):
     check_maps(figs, res.data.ds.array, res.data.pose, res.before["pos_mm"])
     # the heights of the plan, one panel each (the tracker's scatter does not split a height)
     titles = [ax.get_title() for ax in _map_axes(figs["pose"])]
-    assert titles == ["z = 45 mm", "z = 68 mm", "z = 90 mm"]
+    assert titles == ["z ≈ 45 mm", "z ≈ 68 mm", "z ≈ 90 mm"]
 
 
 @pytest.mark.parametrize("case", ["pass", "fail"])
@@ -270,14 +271,14 @@ def test_no_tick_label_runs_into_a_neighbouring_panel(diagnosed, case):
 def test_the_height_panels_follow_the_plan():
     rng = np.random.default_rng(1)
     z = np.repeat([0.06, 0.0867, 0.1133, 0.14], 10) + rng.normal(scale=2e-4, size=40)  # tracker scatter
-    groups = report.height_groups(z)
-    assert [t for _, t in groups] == ["z = 60 mm", "z = 87 mm", "z = 113 mm", "z = 140 mm"]
-    assert sorted(np.concatenate([g for g, _ in groups]).tolist()) == list(range(40))
+    groups, titles, _ = height_groups(z, report.MAX_HEIGHT_PANELS, report.HEIGHT_BINS)
+    assert titles == ["z ≈ 60 mm", "z ≈ 87 mm", "z ≈ 113 mm", "z ≈ 140 mm"]
+    assert sorted(np.concatenate(groups).tolist()) == list(range(40))
     # heights everywhere: four quantile bands, every configuration in one
     z = rng.uniform(0.05, 0.15, 200)
-    groups = report.height_groups(z)
-    assert len(groups) == report.HEIGHT_BINS and sum(len(g) for g, _ in groups) == 200
-    assert all(re.fullmatch(r"z \d+–\d+ mm", t) for _, t in groups)
+    groups, titles, _ = height_groups(z, report.MAX_HEIGHT_PANELS, report.HEIGHT_BINS)
+    assert len(groups) == report.HEIGHT_BINS and sum(len(g) for g in groups) == 200
+    assert all(re.fullmatch(r"z \d+–\d+ mm", t) for t in titles)
 
 
 def test_the_clash_check_sees_labels_running_into_the_next_panel():

@@ -21,6 +21,7 @@ import numpy as np
 from calib.acceptance.criteria import display
 from calib.acceptance.run import Acceptance, read_json_input
 from calib.data.files import check_output, json_text, sha256_file, write_text
+from calib.reports.heights import height_groups
 from calib.reports.html import Raw, esc, figure, figure_uri, page, section, table, verdict_banner
 
 #: the files :func:`write_report` writes into its folder
@@ -46,29 +47,6 @@ def _plt():
 def _name(acc: Acceptance, key: str) -> str:
     """A method's short name (the benchmark's ``name``, e.g. "PIRNet-LUT, inverse")."""
     return acc.methods[key]["name"]
-
-
-HEIGHT_GAP_M = 0.002  # heights closer than this are one plane of the plan (tracker noise apart)
-
-
-def height_groups(z: np.ndarray, most: int) -> tuple[list[np.ndarray], list[str], np.ndarray]:
-    """Frames grouped by height ``z`` (m): one group per plane of the plan (heights within
-    :data:`HEIGHT_GAP_M` of each other) when there are at most ``most``, else ``most`` bands
-    of about equal count; their titles and mean heights (m)."""
-    z = np.asarray(z, dtype=float)
-    order = np.argsort(z, kind="stable")
-    cuts = np.flatnonzero(np.diff(z[order]) > HEIGHT_GAP_M) + 1
-    planes = np.split(order, cuts)
-    if len(planes) <= most:
-        groups = [np.sort(g) for g in planes]
-        titles = [f"z ≈ {z[g].mean() * 1e3:.0f} mm" for g in groups]
-    else:
-        edges = np.quantile(z, np.linspace(0, 1, most + 1))
-        idx = np.clip(np.searchsorted(edges, z, side="right") - 1, 0, most - 1)
-        keep = [b for b in range(most) if (idx == b).any()]
-        groups = [np.flatnonzero(idx == b) for b in keep]
-        titles = [f"z {edges[b] * 1e3:.0f}–{edges[b + 1] * 1e3:.0f} mm" for b in keep]
-    return groups, titles, np.array([z[g].mean() for g in groups])
 
 
 def _norm(values: np.ndarray):

@@ -28,12 +28,11 @@ import os
 import numpy as np
 
 from calib.diagnosis.engine import DiagnosisResult, region_order
+from calib.reports.heights import height_groups
 from calib.reports.html import Raw, esc, figure, figure_uri, page, section, table, verdict_banner
 
 #: the colours of a sensor's value text on the magma map: white on the dark part, black on the light
 _DARK_BELOW = 0.6
-#: heights closer than this are one height of the plan (the tracker's scatter is well under it)
-HEIGHT_GAP_M = 1e-3
 #: more distinct heights than this are binned into HEIGHT_BINS quantile bands
 MAX_HEIGHT_PANELS = 6
 HEIGHT_BINS = 4
@@ -467,29 +466,13 @@ def where_figure(gap_where: dict, left_where: dict):
     return fig
 
 
-def height_groups(z_m) -> list[tuple[np.ndarray, str]]:
-    """The configurations by height for the pose-error maps: the plan's heights (recorded
-    heights within HEIGHT_GAP_M of each other are one), or, with more than
-    MAX_HEIGHT_PANELS of them, HEIGHT_BINS quantile bands. ``(indices, title)`` each."""
-    z = np.asarray(z_m, float)
-    order = np.argsort(z, kind="stable")
-    cut = np.flatnonzero(np.diff(z[order]) > HEIGHT_GAP_M) + 1
-    runs = np.split(order, cut)
-    if len(runs) <= MAX_HEIGHT_PANELS:
-        return [(np.sort(g), f"z = {np.median(z[g]) * 1e3:.0f} mm") for g in runs]
-    edges = np.quantile(z, np.linspace(0, 1, HEIGHT_BINS + 1))
-    bins = np.clip(np.digitize(z, edges[1:-1]), 0, HEIGHT_BINS - 1)
-    return [(np.flatnonzero(bins == b), f"z {edges[b] * 1e3:.0f}–{edges[b + 1] * 1e3:.0f} mm")
-            for b in range(HEIGHT_BINS) if (bins == b).any()]
-
-
 def pose_map_figure(pose, pos_err_mm, arr=None):
     """The dipole-LM position error (mm) over the workspace, one panel per height, in the
     array frame as the sensor maps (x horizontal, y vertical, mm, equal aspect; the sensors
     as grey crosses when ``arr`` is given); the panels share both axes and one colour bar."""
     pose = np.asarray(pose, float)
     pe = np.asarray(pos_err_mm, float)
-    groups = height_groups(pose[:, 2])
+    groups = list(zip(*height_groups(pose[:, 2], MAX_HEIGHT_PANELS, HEIGHT_BINS)[:2]))
     xy = pose[:, :2] * 1e3
     pts = xy if arr is None else np.vstack([xy, arr.positions[:, :2] * 1e3])
     pad = 0.06 * max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 1.0)
