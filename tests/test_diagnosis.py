@@ -195,7 +195,7 @@ def test_physics_from_another_array_is_refused(bench_run, tmp_path):
     assert set(tr.physics.params) == {e for e in doc["effects"] if EFFECT_KINDS[e] != "magnet"} != set()
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(PhysicsFileError, match="not valid JSON"):
+    with pytest.raises(PhysicsFileError, match="not a JSON file"):
         load_physics(bad, other, RING)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.data.dataset import Dataset
-from calib.data.files import json_safe, json_text, sha256_file, write_text
+from calib.data.files import json_safe, json_text, read_json_document, sha256_file, write_text
 from calib.diagnosis.engine import DiagnosisResult
 from calib.diagnosis.report import render
 from calib.errors import CalibError
@@ -165,6 +165,35 @@ def same_magnet(m: dict, magnet: MagnetSpec) -> bool:
                for k in ("outer_diameter_m", "inner_diameter_m", "length_m", "moment_Am2"))
 
 
+def read_physics_document(path: str | Path, error: type[Exception] = PhysicsFileError, said: str = "") -> dict:
+    """The JSON document of a physics.json (the one reader of the format: :func:`read_physics`,
+    tables and ``calib register from-diagnosis`` take it from here); ``error`` (one line) when
+    it is missing, not JSON, of another schema or without its params (naming it as ``said``,
+    default its path)."""
+    doc = read_json_document(path, PHYSICS_SCHEMA, error, said=said)
+    if not isinstance(doc.get("params"), dict):
+        raise error(f"{path}: no params: not a physics file of calib diagnose")
+    return doc
+
+
+def fingerprint_parts(doc: dict, path: str | Path) -> tuple[SensorArray, MagnetSpec]:
+    """The sensors and magnet a physics document's fingerprint records (for a table built from
+    the file alone); :class:`PhysicsFileError` when it does not describe them."""
+    fp = doc.get("fingerprint")
+    try:
+        m = fp["magnet"]
+        array = SensorArray(np.asarray(fp["positions_m"], float),
+                            None if fp.get("rotations") is None else np.asarray(fp["rotations"], float),
+                            None if fp.get("grid_shape") is None else tuple(fp["grid_shape"]),
+                            full_scale_T=doc.get("full_scale_T"))
+        magnet = MagnetSpec(m["shape"], float(m["outer_diameter_m"]), float(m["inner_diameter_m"]),
+                            float(m["length_m"]), int(m["count"]), grade=None, moment_Am2=float(m["moment_Am2"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise PhysicsFileError(f"{path}: its fingerprint does not describe the sensors and magnet "
+                               f"({type(e).__name__}: {e}); give --model too") from None
+    return array, magnet
+
+
 def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, array_id: str | None = None,
                  magnet_id: str | None = None, background_reading: np.ndarray | None = None,
                  max_survey_move_m: float | None = None) -> PhysicsTransfer:
@@ -178,15 +207,7 @@ def read_physics(path: str | Path, array: SensorArray, magnet: MagnetSpec, *, ar
     survey rule is :func:`pirnet.survey.compare_surveys` (``max_survey_move_m``: its tolerance),
     the one checkpoints and tables follow too."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise PhysicsFileError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise PhysicsFileError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("schema") != PHYSICS_SCHEMA:
-        raise PhysicsFileError(f"{path}: schema is {doc.get('schema') if isinstance(doc, dict) else None!r}, "
-                               f"expected {PHYSICS_SCHEMA!r}")
+    doc = read_physics_document(path)
     fp = doc.get("fingerprint") if isinstance(doc.get("fingerprint"), dict) else {}
     pos = np.asarray(fp.get("positions_m", []), float)
     n_file = int(doc.get("n_sensors", pos.shape[0] if pos.ndim == 2 else 0))

@@ -244,28 +244,10 @@ def physics_from_file(path: str | os.PathLike, array: SensorArray | None = None,
                       magnet: MagnetSpec | None = None):
     """A physics.json as the model of a table: for the array and magnet given, or (alone) for
     the sensors and magnet its fingerprint records. Returns the :class:`PhysicsTransfer`."""
-    from calib.diagnosis.files import PhysicsFileError, read_physics
+    from calib.diagnosis.files import fingerprint_parts, read_physics, read_physics_document
 
     if array is None or magnet is None:
-        try:
-            doc = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise PhysicsFileError(f"{path}: no such file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise PhysicsFileError(f"{path}: not valid JSON ({e})") from None
-        fp = doc.get("fingerprint") if isinstance(doc, dict) else None
-        try:
-            m = fp["magnet"]
-            array = SensorArray(np.asarray(fp["positions_m"], float),
-                                None if fp.get("rotations") is None else np.asarray(fp["rotations"], float),
-                                None if fp.get("grid_shape") is None else tuple(fp["grid_shape"]),
-                                full_scale_T=doc.get("full_scale_T"))
-            magnet = MagnetSpec(m["shape"], float(m["outer_diameter_m"]), float(m["inner_diameter_m"]),
-                                float(m["length_m"]), int(m["count"]), grade=None,
-                                moment_Am2=float(m["moment_Am2"]))
-        except (KeyError, TypeError, ValueError) as e:
-            raise PhysicsFileError(f"{path}: its fingerprint does not describe the sensors and magnet "
-                                   f"({type(e).__name__}: {e}); give --model too") from None
+        array, magnet = fingerprint_parts(read_physics_document(path), path)
     return read_physics(path, array, magnet)
 
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.config.bench import BenchConfig, registration_values
-from calib.data.files import read_json_document, sha256_file
-from calib.diagnosis.files import PHYSICS_SCHEMA
+from calib.data.files import sha256_file
+from calib.diagnosis.files import read_physics_document
 from calib.register import RegistrationError
 from calib.register.outcome import Outcome, body_magnet_outcome, tracker_array_outcome
 from pirnet.pose import rotvec_to_matrix
@@ -39,13 +39,6 @@ from pirnet.rigid import Transform
 SAME_VALUE = 1e-9
 #: the registrations the recorded poses went through (the robot's is not one of them)
 LABEL_KEYS = ("tracker_to_array", "magnet_offset_body_m", "magnet_axis_body")
-
-
-def read_physics(path: Path) -> dict:
-    doc = read_json_document(path, PHYSICS_SCHEMA, RegistrationError, said=f"physics file {path}")
-    if not isinstance(doc.get("params"), dict):
-        raise RegistrationError(f"{path}: no params: not a physics file of calib diagnose")
-    return doc
 
 
 def _vector(doc: dict, key: str, n: int, path: Path) -> np.ndarray:
@@ -82,7 +75,7 @@ def _check_same_bench(doc: dict, cfg: BenchConfig, path: Path, bench: str, notes
 def from_diagnosis(cfg: BenchConfig, physics: Path, *, bench: str) -> tuple[list[Outcome], list[str]]:
     """The outcomes (``body_magnet``, ``tracker_array``) of the registration effects of the
     physics file, and notes; RegistrationError when it has none or is not this bench's."""
-    doc = read_physics(physics)
+    doc = read_physics_document(physics, RegistrationError, said=f"physics file {physics}")
     notes: list[str] = []
     _check_same_bench(doc, cfg, physics, bench, notes)
     params = doc["params"]
