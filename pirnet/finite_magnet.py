@@ -42,6 +42,7 @@ def finite_magnet_field(magnet: MagnetSpec, poses: np.ndarray, points: np.ndarra
     B = np.zeros((flat.shape[0], points.shape[0], 3))
     for k in range(magnet.count):
         zc = (k - (magnet.count - 1) / 2) * h
+        src: magpy.magnet.CylinderSegment | magpy.magnet.Cylinder
         if r_in > 0:
             src = magpy.magnet.CylinderSegment(polarization=polarization, dimension=(r_in, r_out, h, 0, 360))
         else:

@@ -155,8 +155,12 @@ def _remainder_arrays(rem: Remainder | None, xref: np.ndarray, N: int):
 
 @runtime_checkable
 class ForwardModel(Protocol):
-    array: SensorArray
-    moment: float  # nominal moment magnitude (A·m²), used for seeding
+    # read-only members: a frozen dataclass (DipoleModel) or a property implements them
+    @property
+    def array(self) -> SensorArray: ...
+
+    @property
+    def moment(self) -> float: ...  # nominal moment magnitude (A·m²), used for seeding
 
     def field(self, poses: np.ndarray) -> np.ndarray: ...
 

@@ -56,9 +56,7 @@ class SensorArray:
             rot = np.ascontiguousarray(self.rotations, dtype=np.float64)
             if rot.shape != (pos.shape[0], 3, 3):
                 raise ValueError(f"rotations must be ({pos.shape[0]}, 3, 3), got {rot.shape}")
-            if np.allclose(rot, np.eye(3)):
-                rot = None
-            object.__setattr__(self, "rotations", rot)
+            object.__setattr__(self, "rotations", None if np.allclose(rot, np.eye(3)) else rot)
         if self.grid_shape is not None:
             gs = (int(self.grid_shape[0]), int(self.grid_shape[1]))
             if gs[0] * gs[1] != pos.shape[0]:

@@ -22,7 +22,8 @@ A fit is scored against a known transform with :func:`pirnet.rigid.transform_err
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -237,7 +238,7 @@ def fit_hand_eye(tcp_to_base: Sequence[Transform], body_to_tracker: Sequence[Tra
         s = float(np.sqrt(np.mean(matrix_to_rotvec(R_d) ** 2)))
         sigma_rad = s if s > _EXACT_RAD else DEFAULT_SIGMA_RAD
 
-    def unpack(p):
+    def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return (rotvec_to_matrix(p[0:3]) @ X0.R, X0.t + p[3:6],
                 rotvec_to_matrix(p[6:9]) @ Y0.R, Y0.t + p[9:12])
 

@@ -33,13 +33,24 @@ fallback.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .forward import CompiledCore, ForwardModel, Remainder, _remainder_arrays
-from .lm_kernels import (F_RIN, F_ROUT, basis_batch, build_batch, invert_batch, propose_batch, solve_core_par,
-                         solve_core_seq, start_accepted, update_batch)
+from .lm_kernels import (
+    F_RIN,
+    F_ROUT,
+    basis_batch,
+    build_batch,
+    invert_batch,
+    propose_batch,
+    solve_core_par,
+    solve_core_seq,
+    start_accepted,
+    update_batch,
+)
 from .seed import SeedGrid
 
 NOMINAL_SIGMA_T = 1e-7  # residual scale when the noise is not given (0.1 µT)
@@ -340,7 +351,7 @@ def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_
     for k in range(opts.max_passes):
         xref = np.ascontiguousarray(x_out[idx])
         rem = passes.evaluate(idx, xref[:, :6])
-        if k == 0 and rem0 is None:  # a remainder that vanishes (an untrained PIRNet): done
+        if k == 0 and rem0 is None and rem is not None:  # a remainder that vanishes (an untrained PIRNet): done
             keep = np.zeros(idx.size, dtype=bool)
             for a in (rem.field, rem.field_jac, rem.reading, rem.reading_jac):
                 if a is not None:
@@ -374,10 +385,11 @@ class _Passes:
 
     def __init__(self, model, P, N, opts: LMOptions):
         self.model, self.opts, self.N = model, opts, N
-        self.value_fn = getattr(model, "remainder_value", None) if opts.chord_radius > 0.0 else None
+        self.value_fn: Callable[[np.ndarray], Remainder | None] | None = (
+            getattr(model, "remainder_value", None) if opts.chord_radius > 0.0 else None)
         self.x_lin = np.zeros((P, 6))
         self.has_lin = np.zeros(P, dtype=bool)
-        self.J = {}  # stage → (P, N, 3, 6) the kept Jacobian
+        self.J: dict[str, np.ndarray] = {}  # stage → (P, N, 3, 6) the kept Jacobian
         self.x_prev = np.zeros((P, 6))
         self.has_prev = np.zeros(P, dtype=bool)
 
@@ -398,7 +410,8 @@ class _Passes:
         full = self._mode(idx, X)
         m = idx.size
         parts = [(sel, r) for sel, r in ((full, self.model.remainder(X[full]) if full.any() else None),
-                                         (~full, self.value_fn(X[~full]) if (~full).any() else None))
+                                         (~full, self.value_fn(X[~full])
+                                          if self.value_fn is not None and (~full).any() else None))
                  if r is not None]
         self.x_prev[idx], self.has_prev[idx] = X, True
         if not parts:

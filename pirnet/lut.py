@@ -166,7 +166,8 @@ class LUTGrid:
     def axes(self) -> tuple[np.ndarray, np.ndarray]:
         """The distinct grid axes (K, 3) — one per pole — and the map (nθ, nφ) → index."""
         th, ph = self.polar.values, self.azimuth.values
-        axes, index = [], np.empty((self.polar.n, self.azimuth.n), dtype=np.int64)
+        axes: list[list[float]] = []
+        index = np.empty((self.polar.n, self.azimuth.n), dtype=np.int64)
         for i in range(self.polar.n):
             if self.polar_is_pole(i):
                 index[i, :] = len(axes)
@@ -200,7 +201,8 @@ class LUTGrid:
 
     @classmethod
     def from_dict(cls, d: dict) -> LUTGrid:
-        return cls(*(Axis.from_dict(d[k]) for k in ("x", "y", "z", "polar", "azimuth")), name=d.get("name", ""))
+        x, y, z, polar, azimuth = (Axis.from_dict(d[k]) for k in ("x", "y", "z", "polar", "azimuth"))
+        return cls(x, y, z, polar, azimuth, name=d.get("name", ""))
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -455,7 +457,7 @@ class LookupTable:
             if not bool(attrs.get("complete", False)):
                 raise ValueError(f"{path}: an unfinished build (resume it with --resume)")
             grid = LUTGrid.from_dict(json.loads(attrs["grid"]))
-            arrays = []
+            arrays: list[np.ndarray] = []
             for name in DSETS:
                 d = f[name]
                 off = d.id.get_offset()
@@ -465,7 +467,8 @@ class LookupTable:
                     a = np.empty(d.shape, dtype=d.dtype)
                     d.read_direct(a)
                     arrays.append(a)
-        return cls(grid, *arrays, attrs=attrs, path=path)
+        dp, q, status = arrays
+        return cls(grid, dp, q, status, attrs=attrs, path=path)
 
     # ------------------------------------------------------------ the query (compiled)
     def _run(self, poses, mode: int, clamp: bool = False, iterations: int = 0):

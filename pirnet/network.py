@@ -150,6 +150,8 @@ class Encoder(nn.Module):
     """The residual CNN branch: (P, c_in, r, c) → (P, channels, r, c). Shared by PIRNet and
     the ResNet baseline (same layer count, widths and block structure)."""
 
+    coords: torch.Tensor  # a buffer (register_buffer): nn.Module.__getattr__ types it Tensor | Module
+
     def __init__(self, cfg: NetConfig, c_in: int = 3) -> None:
         super().__init__()
         self.coord_channels = cfg.coord_channels
@@ -197,7 +199,7 @@ class PIRNet(nn.Module):
         self.head = nn.Conv2d(ch, 3, 1)
         if cfg.zero_head:
             nn.init.zeros_(self.head.weight)
-            nn.init.zeros_(self.head.bias)
+            nn.init.zeros_(self.head.bias)  # type: ignore[arg-type]  # Conv2d(bias=True): never None
         if cfg.sensor_linear:  # (r, c, 3, 3): sensor (r, c)'s matrix on its scaled B_sim
             self.sensor_lin = nn.Parameter(torch.zeros(*cfg.grid_shape, 3, 3))
 

@@ -35,18 +35,17 @@ from typing import Any
 
 import numpy as np
 import torch
-
 import torch.nn.functional as tF
 
-from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .augmented import survey_effects
+from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
 from .network import NetConfig, PIRNet, ResBlock, build, require_grid
 from .pose import tangent_basis
 from .survey import SurveyMismatch, compare_surveys, survey_change
-from .workspace import Workspace
 from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
+from .workspace import Workspace
 
 FORMAT = "pirnet-checkpoint/1"
 MOMENT_RTOL = 1e-6
@@ -170,8 +169,8 @@ def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, *, kind: str,
         raise ValueError(f"network of {net_config.n_descriptor} magnet-descriptor inputs with a scaling "
                          f"that defines {scaling.n_descriptor}")
     info = dict(meta or {})
-    if kind == "pirnet" and scaling.is_shared_prior:
-        r = scaling.magnet_range
+    r = scaling.magnet_range
+    if kind == "pirnet" and r is not None and scaling.is_shared_prior:
         info["shared_prior"] = {"covers": r.describe(), "magnet_range": r.to_dict(),
                                 "descriptor": list(DESCRIPTOR_NAMES)}
     else:
@@ -336,7 +335,7 @@ class PIRNetModel:
         self.chunk = int(chunk)
         # channels-last weights: oneDNN's convolutions on 5 × 5 maps run ~1.3–1.6× faster in
         # that layout on CPU (measured for 1–7 frames, one thread); values are unchanged
-        self.net = copy.deepcopy(net).to(dtype).to(memory_format=torch.channels_last).eval()
+        self.net = copy.deepcopy(net).to(dtype).to(memory_format=torch.channels_last).eval()  # type: ignore[call-overload]  # Module.to takes memory_format (the stub omits it)
         for p in self.net.parameters():
             p.requires_grad_(False)
         self._pos = torch.as_tensor(array.positions, dtype=torch.float64)

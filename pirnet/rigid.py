@@ -17,11 +17,14 @@ import numpy as np
 
 from .pose import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix
 
+
 class Transform:
     """Rigid transform ``p -> R @ p + t`` (rotation ``R`` 3x3, translation ``t`` in metres).
     Immutable."""
 
     __slots__ = ("R", "t")
+    R: np.ndarray
+    t: np.ndarray
 
     def __init__(self, R: Any = None, t: Any = None):
         R = np.eye(3) if R is None else np.array(R, dtype=float).reshape(3, 3)

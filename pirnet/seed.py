@@ -148,8 +148,8 @@ def frame_seeds(Y, uniform, b, w, G, Rinv, centers, moment, use_bg, use_scale, o
             k = best_k[j]
             for i in range(q):
                 acc = 0.0
-                for l in range(q):
-                    acc += Rinv[k, i, l] * Y[k * q + l]
+                for ii in range(q):
+                    acc += Rinv[k, i, ii] * Y[k * q + ii]
                 coef[j, i] = acc
     else:
         cs = np.zeros((K, q))
@@ -197,14 +197,14 @@ def frame_seeds(Y, uniform, b, w, G, Rinv, centers, moment, use_bg, use_scale, o
             out[j, 3] = 0.0
             out[j, 4] = 0.0
             out[j, 5] = 1.0
-        c = 6
+        col = 6
         if use_bg:
             out[j, 6] = coef[j, 3]
             out[j, 7] = coef[j, 4]
             out[j, 8] = coef[j, 5]
-            c = 9
+            col = 9
         if use_scale:
-            out[j, c] = mag / moment if mag > 0.0 else 1.0
+            out[j, col] = mag / moment if mag > 0.0 else 1.0
         found += 1
     return found
 

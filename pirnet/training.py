@@ -624,6 +624,7 @@ def fit_pirnet(net, scaling: Scaling, train: FieldSet, val: FieldSet | None, cfg
                            rotations=rot, scheme=cfg.pdiv_scheme)
 
     def vloss():
+        assert val is not None  # only called with a validation set
         out, n = 0.0, 0
         for i in range(0, len(val), 4096):
             sl = slice(i, i + 4096)
@@ -646,6 +647,7 @@ def fit_resnet(net, scaling: Scaling, train: PoseSet, val: PoseSet | None, cfg: 
         return loss, {"data": float(loss.detach())}
 
     def vloss():
+        assert val is not None  # only called with a validation set
         return resnet_loss(net(val.x), val.pose, scaling)
 
     return _fit(net, step, vloss if val is not None and len(val) else None, len(train), cfg,

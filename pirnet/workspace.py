@@ -52,22 +52,26 @@ class Workspace:
         lo, hi = p.min(axis=0), p.max(axis=0)
         m = np.maximum(margin_fraction * (hi - lo), min_margin_m)
         c, h = (lo + hi) / 2, np.maximum((hi - lo) / 2 + m, MIN_HALF_SIDE_M)
-        return cls(*((float(c[i] - h[i]), float(c[i] + h[i])) for i in range(3)), source=source)
+        x, y, z = ((float(c[i] - h[i]), float(c[i] + h[i])) for i in range(3))
+        return cls(x, y, z, source=source)
 
     @classmethod
     def from_scaling(cls, scaling) -> Workspace:
         """The box a scaling was made for (centre ± half range): a checkpoint's workspace when
         it records none."""
         c, h = np.asarray(scaling.pos_center_m, float), np.asarray(scaling.pos_half_range_m, float)
-        return cls(*((float(c[i] - h[i]), float(c[i] + h[i])) for i in range(3)), source="the model's input scaling")
+        x, y, z = ((float(c[i] - h[i]), float(c[i] + h[i])) for i in range(3))
+        return cls(x, y, z, source="the model's input scaling")
 
     @property
     def center_m(self) -> tuple[float, float, float]:
-        return tuple((lo + hi) / 2 for lo, hi in (self.x_m, self.y_m, self.z_m))
+        (x0, x1), (y0, y1), (z0, z1) = self.x_m, self.y_m, self.z_m
+        return (x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2
 
     @property
     def half_range_m(self) -> tuple[float, float, float]:
-        return tuple((hi - lo) / 2 for lo, hi in (self.x_m, self.y_m, self.z_m))
+        (x0, x1), (y0, y1), (z0, z1) = self.x_m, self.y_m, self.z_m
+        return (x1 - x0) / 2, (y1 - y0) / 2, (z1 - z0) / 2
 
     def contains(self, poses: np.ndarray, tol_m: float = 1e-9) -> np.ndarray:
         """(P,) bool: whether each pose's position lies inside the box."""

@@ -90,7 +90,7 @@ class SeparationInfo:
     mixing: np.ndarray
     mean: np.ndarray
     interference: np.ndarray
-    unmixing: np.ndarray = field(repr=False, default=None)  # (k, 3N): s = U (x − μ)
+    unmixing: np.ndarray | None = field(repr=False, default=None)  # (k, 3N): s = U (x − μ)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -120,7 +120,8 @@ class InterferenceSeparator:
         """Forget the window and the learnt unmixing."""
         self._buf: deque = deque(maxlen=self.config.window)
         self._since = 0
-        self._apply = None  # (U_I (r, 3N), A_I (3N, r), μ (3N,), o (r,))
+        # (U_I (r, 3N), A_I (3N, r), μ (3N,), o (r,))
+        self._apply: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.learnings = 0
         self.applied = 0  # streaming frames the removal was applied to
         self.rejected = 0  # streaming frames it was not, as it did not help the model (check_frames)

@@ -231,8 +231,8 @@ class PoseFilter:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget the state, the adaptation and the counters."""
-        self.t = None  # time of the state, s
-        self.t_measured = None  # time of the last measurement the state took in, s
+        self.t: float | None = None  # time of the state, s
+        self.t_measured: float | None = None  # time of the last measurement the state took in, s
         self.p = np.zeros(3)
         self.v = np.zeros(3)
         self.R = np.eye(3)  # columns e1, e2, u
@@ -306,6 +306,7 @@ class PoseFilter:
     def _advance(self, t_s: float) -> bool:
         """Move the state to ``t_s``; False when it is over ``max_gap_s`` since the last
         measurement (too long to predict over)."""
+        assert self.t is not None and self.t_measured is not None  # the callers check `initialized`
         t_s = float(t_s)
         if not math.isfinite(t_s):
             raise ValueError(f"time must be finite, got {t_s!r}")
@@ -325,6 +326,7 @@ class PoseFilter:
         past ``max_gap_s`` since the last measurement, there is nothing to predict: ValueError."""
         if not self.initialized:
             raise ValueError("the filter has no state yet: update it with a measurement first")
+        assert self.t_measured is not None  # set with self.t (initialized)
         if not self._advance(t_s):
             raise ValueError(f"{float(t_s) - self.t_measured:.3g} s since the last measurement: over "
                              f"max_gap_s ({self.config.max_gap_s:g} s), nothing to predict")
