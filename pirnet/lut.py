@@ -507,9 +507,3 @@ class LookupTable:
         single = np.ndim(poses_lm) == 1
         out, _, flags = self._run(poses_lm, MODE_CORRECT, False, max(1, int(iterations)) if inverse else 0)
         return (out[0], flags[0]) if single else (out, flags)
-
-
-def flag_names(flags: int) -> list[str]:
-    """Words for a flag value."""
-    return [n for b, n in ((FLAG_OUTSIDE, "outside the box"), (FLAG_ANGLE, "outside the angular range"),
-                           (FLAG_ENTRY, "a failed entry")) if flags & b]

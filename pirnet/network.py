@@ -291,7 +291,3 @@ def build(cfg: NetConfig, kind: str = "pirnet") -> nn.Module:
     if kind == "resnet":
         return ResNetBaseline(cfg)
     raise ValueError(f"unknown network kind {kind!r} (pirnet, resnet)")
-
-
-def n_parameters(net: nn.Module) -> int:
-    return sum(p.numel() for p in net.parameters())

@@ -1,8 +1,8 @@
 """PIRNet as a forward model (``B_corr = B_sim + ΔB``, paper eq. 7) and its checkpoints.
 
 :class:`PIRNetModel` implements :class:`pirnet.forward.ForwardModel`, so PIRNet-in-the-Loop
-is ``lm.solve(PIRNetModel(...), B)`` (the generic LM driver evaluates it batched once per
-iteration). The correction is added to a base model: the point dipole B_sim (the paper's),
+is ``lm.solve(PIRNetModel(...), B)`` (the compiled passes over its linearised remainder,
+:func:`pirnet.lm._compiled`; docs/solver.md). The correction is added to a base model: the point dipole B_sim (the paper's),
 or the physics a diagnosis fitted. The Jacobian of ΔB with respect to the ambient pose
 (x, y, z, ux, uy, uz) comes from torch forward-mode autodiff
 (``torch.func.vmap(torch.func.jacfwd(...))``): six tangents per pose, through the dipole
