@@ -3,7 +3,7 @@
 A command that meets one prints its one-line message and exits with its ``exit_code`` (2: the
 input, an option or a file is wrong); anything else is a defect and keeps its traceback. Each
 step's own errors (a malformed dataset, mapping, checkpoint, physics file, table, ...) derive
-from it, so the command line catches this one class (``calib.cli._user_errors``).
+from it, so the command line catches this one class (``calib.cli.common._user_errors``).
 """
 
 from __future__ import annotations

@@ -299,7 +299,7 @@ def test_robot_array_on_a_real_bench_reads_rtde_only_and_the_operator_can_skip(t
         ctrl.pose = np.r_[a2b.apply(fid[name]), Transform(a2b.R @ down).rotvec]
         return next(answers)
 
-    monkeypatch.setattr("calib.cli._ask", operator)
+    monkeypatch.setattr("calib.cli.register._ask", operator)
     out = tmp_path / "lab-registered.toml"
     r = invoke("register", "robot-array", "--bench", bench, "--out", out)
     assert r.exit_code == 0, r.output
@@ -362,7 +362,7 @@ def test_tracker_pointer_on_a_real_bench_asks_again_when_the_pointer_moved(tmp_p
         pointer.shake_m = 3e-3 if name == "B" and first_try else 0.0  # B: the hand shook at first
         return ""
 
-    monkeypatch.setattr("calib.cli._ask", operator)
+    monkeypatch.setattr("calib.cli.register._ask", operator)
     out = tmp_path / "lab-registered.toml"
     r = invoke("register", "tracker-array", "--bench", bench, "--out", out, "--samples", "50")
     assert r.exit_code == 0, r.output

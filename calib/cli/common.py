@@ -1,0 +1,159 @@
+"""What every command shares: the consoles, the error handling, the option types, the progress
+displays and the output checks."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from calib.errors import CalibError, UserError
+
+console = Console(stderr=True)  # progress, notes, what was written, errors
+out = Console()  # the results: tables, verdicts
+
+
+def _user_errors(fn):
+    """Turn the errors a user can fix (:class:`calib.errors.CalibError`, and the checkpoint and
+    grid errors of ``pirnet``, which cannot derive from it) into one line on stderr and their
+    exit code (2)."""
+
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        from pirnet.network import GridError
+        from pirnet.pirnet_model import CheckpointError
+
+        _made_folders.clear()
+        try:
+            return fn(*a, **kw)
+        except (CalibError, CheckpointError, GridError) as e:
+            _remove_empty_made_folders()
+            console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(getattr(e, "exit_code", 2)) from None
+
+    return wrapper
+
+
+#: the re-survey tolerance of a model, table or physics used on another survey of its array
+MaxSurveyMoveMm = Annotated[float | None, typer.Option(
+    min=0.0, max=1000.0, help="How far (mm) a sensor of a re-surveyed array may have moved from the survey a "
+    "model, table or physics was fitted on (default: a quarter of the smallest sensor spacing; docs/pirnet.md, "
+    "'One array, several surveys').")]
+
+
+def _mm(value: float | None) -> float | None:
+    """An option in mm, in metres (None stays None)."""
+    return None if value is None else value * 1e-3
+
+
+def _positive_fraction(value: float | None, option: str = "--fraction") -> None:
+    """Fractions are in (0, 1]: the range declared on the option closes at 0, this opens it."""
+    if value is not None and not value > 0.0:
+        raise UserError(f"{option} must be greater than 0 (a share of the configurations, 0 < F ≤ 1), got {value:g}")
+
+
+def _check_envelope(cfg, plan, plan_path) -> None:
+    """The whole plan (and the park pose) against the bench's safety envelope, as
+    ``calib collect`` checks it, summarised in one line when it is refused."""
+    from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+
+    try:
+        plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s, accel=cfg.accel_m_s2)
+    except EnvelopeError as e:
+        raise UserError(f"{plan_path}: {e}") from None
+
+
+#: (folder, the topmost folder made with it) for this command's outputs: a command refused
+#: after making them (an input found malformed once read) takes back those it left empty, so
+#: nothing is left half-way; a folder that existed before is never touched
+_made_folders: list[tuple[Path, Path]] = []
+
+
+def _remove_empty_made_folders() -> None:
+    for folder, top in reversed(_made_folders):
+        for d in (folder, *folder.parents):
+            try:
+                d.rmdir()  # only an empty one
+            except OSError:
+                break
+            if d == top:
+                break
+    _made_folders.clear()
+
+
+def _say_made_folder(folder: Path) -> None:
+    console.print(f"note: made the folder {folder}", highlight=False, soft_wrap=True)
+
+
+@contextlib.contextmanager
+def _stages(first: str):
+    """Progress of work without a count: a spinner on a terminal; where stderr is not one (a
+    log file) a spinner draws nothing, so each stage the work reports is said once, as a
+    plain line. Yields ``say(stage)``."""
+    if console.is_terminal:
+        with console.status(first) as status:
+            yield status.update
+        return
+    last: list[str] = []
+
+    def say(stage: str) -> None:
+        if last[-1:] != [stage]:
+            last[:] = [stage]
+            console.print(stage, highlight=False, soft_wrap=True)
+
+    yield say
+
+
+def _prepare_outputs(*outputs, overwrite: bool = False) -> None:
+    """Check every ``(path, option)`` output before the work starts (an existing file needs
+    --overwrite), then make the missing folders and say so; ``-`` is standard output."""
+    from calib.data.files import is_stdout, prepare_outputs
+
+    tops = {}
+    for path, _ in outputs:  # the topmost folder each output's mkdir will make
+        if path is not None and not is_stdout(path):
+            parent = Path(path).parent
+            missing = [d for d in (parent, *parent.parents) if str(d) not in ("", ".") and not d.exists()]
+            if missing:
+                tops[parent] = missing[-1]
+    for folder in prepare_outputs(outputs, overwrite=overwrite):
+        _made_folders.append((Path(folder), tops.get(Path(folder), Path(folder))))
+        _say_made_folder(folder)
+
+
+def _emit(path: Path | None, obj=None, *, text: str | None = None, overwrite: bool = False) -> None:
+    """Write a text output: JSON of ``obj`` (or ``text``) to ``path``, atomically; ``-`` is
+    standard output. Checked before the work by :func:`_prepare_outputs`."""
+    from calib.data.files import is_stdout, json_text, write_text
+
+    if path is None:
+        return
+    body = json_text(obj) if text is None else text
+    if is_stdout(path):
+        sys.stdout.write(body)
+        sys.stdout.flush()
+        return
+    write_text(path, body, overwrite=overwrite)
+    console.print(f"wrote {path}", highlight=False, soft_wrap=True)
+
+
+def _the_dataset(positional: Path | None, old_option: Path | None, command: str) -> Path:
+    """The dataset a command reads is its first argument everywhere; ``--data`` (its old
+    spelling in finetune, train-resnet and benchmark paradigms) is still understood."""
+    if positional is not None and old_option is not None:
+        raise UserError(f"give the dataset once: calib {command} DATASET … (--data is its old spelling)")
+    if positional is None and old_option is None:
+        raise UserError(f"give the DATASET: calib {command} DATASET …")
+    return positional if positional is not None else old_option
+
+
+def progress_bar() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), console=console, transient=False)
