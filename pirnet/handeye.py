@@ -22,7 +22,8 @@ A fit is scored against a known transform with :func:`pirnet.rigid.transform_err
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np

@@ -38,8 +38,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from .forward import CompiledCore, ForwardModel, Remainder, _remainder_arrays
-from .lm_kernels import (F_RIN, F_ROUT, basis_batch, build_batch, invert_batch, propose_batch, solve_core_par,
-                         solve_core_seq, start_accepted, update_batch)
+from .lm_kernels import (
+    F_RIN,
+    F_ROUT,
+    basis_batch,
+    build_batch,
+    invert_batch,
+    propose_batch,
+    solve_core_par,
+    solve_core_seq,
+    start_accepted,
+    update_batch,
+)
 from .seed import SeedGrid
 
 NOMINAL_SIGMA_T = 1e-7  # residual scale when the noise is not given (0.1 µT)

@@ -35,18 +35,17 @@ from typing import Any
 
 import numpy as np
 import torch
-
 import torch.nn.functional as tF
 
-from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .augmented import survey_effects
+from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
 from .network import NetConfig, PIRNet, ResBlock, build, require_grid
 from .pose import tangent_basis
 from .survey import SurveyMismatch, compare_surveys, survey_change
-from .workspace import Workspace
 from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
+from .workspace import Workspace
 
 FORMAT = "pirnet-checkpoint/1"
 MOMENT_RTOL = 1e-6

@@ -17,6 +17,7 @@ import numpy as np
 
 from .pose import matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix
 
+
 class Transform:
     """Rigid transform ``p -> R @ p + t`` (rotation ``R`` 3x3, translation ``t`` in metres).
     Immutable."""

@@ -148,8 +148,8 @@ def frame_seeds(Y, uniform, b, w, G, Rinv, centers, moment, use_bg, use_scale, o
             k = best_k[j]
             for i in range(q):
                 acc = 0.0
-                for l in range(q):
-                    acc += Rinv[k, i, l] * Y[k * q + l]
+                for ii in range(q):
+                    acc += Rinv[k, i, ii] * Y[k * q + ii]
                 coef[j, i] = acc
     else:
         cs = np.zeros((K, q))
