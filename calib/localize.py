@@ -39,9 +39,9 @@ import h5py
 import numpy as np
 
 from calib.data.dataset import Dataset
-from calib.data.files import atomic_path, sha256_file
+from calib.data.files import atomic_path, is_stdout, sha256_file
 from calib.data.frames import Frames, prepare_frames, register_ground_truth, tracker_free_truth
-from calib.errors import CalibError
+from calib.errors import CalibError, UserError
 from calib.messages import one_line
 from pirnet import lm
 from pirnet.forward import DipoleModel, ForwardModel
@@ -339,6 +339,21 @@ class Localization:
             if r.scale is not None:
                 out["moment_scale_median"] = float(np.median(r.scale))
         return out
+
+
+def check_request(method: str, *, physics, poses, lut_inverse: bool, fits_background_or_scale: bool) -> str:
+    """``calib localize``'s options against each other, before the dataset is read; the method
+    to build: a ``physics`` file without a method is the augmented model, as before the methods
+    existed. ``poses``: where the poses go (HDF5, so never standard output)."""
+    if physics is not None and method == "lm":
+        method = "physics"
+    if is_stdout(poses):
+        raise UserError("--out -: the poses file is HDF5, not text; give a file name (--json - prints the summary)")
+    if lut_inverse and method != "lut":
+        raise UserError("--lut-inverse needs --method lut")
+    if method == "resnet" and fits_background_or_scale:
+        raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
+    return method
 
 
 def localize(

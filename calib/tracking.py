@@ -43,12 +43,23 @@ import h5py
 import numpy as np
 
 from calib.data.files import atomic_path, sha256_file
-from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Method, quality
+from calib.errors import UserError
+from calib.localize import (
+    MAX_DISTANCE_M,
+    MAX_UNEXPLAINED,
+    MIN_SNR,
+    QUALITY,
+    QUALITY_MEANING,
+    UNTRUSTED_RUN,
+    Method,
+    quality,
+)
 from pirnet import lm
 from pirnet.metrics import orientation_error_deg, position_error, summarize
 from pirnet.tracking.bss import InterferenceSeparator, SeparatorConfig
 from pirnet.tracking.filter import FilterConfig, PoseFilter
 
+TRACK_METHODS = ("lm", "physics", "loop", "lut")  # the methods that track a stream
 TRACK_SCHEMA = "pirnet-track/1"
 SUMMARY_SCHEMA = "pirnet-track-summary/1"
 
@@ -125,6 +136,12 @@ class TrackResult:
     def reason_counts(self) -> dict:
         return {name: int(((self.reasons & bit) != 0).sum()) for name, bit in TRACK_FLAGS.items()
                 if ((self.reasons & bit) != 0).any()}
+
+    @property
+    def untrusted(self) -> bool:
+        """More than :data:`calib.localize.UNTRUSTED_RUN` of the frames cannot be trusted: the
+        track is not a result (``calib track`` exits 1)."""
+        return bool(self.flags.sum() > UNTRUSTED_RUN * len(self.t))
 
     def summary(self, gt=None) -> dict:
         """The run in numbers (JSON-ready; ms and degrees only in the names that say so).
@@ -258,6 +275,26 @@ def _per_frame_noise(noise_T, F: int, N: int):
     if s.shape == (F, N, 3):
         return lambda k: s[k]
     raise ValueError(f"noise_T must be a scalar, (N, 3) or (F, N, 3) = {(F, N, 3)}, got {s.shape}")
+
+
+def check_request(*, method: str, replay, bench, plan, record, realtime: bool, rate_hz, outputs) -> bool:
+    """``calib track``'s options against each other, before anything is read: a replay of
+    ``replay`` or a live recording (``bench``, ``plan``, ``record``: all three), somewhere for
+    the track to go (``outputs``: --out, --json, --plot). Whether the stream is recorded live."""
+    if method not in TRACK_METHODS:
+        raise UserError(f"--method must be one of {', '.join(TRACK_METHODS)}, got {method!r}")
+    live = bench is not None or plan is not None or record is not None
+    if live and replay is not None:
+        raise UserError("give --replay FILE, or --bench, --plan and --record for a live recording, not both")
+    if not live and replay is None:
+        raise UserError("give --replay FILE (a recording with a /stream), or --bench, --plan and --record")
+    if live and (bench is None or plan is None or record is None):
+        raise UserError("a live recording needs --bench, --plan (a trajectory) and --record (where it goes)")
+    if rate_hz is not None and not realtime:
+        raise UserError("--rate-hz is the rate of a --realtime replay: add --realtime")
+    if all(o is None for o in outputs):
+        raise UserError("give --out, --json or --plot: where the track goes")
+    return live
 
 
 def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, filter: FilterConfig | None = None,

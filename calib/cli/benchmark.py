@@ -151,12 +151,12 @@ def benchmark_tracking_cmd(
     dropped at 100 and 200 Hz, the filter's jitter ratio on a static hold, the error under a
     moving soft-magnetic instrument (LM, LM + filter, best paradigm + separation + filter),
     track length and Fréchet distance of a withdrawal."""
-    from calib.studies.tracking import benchmark_tracking, tracking_figures
+    from calib.studies.tracking import FIGURE_STREAMS, benchmark_tracking, figure_path, tracking_figures
 
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)
     if figures is not None:
-        for name in ("tracking-interference.png", "tracking-withdrawal.png"):
-            _prepare_outputs((figures / name, "--figures"), overwrite=overwrite)
+        for stream in FIGURE_STREAMS:
+            _prepare_outputs((figure_path(figures, stream), "--figures"), overwrite=overwrite)
     with _stages("benchmarking the tracking…") as say:
         res, tracks = benchmark_tracking(model=model, lut=lut, physics=physics, seed=seed, progress=say)
     t = Table(title="dynamic tracking (simulated streams of the default bench)")

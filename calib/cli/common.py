@@ -154,6 +154,11 @@ def _the_dataset(positional: Path | None, old_option: Path | None, command: str)
     return positional if positional is not None else old_option
 
 
+def _reasons(counts: dict) -> str:
+    """Why frames cannot be trusted, as ``reason: count, …`` (a run's flagged frames)."""
+    return ", ".join(f"{k}: {n}" for k, n in counts.items())
+
+
 def progress_bar() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), console=console, transient=False)

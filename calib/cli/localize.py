@@ -12,12 +12,12 @@ from calib.cli.common import (
     _emit,
     _mm,
     _prepare_outputs,
+    _reasons,
     _stages,
     _user_errors,
     console,
     out,
 )
-from calib.errors import UserError
 from calib.result_tables import print_summary
 
 
@@ -42,20 +42,12 @@ def localize(
     """Localize every configuration and print its errors against the ground truth."""
     from calib.data.dataset import read_dataset
     from calib.data.files import is_stdout
-    from calib.localize import build_method, write_poses
+    from calib.localize import build_method, check_request, write_poses
     from calib.localize import localize as run
     from pirnet import lm
 
-    # a --physics without --method is the augmented model, as before the methods existed
-    if physics is not None and method == "lm":
-        method = "physics"
-    to_stdout = is_stdout(json_path)
-    if is_stdout(out_path):
-        raise UserError("--out -: the poses file is HDF5, not text; give a file name (--json - prints the summary)")
-    if lut_inverse and method != "lut":
-        raise UserError("--lut-inverse needs --method lut")
-    if method == "resnet" and (estimate_background or estimate_scale):
-        raise UserError("--estimate-background and --estimate-scale need an LM method, not --method resnet")
+    method = check_request(method, physics=physics, poses=out_path, lut_inverse=lut_inverse,
+                           fits_background_or_scale=estimate_background or estimate_scale)
     ds = read_dataset(str(dataset))
     meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse,
                         max_survey_move_m=_mm(max_survey_move_mm))
@@ -68,7 +60,7 @@ def localize(
     with _stages(f"localizing {ds.n_configs} configurations ({meth.label})…"):
         loc = run(ds, meth, per_sample=per_sample, options=opts)
     summary = loc.summary()
-    print_summary(console if to_stdout else out, summary)
+    print_summary(console if is_stdout(json_path) else out, summary)
     if out_path:
         write_poses(str(out_path), loc, overwrite=overwrite)
         console.print(f"wrote {out_path}")
@@ -76,6 +68,5 @@ def localize(
     if loc.untrusted:
         fl = summary["flagged"]
         console.print(f"[bold red]error:[/] {fl['count']} of {summary['n']} frames cannot be trusted "
-                      f"({', '.join(f'{k}: {n}' for k, n in fl['reasons'].items())}): this run is not a "
-                      "localization result", highlight=False)
+                      f"({_reasons(fl['reasons'])}): this run is not a localization result", highlight=False)
         raise typer.Exit(1)

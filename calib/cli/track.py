@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import os
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -17,6 +16,7 @@ from calib.cli.common import (
     _emit,
     _mm,
     _prepare_outputs,
+    _reasons,
     _user_errors,
     console,
     out,
@@ -58,25 +58,15 @@ def track(
     import torch
 
     from calib.data.dataset import read_dataset
-    from calib.data.files import sha256_file
     from calib.data.frames import prepare_stream
     from calib.localize import build_method
-    from calib.tracking import RejectConfig, track_stream, write_track
+    from calib.studies.tracking import track_figure, track_summary
+    from calib.tracking import RejectConfig, check_request, track_stream, write_track
+    from pirnet.tracking.bss import SeparatorConfig
+    from pirnet.tracking.filter import FilterConfig
 
-    if method not in ("lm", "physics", "loop", "lut"):
-        raise UserError(f"--method must be one of lm, physics, loop, lut, got {method!r}")
-    live = bench is not None or plan is not None or record is not None
-    if live and replay is not None:
-        raise UserError("give --replay FILE, or --bench, --plan and --record for a live recording, not both")
-    if not live and replay is None:
-        raise UserError("give --replay FILE (a recording with a /stream), or --bench, --plan and --record")
-    if live and (bench is None or plan is None or record is None):
-        raise UserError("a live recording needs --bench, --plan (a trajectory) and --record (where it goes)")
-    if rate_hz is not None and not realtime:
-        raise UserError("--rate-hz is the rate of a --realtime replay: add --realtime")
-    if out_path is None and json_path is None and plot is None:
-        raise UserError("give --out, --json or --plot: where the track goes")
-    if live:
+    if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
+                     rate_hz=rate_hz, outputs=(out_path, json_path, plot)):
         replay = _record_live(bench, plan, record, overwrite=overwrite)
         realtime = True  # the recorded frames, at the times they came
     ds = read_dataset(str(replay))
@@ -86,44 +76,25 @@ def track(
     for note in sf.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
     torch.set_num_threads(threads)
-    from pirnet.tracking.bss import SeparatorConfig
-    from pirnet.tracking.filter import FilterConfig
-
     with _track_display(len(sf.t), meth.label) as show:
         res = track_stream(sf.B, sf.t, meth, noise_T=sf.noise_T, valid=sf.valid,
                            filter=FilterConfig() if filter_ is TrackFilter.kalman else None,
                            separator=SeparatorConfig() if bss else None, realtime=realtime, rate_hz=rate_hz,
                            progress=show, reject=RejectConfig() if reject_interfered else None)
-    from calib.studies.tracking import ground_truth
-
-    gt, lag = ground_truth(sf, res.pose)
-    summary = res.summary(gt=gt)
-    summary["dataset"], summary["dataset_sha256"] = os.fspath(replay), sha256_file(replay)
-    summary["clock_lag"] = lag
-    if gt is not None:
-        from calib.studies.tracking import TRACK_LENGTH_RATE_HZ, track_metrics
-
-        summary["track"] = {"rate_hz": TRACK_LENGTH_RATE_HZ,
-                            "ground_truth_length_mm": track_metrics(sf.t, gt, gt)["track_length_mm"]}
-        for kind, pose in (("raw", res.pose), ("filtered", res.pose_filtered)):
-            if pose is not None:
-                summary["track"][kind] = track_metrics(sf.t, pose, gt)
+    summary, gt = track_summary(sf, res, replay)
     _print_track(summary)
     if out_path is not None:
         write_track(out_path, res, pose_gt=gt, dataset=replay, overwrite=overwrite)
         console.print(f"wrote {out_path}", highlight=False, soft_wrap=True)
     if plot is not None:
-        from calib.studies.tracking import track_figure
-
         track_figure(plot, sf.t, gt, {meth.label: res.pose, **({f"{meth.label}, filtered": res.pose_filtered}
                                                               if res.pose_filtered is not None else {})},
                      title=Path(replay).name, overwrite=overwrite)
         console.print(f"wrote {plot}", highlight=False, soft_wrap=True)
     _emit(json_path, summary, overwrite=overwrite)
-    if summary["flagged"]["count"] > 0.5 * summary["n_frames"]:
+    if res.untrusted:
         console.print(f"[bold red]error:[/] {summary['flagged']['count']} of {summary['n_frames']} frames cannot be "
-                      f"trusted ({', '.join(f'{k}: {n}' for k, n in summary['flagged']['reasons'].items())})",
-                      highlight=False, soft_wrap=True)
+                      f"trusted ({_reasons(summary['flagged']['reasons'])})", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
 
 

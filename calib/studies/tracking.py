@@ -82,6 +82,25 @@ def track_metrics(t, pose, gt) -> dict:
     return {"track_length_mm": track_length(p) * 1e3, "frechet_mm": frechet_distance(p[:, :3], g[:, :3]) * 1e3}
 
 
+def track_summary(sf: StreamFrames, result, dataset) -> tuple[dict, np.ndarray | None]:
+    """The summary of ``result`` (:class:`calib.tracking.TrackResult`), the track of the stream
+    ``sf`` of ``dataset``, as ``calib track`` writes it: with the dataset and its hash, the
+    clock lag, and against the tracker's poses (:func:`ground_truth`) the errors, the track
+    length and the Fréchet distance of the raw and the filtered track. Also those poses (None:
+    the recording has none)."""
+    gt, lag = ground_truth(sf, result.pose)
+    summary = result.summary(gt=gt)
+    summary["dataset"], summary["dataset_sha256"] = os.fspath(dataset), sha256_file(dataset)
+    summary["clock_lag"] = lag
+    if gt is not None:
+        summary["track"] = {"rate_hz": TRACK_LENGTH_RATE_HZ,
+                            "ground_truth_length_mm": track_metrics(sf.t, gt, gt)["track_length_mm"]}
+        for kind, pose in (("raw", result.pose), ("filtered", result.pose_filtered)):
+            if pose is not None:
+                summary["track"][kind] = track_metrics(sf.t, pose, gt)
+    return summary, gt
+
+
 def _inside(t: np.ndarray, interval) -> np.ndarray:
     return (t >= interval[0]) & (t <= interval[1]) if interval else np.zeros(t.shape, bool)
 
@@ -294,11 +313,19 @@ def track_figure(path, t, gt, poses: dict, *, title: str = "", interval=None, ov
     return path
 
 
+FIGURE_STREAMS = ("interference", "withdrawal")  # the streams benchmark_tracking returns to draw
+
+
+def figure_path(folder: Path, stream: str) -> Path:
+    """Where :func:`tracking_figures` draws ``stream``: ``<folder>/tracking-<stream>.png``."""
+    return Path(folder) / f"tracking-{stream}.png"
+
+
 def tracking_figures(tracks: dict, folder: Path, *, overwrite: bool = True) -> list[Path]:
     """:func:`track_figure` of each stream the benchmark tracked: ``tracking-<name>.png``."""
-    return [track_figure(Path(folder) / f"tracking-{name}.png", tr["t"], tr["gt"], tr["poses"], title=name,
+    return [track_figure(figure_path(folder, name), tr["t"], tr["gt"], tr["poses"], title=name,
                          interval=tr.get("interval"), overwrite=overwrite) for name, tr in tracks.items()]
 
 
-__all__ = ["SCHEMA", "TRACK_LENGTH_RATE_HZ", "benchmark_tracking", "ground_truth", "track_figure", "track_metrics",
-           "tracking_figures"]
+__all__ = ["FIGURE_STREAMS", "SCHEMA", "TRACK_LENGTH_RATE_HZ", "benchmark_tracking", "figure_path", "ground_truth",
+           "track_figure", "track_metrics", "track_summary", "tracking_figures"]
