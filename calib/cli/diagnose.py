@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from calib.cli.common import (
+    _mm,
     _say_made_folder,
     _stages,
     _user_errors,
@@ -15,7 +16,6 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
-from calib.errors import UserError
 from calib.result_tables import print_diagnosis, print_runs
 
 
@@ -34,65 +34,61 @@ def diagnose(
 ):
     """Where the sim-to-real gap lies, which unmodelled effect causes it, and how far it
     shrinks once that effect is modelled."""
-    from calib.diagnosis.run import DiagnoseError, diagnose_dataset
-    from calib.diagnosis.run import self_test as run_self_test
+    from calib.diagnosis.run import check_request, default_out_dir, diagnose_dataset
 
-    made_folder = _say_made_folder
-    stages = _stages
-    if out_dir is None:  # the workflow's folder for this run's reports
-        out_dir = Path("reports") / ("self-test" if self_test or not datasets else Path(datasets[0]).stem) / "diagnosis"
+    check_request(datasets, self_test=self_test, folds=folds, subset=subset)
+    if out_dir is None:
+        out_dir = default_out_dir(datasets, self_test=self_test)
     if self_test:
-        from calib.diagnosis.selftest import print_table
-
-        if datasets:
-            raise UserError("--self-test diagnoses simulated data of its own; give no DATASET with it")
-        if folds is not None:
-            raise UserError("--folds is not an option of --self-test (each case uses the diagnosis' 3 folds)")
-        if console.is_terminal:
-            with progress_bar() as bar:
-                task = bar.add_task("self-test", total=None)
-                rows, _ = run_self_test(out_dir, quick=quick, overwrite=overwrite, made_folder=made_folder,
-                                        progress=lambda i, n, name: bar.update(
-                                            task, total=n, completed=i, description=f"self-test: {name}"))
-        else:
-            rows, _ = run_self_test(out_dir, quick=quick, overwrite=overwrite, made_folder=made_folder,
-                                    progress=lambda i, n, name: console.print(
-                                        f"self-test: {name}" if i == n else f"self-test: case {i + 1}/{n}: {name}",
-                                        highlight=False, soft_wrap=True))
-        print_table(rows, out)
-        if not all(r["passed"] for r in rows):
-            raise typer.Exit(1)
+        _self_test(out_dir, quick=quick, overwrite=overwrite)
         return
-    if not datasets:
-        raise UserError("give a DATASET to diagnose (or --self-test)")
-    sigma_m = None if tracker_sigma_mm is None else tracker_sigma_mm * 1e-3
     if len(datasets) > 1:
-        from calib.diagnosis.run import diagnose_runs, tracker_error
-
-        if subset is not None:
-            raise UserError("--subset names the configurations of one run; give one DATASET with it")
-        if folds is not None:
-            raise UserError(f"--folds {folds}: with {len(datasets)} DATASETs the folds are the runs (each run "
-                            "withheld once); drop --folds, or give one DATASET")
-        with stages(f"diagnosing {len(datasets)} runs jointly…") as say:
-            res, paths = diagnose_runs(datasets, out_dir, seed=seed, **tracker_error(sigma_m, bench),
-                                       overwrite=overwrite, made_folder=made_folder,
-                                       progress=lambda s: say(f"diagnosing: {s}"))
-        print_diagnosis(out, res.report, f"joint diagnosis of {len(datasets)} runs (leave one run out)")
-        print_runs(out, res.report["runs"])
-        for p in paths.values():
-            console.print(f"wrote {p}")
+        _diagnose_runs(datasets, out_dir, seed=seed, sigma_m=_mm(tracker_sigma_mm), bench=bench, overwrite=overwrite)
         return
     dataset = datasets[0]
-    try:
-        with stages(f"diagnosing {dataset}…") as say:
-            res, paths = diagnose_dataset(dataset, out_dir, folds=3 if folds is None else folds, seed=seed,
-                                          subset=subset, tracker_sigma_m=sigma_m, bench=bench,
-                                          overwrite=overwrite, made_folder=made_folder,
-                                          log=lambda s: console.print(s, highlight=False),
-                                          progress=lambda s: say(f"diagnosing: {s}"))
-    except DiagnoseError as e:
-        raise UserError(str(e)) from None
+    with _stages(f"diagnosing {dataset}…") as say:
+        res, paths = diagnose_dataset(dataset, out_dir, folds=3 if folds is None else folds, seed=seed, subset=subset,
+                                      tracker_sigma_m=_mm(tracker_sigma_mm), bench=bench, overwrite=overwrite,
+                                      made_folder=_say_made_folder, log=lambda s: console.print(s, highlight=False),
+                                      progress=lambda s: say(f"diagnosing: {s}"))
     print_diagnosis(out, res.report, f"diagnosis of {dataset}")
+    _print_written(paths)
+
+
+def _self_test(out_dir: Path, *, quick: bool, overwrite: bool) -> None:
+    """``calib diagnose --self-test`` with its progress and its table; exit 1 when a case fails."""
+    from calib.diagnosis.run import self_test
+    from calib.diagnosis.selftest import print_table
+
+    if console.is_terminal:
+        with progress_bar() as bar:
+            task = bar.add_task("self-test", total=None)
+            rows, _ = self_test(out_dir, quick=quick, overwrite=overwrite, made_folder=_say_made_folder,
+                                progress=lambda i, n, name: bar.update(
+                                    task, total=n, completed=i, description=f"self-test: {name}"))
+    else:
+        rows, _ = self_test(out_dir, quick=quick, overwrite=overwrite, made_folder=_say_made_folder,
+                            progress=lambda i, n, name: console.print(
+                                f"self-test: {name}" if i == n else f"self-test: case {i + 1}/{n}: {name}",
+                                highlight=False, soft_wrap=True))
+    print_table(rows, out)
+    if not all(r["passed"] for r in rows):
+        raise typer.Exit(1)
+
+
+def _diagnose_runs(datasets: list[Path], out_dir: Path, *, seed: int, sigma_m, bench, overwrite: bool) -> None:
+    """Several runs of one bench diagnosed jointly, each withheld once."""
+    from calib.diagnosis.run import diagnose_runs, tracker_error
+
+    with _stages(f"diagnosing {len(datasets)} runs jointly…") as say:
+        res, paths = diagnose_runs(datasets, out_dir, seed=seed, **tracker_error(sigma_m, bench),
+                                   overwrite=overwrite, made_folder=_say_made_folder,
+                                   progress=lambda s: say(f"diagnosing: {s}"))
+    print_diagnosis(out, res.report, f"joint diagnosis of {len(datasets)} runs (leave one run out)")
+    print_runs(out, res.report["runs"])
+    _print_written(paths)
+
+
+def _print_written(paths: dict) -> None:
     for p in paths.values():
         console.print(f"wrote {p}")

@@ -18,7 +18,7 @@ from calib.data.subsets import check_subset_matches, read_subset
 from calib.diagnosis.engine import DiagnosisResult, diagnose
 from calib.diagnosis.files import OUTPUT_FILES, write_outputs
 from calib.diagnosis.selftest import run_self_test
-from calib.errors import CalibError
+from calib.errors import CalibError, UserError
 
 #: what ``calib diagnose --self-test`` writes into ``--out``
 SELF_TEST_FILES = ("self-test.json",)
@@ -90,6 +90,31 @@ def check_folds(folds: int, n_configs: int, where: str, option: str = "--folds")
     if folds > most:
         give = f"{MIN_FOLDS}" if most == MIN_FOLDS else f"{MIN_FOLDS}…{most}"
         raise DiagnoseError(f"{option} {folds}: {where} make at most {most} folds ({rule}); give {option} {give}")
+
+
+def check_request(datasets, *, self_test: bool, folds: int | None, subset) -> None:
+    """``calib diagnose``'s options against each other, before anything is read: the
+    self-test's own data or DATASETs; several runs are the folds, of one run each."""
+    if self_test:
+        if datasets:
+            raise UserError("--self-test diagnoses simulated data of its own; give no DATASET with it")
+        if folds is not None:
+            raise UserError("--folds is not an option of --self-test (each case uses the diagnosis' 3 folds)")
+        return
+    if not datasets:
+        raise UserError("give a DATASET to diagnose (or --self-test)")
+    if len(datasets) > 1:
+        if subset is not None:
+            raise UserError("--subset names the configurations of one run; give one DATASET with it")
+        if folds is not None:
+            raise UserError(f"--folds {folds}: with {len(datasets)} DATASETs the folds are the runs (each run "
+                            "withheld once); drop --folds, or give one DATASET")
+
+
+def default_out_dir(datasets, *, self_test: bool) -> Path:
+    """The workflow's folder for a diagnosis' reports: reports/<first dataset's name>/diagnosis
+    (reports/self-test/diagnosis for the self-test)."""
+    return Path("reports") / ("self-test" if self_test or not datasets else Path(datasets[0]).stem) / "diagnosis"
 
 
 def diagnose_dataset(dataset: str | os.PathLike, out_dir: str | os.PathLike, *, folds: int = 3, seed: int = 0,
