@@ -32,9 +32,10 @@ from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError, TrackerLost, average_pose
 from calib.bench.devices.tracker.registration import average_magnet_pose
 from calib.config.bench import BenchConfig, registration_values
-from calib.config.plan import Plan
+from calib.config.plan import DEFAULT_PLAN, Plan, load_plan
 from calib.data.dataset import DatasetError
 from calib.data.writer import DatasetWriter
+from calib.errors import UserError
 from calib.messages import one_line
 from pirnet.pose import matrix_to_quat, quat_to_matrix
 
@@ -292,6 +293,34 @@ def plan_of_run(out: str) -> Plan:
             return plan
     raise ValueError(f"{out} was collected with plan {attrs.get('plan', '?')!r} (sha256 {digest[:12]}…), "
                      "which is neither the file it records nor one of procedures/plans/: give it with --plan")
+
+
+def check_request(out: Path, *, resume: bool, overwrite: bool) -> None:
+    """``calib collect``'s --resume and --overwrite against each other and --out, before the
+    bench is read."""
+    if resume and overwrite:
+        raise UserError("--resume continues --out and --overwrite replaces it: give one of them")
+    if resume and not out.is_file():
+        raise UserError(f"--out {out}: no such file to resume (leave out --resume to start a new run)")
+
+
+def plan_to_collect(out: Path, plan: Path | None, *, resume: bool) -> tuple[Plan, Path, bool]:
+    """The plan ``calib collect`` runs and its file: ``plan`` (default
+    procedures/plans/paper-288.toml), or when resuming without one the run's own
+    (:func:`plan_of_run`); and whether it is the run's own. A file to resume must be a
+    collection run."""
+    if resume:
+        try:
+            found = plan_of_run(str(out))
+        except NotACollectionRun as e:
+            raise UserError(f"--out {e}") from None
+        except (OSError, ValueError) as e:
+            if plan is None:
+                raise UserError(str(e)) from None
+        if plan is None:
+            return found, Path(found.source), True
+    plan = plan or DEFAULT_PLAN
+    return load_plan(plan), plan, False
 
 
 def _check_same_plan(out: str, digest: str) -> None:

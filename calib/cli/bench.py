@@ -9,6 +9,7 @@ from typing import Annotated
 import numpy as np
 import typer
 from rich.markup import escape
+from rich.progress import Progress
 from rich.table import Table
 
 from calib.cli.common import (
@@ -98,34 +99,16 @@ def collect(
 ):
     """Move, settle, record a burst with the tracker pose, check it, and write it — for every
     configuration of the plan. Ctrl-C or a fault stops cleanly and keeps what was collected."""
+    from calib.bench.collect import check_request, plan_to_collect
     from calib.bench.collect import collect as run
     from calib.bench.devices.robot.envelope import EnvelopeError
     from calib.config.bench import load_bench
-    from calib.config.plan import load_plan
 
-    if resume and overwrite:
-        raise UserError("--resume continues --out and --overwrite replaces it: give one of them")
-    if resume and not out_path.is_file():
-        raise UserError(f"--out {out_path}: no such file to resume (leave out --resume to start a new run)")
+    check_request(out_path, resume=resume, overwrite=overwrite)
     cfg = load_bench(bench)
-    p = None
-    if resume:  # the file must be a collection run; without --plan, its own plan is used
-        from calib.bench.collect import NotACollectionRun, plan_of_run
-
-        try:
-            found = plan_of_run(str(out_path))
-        except NotACollectionRun as e:
-            raise UserError(f"--out {e}") from None
-        except (OSError, ValueError) as e:
-            if plan is None:
-                raise UserError(str(e)) from None
-            found = None
-        if plan is None:
-            p, plan = found, Path(found.source)
-            console.print(f"resuming with the run's own plan: {plan}", highlight=False)
-    if p is None:
-        plan = plan or DEFAULT_PLAN
-        p = load_plan(plan)
+    p, plan, own = plan_to_collect(out_path, plan, resume=resume)
+    if own:
+        console.print(f"resuming with the run's own plan: {plan}", highlight=False)
     _check_envelope(cfg, p, plan)  # before anything connects or a bar is drawn
     if out_path.exists() and not (resume or overwrite):
         raise UserError(f"--out {out_path}: file exists; add --resume to continue that run, or --overwrite "
@@ -136,24 +119,39 @@ def collect(
     try:
         with progress_bar() as bar:
             task = bar.add_task("collecting", total=p.n_configs)
-
-            def step(done, total, info):
-                bar.update(task, completed=done,
-                           description=f"collecting (retakes {info['retakes']}, saturated readings "
-                                       f"{info['saturated']})")
-
-            def operator(message: str) -> None:
-                bar.stop()
-                if not sys.stdin.isatty():
-                    raise RuntimeError(f"{message}: needs an operator at the bench (stdin is not a terminal)")
-                typer.prompt(f"{message}, then press Enter", default="", show_default=False,
-                             prompt_suffix=" ")
-                bar.start()
-
-            res = run(cfg, p, str(out_path), resume=resume, overwrite=overwrite, progress=step,
-                      operator=operator)
+            res = run(cfg, p, str(out_path), resume=resume, overwrite=overwrite, progress=_collect_progress(bar, task),
+                      operator=_operator(bar))
     except EnvelopeError as e:
         raise UserError(f"{plan}: {e}") from None
+    _print_collected(res, out_path)
+    if res.stopped:
+        console.print(f"[bold red]stopped:[/] {res.stopped}", highlight=False, soft_wrap=True)
+        console.print(f"nothing collected is lost; to continue: calib collect --bench {bench} "
+                      f"--plan {plan} --out {out_path} --resume", highlight=False, soft_wrap=True)
+        raise typer.Exit(130 if "Ctrl-C" in res.stopped else 3)
+
+
+def _collect_progress(bar: Progress, task):
+    def step(done, total, info):
+        bar.update(task, completed=done,
+                   description=f"collecting (retakes {info['retakes']}, saturated readings {info['saturated']})")
+
+    return step
+
+
+def _operator(bar: Progress):
+    """What the collection asks of the operator at the bench (the bar paused meanwhile)."""
+    def operator(message: str) -> None:
+        bar.stop()
+        if not sys.stdin.isatty():
+            raise RuntimeError(f"{message}: needs an operator at the bench (stdin is not a terminal)")
+        typer.prompt(f"{message}, then press Enter", default="", show_default=False, prompt_suffix=" ")
+        bar.start()
+
+    return operator
+
+
+def _print_collected(res, out_path: Path) -> None:
     ls = res.link_stats
     console.print(f"{res.n_done}/{res.n_total} configurations in {out_path} ({res.n_new} new); "
                   f"retakes {res.retakes}, saturated readings {res.saturated_readings}; serial link: "
@@ -161,11 +159,6 @@ def collect(
                   f"{ls.get('crc_errors', 0)} CRC errors, {ls.get('frames_lost', 0)} frames lost")
     for reason in res.retake_reasons[:10]:
         console.print(f"  retake: {reason}", highlight=False)
-    if res.stopped:
-        console.print(f"[bold red]stopped:[/] {res.stopped}", highlight=False, soft_wrap=True)
-        console.print(f"nothing collected is lost; to continue: calib collect --bench {bench} "
-                      f"--plan {plan} --out {out_path} --resume", highlight=False, soft_wrap=True)
-        raise typer.Exit(130 if "Ctrl-C" in res.stopped else 3)
 
 
 @bench_app.command("check")
@@ -217,7 +210,7 @@ def bench_effects(
     from calib.config.bench import load_bench
     from calib.config.plan import load_plan
     from calib.data.files import is_stdout
-    from calib.sim.effects_study import BASE, effect_contributions, effects_document, markdown_table
+    from calib.sim.effects_study import effect_contributions, effects_document, markdown_table, n_scenarios
 
     if is_stdout(json_path) and is_stdout(markdown):
         raise UserError("--json - and --markdown -: only one of them can go to standard output")
@@ -226,7 +219,7 @@ def bench_effects(
         raise UserError(f"{bench}: effect contributions need a simulated bench (kind = \"sim\")")
     p = load_plan(plan)
     _prepare_outputs((json_path, "--json"), (markdown, "--markdown"), overwrite=overwrite)
-    n = 2 + 2 * len(cfg.sim.effects.enabled - BASE)
+    n = n_scenarios(cfg)
     with progress_bar() as bar:
         task = bar.add_task("scenarios", total=n)
         rows = effect_contributions(cfg, p, progress=lambda name: bar.update(

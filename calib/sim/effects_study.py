@@ -41,6 +41,12 @@ def run_scenario(cfg: BenchConfig, plan: Plan, effects: EffectConfig) -> dict:
             "residual_rms_uT": float(np.sqrt(np.mean(res.rms_T**2)) * 1e6)}
 
 
+def n_scenarios(cfg: BenchConfig) -> int:
+    """How many scenarios :func:`effect_contributions` runs on ``cfg``: every effect, noise + ADC
+    only, and each other effect alone and left out."""
+    return 2 + 2 * len(cfg.sim.effects.enabled - BASE)
+
+
 def effect_contributions(cfg: BenchConfig, plan: Plan,
                          progress: Callable[[str], None] | None = None) -> list[dict]:
     """Rows: scenario name, effects on, and the dipole-LM error summaries."""
