@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -22,7 +21,6 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
-from calib.config.bench import DEFAULT_BENCH
 from calib.errors import UserError
 
 
@@ -43,10 +41,11 @@ def lut_cmd(
     (docs/lut.md). Sharded, resumable (--resume), optionally on Ray."""
     import torch
 
+    from calib.learning.lut import default_table_path
+
     torch.set_num_threads(threads)
     if out_path is None:
-        src = model if model is not None else physics
-        out_path = Path("luts") / f"{Path(src).stem if src is not None else 'table'}.h5"
+        out_path = default_table_path(model if model is not None else physics)
     _build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray, batch=batch)
 
 
@@ -121,24 +120,10 @@ def pretrain(
     z ∈ [60, 140] mm (9 × 9 × 5 positions × 144 axes), with the noise of one reading."""
     import torch
 
-    from calib.learning.pretrain import (
-        CORPORA,
-        PRETRAIN_DEFAULTS,
-        save_pretrained,
-        source_from_bench,
-        source_from_dataset,
-    )
+    from calib.learning.pretrain import PRETRAIN_DEFAULTS, check_request, corpus_source, save_pretrained
     from calib.learning.pretrain import pretrain as run
-    from pirnet.network import VARIANTS
 
-    if bench is not None and like is not None:
-        raise UserError("give either --bench or --like, not both")
-    if corpus not in CORPORA:
-        raise UserError(f"--corpus must be one of {', '.join(CORPORA)}, got {corpus!r}")
-    if variant not in VARIANTS:
-        raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
-    if epochs is not None and epochs < 1:
-        raise UserError("--epochs must be at least 1")
+    check_request(bench=bench, like=like, corpus=corpus, variant=variant, epochs=epochs)
     ws = None
     if workspace is not None:
         from calib.config.workspace import load_workspace
@@ -146,9 +131,7 @@ def pretrain(
         ws = load_workspace(workspace)
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     torch.set_num_threads(max(1, threads))
-    src = source_from_dataset(*like) if like else source_from_bench(bench or DEFAULT_BENCH)
-    if ws is not None:
-        src = replace(src, workspace=ws)
+    src = corpus_source(bench, like, ws)
     n_ep = epochs if epochs is not None else PRETRAIN_DEFAULTS.epochs
     noise = f"σ {src.noise_T * 1e6:.3f} µT per reading" + (
         " (assumed: nothing measured or declared it)" if src.noise_assumed else "")
@@ -197,20 +180,12 @@ def finetune(
     _positive_fraction(fraction)
     import torch
 
-    from calib.learning.finetune import FINETUNE_DEFAULTS, finetune_job, run_finetune
+    from calib.learning.finetune import finetune_config, finetune_job, run_finetune, validation_scores
+    from calib.learning.lut import table_to_build
 
-    if datasets and len(datasets) > 1:
-        if data is not None:
-            raise UserError("give the datasets as DATASET..., without --data")
-        runs = list(datasets)  # finetune_job refuses --subset with several
-    else:
-        runs = [_the_dataset(datasets[0] if datasets else None, data, "finetune")]
-        if (fraction is None) == (subset is None):
-            raise UserError("give exactly one of --fraction or --subset")
-    data = runs[0]
+    runs = _finetune_runs(datasets, data, fraction=fraction, subset=subset)
     torch.set_num_threads(max(1, threads))
-    cfg = replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in (("epochs", epochs), ("max_time_s", max_time),
-                                                                     ("lambda_pdiv", lambda_pdiv)) if v is not None})
+    cfg = finetune_config(seed=seed, epochs=epochs, max_time_s=max_time, lambda_pdiv=lambda_pdiv)
     job = finetune_job(pretrained, runs, fraction=fraction, subset=subset, out=out_path, physics=physics,
                        overwrite=overwrite, max_survey_move_m=_mm(max_survey_move_mm), sensor_linear=sensor_linear)
     if job.made_folder:
@@ -218,13 +193,35 @@ def finetune(
     if lut_out is not None and lut_grid is None:
         raise UserError("--lut-out needs --lut-grid")
     if lut_grid is not None:  # the table's inputs and output are checked before the training
-        from calib.data.files import check_output
-        from calib.learning.lut import is_auto_grid, load_grid, parse_auto_grid
+        lut_out = table_to_build(lut_grid, lut_out, job.out, overwrite=overwrite)
+    _print_finetuning(job, pretrained, runs[0], evaluate)
+    with _training_bar() as bar:
+        task = bar.add_task("fine-tuning", total=cfg.epochs)
+        ft = run_finetune(job, cfg, evaluate=evaluate, progress=_train_progress(bar, task, "fine-tuning"),
+                          status=lambda s: bar.update(task, description=s), keep_if_no_gain=keep_if_no_gain)
+        last = ft.log.epochs[-1] if ft.log.epochs else 0
+        bar.update(task, total=last or cfg.epochs, completed=last)
+    _print_finetuned(job, ft, evaluate)
+    _print_validation(job, validation_scores(ft, runs[0]), physics)
+    if lut_grid is not None:
+        _build_lut(job.out, None, lut_grid, lut_out, overwrite=overwrite)
 
-        parse_auto_grid(lut_grid) if is_auto_grid(lut_grid) else load_grid(lut_grid)
-        lut_out = lut_out or Path("luts") / f"{job.out.stem}.h5"
-        if lut_out.parent.is_dir():
-            check_output(lut_out, overwrite=overwrite, option="--lut-out")
+
+def _finetune_runs(datasets: list[Path] | None, data: Path | None, *, fraction, subset) -> list[Path]:
+    """The runs to fine-tune on: several DATASETs, or one (as DATASET or its old --data) with
+    exactly one of --fraction or --subset (finetune_job refuses --subset with several)."""
+    if datasets and len(datasets) > 1:
+        if data is not None:
+            raise UserError("give the datasets as DATASET..., without --data")
+        return list(datasets)
+    runs = [_the_dataset(datasets[0] if datasets else None, data, "finetune")]
+    if (fraction is None) == (subset is None):
+        raise UserError("give exactly one of --fraction or --subset")
+    return runs
+
+
+def _print_finetuning(job, pretrained: Path, data: Path, evaluate: bool) -> None:
+    """What is about to be fine-tuned, on what, and how it will be judged."""
     for note in [n for r in job.runs for n in r.prep.notes]:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
     prior = job.checkpoint.meta.get("shared_prior")
@@ -236,12 +233,10 @@ def finetune(
     console.print(f"fine-tuning {pretrained} on {n_tr} configurations of {of} ({n_va} for validation)"
                   + (f"; judged by leaving each run out ({len(job.runs)} more fine-tunings first)"
                      if len(job.runs) > 1 and evaluate else ""), highlight=False, soft_wrap=True)
-    with _training_bar() as bar:
-        task = bar.add_task("fine-tuning", total=cfg.epochs)
-        ft = run_finetune(job, cfg, evaluate=evaluate, progress=_train_progress(bar, task, "fine-tuning"),
-                          status=lambda s: bar.update(task, description=s), keep_if_no_gain=keep_if_no_gain)
-        last = ft.log.epochs[-1] if ft.log.epochs else 0
-        bar.update(task, total=last or cfg.epochs, completed=last)
+
+
+def _print_finetuned(job, ft, evaluate: bool) -> None:
+    """What was written, how the training ended, and the gain over the base."""
     console.print(f"wrote {job.out} ({ft.seconds:.0f} s, best epoch {ft.log.best_epoch}, {ft.log.stopped})",
                   highlight=False)
     if ft.log.best_epoch == 0:
@@ -251,9 +246,10 @@ def finetune(
         console.print(f"the correction is scaled by {ft.shrink:.2f}, the factor that fits the validation "
                       "configurations best", highlight=False)
     _print_gain(ft.gain_over_base, evaluate)
-    scores = ft.evaluation.get("runs") or ([{"data": str(data), "validation": ft.evaluation["validation"],
-                                              "base_validation": ft.evaluation["base_validation"]}]
-                                            if ft.evaluation.get("validation") else [])
+
+
+def _print_validation(job, scores: list[dict], physics: Path | None) -> None:
+    """The base and PIRNet-in-the-Loop on each run's validation configurations."""
     for sc in scores:
         ev, d = sc["validation"], sc["base_validation"]
         t = Table(title=f"validation configurations ({ev['n']})" + (f" of {sc['data']}" if len(scores) > 1 else ""))
@@ -264,13 +260,10 @@ def finetune(
             t.add_row(name, f"{f:.2f}", f"{r['pos_err_mm']['mean']:.2f} ± {r['pos_err_mm']['std']:.2f}",
                       f"{r['ori_err_deg']['mean']:.2f} ± {r['ori_err_deg']['std']:.2f}")
         out.print(t)
-    if scores:
-        if job.physics_saw_validation:
-            out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
-                      "its rows are not held-out scores (calib localize --physics on another run gives those)",
-                      highlight=False)
-    if lut_grid is not None:
-        _build_lut(job.out, None, lut_grid, lut_out, overwrite=overwrite)
+    if scores and job.physics_saw_validation:
+        out.print(f"note: {physics} was fitted on configurations that include these validation ones, so "
+                  "its rows are not held-out scores (calib localize --physics on another run gives those)",
+                  highlight=False)
 
 
 def _print_gain(gain: dict | None, evaluated: bool) -> None:

@@ -89,6 +89,14 @@ RESNET_DEFAULTS = TrainConfig(epochs=50, batch_size=256, lr=2e-3, lambda_pdiv=0.
                               max_time_s=None, weight_decay=1e-5)
 
 
+
+def finetune_config(*, seed: int, epochs: int | None = None, max_time_s: float | None = None,
+                    lambda_pdiv: float | None = None) -> TrainConfig:
+    """:data:`FINETUNE_DEFAULTS` with ``seed`` and the settings given (None: the default's)."""
+    given = {"epochs": epochs, "max_time_s": max_time_s, "lambda_pdiv": lambda_pdiv}
+    return replace(FINETUNE_DEFAULTS, seed=seed, **{k: v for k, v in given.items() if v is not None})
+
+
 @dataclass
 class Prepared:
     """A dataset as the training and the evaluation use it (all SI, float64)."""
@@ -678,6 +686,18 @@ def withheld_run_errors(job: FinetuneJob, cfg: TrainConfig | None, *, status=Non
                         "field": g["field"], "improves": g["improves"], "shrink": ft.shrink,
                         "best_epoch": ft.log.best_epoch})
     return {k: np.concatenate(v) for k, v in pooled.items()}, per_run
+
+
+def validation_scores(ft: Finetuned, data) -> list[dict]:
+    """The scores of :func:`run_finetune` on the validation configurations, one
+    ``{"data", "validation", "base_validation"}`` per run (``data``: the first run's dataset);
+    none when they were not scored."""
+    if ft.evaluation.get("runs"):
+        return ft.evaluation["runs"]
+    if ft.evaluation.get("validation"):
+        return [{"data": str(data), "validation": ft.evaluation["validation"],
+                 "base_validation": ft.evaluation["base_validation"]}]
+    return []
 
 
 def run_finetune(job: FinetuneJob, cfg: TrainConfig | None = None, *, evaluate: bool = True,

@@ -507,6 +507,23 @@ class LUTBuild:
         return self.entries_computed / self.seconds if self.seconds > 0 else float("nan")
 
 
+def default_table_path(source) -> Path:
+    """Where a table built from ``source`` (a checkpoint or a physics file) goes by default:
+    luts/<its name>.h5 (luts/table.h5 without one)."""
+    return Path("luts") / f"{Path(source).stem if source is not None else 'table'}.h5"
+
+
+def table_to_build(grid, out, checkpoint, *, overwrite: bool) -> Path:
+    """The table ``calib finetune --lut-grid`` builds from ``checkpoint`` once it is trained,
+    checked before the training: the grid read, ``out`` (default :func:`default_table_path`)
+    free to write where its folder exists. The table's path."""
+    parse_auto_grid(grid) if is_auto_grid(grid) else load_grid(grid)
+    out = out or default_table_path(checkpoint)
+    if out.parent.is_dir():
+        check_output(out, overwrite=overwrite, option="--lut-out")
+    return out
+
+
 def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COARSE_GRID,
               out: str | os.PathLike = "luts/table.h5", *, resume: bool = False, overwrite: bool = False,
               ray: str | None = None, progress: Progress | None = None, batch: int | None = None,

@@ -61,10 +61,11 @@ import torch
 
 from calib.config.plan import fibonacci_directions
 from calib.data.files import atomic_path, sha256_file
+from calib.errors import UserError
 from calib.sim.plant import EFFECTS, EffectConfig, Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
-from pirnet.network import NetConfig, PIRNet, require_grid
+from pirnet.network import VARIANTS, NetConfig, PIRNet, require_grid
 from pirnet.pirnet_model import magnet_to_dict, save_checkpoint
 from pirnet.training import MagnetRange, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
 from pirnet.workspace import Workspace
@@ -134,6 +135,27 @@ def source_from_dataset(*paths) -> Source:
     ws = Workspace.from_poses(np.concatenate([ds.pose for ds in dss]), source=f"the poses of {names}")
     sha = sha256_file(paths[0]) if len(paths) == 1 else None
     return Source(dss[0].array, dss[0].magnet, noise, EffectConfig(), f"like dataset {names}", sha, ws, not measured)
+
+
+def check_request(*, bench, like, corpus: str, variant: str, epochs: int | None) -> None:
+    """``calib pretrain``'s options against each other, the corpora and the networks there are."""
+    if bench is not None and like is not None:
+        raise UserError("give either --bench or --like, not both")
+    if corpus not in CORPORA:
+        raise UserError(f"--corpus must be one of {', '.join(CORPORA)}, got {corpus!r}")
+    if variant not in VARIANTS:
+        raise UserError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if epochs is not None and epochs < 1:
+        raise UserError("--epochs must be at least 1")
+
+
+def corpus_source(bench, like: Sequence | None, workspace: Workspace | None = None) -> Source:
+    """What a corpus is for: the runs ``like`` (:func:`source_from_dataset`), else ``bench``
+    (default: the simulated bench); ``workspace`` replaces theirs."""
+    from calib.config.bench import DEFAULT_BENCH
+
+    src = source_from_dataset(*like) if like else source_from_bench(bench or DEFAULT_BENCH)
+    return src if workspace is None else replace(src, workspace=workspace)
 
 
 def corpus_poses(n_xy: int = 9, n_z: int = 5, n_axes: int = 144, x_m=(-0.08, 0.08),
