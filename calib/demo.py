@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from calib.config.loader import PROCEDURES_DIR
+from calib.errors import UserError
 
 #: The prior ``calib pretrain --out …`` produced for the default simulated bench (plain
 #: corpus, seed 0), shipped so the demo need not spend minutes pretraining; its
@@ -97,3 +98,19 @@ def existing_outputs(steps: list[Step]) -> list[Path]:
     """The outputs of ``steps`` that exist already (a demo run before this one)."""
     return [p for s in steps for p in s.outputs if p.exists()]
 
+
+def demo_steps(out: Path, *, pretrain: bool = False, resume: bool = False, overwrite: bool = False,
+               fraction: float = 0.2, finetune_s: float = 90.0, seed: int = 0, pdf: bool = False
+               ) -> tuple[list[Step], Path | None]:
+    """``calib demo``'s steps in ``out`` (:func:`plan_steps`) and the shipped prior they use
+    (None: ``pretrain``, or no prior shipped), once its options are checked: where a demo is
+    already, ``resume`` continues it or ``overwrite`` redoes it."""
+    if resume and overwrite:
+        raise UserError("--resume keeps a previous demo's outputs and --overwrite replaces them: give one of them")
+    prior = None if pretrain or not SHIPPED_PRIOR.is_file() else SHIPPED_PRIOR
+    steps = plan_steps(out, prior=prior, fraction=fraction, finetune_s=finetune_s, seed=seed, pdf=pdf)
+    found = existing_outputs(steps)
+    if found and not (resume or overwrite):
+        raise UserError(f"--out {out}: a demo is there already ({len(found)} outputs, e.g. {found[0]}); pass "
+                        "--resume to continue it or --overwrite to redo it")
+    return steps, prior

@@ -484,6 +484,12 @@ def _input(obj, schema: str, option: str) -> tuple[dict | None, str | None]:
     return read_json_input(obj, schema, option), os.fspath(obj)
 
 
+def report_paths(out_dir, *, pdf: bool = False) -> list[Path]:
+    """The files :func:`write_report` writes in ``out_dir``: acceptance.json, report.html (and
+    report.pdf with ``pdf``)."""
+    return [Path(out_dir) / OUTPUTS[k] for k in ("acceptance", "report", *(("pdf",) if pdf else ()))]
+
+
 def write_report(acc: Acceptance, out_dir, *, pdf: bool = False, study=None, diagnosis=None,
                  overwrite: bool = True) -> dict[str, Path]:
     """Write ``acceptance.json`` and ``report.html`` into ``out_dir`` (made if missing), and
@@ -494,8 +500,8 @@ def write_report(acc: Acceptance, out_dir, *, pdf: bool = False, study=None, dia
     (a diagnosis.json) the diagnosis summary; a file given by path is hashed in the provenance.
     Returns ``{"acceptance": path, "report": path[, "pdf": path]}``."""
     out = Path(out_dir)
-    for k in ("acceptance", "report", *(("pdf",) if pdf else ())):  # refused before anything is drawn
-        check_output(out / OUTPUTS[k], overwrite=overwrite, new_folder=True)
+    for path in report_paths(out, pdf=pdf):  # refused before anything is drawn
+        check_output(path, overwrite=overwrite, new_folder=True)
     study_doc, study_path = _input(study, STUDY_SCHEMA, "--study")
     diag_doc, diag_path = _input(diagnosis, DIAGNOSIS_SCHEMA, "--diagnosis")
     doc = acc.document()
@@ -514,5 +520,5 @@ def write_report(acc: Acceptance, out_dir, *, pdf: bool = False, study=None, dia
     return paths
 
 
-__all__ = ["OUTPUTS", "error_map_figure", "field_correction", "field_correction_figure", "height_figure",
+__all__ = ["OUTPUTS", "report_paths", "error_map_figure", "field_correction", "field_correction_figure", "height_figure",
            "height_groups", "render", "sample_frames", "study_figure", "write_report"]

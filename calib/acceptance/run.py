@@ -26,13 +26,22 @@ from __future__ import annotations
 import datetime as _dt
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from calib.acceptance.criteria import METRICS, SIMPLEST_FIRST, Criteria, display, resolve_method
+from calib.acceptance.criteria import (
+    DEFAULT_CRITERIA,
+    METRICS,
+    SIMPLEST_FIRST,
+    Criteria,
+    display,
+    load_criteria,
+    resolve_method,
+)
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
-from calib.errors import CalibError
+from calib.errors import CalibError, UserError
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
 from calib.studies.paradigms import Paradigms, run_paradigms
@@ -394,6 +403,35 @@ def check_request(criteria: Criteria, *, method: str | None = None, model=None, 
         raise AcceptanceError(str(e)) from None
 
 
+def check_inputs(criteria=None, *, method: str | None = None, model=None, lut=None, physics=None, resnet=None,
+                 diagnosis=None, study=None, pdf: bool = False) -> Criteria:
+    """``calib accept``'s inputs, checked before any work: the criteria file (default
+    :data:`calib.acceptance.criteria.DEFAULT_CRITERIA`), the material of the method asked
+    (:func:`check_request`), the diagnosis and study the report shows, a browser for the PDF.
+    The criteria."""
+    crit = load_criteria(criteria or DEFAULT_CRITERIA)
+    check_request(crit, method=method, model=model, lut=lut, physics=physics, resnet=resnet)
+    if diagnosis is not None:
+        read_json_input(diagnosis, "pirnet-diagnosis/", "--diagnosis")
+    if study is not None:
+        read_json_input(study, "pirnet-few-shot/", "--study")
+    if pdf:
+        from calib.reports.browser import find_browser
+
+        if find_browser() is None:
+            raise UserError("--pdf: no headless browser found (install Debian's chromium, or set CALIB_BROWSER)")
+    return crit
+
+
+def default_report_dir(data) -> Path:
+    """Where an acceptance of the dataset file ``data`` goes by default: reports/<magnet id>/,
+    named as the checkpoint fine-tuned for that magnet
+    (:func:`calib.learning.finetune.default_model_path`)."""
+    from calib.learning.finetune import default_model_path
+
+    return Path("reports") / default_model_path(read_dataset(str(data))).stem
+
+
 def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=None, resnet=None,
                    method: str | None = None, latency_frames: int = 100, threads: int = 1, progress=None,
                    command=None, max_survey_move_m: float | None = None) -> Acceptance:
@@ -445,5 +483,5 @@ def read_json_input(path, schema_prefix: str, option: str) -> dict:
 
 
 __all__ = ["SCHEMA", "Acceptance", "AcceptanceError", "HeldOut", "METRICS", "bench_attributes",
-           "check_request", "flagged_frames", "held_out_configs", "provenance", "read_json_input",
+           "check_inputs", "check_request", "default_report_dir", "flagged_frames", "held_out_configs", "provenance", "read_json_input",
            "run_acceptance"]

@@ -19,7 +19,6 @@ from calib.cli.common import (
     console,
     out,
 )
-from calib.errors import UserError
 
 
 @_user_errors
@@ -43,49 +42,29 @@ def accept(
     """Run every method there is material for on validation configurations training never saw,
     check the criteria, and write acceptance.json and a self-contained report.html. Exit 0 when
     it passes, 1 when a criterion fails, 2 on an error."""
-    from calib.acceptance.criteria import DEFAULT_CRITERIA, load_criteria
-    from calib.acceptance.report import OUTPUTS, write_report
-    from calib.acceptance.run import AcceptanceError, check_request, read_json_input, run_acceptance
+    from calib.acceptance.report import report_paths, write_report
+    from calib.acceptance.run import check_inputs, default_report_dir, run_acceptance
 
-    try:
-        crit = load_criteria(criteria or DEFAULT_CRITERIA)
-        check_request(crit, method=method, model=model, lut=lut, physics=physics, resnet=resnet)
-        if diagnosis is not None:
-            read_json_input(diagnosis, "pirnet-diagnosis/", "--diagnosis")
-        if study is not None:
-            read_json_input(study, "pirnet-few-shot/", "--study")
-    except AcceptanceError as e:
-        raise UserError(str(e)) from None
-    if pdf:
-        from calib.reports.browser import find_browser
-
-        if find_browser() is None:
-            raise UserError("--pdf: no headless browser found (install Debian's chromium, or set CALIB_BROWSER)")
+    crit = check_inputs(criteria, method=method, model=model, lut=lut, physics=physics, resnet=resnet,
+                        diagnosis=diagnosis, study=study, pdf=pdf)
     if out_dir is None:
-        from calib.data.dataset import read_dataset
-        from calib.learning.finetune import default_model_path
-
-        out_dir = Path("reports") / default_model_path(read_dataset(str(dataset))).stem
-    names = [OUTPUTS["acceptance"], OUTPUTS["report"], *([OUTPUTS["pdf"]] if pdf else [])]
-    _prepare_outputs(*((out_dir / n, "--out") for n in names), overwrite=overwrite)
-    try:
-        with _stages("accepting…") as say:
-            acc = run_acceptance(dataset, crit, model=model, lut=lut, physics=physics, resnet=resnet, method=method,
-                                 latency_frames=latency_frames, threads=threads,
-                                 progress=lambda name: say(f"accepting: {name}…"),
-                                 command=["calib", *sys.argv[1:]], max_survey_move_m=_mm(max_survey_move_mm))
-        for note in acc.notes:
-            console.print(f"note: {note}", highlight=False, soft_wrap=True)
-        paths = write_report(acc, out_dir, pdf=pdf, study=study, diagnosis=diagnosis, overwrite=overwrite)
-    except AcceptanceError as e:
-        raise UserError(str(e)) from None
+        out_dir = default_report_dir(dataset)
+    _prepare_outputs(*((p, "--out") for p in report_paths(out_dir, pdf=pdf)), overwrite=overwrite)
+    with _stages("accepting…") as say:
+        acc = run_acceptance(dataset, crit, model=model, lut=lut, physics=physics, resnet=resnet, method=method,
+                             latency_frames=latency_frames, threads=threads,
+                             progress=lambda name: say(f"accepting: {name}…"),
+                             command=["calib", *sys.argv[1:]], max_survey_move_m=_mm(max_survey_move_mm))
+    for note in acc.notes:
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
+    paths = write_report(acc, out_dir, pdf=pdf, study=study, diagnosis=diagnosis, overwrite=overwrite)
     _print_acceptance(acc.document())
     for p in paths.values():
         console.print(f"wrote {p}", highlight=False, soft_wrap=True)
+    console.print(f"[bold {'green' if acc.passed else 'red'}]{escape(acc.summary_line())}[/]", highlight=False,
+                  soft_wrap=True)
     if not acc.passed:
-        console.print(f"[bold red]{escape(acc.summary_line())}[/]", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
-    console.print(f"[bold green]{escape(acc.summary_line())}[/]", highlight=False, soft_wrap=True)
 
 
 def _print_acceptance(doc: dict) -> None:

@@ -13,7 +13,6 @@ from calib.cli.common import (
     console,
     out,
 )
-from calib.errors import UserError
 
 
 @_user_errors
@@ -33,20 +32,31 @@ def demo(
     LUT, accept. About 1½–2 minutes on 2 cores with the shipped prior; at the end, the verdict and where everything went."""
     import time
 
-    from calib.demo import SHIPPED_PRIOR, existing_outputs, plan_steps
+    from calib.demo import demo_steps
 
-    if resume and overwrite:
-        raise UserError("--resume keeps a previous demo's outputs and --overwrite replaces them: give one of them")
-    prior = None if pretrain or not SHIPPED_PRIOR.is_file() else SHIPPED_PRIOR
-    steps = plan_steps(out_dir, prior=prior, fraction=fraction, finetune_s=max_time, seed=seed, pdf=pdf)
-    found = existing_outputs(steps)
-    if found and not (resume or overwrite):
-        raise UserError(f"--out {out_dir}: a demo is there already ({len(found)} outputs, e.g. {found[0]}); pass "
-                        "--resume to continue it or --overwrite to redo it")
+    steps, prior = demo_steps(out_dir, pretrain=pretrain, resume=resume, overwrite=overwrite, fraction=fraction,
+                              finetune_s=max_time, seed=seed, pdf=pdf)
     if prior is not None:
         console.print(f"using the shipped prior {prior} (calib demo --pretrain pretrains one instead)", highlight=False,
                       soft_wrap=True)
-    t_all, verdict_code = time.perf_counter(), 0
+    t_all = time.perf_counter()
+    verdict_code = _run_steps(steps, out_dir, resume=resume, overwrite=overwrite)
+    t = Table(title=f"calib demo: {time.perf_counter() - t_all:.0f} s; every artefact under {out_dir}")
+    t.add_column("step")
+    t.add_column("wrote")
+    for step in steps:
+        t.add_row(step.argv[0], "\n".join(str(p) for p in step.outputs))
+    out.print(t)
+    _print_demo_verdict(steps[-1].outputs[0])
+    raise typer.Exit(verdict_code)
+
+
+def _run_steps(steps, out_dir: Path, *, resume: bool, overwrite: bool) -> int:
+    """Each step as typed, said and timed; 1 when the acceptance failed (the report says why:
+    the demo itself did its work), 0 otherwise. A step that fails stops the demo with its code."""
+    import time
+
+    verdict_code = 0
     for i, step in enumerate(steps, 1):
         console.rule(f"step {i}/{len(steps)}: {step.title}")
         console.print(f"$ {step.command_line()}", highlight=False, soft_wrap=True, markup=False)
@@ -57,20 +67,13 @@ def demo(
         code = _run_step(step.argv + (["--overwrite"] if overwrite else []))
         console.print(f"[dim]{time.perf_counter() - t0:.0f} s[/]", highlight=False)
         if code == 1 and step.argv[0] == "accept":
-            verdict_code = 1  # the report says why; the demo itself did its work
+            verdict_code = 1
         elif code != 0:
             console.print(f"[bold red]error:[/] step {i} ({step.argv[0]}) stopped with exit code {code}; what the "
                           f"earlier steps made is kept: calib demo --out {out_dir} --resume continues", highlight=False,
                           soft_wrap=True)
             raise typer.Exit(code)
-    t = Table(title=f"calib demo: {time.perf_counter() - t_all:.0f} s; every artefact under {out_dir}")
-    t.add_column("step")
-    t.add_column("wrote")
-    for step in steps:
-        t.add_row(step.argv[0], "\n".join(str(p) for p in step.outputs))
-    out.print(t)
-    _print_demo_verdict(steps[-1].outputs[0])
-    raise typer.Exit(verdict_code)
+    return verdict_code
 
 
 def _run_step(argv: list[str]) -> int:
