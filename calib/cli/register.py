@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Annotated
 
@@ -33,32 +32,11 @@ _REG_MAX_RMS = Annotated[float, typer.Option("--max-rms-mm", min=0.001, max=20.0
 
 def _register_outputs(bench: Path, out_path: Path | None, in_place: bool, overwrite: bool) -> None:
     """--out or --in-place, checked before any device is touched."""
-    if in_place and out_path is not None:
-        raise UserError("give --out NEW.toml or --in-place, not both")
-    if not in_place and out_path is None:
-        raise UserError("give --out NEW.toml (a new bench file) or --in-place (replace --bench after a backup)")
-    if not bench.is_file():
-        raise UserError(f"--bench {bench}: no such file")
+    from calib.register.outcome import check_destination
+
+    check_destination(bench, out_path, in_place)
     if out_path is not None:
-        if out_path.exists() and out_path.resolve() == bench.resolve():
-            raise UserError(f"--out {out_path} is --bench itself: use --in-place (it keeps a backup)")
         _prepare_outputs((out_path, "--out"), overwrite=overwrite)
-    elif not os.access(bench, os.W_OK) or not os.access(bench.parent, os.W_OK):
-        raise UserError(f"--in-place: {bench} (or its folder) cannot be written")
-
-
-def _fiducials(cfg, path: Path | None):
-    from calib.config.loader import load_toml
-    from calib.config.registrations import parse_fiducials
-
-    if path is not None:
-        t = load_toml(path)
-        t.unknown({"fiducials"})
-        return parse_fiducials(t.table("fiducials"))
-    if cfg.fiducials is None:
-        raise UserError(f"{cfg.path}: no [fiducials] table: list the array's fiducials there (names, points_m in "
-                        "the array frame), or give --fiducials FILE.toml")
-    return cfg.fiducials
 
 
 def _ask(message: str) -> str:
@@ -112,11 +90,12 @@ def register_robot_array(
     touched are collinear or the RMS residual is over --max-rms-mm. On the simulated bench the
     simulated operator touches them, within the arm's repeatability."""
     from calib.config.bench import load_bench
+    from calib.register.run import fiducials_for
     from calib.register.run import register_robot_array as run
 
     _register_outputs(bench, out_path, in_place, overwrite)
     cfg = load_bench(bench)
-    fid = _fiducials(cfg, fiducials)
+    fid = fiducials_for(cfg, fiducials)
     console.print(f"bench {cfg.name} ({cfg.kind}): {len(fid)} fiducials from {fid.source}", highlight=False)
     outcomes, notes = run(cfg, fid, max_rms_m=max_rms_mm * 1e-3, ask=_ask,
                           say=lambda m: console.print(m, highlight=False, soft_wrap=True))
@@ -148,7 +127,7 @@ def register_tracker_array(
     gives the tracker in the robot base and the body on the TCP, and \\[robot] array_in_base the
     tracker in the array."""
     from calib.config.bench import load_bench
-    from calib.register.run import register_hand_eye, register_tracker_probe
+    from calib.register.run import fiducials_for, register_hand_eye, register_tracker_probe
 
     if method not in (None, "probe", "hand-eye"):
         raise UserError(f"--method {method}: expected probe or hand-eye")
@@ -157,7 +136,7 @@ def register_tracker_array(
     method = method or ("probe" if cfg.tracker_probe_id else "hand-eye")
     say = lambda m: console.print(m, highlight=False, soft_wrap=True)  # noqa: E731
     if method == "probe":
-        fid = _fiducials(cfg, fiducials)
+        fid = fiducials_for(cfg, fiducials)
         console.print(f"bench {cfg.name} ({cfg.kind}): pointer {cfg.tracker_probe_id!r} on {len(fid)} fiducials "
                       f"from {fid.source}", highlight=False)
         outcomes, notes = register_tracker_probe(cfg, fid, max_rms_m=max_rms_mm * 1e-3, samples=samples,

@@ -17,6 +17,7 @@ between the two axes.
 from __future__ import annotations
 
 import datetime as dt
+import os
 import shlex
 import sys
 from collections.abc import Callable
@@ -29,6 +30,7 @@ import numpy as np
 from calib.config.bench import BenchConfig
 from calib.config.edit import BenchFileEdit, short_float
 from calib.config.registrations import REGISTRATIONS
+from calib.errors import UserError
 from pirnet.pose import axis_angle_between
 from pirnet.rigid import Transform, transform_error
 
@@ -145,6 +147,23 @@ def pin_sim_world(edit: BenchFileEdit, cfg: BenchConfig) -> bool:
     edit.set("sim.registration_error", "base_to_array", _short(cfg.geometry.base_to_array.to_pose6()))
     edit.set("sim.registration_error", "tracker_to_array", _short(cfg.registration.tracker_to_array.to_pose6()))
     return True
+
+
+def check_destination(bench: Path, out: Path | None, in_place: bool) -> None:
+    """Where :func:`write_bench` will write, checked before any device is touched: a new
+    file ``out`` (not ``bench`` itself) or, ``in_place``, ``bench`` (a file that can be
+    replaced, its backup beside it)."""
+    if in_place and out is not None:
+        raise UserError("give --out NEW.toml or --in-place, not both")
+    if not in_place and out is None:
+        raise UserError("give --out NEW.toml (a new bench file) or --in-place (replace --bench after a backup)")
+    if not bench.is_file():
+        raise UserError(f"--bench {bench}: no such file")
+    if out is not None:
+        if out.exists() and out.resolve() == bench.resolve():
+            raise UserError(f"--out {out} is --bench itself: use --in-place (it keeps a backup)")
+    elif not os.access(bench, os.W_OK) or not os.access(bench.parent, os.W_OK):
+        raise UserError(f"--in-place: {bench} (or its folder) cannot be written")
 
 
 def write_bench(cfg: BenchConfig, outcomes: list[Outcome], *, out: Path | None, in_place: bool,

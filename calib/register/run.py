@@ -19,7 +19,9 @@ from calib.bench.devices.robot.envelope import EnvelopeError
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError
 from calib.config.bench import BenchConfig
-from calib.config.registrations import Fiducials
+from calib.config.loader import load_toml
+from calib.config.registrations import Fiducials, parse_fiducials
+from calib.errors import UserError
 from calib.register import RegistrationError
 from calib.register.fits import fit_loop, fit_points, hand_eye_targets, record_hand_eye
 from calib.register.outcome import Outcome, robot_array_outcome, tracker_array_outcome
@@ -58,6 +60,19 @@ class _devices:
         if isinstance(e, EnvelopeError):
             raise RegistrationError(f"{e}; nothing written") from None
         return False
+
+
+def fiducials_for(cfg: BenchConfig, path=None) -> Fiducials:
+    """The array's fiducials: the [fiducials] table of the file ``path`` (--fiducials), else
+    the bench file's."""
+    if path is not None:
+        t = load_toml(path)
+        t.unknown({"fiducials"})
+        return parse_fiducials(t.table("fiducials"))
+    if cfg.fiducials is None:
+        raise UserError(f"{cfg.path}: no [fiducials] table: list the array's fiducials there (names, points_m in "
+                        "the array frame), or give --fiducials FILE.toml")
+    return cfg.fiducials
 
 
 def register_robot_array(cfg: BenchConfig, fiducials: Fiducials, *, max_rms_m: float,
