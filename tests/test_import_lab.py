@@ -332,6 +332,14 @@ def test_a_matlab_file_that_cannot_be_read_says_what_it_holds_and_what_to_do(tmp
     assert line.endswith("; it holds T (table), bg (double 3×16): copy it again or re-save it from "
                          "MATLAB (save(file, names..., '-v7.3')); as a last resort export each table "
                          "with writetable(T, 'T.csv')")
+    # cut short (a copy that stopped half-way): not even the variables read; what to do is said
+    cut = tmp_path / "cut.mat"
+    cut.write_bytes(good.read_bytes()[:3000])
+    line = refused("import", cut, "--mapping", MAPPING, "--out", tmp_path / "o.h5")
+    assert line.startswith(f"error: {cut}: cannot read the MATLAB file (")
+    assert line.endswith("; not even its list of variables reads: a damaged, cut-short or non-MATLAB file; "
+                         "copy it again from the original or re-save it from MATLAB")
+    assert not (tmp_path / "o.h5").exists()
 
 
 # ----------------------------------------------------------------------------- backgrounds

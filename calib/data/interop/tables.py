@@ -452,14 +452,16 @@ def read_variables(path: str | os.PathLike) -> dict[str, Any]:
 
         raw = loadmat(path, squeeze_me=False, struct_as_record=True, chars_as_strings=True)
         out = {k: _from_loadmat(v) for k, v in raw.items() if not k.startswith("__")}
-        for name, _, cls in whosmat(path):  # loadmat reads MATLAB logical as uint8
-            if cls == "logical" and isinstance(out.get(name), np.ndarray):
-                out[name] = out[name].astype(bool)
+        for var, _, cls in whosmat(path):  # loadmat reads MATLAB logical as uint8
+            if cls == "logical" and isinstance(out.get(var), np.ndarray):
+                out[var] = out[var].astype(bool)
         return out
     except DatasetError:
         raise
     except Exception as e:  # scipy, h5py and matio raise many kinds on a damaged or foreign file
-        what = f"; it holds {holds(whos)}: {_ADVICE}" if whos else ""
+        what = (f"; it holds {holds(whos)}: {_ADVICE}" if whos else
+                "; not even its list of variables reads: a damaged, cut-short or non-MATLAB file; "
+                "copy it again from the original or re-save it from MATLAB")
         raise DatasetError(f"{name}: cannot read the MATLAB file ({type(e).__name__}: {e}){what}") from None
 
 
