@@ -76,8 +76,10 @@ def test_accept_exits_1_naming_the_criterion_a_calibration_fails(demo, tmp_path)
     strict = tmp_path / "strict.toml"
     default = os.path.relpath(os.path.join(os.path.dirname(__file__), "..", "procedures", "acceptance",
                                            "default.toml"), tmp_path)
+    # only the position made impossible; the latency bound widened so that a loaded machine timing
+    # 5 cold frames cannot fail it too (machine load and latency verdicts: the speed issue)
     strict.write_text(f'extends = "{default}"\n[acceptance]\nname = "strict"\n'
-                      '[criteria.position_mean]\nmax_m = 1e-6\n')
+                      '[criteria.position_mean]\nmax_m = 1e-6\n[criteria.latency_median]\nmax_s = 1.0\n')
     r = _accept(out, "--criteria", str(strict), "--out", str(tmp_path / "rep"))
     assert r.exit_code == 1, r.output
     last = [ln for ln in r.output.splitlines() if ln.strip()][-1]
