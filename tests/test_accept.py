@@ -14,9 +14,9 @@ import pytest
 from helpers import needs_browser
 from typer.testing import CliRunner
 
-from calib.acceptance.criteria import DEFAULT_CRITERIA, ProcedureError, load_criteria, resolve_method
-from calib.acceptance.report import field_correction, write_report
-from calib.acceptance.run import AcceptanceError, held_out_configs, run_acceptance
+from calib.accept.criteria import DEFAULT_CRITERIA, ProcedureError, load_criteria, resolve_method
+from calib.accept.report import field_correction, write_report
+from calib.accept.run import AcceptanceError, held_out_configs, run_acceptance
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses
@@ -194,7 +194,7 @@ def _paradigms_of(errors_mm: dict, latency_ms: dict | None = None):
 
 
 def test_auto_accepts_the_best_method_that_meets_the_criteria_and_a_tie_goes_to_the_simpler(tmp_path):
-    from calib.acceptance.run import choose_method
+    from calib.accept.run import choose_method
 
     crit = load_criteria(write_criteria(tmp_path / "c.toml", '[criteria.position_mean]\nmetric = '
                                         '"position_error.mean"\nmax_m = 1e-3\n[criteria.lat]\nmetric = '

@@ -223,7 +223,7 @@ def test_a_folder_made_for_an_output_is_taken_back_when_an_input_is_malformed(tm
 def test_every_error_a_user_can_act_on_has_the_one_base():
     """The command line catches one class (calib.errors.CalibError) and exits with its code:
     each step's errors derive from it, so none escapes as a traceback."""
-    from calib.acceptance.run import AcceptanceError
+    from calib.accept.run import AcceptanceError
     from calib.config.loader import ProcedureError
     from calib.data.dataset import DatasetError
     from calib.data.files import OutputError

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses
+from calib.config.sim import EffectConfig
 from calib.diagnosis.selftest import BASE
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 from pirnet.geometry import SensorArray
 

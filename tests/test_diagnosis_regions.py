@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import load_plan
+from calib.config.sim import EffectConfig
 from calib.data.dataset import read_dataset
 from calib.data.writer import write_dataset
 from calib.diagnosis import report
@@ -25,7 +26,6 @@ from calib.diagnosis.engine import P_SIGNIFICANT, UNEXPLAINED_RATIO, diagnose, h
 from calib.diagnosis.files import write_outputs
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 
 runner = CliRunner()

@@ -11,12 +11,12 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses
+from calib.config.sim import EffectConfig
 from calib.data.dataset import DatasetError, read_dataset
 from calib.data.writer import write_dataset
 from calib.diagnosis.data import prepare
 from calib.diagnosis.runs import RunContext, RunsPhysics, check_same_hardware, combine, diagnose_jointly
 from calib.diagnosis.selftest import BASE
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 from pirnet.augmented import Physics
 from pirnet.geometry import SensorArray

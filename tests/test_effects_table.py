@@ -5,6 +5,7 @@ plant's physics."""
 import numpy as np
 import pytest
 
+from calib.config.sim import EFFECTS, RENAMED, EffectConfig
 from calib.diagnosis.selftest import cases
 from calib.sim.effects import (
     KINDS,
@@ -16,7 +17,7 @@ from calib.sim.effects import (
     catalog_physics,
     outside_catalog,
 )
-from calib.sim.plant import EFFECTS, RENAMED, EffectConfig, Plant
+from calib.sim.plant import Plant
 from pirnet import augmented
 from pirnet.geometry import MagnetSpec, SensorArray
 

@@ -97,8 +97,8 @@ def ideal_run(tmp_path_factory):
     path = d / "ideal.h5"
     from dataclasses import replace
 
+    from calib.config.sim import EffectConfig
     from calib.sim.effects import FLOOR
-    from calib.sim.plant import EffectConfig
 
     cfg = replace(cfg, sim=replace(cfg.sim, effects=EffectConfig(set(FLOOR), {})))
     simulate_dataset(str(path), cfg, Plan("ideal-24", poses, samples_per_config=6, background_samples=6), seed=3)
@@ -198,8 +198,8 @@ def test_a_chips_sheared_axes_are_learnt_by_the_per_sensor_term_and_the_gain_is_
     configurations and is judged better on the 16 at positions it never saw."""
     from dataclasses import replace
 
+    from calib.config.sim import EffectConfig
     from calib.sim.effects import FLOOR
-    from calib.sim.plant import EffectConfig
 
     cfg = load_bench()
     eff = EffectConfig(set(FLOOR) | {"chip_nonorthogonality"}, {"chip_nonorthogonality": {"sigma_deg": 1.5}})

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from calib.config.bench import load_bench
-from calib.sim.plant import EFFECTS, EffectConfig, Plant
+from calib.config.sim import EFFECTS, EffectConfig
+from calib.sim.plant import Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 

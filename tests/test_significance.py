@@ -12,11 +12,11 @@ import pytest
 
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses, load_plan
+from calib.config.sim import EffectConfig
 from calib.data.dataset import read_dataset
 from calib.diagnosis.engine import P_SIGNIFICANT, diagnose, signed_rank_p
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 
 NOISE_ONLY = EffectConfig(set(FLOOR) | {"background"}, {})

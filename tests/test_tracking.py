@@ -9,9 +9,10 @@ import h5py
 import numpy as np
 import pytest
 
+from calib.config.sim import EffectConfig
 from calib.data.files import OutputError
 from calib.localize import QUALITY, Method
-from calib.sim.plant import EffectConfig, Plant
+from calib.sim.plant import Plant
 from calib.tracking import TRACK_FLAGS, TRACK_SCHEMA, frame_jitter_m, track_stream, write_track
 from pirnet import lm
 from pirnet.dipole import dipole_field

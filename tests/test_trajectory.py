@@ -15,7 +15,9 @@ from calib.config.bench import load_bench
 from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.config.trajectory import (
     KINDS,
+    LEAD_IN_S,
     TRAJECTORIES_DIR,
+    StreamError,
     check_trajectory_envelope,
     is_trajectory_file,
     load_trajectory,
@@ -24,7 +26,7 @@ from calib.config.trajectory import (
 )
 from calib.data.dataset import read_dataset, validate_file
 from calib.data.files import OutputError, sha256_file
-from calib.sim.stream import LEAD_IN_S, StreamError, digitize, simulate_stream, stream_truth
+from calib.sim.stream import digitize, simulate_stream, stream_truth
 from pirnet import lm
 from pirnet.forward import DipoleModel
 from pirnet.tracking.clock import estimate_lag, poses_at

@@ -20,7 +20,8 @@ from calib.bench.devices.tracker.nokov import NokovTracker
 from calib.bench.devices.tracker.qualisys import QualisysTracker
 from calib.bench.devices.tracker.sim import SimTracker
 from calib.config.bench import BenchConfig
-from calib.sim.plant import EffectConfig, Plant
+from calib.config.sim import EffectConfig
+from calib.sim.plant import Plant
 from calib.sim.world import SimWorld, sim_world
 
 

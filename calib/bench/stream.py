@@ -70,11 +70,16 @@ from calib.bench.devices.robot.envelope import plan_tcp_targets
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import RigidBodySample, TrackerError
 from calib.config.bench import BenchConfig, registration_values
-from calib.config.trajectory import Trajectory, check_trajectory_envelope
+from calib.config.trajectory import (
+    BACKGROUND_SAMPLES,
+    LEAD_IN_S,
+    Trajectory,
+    check_sim_rates,
+    check_trajectory_envelope,
+)
 from calib.data.files import atomic_path, check_output
 from calib.data.writer import DatasetWriter
 from calib.messages import one_line
-from calib.sim.stream import BACKGROUND_SAMPLES, LEAD_IN_S, check_sim_rates, moving_interval
 
 SETTLE_S = 0.1  # readings discarded after a move, before a capture or the motion (s)
 START_LEAD_S = 0.2  # simulated bench: the motion starts at least this after the last reading produced
@@ -361,7 +366,7 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
 
 def _root_attrs(cfg: BenchConfig, traj: Trajectory) -> dict:
     effects = cfg.sim.effects if cfg.sim is not None else None
-    interval = moving_interval(effects) if effects is not None else None
+    interval = effects.moving_interval() if effects is not None else None
     sigma = cfg.tracker_sigma_m if cfg.tracker_sigma_m is not None else (
         cfg.sim.tracker_noise_m if cfg.sim is not None else None)
     return {
@@ -587,7 +592,7 @@ class _Recording:
             res.n_tracker = len(good)
             res.lag = self._lag(t, pose_t, pose)
         w.write_stream(B, t, pose, pose_t)
-        interval = moving_interval(self.cfg.sim.effects) if self.cfg.sim is not None else None
+        interval = self.cfg.sim.effects.moving_interval() if self.cfg.sim is not None else None
         if interval is not None and not math.isclose(res.t0_s, LEAD_IN_S, abs_tol=_CLOCK_TOL_S):
             res.notes.append(f"the moving instrument crosses the volume at {interval[0]:g}-{interval[1]:g} s on "
                              f"the plant's clock and the motion started at {res.t0_s:.3f} s, not at "

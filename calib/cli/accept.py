@@ -42,8 +42,8 @@ def accept(
     """Run every method there is material for on validation configurations training never saw,
     check the criteria, and write acceptance.json and a self-contained report.html. Exit 0 when
     it passes, 1 when a criterion fails, 2 on an error."""
-    from calib.acceptance.report import report_paths, write_report
-    from calib.acceptance.run import check_inputs, default_report_dir, run_acceptance
+    from calib.accept.report import report_paths, write_report
+    from calib.accept.run import check_inputs, default_report_dir, run_acceptance
 
     crit = check_inputs(criteria, method=method, model=model, lut=lut, physics=physics, resnet=resnet,
                         diagnosis=diagnosis, study=study, pdf=pdf)
@@ -69,7 +69,7 @@ def accept(
 
 def _print_acceptance(doc: dict) -> None:
     """The criteria with their verdicts, and every method's row (the Table II analogue)."""
-    from calib.acceptance.criteria import display
+    from calib.accept.criteria import display
 
     t = Table(title=f"acceptance of {doc['accepted_label']} ({doc['criteria_name']}): {doc['verdict'].upper()}")
     for col in ("", "criterion", "value", "threshold"):

@@ -68,8 +68,8 @@ def simulate(
 
 def _simulate_stream(cfg, plan: Path, out_path: Path, *, ideal: bool, seed, overwrite: bool) -> None:
     from calib.bench.devices.robot.envelope import EnvelopeError
-    from calib.config.trajectory import check_trajectory_envelope, load_trajectory
-    from calib.sim.stream import StreamError, simulate_stream
+    from calib.config.trajectory import StreamError, check_trajectory_envelope, load_trajectory
+    from calib.sim.stream import simulate_stream
 
     traj = load_trajectory(plan)
     try:

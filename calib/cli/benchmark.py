@@ -115,7 +115,7 @@ def benchmark_paradigms(
     held-out data (the paper's Tables II and IV on this machine)."""
     import torch
 
-    from calib.studies.paradigms import benchmark_paradigms as bench
+    from calib.accept.paradigms import benchmark_paradigms as bench
 
     data = _the_dataset(dataset, data, "benchmark paradigms")
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)

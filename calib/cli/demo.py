@@ -96,7 +96,7 @@ def _run_step(argv: list[str]) -> int:
 def _print_demo_verdict(acceptance_json: Path) -> None:
     import json
 
-    from calib.acceptance.criteria import display
+    from calib.accept.criteria import display
 
     if not acceptance_json.is_file():
         return

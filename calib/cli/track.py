@@ -165,8 +165,7 @@ def _record_live(bench: Path, plan: Path, record: Path, *, overwrite: bool) -> P
     from calib.bench.devices.robot.envelope import EnvelopeError
     from calib.bench.stream import record_stream
     from calib.config.bench import load_bench
-    from calib.config.trajectory import load_trajectory
-    from calib.sim.stream import StreamError
+    from calib.config.trajectory import StreamError, load_trajectory
 
     cfg = load_bench(bench)
     traj = load_trajectory(plan)

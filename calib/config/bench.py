@@ -17,7 +17,7 @@ import numpy as np
 from calib.config.devices import Registration, RobotGeometry, SafetyEnvelope
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml_extending
 from calib.config.registrations import REGISTRATIONS, Fiducials, RegistrationRecord, parse_fiducials, parse_records
-from calib.sim.plant import DEFAULT_ON, EFFECTS, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
+from calib.config.sim import DEFAULT_ON, EFFECTS, QMC5883L_RANGES, RENAMED, EffectConfig, unknown_effect_message
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec, SensorArray
 
 DEFAULT_BENCH = PROCEDURES_DIR / "bench" / "sim.toml"

@@ -61,12 +61,18 @@ import numpy as np
 
 from calib.config.loader import PROCEDURES_DIR, ProcedureError, Table, load_toml
 from calib.config.plan import Plan
+from calib.config.sim import QMC5883L_MAX_RATE_HZ
+from calib.errors import CalibError
 
 TRAJECTORIES_DIR = PROCEDURES_DIR / "trajectories"
 KINDS = ("hold", "line", "circle", "lissajous", "withdrawal")
 AXIS_LAWS = ("tangent", "fixed", "tumble")
 DEFAULT_SENSOR_RATE_HZ = 200.0  # the QMC5883L's maximum output data rate
 DEFAULT_TRACKER_RATE_HZ = 100.0
+#: a stream's layout on the array's clock, simulated or recorded: the "before" background and
+#: the magnet put on take this long, then the motion starts (root attribute ``stream_start_s``)
+LEAD_IN_S = 1.0
+BACKGROUND_SAMPLES = 50  # readings of each background capture (before and after the motion)
 _DIFF_U = 1e-6  # step of the numerical tangent dp/du
 _DIFF_T = 1e-4  # s: step of the numerical velocity
 _DENSE_HZ = 1000.0  # sampling of the path length and of the peak speed / acceleration
@@ -407,3 +413,18 @@ def check_trajectory_envelope(traj: Trajectory, cfg) -> None:
     speed, accel = traj.max_speed_m_s(), traj.max_accel_m_s2()
     plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope,
                      speed=speed if speed > 0 else None, accel=accel if accel > 0 else None)
+
+
+class StreamError(CalibError, ValueError):
+    """A stream that cannot be simulated or recorded as asked (one line)."""
+
+
+def check_sim_rates(cfg, traj: Trajectory) -> None:
+    """The rates a simulated bench can give a trajectory: the sensor's at most the QMC5883L's
+    maximum output rate, the tracker's at most the bench's (:class:`StreamError`)."""
+    if (cfg.array.sensor_model or "").upper() == "QMC5883L" and traj.sensor_rate_hz > QMC5883L_MAX_RATE_HZ:
+        raise StreamError(f"{traj.source}: trajectory.sensor_rate_hz: {traj.sensor_rate_hz:g} Hz is beyond "
+                          f"the QMC5883L's maximum output rate ({QMC5883L_MAX_RATE_HZ:g} Hz)")
+    if traj.tracker_rate_hz > cfg.tracker_rate_hz:
+        raise StreamError(f"{traj.source}: trajectory.tracker_rate_hz: {traj.tracker_rate_hz:g} Hz is beyond "
+                          f"the bench's tracker rate ({cfg.tracker_rate_hz:g} Hz, {cfg.path})")

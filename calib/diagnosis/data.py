@@ -85,7 +85,7 @@ def assumed_noise(array) -> NoiseSource:
     """The σ of one reading (per axis) assumed for ``array`` when nothing measured it: the
     sensor model's typical noise (:data:`TYPICAL_NOISE_T`), else two LSB, else the simulated
     plant's default sensor noise; each with the quantisation step LSB/√12."""
-    from calib.sim.plant import EFFECTS
+    from calib.config.sim import EFFECTS
 
     model = array.sensor_model or ""
     lsb = array.lsb_T or 0.0

@@ -27,9 +27,9 @@ import numpy as np
 from calib.config.bench import BenchConfig, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import Plan, grid_plan_poses, load_plan
+from calib.config.sim import EffectConfig
 from calib.diagnosis.engine import diagnose
 from calib.sim.effects import FLOOR, catalog_effects, outside_catalog
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 from pirnet.geometry import MagnetSpec
 

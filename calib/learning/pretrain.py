@@ -60,9 +60,10 @@ import numpy as np
 import torch
 
 from calib.config.plan import fibonacci_directions
+from calib.config.sim import EFFECTS, EffectConfig
 from calib.data.files import atomic_path, sha256_file
 from calib.errors import UserError
-from calib.sim.plant import EFFECTS, EffectConfig, Plant
+from calib.sim.plant import Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import VARIANTS, NetConfig, PIRNet, require_grid

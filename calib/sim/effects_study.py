@@ -18,9 +18,9 @@ import numpy as np
 
 from calib.config.bench import BenchConfig
 from calib.config.plan import Plan
+from calib.config.sim import EffectConfig
 from calib.data.files import sha256_file
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import plant_run
 from pirnet import lm
 from pirnet.forward import DipoleModel

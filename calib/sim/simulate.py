@@ -20,10 +20,11 @@ import numpy as np
 
 from calib.config.bench import BenchConfig, registration_values
 from calib.config.plan import Plan
+from calib.config.sim import EffectConfig
 from calib.data.frames import TRACKER_FREE_POSE
 from calib.data.writer import DatasetWriter
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig, Plant, body_rotation
+from calib.sim.plant import Plant, body_rotation
 from calib.sim.world import sim_world
 from pirnet.pose import matrix_to_quat, quat_to_matrix
 

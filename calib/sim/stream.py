@@ -37,30 +37,14 @@ from dataclasses import replace
 import numpy as np
 
 from calib.config.bench import BenchConfig, registration_values
-from calib.config.trajectory import Trajectory
+from calib.config.trajectory import BACKGROUND_SAMPLES, LEAD_IN_S, StreamError, Trajectory, check_sim_rates
 from calib.data.files import check_output
 from calib.data.writer import DatasetWriter
 from calib.sim.plant import Plant
 from calib.sim.simulate import _tracked, ideal_effects
 
-LEAD_IN_S = 1.0  # array clock: the "before" background, the magnet put on; the motion starts here
 LEAD_OUT_S = 1.0  # after the motion, before the "after" background
-BACKGROUND_SAMPLES = 50
 CHUNK_S = 0.25  # frames computed at one plant time (outside a moving instrument's interval)
-QMC5883L_MAX_RATE_HZ = 200.0
-
-
-class StreamError(ValueError):
-    """A stream that cannot be simulated as asked (one line)."""
-
-
-def moving_interval(effects) -> tuple[float, float] | None:
-    """The array-clock interval (s) in which the moving ferromagnetic instrument is in the
-    volume, or None when that effect is off."""
-    if not effects.on("moving_ferromagnetic"):
-        return None
-    p = effects["moving_ferromagnetic"]
-    return float(p["t_start_s"]), float(p["t_end_s"])
 
 
 def digitize(plant: Plant, b: np.ndarray, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
@@ -106,7 +90,7 @@ def stream_readings(plant: Plant, poses: np.ndarray, t: np.ndarray, rng: np.rand
     """Frames (F, N, 3) tesla and overflow flags (F, N) of the magnet at nominal ``poses``
     (F, 6) at array times ``t`` (F,), batched (see the module's note on time)."""
     ideal = np.empty((t.size, plant.n_sensors, 3))
-    groups = _chunks(t, moving_interval(plant.effects))
+    groups = _chunks(t, plant.effects.moving_interval())
     done = 0
     for g in groups:
         ideal[g] = plant.readings_at(poses[g], float(np.median(t[g])))
@@ -131,17 +115,6 @@ def tracker_poses(cfg: BenchConfig, truth: np.ndarray, rng: np.random.Generator)
     the simulated tracker (position σ per axis, axis turned by σ in each tangent direction)."""
     return np.stack([_tracked(rng, p, cfg.sim.tracker_noise_m, cfg.sim.tracker_noise_rad, 1)
                      for p in truth])
-
-
-def check_sim_rates(cfg: BenchConfig, traj: Trajectory) -> None:
-    """The rates a simulated bench can give a trajectory: the sensor's at most the QMC5883L's
-    maximum output rate, the tracker's at most the bench's (:class:`StreamError`)."""
-    if (cfg.array.sensor_model or "").upper() == "QMC5883L" and traj.sensor_rate_hz > QMC5883L_MAX_RATE_HZ:
-        raise StreamError(f"{traj.source}: trajectory.sensor_rate_hz: {traj.sensor_rate_hz:g} Hz is beyond "
-                          f"the QMC5883L's maximum output rate ({QMC5883L_MAX_RATE_HZ:g} Hz)")
-    if traj.tracker_rate_hz > cfg.tracker_rate_hz:
-        raise StreamError(f"{traj.source}: trajectory.tracker_rate_hz: {traj.tracker_rate_hz:g} Hz is beyond "
-                          f"the bench's tracker rate ({cfg.tracker_rate_hz:g} Hz, {cfg.path})")
 
 
 def simulate_stream(out: str | os.PathLike, cfg: BenchConfig, traj: Trajectory, *,
@@ -181,7 +154,7 @@ def simulate_stream(out: str | os.PathLike, cfg: BenchConfig, traj: Trajectory, 
     bg_before = _background(plant, cfg.park_pose, t_before)
     bg_after = _background(plant, cfg.park_pose, t_after)
 
-    interval = moving_interval(effects)
+    interval = effects.moving_interval()
     attrs = {
         "bench": f"{cfg.name} (calib simulate, stream{', ideal' if ideal else ''})",
         "magnet_id": cfg.magnet_id, "array_id": cfg.array_id, "sim_seed": seed,
@@ -211,5 +184,4 @@ def stream_truth(traj: Trajectory, t_array: np.ndarray, start_s: float = LEAD_IN
     return traj.poses(np.asarray(t_array, float) - start_s)
 
 
-__all__ = ["check_sim_rates", "simulate_stream", "stream_readings", "stream_truth", "digitize", "tracker_poses",
-           "moving_interval", "StreamError", "LEAD_IN_S", "LEAD_OUT_S", "BACKGROUND_SAMPLES"]
+__all__ = ["simulate_stream", "stream_readings", "stream_truth", "digitize", "tracker_poses", "LEAD_OUT_S"]

@@ -39,12 +39,12 @@ import torch
 from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.config.plan import DEFAULT_PLAN, load_plan
+from calib.config.sim import EffectConfig
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import sha256_file, write_json
 from calib.data.subsets import Subset, select
 from calib.learning.finetune import FINETUNE_DEFAULTS, LOOP_OPTIONS_F32, finetune, localize_with, pirnet_model, prepare
 from calib.sim.effects import FLOOR
-from calib.sim.plant import EffectConfig
 from calib.sim.simulate import simulate_dataset
 from pirnet import lm
 from pirnet.dipole import dipole_field

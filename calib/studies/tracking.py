@@ -35,7 +35,7 @@ from calib.data.dataset import read_dataset
 from calib.data.files import sha256_file
 from calib.data.frames import StreamFrames, prepare_stream
 from calib.localize import METHODS, build_method
-from calib.sim.stream import moving_interval, simulate_stream
+from calib.sim.stream import simulate_stream
 from calib.tracking import RejectConfig, frame_jitter_m, track_stream
 from pirnet.metrics import frechet_distance, position_error, track_length
 from pirnet.tracking.bss import SeparatorConfig
@@ -198,7 +198,7 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
     # ---- interference
     say("interference: LM")
     inter = streams["interference"]
-    interval = moving_interval(icfg.sim.effects)  # the array's clock (the stream records it too)
+    interval = icfg.sim.effects.moving_interval()  # the array's clock (the stream records it too)
     r_lm = run("lm", inter)
     gt, lag = ground_truth(inter, r_lm.pose)
     inside = _inside(inter.t, interval)

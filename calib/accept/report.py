@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.acceptance.criteria import display
-from calib.acceptance.run import Acceptance, read_json_input
+from calib.accept.criteria import display
+from calib.accept.run import Acceptance, read_json_input
 from calib.data.files import check_output, json_text, sha256_file, write_text
 from calib.reports.heights import height_groups
 from calib.reports.html import Raw, esc, figure, figure_uri, page, section, table, verdict_banner

@@ -22,7 +22,7 @@ from calib.data.files import sha256_file
 DEFAULT_CRITERIA = PROCEDURES_DIR / "acceptance" / "default.toml"
 
 #: the methods a verdict can be for: the keys of ``calib benchmark paradigms``' ``methods``,
-#: and ``auto`` (the best that meets the criteria, :func:`calib.acceptance.run.choose_method`)
+#: and ``auto`` (the best that meets the criteria, :func:`calib.accept.run.choose_method`)
 METHOD_CHOICES = ("auto", "lm", "physics", "loop", "lut", "lut_inverse", "resnet")
 
 #: what material each method needs (the ``calib accept`` option)
@@ -32,7 +32,7 @@ METHOD_NEEDS = {"physics": "--physics", "loop": "--model", "lut": "--lut", "lut_
 
 @dataclass(frozen=True)
 class Metric:
-    """A number of a method's row (:func:`calib.studies.paradigms.run_paradigms`), in SI."""
+    """A number of a method's row (:func:`calib.accept.paradigms.run_paradigms`), in SI."""
 
     key: str  # the row's key (``pos_err_mm``)
     stat: str | None  # the statistic in it (``mean``); None: the row's value itself
@@ -145,7 +145,7 @@ def _criterion(key: str, c: Table) -> Criterion | None:
 
 
 #: the methods from the simplest to the most elaborate: a tie between two that meet the
-#: criteria goes to the simpler (:func:`calib.acceptance.run.choose_method`)
+#: criteria goes to the simpler (:func:`calib.accept.run.choose_method`)
 SIMPLEST_FIRST = ("lm", "physics", "loop", "lut", "lut_inverse", "resnet")
 
 

@@ -2,7 +2,7 @@
 training never saw, checked against a criteria file; ``acceptance.json``.
 
 The methods run exactly as ``calib benchmark paradigms`` runs them
-(:func:`calib.studies.paradigms.run_paradigms`): the same prepared readings, one ground truth
+(:func:`calib.accept.paradigms.run_paradigms`): the same prepared readings, one ground truth
 for every row, the same latency measurement. What is added:
 
 - **held-out configurations** (:func:`held_out_configs`): a model or ResNet checkpoint
@@ -18,7 +18,7 @@ for every row, the same latency measurement. What is added:
   and the command line.
 
 ``Acceptance.document()`` is ``acceptance.json`` (schema ``pirnet-acceptance/1``);
-:mod:`calib.acceptance.report` writes it with ``report.html``.
+:mod:`calib.accept.report` writes it with ``report.html``.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.acceptance.criteria import (
+from calib.accept.criteria import (
     DEFAULT_CRITERIA,
     METRICS,
     SIMPLEST_FIRST,
@@ -39,12 +39,12 @@ from calib.acceptance.criteria import (
     load_criteria,
     resolve_method,
 )
+from calib.accept.paradigms import Paradigms, run_paradigms
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
 from calib.errors import CalibError, UserError
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
-from calib.studies.paradigms import Paradigms, run_paradigms
 from pirnet.pirnet_model import software_versions
 
 SCHEMA = "pirnet-acceptance/1"
@@ -201,7 +201,7 @@ def held_out_configs(data, ds: Dataset | None = None, *, model=None, lut=None, p
 @dataclass
 class Acceptance:
     """One acceptance run: the criteria, the held-out configurations, every method's row and
-    per-frame results (:class:`calib.studies.paradigms.Paradigms`), the verdict per criterion,
+    per-frame results (:class:`calib.accept.paradigms.Paradigms`), the verdict per criterion,
     the accepted method's flagged frames, notes and provenance."""
 
     criteria: Criteria
@@ -406,7 +406,7 @@ def check_request(criteria: Criteria, *, method: str | None = None, model=None, 
 def check_inputs(criteria=None, *, method: str | None = None, model=None, lut=None, physics=None, resnet=None,
                  diagnosis=None, study=None, pdf: bool = False) -> Criteria:
     """``calib accept``'s inputs, checked before any work: the criteria file (default
-    :data:`calib.acceptance.criteria.DEFAULT_CRITERIA`), the material of the method asked
+    :data:`calib.accept.criteria.DEFAULT_CRITERIA`), the material of the method asked
     (:func:`check_request`), the diagnosis and study the report shows, a browser for the PDF.
     The criteria."""
     crit = load_criteria(criteria or DEFAULT_CRITERIA)
@@ -436,7 +436,7 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
                    method: str | None = None, latency_frames: int = 100, threads: int = 1, progress=None,
                    command=None, max_survey_move_m: float | None = None) -> Acceptance:
     """Accept (or not) the material for the dataset file ``data`` against ``criteria``
-    (:func:`calib.acceptance.criteria.load_criteria`). ``method`` overrides the criteria
+    (:func:`calib.accept.criteria.load_criteria`). ``method`` overrides the criteria
     file's method; ``progress(name)`` is called as each method starts; ``command`` (a string
     or argv list) is recorded in the provenance. The methods run on ``threads`` torch threads
     (one, as ``calib benchmark paradigms`` by default: what a tracker's latency is quoted at;
