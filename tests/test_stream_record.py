@@ -1,4 +1,4 @@
-"""calib.bench.stream.record_stream on the simulated bench (the plant, SimRobot, the firmware
+"""calib.track.record.record_stream on the simulated bench (the plant, SimRobot, the firmware
 emulator on a pty read by ArrayLink, the simulated tracker), the time-dependent pose of the
 plant, and the UR driver's servo path over tests/fake_rtde.py.
 
@@ -17,18 +17,18 @@ import pytest
 from fake_rtde import FakeURController
 from typer.testing import CliRunner
 
-import calib.bench.stream as stream_mod
+import calib.track.record as stream_mod
 from calib.bench.connect import SimFaults, make_plant
 from calib.bench.devices.robot.base import ServoPath, servo_path
 from calib.bench.devices.robot.envelope import EnvelopeError, check_targets
 from calib.bench.devices.robot.faults import ConnectionLost, ProtectiveStop, RobotFault
 from calib.bench.devices.robot.mapping import magnet_pose_for_tcp, to_array
 from calib.bench.devices.robot.ur import URRobot
-from calib.bench.stream import record_stream
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.trajectory import load_trajectory
 from calib.data.dataset import read_dataset, validate_file
+from calib.track.record import record_stream
 
 LAG_S = 0.023
 RATE_HZ = 200.0

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.data.dataset import read_dataset
 from calib.data.frames import prepare_stream
-from calib.tracking import RejectConfig, track_stream
+from calib.track.run import RejectConfig, track_stream
 from pirnet.dipole import dipole_field
 from pirnet.metrics import position_error
 

@@ -1,5 +1,5 @@
 """Dynamic tracking: the adaptive Kalman filter (pirnet.tracking.filter), the linear blind
-source separation (pirnet.tracking.bss) and the per-frame tracker (calib.tracking).
+source separation (pirnet.tracking.bss) and the per-frame tracker (calib.track.run).
 
 Workspace: the 5 × 5 array of 40 mm pitch, the paper's ring magnet 70–90 mm above it; the
 "LM noise" of a frame is what the dipole LM makes of readings with the QMC5883L's σ
@@ -13,7 +13,7 @@ from calib.config.sim import EffectConfig
 from calib.data.files import OutputError
 from calib.localize import QUALITY, Method
 from calib.sim.plant import Plant
-from calib.tracking import TRACK_FLAGS, TRACK_SCHEMA, frame_jitter_m, track_stream, write_track
+from calib.track.run import TRACK_FLAGS, TRACK_SCHEMA, frame_jitter_m, track_stream, write_track
 from pirnet import lm
 from pirnet.dipole import dipole_field
 from pirnet.forward import DipoleModel

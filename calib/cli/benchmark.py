@@ -151,7 +151,7 @@ def benchmark_tracking_cmd(
     dropped at 100 and 200 Hz, the filter's jitter ratio on a static hold, the error under a
     moving soft-magnetic instrument (LM, LM + filter, best paradigm + separation + filter),
     track length and Fréchet distance of a withdrawal."""
-    from calib.studies.tracking import FIGURE_STREAMS, benchmark_tracking, figure_path, tracking_figures
+    from calib.studies.tracking_benchmark import FIGURE_STREAMS, benchmark_tracking, figure_path, tracking_figures
 
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)
     if figures is not None:

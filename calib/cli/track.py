@@ -60,8 +60,9 @@ def track(
     from calib.data.dataset import read_dataset
     from calib.data.frames import prepare_stream
     from calib.localize import build_method
-    from calib.studies.tracking import track_figure, track_summary
-    from calib.tracking import RejectConfig, check_request, track_stream, write_track
+    from calib.track.figure import track_figure
+    from calib.track.run import RejectConfig, check_request, track_stream, write_track
+    from calib.track.truth import track_summary
     from pirnet.tracking.bss import SeparatorConfig
     from pirnet.tracking.filter import FilterConfig
 
@@ -163,9 +164,9 @@ def _record_live(bench: Path, plan: Path, record: Path, *, overwrite: bool) -> P
     """``calib track --bench --plan --record``: drive the trajectory while the array streams,
     with the recording's progress, and return the recording to track."""
     from calib.bench.devices.robot.envelope import EnvelopeError
-    from calib.bench.stream import record_stream
     from calib.config.bench import load_bench
     from calib.config.trajectory import StreamError, load_trajectory
+    from calib.track.record import record_stream
 
     cfg = load_bench(bench)
     traj = load_trajectory(plan)

@@ -1,7 +1,7 @@
 """`calib benchmark tracking`: dynamic tracking on simulated streams of the default bench.
 
 Every number comes from streams simulated in the same run (:func:`calib.sim.stream.simulate_stream`)
-and tracked as ``calib track --replay`` tracks them (:func:`calib.tracking.track_stream`), each
+and tracked as ``calib track --replay`` tracks them (:func:`calib.track.run.track_stream`), each
 scored against the tracker's poses brought onto the array's clock by the estimated lag
 (:func:`pirnet.tracking.clock.estimate_lag`, :func:`pirnet.tracking.clock.poses_at`), as a lab
 scores its own recordings:
@@ -21,7 +21,6 @@ scores its own recordings:
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -36,69 +35,17 @@ from calib.data.files import sha256_file
 from calib.data.frames import StreamFrames, prepare_stream
 from calib.localize import METHODS, build_method
 from calib.sim.stream import simulate_stream
-from calib.tracking import RejectConfig, frame_jitter_m, track_stream
-from pirnet.metrics import frechet_distance, position_error, track_length
+from calib.track.figure import track_figure
+from calib.track.run import RejectConfig, frame_jitter_m, track_stream
+from calib.track.truth import TRACK_LENGTH_RATE_HZ, ground_truth, track_metrics
+from pirnet.metrics import position_error
 from pirnet.tracking.bss import SeparatorConfig
-from pirnet.tracking.clock import estimate_lag, poses_at
 from pirnet.tracking.filter import FilterConfig
 
 SCHEMA = "pirnet-tracking-benchmark/1"
-MAX_LAG_UNCERTAINTY_S = 0.010  # a lag estimate less certain than this is not applied
 TRAJECTORIES = PROCEDURES_DIR / "trajectories"
 INTERFERENCE_BENCH = PROCEDURES_DIR / "bench" / "sim-interference.toml"
 
-
-def ground_truth(sf: StreamFrames, pose) -> tuple[np.ndarray | None, dict]:
-    """The tracker's poses at the frames' times (F, 6), the tracker's clock brought onto the
-    array's by the lag estimated between them and ``pose`` (the frames' own localization,
-    e.g. the dipole LM's), and what was estimated. A hold (no motion to correlate) takes lag
-    0, which is exact for a static pose."""
-    if sf.pose is None or sf.pose_t is None or len(sf.pose_t) < 2:
-        return None, {"lag_s": None, "reason": "the recording has no tracker poses"}
-    est = estimate_lag(sf.t, pose, sf.pose_t, sf.pose)
-    usable = est.ok and math.isfinite(est.uncertainty_s) and est.uncertainty_s <= MAX_LAG_UNCERTAINTY_S
-    lag = est.lag_s if usable else 0.0
-    reason = est.reason if not est.ok else "" if usable else (
-        f"the lag is too uncertain to use (±{est.uncertainty_s * 1e3:.0f} ms: too little motion to correlate); "
-        "taken as 0")
-    info = {"lag_s": est.lag_s if est.ok else None, "lag_uncertainty_s": est.uncertainty_s if est.ok else None,
-            "correlation": est.correlation, "used_lag_s": lag, "reason": reason}
-    return poses_at(sf.t, sf.pose_t, sf.pose, lag), info
-
-
-TRACK_LENGTH_RATE_HZ = 10.0  # track length is measured on the track taken at this rate
-
-
-def track_metrics(t, pose, gt) -> dict:
-    """Track length (on the track taken at :data:`TRACK_LENGTH_RATE_HZ`: at the sensor's
-    200 Hz a track length mostly sums the frame-to-frame jitter, 9 000 steps of tens of µm
-    over a 45 s withdrawal) and the Fréchet distance to ``gt`` (same sampling), mm."""
-    t, pose, gt = np.asarray(t), np.asarray(pose), np.asarray(gt)
-    m = np.isfinite(pose).all(axis=1) & np.isfinite(gt).all(axis=1)
-    if m.sum() < 2:
-        return {"track_length_mm": None, "frechet_mm": None}
-    step = max(1, int(round((len(t) - 1) / max(t[-1] - t[0], 1e-9) / TRACK_LENGTH_RATE_HZ)))
-    p, g = pose[m][::step], gt[m][::step]
-    return {"track_length_mm": track_length(p) * 1e3, "frechet_mm": frechet_distance(p[:, :3], g[:, :3]) * 1e3}
-
-
-def track_summary(sf: StreamFrames, result, dataset) -> tuple[dict, np.ndarray | None]:
-    """The summary of ``result`` (:class:`calib.tracking.TrackResult`), the track of the stream
-    ``sf`` of ``dataset``, as ``calib track`` writes it: with the dataset and its hash, the
-    clock lag, and against the tracker's poses (:func:`ground_truth`) the errors, the track
-    length and the Fréchet distance of the raw and the filtered track. Also those poses (None:
-    the recording has none)."""
-    gt, lag = ground_truth(sf, result.pose)
-    summary = result.summary(gt=gt)
-    summary["dataset"], summary["dataset_sha256"] = os.fspath(dataset), sha256_file(dataset)
-    summary["clock_lag"] = lag
-    if gt is not None:
-        summary["track"] = {"rate_hz": TRACK_LENGTH_RATE_HZ,
-                            "ground_truth_length_mm": track_metrics(sf.t, gt, gt)["track_length_mm"]}
-        for kind, pose in (("raw", result.pose), ("filtered", result.pose_filtered)):
-            if pose is not None:
-                summary["track"][kind] = track_metrics(sf.t, pose, gt)
-    return summary, gt
 
 
 def _inside(t: np.ndarray, interval) -> np.ndarray:
@@ -267,51 +214,6 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
     return doc, tracks
 
 
-def track_figure(path, t, gt, poses: dict, *, title: str = "", interval=None, overwrite: bool = True) -> Path:
-    """One stream's figure: the 3-D trajectories (ground truth and each of ``poses``, (F, 6)
-    each) and the per-frame position error over time, the interference interval shaded
-    (the paper's Figs. 7, 10, 11 analogues); written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from calib.data.files import atomic_path
-
-    fig = plt.figure(figsize=(12, 4.8), layout="constrained")
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax = fig.add_subplot(1, 2, 2)
-    if gt is not None:
-        ok = np.isfinite(gt).all(axis=1)
-        ax3.plot(*(gt[ok, :3].T * 1e3), color="k", lw=2, label="ground truth (tracker)")
-    for label, pose in poses.items():
-        if pose is None:
-            continue
-        m = np.isfinite(pose).all(axis=1)
-        ax3.plot(*(pose[m, :3].T * 1e3), lw=1, label=label)
-        if gt is not None:
-            ax.plot(t, position_error(pose, gt) * 1e3, lw=1, label=label)
-    ax3.set_xlabel("x (mm)")
-    ax3.set_ylabel("y (mm)")
-    ax3.set_zlabel("z (mm)")
-    ax3.set_title(f"{title}: trajectories, array frame", fontsize=10)
-    ax3.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.05))
-    if interval:
-        ax.axvspan(*interval, color="orange", alpha=0.2, label="instrument in the volume")
-    ax.set_xlabel("time on the array's clock (s)")
-    ax.set_ylabel("position error (mm)")
-    if gt is not None:
-        ax.set_yscale("log")
-        ax.legend(fontsize=7)
-    else:
-        ax.text(0.5, 0.5, "no tracker poses in the recording: no error to show", ha="center", transform=ax.transAxes)
-    ax.set_title(f"{title}: per-frame position error", fontsize=10)
-    path = Path(path)
-    with atomic_path(path, overwrite=overwrite, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    return path
-
 
 FIGURE_STREAMS = ("interference", "withdrawal")  # the streams benchmark_tracking returns to draw
 
@@ -327,5 +229,4 @@ def tracking_figures(tracks: dict, folder: Path, *, overwrite: bool = True) -> l
                          interval=tr.get("interval"), overwrite=overwrite) for name, tr in tracks.items()]
 
 
-__all__ = ["FIGURE_STREAMS", "SCHEMA", "TRACK_LENGTH_RATE_HZ", "benchmark_tracking", "figure_path", "ground_truth",
-           "track_figure", "track_metrics", "track_summary", "tracking_figures"]
+__all__ = ["FIGURE_STREAMS", "SCHEMA", "benchmark_tracking", "figure_path", "tracking_figures"]
