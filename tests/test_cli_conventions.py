@@ -231,8 +231,8 @@ def test_every_error_a_user_can_act_on_has_the_one_base():
     from calib.diagnosis.files import PhysicsFileError
     from calib.diagnosis.run import DiagnoseError
     from calib.errors import CalibError, UserError
-    from calib.learning.lut import LUTError
     from calib.localize import MethodError
+    from calib.lut.grid import LUTError
     from calib.register import RegistrationError
 
     for cls in (AcceptanceError, ProcedureError, DatasetError, OutputError, SubsetError, PhysicsFileError,

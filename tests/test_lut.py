@@ -16,17 +16,12 @@ from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.data.files import OutputError
 from calib.diagnosis.files import PHYSICS_SCHEMA, magnet_fingerprint
-from calib.learning import lut as job
-from calib.learning.lut import (
-    LUTError,
-    build_lut,
-    gain_physics,
-    load_grid,
-    model_from_spec,
-    model_spec,
-    partial_path,
-    perturbed_pirnet,
-)
+from calib.lut import executors as job
+from calib.lut.build import build_lut
+from calib.lut.grid import LUTError, load_grid
+from calib.lut.source import model_from_spec, model_spec
+from calib.lut.table_file import partial_path, read_table
+from calib.studies.lut_benchmark import gain_physics, perturbed_pirnet
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
@@ -77,7 +72,7 @@ def physics_file(path, phys: Physics):
 
 
 def arrays(path):
-    T = LookupTable.load(path, mmap=False)
+    T = read_table(path, mmap=False)
     return T.dp, T.q, T.status
 
 
@@ -161,7 +156,7 @@ def test_an_entry_is_the_uncorrected_lm_error_at_the_grid_pose(physics):
 
 
 def test_build_is_memory_mapped_and_inverse_lookup_recovers_grid_poses(coarse_table, physics):
-    T = LookupTable.load(coarse_table)
+    T = read_table(coarse_table)
     assert isinstance(T.dp, np.memmap) and T.attrs["schema"] == "pirnet-lut/1" and T.attrs["complete"]
     g = T.grid
     assert np.isfinite(T.dp).all() and (T.status == STATUS_OK).all()
@@ -390,7 +385,7 @@ def random_table(g: LUTGrid, rng, *, dtype=np.float32, bad=0) -> LookupTable:
 def test_the_compiled_query_is_the_numpy_interpolation(grid, coarse_table):
     rng = np.random.default_rng(11)
     if grid == "coarse":  # a built table, memory-mapped float32
-        tables = [LookupTable.load(coarse_table)]
+        tables = [read_table(coarse_table)]
         g = tables[0].grid
     else:  # a grid missing part of the sphere; one whose azimuth starts below 0 (random tables)
         g = grid_of(polar=(0, 90, 30), azimuth=(0, 90, 30)) if grid == "partial" else \
@@ -462,7 +457,7 @@ def test_trilinear_and_slerp_are_exact_where_they_should_be():
 
 
 def test_azimuth_wraps_and_the_poles_have_no_azimuth(coarse_table):
-    T = LookupTable.load(coarse_table)
+    T = read_table(coarse_table)
     # across the wrap: between 270° and 360° the correction moves continuously to that at 0°
     base = np.array([0.01, -0.02, 0.09])
     th = math.radians(60)
@@ -483,7 +478,7 @@ def test_azimuth_wraps_and_the_poles_have_no_azimuth(coarse_table):
 
 
 def test_outside_the_grid_is_flagged_and_returned_uncorrected(coarse_table):
-    T = LookupTable.load(coarse_table)
+    T = read_table(coarse_table)
     P = np.array([[0.0, 0.0, 0.1, 0.0, 0.6, 0.8],
                   [0.081, 0.0, 0.1, 0.0, 0.6, 0.8],
                   [0.0, -0.09, 0.1, 0.0, 0.6, 0.8],
@@ -530,7 +525,7 @@ def test_a_checkpoint_builds_and_a_foreign_physics_is_refused(tmp_path):
     ck = tmp_path / "m.pt"
     save_checkpoint(ck, m.net, kind="pirnet", net_config=m.net.cfg, scaling=m.scaling, array=ARRAY, magnet=MAGNET)
     b = build_lut(ck, None, TINY, tmp_path / "t.h5")
-    T = LookupTable.load(b.out)
+    T = read_table(b.out)
     assert T.attrs["model_path"] == str(ck) and len(T.attrs["model_sha256"]) == 64
     assert T.attrs["base"] == "PIRNet on the point dipole" and (T.status == STATUS_OK).all()
     # the same numbers as the model object itself (float32 network in both)
@@ -547,7 +542,7 @@ def test_cli_builds_the_table_of_a_physics_alone_and_refuses_to_overwrite(tmp_pa
     out = tmp_path / "luts" / "ring.h5"  # the folder is made
     r = runner.invoke(app, ["lut", "--physics", str(pf), "--grid", str(TINY), "--out", str(out)])
     assert r.exit_code == 0, r.output
-    T = LookupTable.load(out)
+    T = read_table(out)
     assert T.attrs["model_kind"] == "physics" and T.attrs["physics_path"] == str(pf)
     assert T.grid.n_entries == 162 and np.abs(T.dp).max() > 1e-5
     r = runner.invoke(app, ["lut", "--physics", str(pf), "--grid", str(TINY), "--out", str(out)])

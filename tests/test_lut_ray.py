@@ -10,8 +10,9 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.
 
 from calib.config.bench import DEFAULT_BENCH, load_bench  # noqa: E402
 from calib.config.loader import PROCEDURES_DIR  # noqa: E402
-from calib.learning.lut import build_lut, gain_physics, perturbed_pirnet  # noqa: E402
-from pirnet.lut import LookupTable  # noqa: E402
+from calib.lut.build import build_lut  # noqa: E402
+from calib.lut.table_file import read_table  # noqa: E402
+from calib.studies.lut_benchmark import gain_physics, perturbed_pirnet  # noqa: E402
 
 pytestmark = pytest.mark.slow
 BENCH = load_bench(DEFAULT_BENCH)
@@ -26,7 +27,7 @@ def local_ray():
 
 
 def tables_equal(a, b):
-    ta, tb = LookupTable.load(a, mmap=False), LookupTable.load(b, mmap=False)
+    ta, tb = read_table(a, mmap=False), read_table(b, mmap=False)
     for k in ("dp", "q", "status"):
         np.testing.assert_array_equal(getattr(ta, k), getattr(tb, k))
     return ta

@@ -136,7 +136,8 @@ def test_solver_benchmark_names_its_schema_and_bench(tmp_path):
 
 
 def test_lut_benchmark_names_its_schema_bench_and_grids():
-    from calib.learning.lut import COARSE_GRID, benchmark_lut
+    from calib.lut.grid import COARSE_GRID
+    from calib.studies.lut_benchmark import benchmark_lut
 
     res = benchmark_lut(shards=1, ray=False, query_frames=20, single_frames=3, grid=TINY_GRID,
                         warmup_grid=COARSE_GRID, accuracy=False)

@@ -11,9 +11,9 @@ from calib.config.plan import load_plan
 from calib.config.workspace import DEFAULT_WORKSPACE, load_workspace
 from calib.data.dataset import read_dataset
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
-from calib.learning.lut import grid_for_workspace
+from calib.lut.grid import grid_for_workspace
+from calib.lut.table_file import read_table
 from calib.sim.simulate import simulate_dataset
-from pirnet.lut import LookupTable
 from pirnet.pirnet_model import load_checkpoint
 from pirnet.training import Scaling
 from pirnet.workspace import Workspace
@@ -104,7 +104,7 @@ def test_pretrain_like_takes_the_datas_workspace_and_says_the_noise_is_assumed(p
     assert r.exit_code == 0, r.output
     assert "lie outside the workspace" not in r.output
     assert load_checkpoint(m2).workspace == ws
-    t = LookupTable.load(tmp_path / "t.h5")
+    t = read_table(tmp_path / "t.h5")
     assert t.grid.z.start == pytest.approx(ws.z_m[0]) and t.grid.z.stop == pytest.approx(ws.z_m[1])
     assert str(t.attrs["grid_file"]).startswith("auto:40,60 (the model's workspace")
     r = runner.invoke(app, ["localize", str(data), "--method", "loop", "--model", str(m2), "--json", "-"])

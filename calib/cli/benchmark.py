@@ -85,7 +85,8 @@ def benchmark_lut_cmd(
     inverse lookup accuracy (docs/lut.md)."""
     import torch
 
-    from calib.learning.lut import benchmark_lut, import_ray
+    from calib.lut.executors import import_ray
+    from calib.studies.lut_benchmark import benchmark_lut
 
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)
     if ray:

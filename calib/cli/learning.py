@@ -41,7 +41,7 @@ def lut_cmd(
     (docs/lut.md). Sharded, resumable (--resume), optionally on Ray."""
     import torch
 
-    from calib.learning.lut import default_table_path
+    from calib.lut.build import default_table_path
 
     torch.set_num_threads(threads)
     if out_path is None:
@@ -51,7 +51,7 @@ def lut_cmd(
 
 def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=False, ray=None, batch=None):
     """``calib lut``'s build with its progress bar (also run by ``calib finetune --lut-grid``)."""
-    from calib.learning.lut import build_lut
+    from calib.lut.build import build_lut
 
     bar, task = progress_bar(), []
     new_folder = not out_path.parent.is_dir()
@@ -181,7 +181,7 @@ def finetune(
     import torch
 
     from calib.learning.finetune import finetune_config, finetune_job, run_finetune, validation_scores
-    from calib.learning.lut import table_to_build
+    from calib.lut.build import table_to_build
 
     runs = _finetune_runs(datasets, data, fraction=fraction, subset=subset)
     torch.set_num_threads(max(1, threads))

@@ -12,6 +12,7 @@ import numpy as np
 
 from calib.data.dataset import Dataset
 from calib.errors import CalibError
+from calib.lut.table_file import read_table
 from calib.messages import one_line
 from pirnet import lm
 from pirnet.forward import DipoleModel, ForwardModel
@@ -139,11 +140,10 @@ def _read_table(path, ds: Dataset, **survey):
     import json
     from types import SimpleNamespace
 
-    from pirnet.lut import LookupTable
     from pirnet.pirnet_model import array_from_dict, check_compatible, checkpoint_physics, magnet_from_dict
 
     try:
-        table = LookupTable.load(path)
+        table = read_table(path)
     except (OSError, ValueError, KeyError) as e:
         raise MethodError(f"--lut {path}: {one_line(e)}") from None
     a = table.attrs

@@ -98,7 +98,7 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
     ds_any = read_dataset(str(work / "circle.h5"))
     if lut is None:
         from calib.demo import SHIPPED_PRIOR
-        from calib.learning.lut import build_lut
+        from calib.lut.build import build_lut
 
         say("building a coarse table from the shipped prior (for the LUT's rate)")
         lut = work / "prior-coarse.h5"

@@ -1,0 +1,168 @@
+"""`calib lut`'s entry: :func:`build_lut` — the grid, the source, the table file, its shards
+computed by an executor (resumable), and the result (:class:`LUTBuild`)."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from calib.data.files import OutputError, check_output, publish
+from calib.data.frames import SATURATION_MARGIN
+from calib.lut.executors import import_ray, in_process, on_ray
+from calib.lut.grid import COARSE_GRID, LUTError, grid_for_workspace, is_auto_grid, load_grid, parse_auto_grid
+from calib.lut.source import Source, resolve_source
+from calib.lut.table_file import (
+    DSETS,
+    build_identity,
+    create_table_file,
+    open_partial,
+    partial_path,
+    table_attrs,
+    utc_now,
+)
+from pirnet.lut import BUILD_OPTIONS, DEFAULT_BATCH, STATUS_NOT_COMPUTED, STATUS_OK, LUTGrid
+
+Progress = Callable[[int, int], None]  # (entries done, entries in the table)
+
+
+
+
+@dataclass
+class LUTBuild:
+    out: Path
+    grid: LUTGrid
+    executor: str
+    shards: int
+    shards_computed: int  # this run
+    shards_resumed: int  # already done in the partial file
+    entries_computed: int  # distinct entries computed this run (poles once)
+    seconds: float  # this run's wall time
+    not_converged: int  # entries of the whole table whose LM did not converge
+    source: Source
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def entries_per_s(self) -> float:
+        return self.entries_computed / self.seconds if self.seconds > 0 else float("nan")
+
+
+def default_table_path(source) -> Path:
+    """Where a table built from ``source`` (a checkpoint or a physics file) goes by default:
+    luts/<its name>.h5 (luts/table.h5 without one)."""
+    return Path("luts") / f"{Path(source).stem if source is not None else 'table'}.h5"
+
+
+def table_to_build(grid, out, checkpoint, *, overwrite: bool) -> Path:
+    """The table ``calib finetune --lut-grid`` builds from ``checkpoint`` once it is trained,
+    checked before the training: the grid read, ``out`` (default :func:`default_table_path`)
+    free to write where its folder exists. The table's path."""
+    parse_auto_grid(grid) if is_auto_grid(grid) else load_grid(grid)
+    out = out or default_table_path(checkpoint)
+    if out.parent.is_dir():
+        check_output(out, overwrite=overwrite, option="--lut-out")
+    return out
+
+
+def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COARSE_GRID,
+              out: str | os.PathLike = "luts/table.h5", *, resume: bool = False, overwrite: bool = False,
+              ray: str | None = None, progress: Progress | None = None, batch: int | None = None,
+              clip: bool = True, make_folder: bool = False) -> LUTBuild:
+    """Build (or with ``resume`` continue) the table of ``model`` (checkpoint path or
+    PIRNetModel) and/or ``physics`` (physics.json path or Physics) on ``grid`` (a grid file
+    or LUTGrid) into ``out``. ``ray``: None (shards in this process), "auto" (attach to or
+    start a local Ray) or a cluster address. ``progress(done, total)`` in entries after each
+    shard; an exception it raises (KeyboardInterrupt) stops the build, leaving
+    ``<out>.partial``. ``batch``: poses per model call (default :data:`pirnet.lut.DEFAULT_BATCH`;
+    a resume must use the batch the build started with). ``clip``:
+    readings at or above the array's full scale (× SATURATION_MARGIN) are left out of the
+    fit, as the runtime does. Existing ``out`` refused unless ``overwrite``, before any work;
+    ``make_folder``: a missing folder of ``out`` is made once the inputs are checked."""
+    out = Path(out)
+    if not (make_folder and not out.parent.is_dir()):
+        check_output(out, overwrite=overwrite, option="--out")
+    if ray is not None:
+        import_ray()
+    auto = is_auto_grid(grid)
+    if auto:
+        steps = parse_auto_grid(grid)
+    g = grid if isinstance(grid, LUTGrid) or auto else load_grid(grid)
+    src = resolve_source(model, physics)
+    if auto:
+        if src.workspace is None:
+            raise LUTError(f"--grid {grid}: the grid comes from a model's workspace; a physics alone records none "
+                           "(give --model, or a grid file)")
+        g = grid_for_workspace(src.workspace, *steps, name=os.fspath(grid))
+    grid_file = "" if isinstance(grid, LUTGrid) else (
+        f"{os.fspath(grid)} (the model's workspace: {src.workspace.describe()})" if auto else str(grid))
+    fs = src.array.full_scale_T
+    clip_T = SATURATION_MARGIN * fs if clip and fs else None
+    batch = DEFAULT_BATCH if batch is None else max(1, int(batch))
+    ident = build_identity(g, src, clip_T, BUILD_OPTIONS, batch)
+    if make_folder:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    part = partial_path(out)
+    notes = list(src.notes)
+    if src.workspace is not None:  # a fixed grid may reach where the model was never made for
+        gx, gy, gz = np.meshgrid(g.x.values, g.y.values, g.z.values, indexing="ij")
+        inside = src.workspace.contains(np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1))
+        if not inside.all():
+            notes.append(f"{int((~inside).sum())} of {inside.size} grid positions lie outside the workspace of the "
+                         f"model ({src.workspace.describe()}, from {src.workspace.source}): its entries there "
+                         "extrapolate; --grid auto lays the table over the workspace")
+    if part.exists() and not resume and not overwrite:
+        raise OutputError(f"{part}: an unfinished build of {out} exists; pass --resume to continue it or "
+                          "--overwrite to start again")
+    if not part.exists() or not resume:
+        if resume:
+            notes.append(f"no unfinished build at {part}: building from the start")
+        create_table_file(part, g, table_attrs(g, src, ident, grid_file), overwrite=True)
+    t0 = time.perf_counter()
+    f = open_partial(part, ident)
+    computed = entries = 0
+    try:
+        done = np.asarray(f["shard_done"][...], dtype=bool)
+        todo = [int(s) for s in np.flatnonzero(~done)]
+        resumed = g.n_shards - len(todo)
+        per = g.shard_entries
+        distinct_per = g.distinct_entries() // g.n_shards
+        total = g.n_entries
+        if progress is not None:
+            progress(resumed * per, total)
+        it = (in_process(src.model, g, todo, batch, clip_T) if ray is None
+              else on_ray(src.spec, g, todo, batch, clip_T, ray))
+        dsets = {k: f[k] for k in DSETS}
+        for res in it:
+            iz, ix = g.shard_index(res.shard)
+            dsets["dp"][iz, ix] = res.dp
+            dsets["q"][iz, ix] = res.q
+            dsets["status"][iz, ix] = res.status
+            f.flush()  # the slab is on disk before its shard is marked done
+            f["shard_done"][res.shard] = 1
+            f.attrs["build_seconds"] = float(f.attrs["build_seconds"]) + res.seconds
+            f.flush()
+            computed += 1
+            entries += distinct_per
+            if progress is not None:
+                progress((resumed + computed) * per, total)
+        status = f["status"][...]
+        if (status == STATUS_NOT_COMPUTED).any():  # pragma: no cover - every shard was marked done
+            raise LUTError(f"{part}: shards marked done hold entries never computed; pass --overwrite")
+        bad = int((status != STATUS_OK).sum())
+        f.attrs["complete"] = True
+        f.attrs["build_finished"] = utc_now()
+        f.attrs["executor"] = "in-process" if ray is None else f"ray ({ray})"
+        f.attrs["entries_not_converged"] = bad
+    finally:
+        f.close()
+    publish(part, out, overwrite=overwrite)
+    return LUTBuild(out, g, "in-process" if ray is None else f"ray ({ray})", g.n_shards, computed, resumed,
+                    entries, time.perf_counter() - t0, bad, src, notes)
+
+
+# --------------------------------------------------------------------------------------
+# the benchmark
