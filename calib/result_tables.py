@@ -56,8 +56,8 @@ def print_runs(out: Console, rows: list[dict]) -> None:
 
 def print_diagnosis(out: Console, r: dict, title: str) -> None:
     """The effects table and verdict of `calib diagnose` (the verdict's words are report.html's,
-    :func:`calib.diagnosis.report.verdict_lines`)."""
-    from calib.diagnosis.report import headline, verdict_lines
+    :func:`calib.diagnosis.text.verdict_lines`)."""
+    from calib.diagnosis.text import headline, verdict_lines
 
     fin = r["final"]
     t = Table(title=title, caption="p: of a selected effect at the step that took it (the order of 'selected' "
@@ -67,7 +67,7 @@ def print_diagnosis(out: Console, r: dict, title: str) -> None:
         t.add_column(col, justify="left" if col in ("effect", "verdict") else "right", no_wrap=True)
     pairs, why_not = {}, []
     for e in r["effects"]:
-        # the word is the report's own (calib.diagnosis.engine.VERDICTS), as report.html shows it
+        # the word is the report's own (calib.diagnosis.document.VERDICTS), as report.html shows it
         word = escape(e["verdict"])
         if not e["applicable"]:
             t.add_row(e["name"], word, "", "", "")

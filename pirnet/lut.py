@@ -26,8 +26,8 @@ few fixed-point iterations (the direct lookup is the first). A pose outside the 
 or angular range, or whose vertices include a failed entry, is **flagged and returned
 uncorrected** (never extrapolated, never clamped).
 
-This module is pure computation over any :class:`~pirnet.forward.ForwardModel`; files,
-shards, resume and executors live in :mod:`calib.learning.lut`.
+This module is pure computation over any :class:`~pirnet.forward.ForwardModel`; the table
+file, shards, resume and executors live in :mod:`calib.lut`.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ from . import lm
 from .forward import DipoleModel
 from .pose import angles_to_axis, nb_axis_to_angles, nb_quat_rotate, nb_quat_slerp, quat_between
 
-SCHEMA = "pirnet-lut/1"
 #: the LM that makes the entries: warm start at the grid pose, first converged start accepted
 BUILD_OPTIONS = lm.LMOptions(chi2_accept=float("inf"))
 
@@ -56,9 +55,6 @@ STATUS_NOT_COMPUTED = 255  # the fill value of a table file's shards not built y
 FLAG_OUTSIDE = 1  # position outside the grid's box (or not finite)
 FLAG_ANGLE = 2  # axis outside the grid's angular range (a grid that does not cover the sphere)
 FLAG_ENTRY = 4  # a vertex the interpolation needs holds no good entry (LM did not converge)
-
-#: dataset names of the table file (written by calib.learning.lut, read here)
-DSETS = ("dp", "q", "status")
 
 #: poses per model call of a build (see compute_entries; measured in docs/lut.md)
 DEFAULT_BATCH = 256
@@ -441,34 +437,6 @@ class LookupTable:
         self._gf = np.array([a.start for a in axes] + [a.step for a in axes], dtype=np.float64)
         self._gi = np.array([a.n for a in axes] + [int(grid.azimuth.periodic)]
                             + [nx * ny * nt * nf, ny * nt * nf, nt * nf, nf], dtype=np.int64)
-
-    @classmethod
-    def load(cls, path, *, mmap: bool = True) -> LookupTable:
-        """Open a table file. ``mmap``: the three arrays are memory-mapped from the file (the
-        datasets are contiguous and uncompressed; pages are read on first touch), else read
-        into memory. ValueError (one line) for a file that is not a complete table."""
-        import h5py
-
-        path = str(path)
-        with h5py.File(path, "r") as f:
-            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-            if attrs.get("schema") != SCHEMA:
-                raise ValueError(f"{path}: not a {SCHEMA} table (schema {attrs.get('schema')!r})")
-            if not bool(attrs.get("complete", False)):
-                raise ValueError(f"{path}: an unfinished build (resume it with --resume)")
-            grid = LUTGrid.from_dict(json.loads(attrs["grid"]))
-            arrays: list[np.ndarray] = []
-            for name in DSETS:
-                d = f[name]
-                off = d.id.get_offset()
-                if mmap and d.chunks is None and d.compression is None and off is not None:
-                    arrays.append(np.memmap(path, dtype=d.dtype, mode="r", offset=off, shape=d.shape))
-                else:
-                    a = np.empty(d.shape, dtype=d.dtype)
-                    d.read_direct(a)
-                    arrays.append(a)
-        dp, q, status = arrays
-        return cls(grid, dp, q, status, attrs=attrs, path=path)
 
     # ------------------------------------------------------------ the query (compiled)
     def _run(self, poses, mode: int, clamp: bool = False, iterations: int = 0):

@@ -1,7 +1,7 @@
 """PIRNet (paper §II-B), its ablation variants, and the data-driven ResNet baseline (§IV-C).
 
 Pure torch modules on *scaled* tensors; the physical scaling (tesla, metres) lives in
-:mod:`pirnet.training` (:class:`~pirnet.training.Scaling`) and the forward model that
+:mod:`pirnet.scaling` (:class:`~pirnet.scaling.Scaling`) and the forward model that
 wraps a network into ``B_corr = B_sim + ΔB`` is :class:`pirnet.pirnet_model.PIRNetModel`.
 
 Layout: a grid array stores its sensors row-major (``index = i * cols + j``, row index i
@@ -28,7 +28,7 @@ one chip — the largest residuals of a real array) could only be learned throug
 zero-padding at the borders; with the coordinates each sensor is addressable.
 
 Shared prior (``NetConfig.n_descriptor`` > 0): the pose branch also reads a small magnet
-descriptor (:class:`pirnet.training.MagnetRange`), so one pretraining serves every magnet of
+descriptor (:class:`pirnet.scaling.MagnetRange`), so one pretraining serves every magnet of
 a range; 0 (the default, every checkpoint before it) is the network of one magnet.
 
 Variants (``variant``): ``full``; ``no-physics`` (no MLP branch, F = F_cnn); ``no-gate``
@@ -90,7 +90,7 @@ class NetConfig:
     coord_channels: bool = True
     kernel_channels: bool = True  # also feed the unit-axis dipole fields G_x, G_y, G_z
     zero_head: bool = True  # ΔB ≡ 0 at initialisation: the untrained model is the dipole
-    #: magnet-descriptor inputs of the pose branch (a shared prior, pirnet.training.MagnetRange;
+    #: magnet-descriptor inputs of the pose branch (a shared prior, pirnet.scaling.MagnetRange;
     #: 0: a network of one magnet, as every checkpoint before the shared prior)
     n_descriptor: int = 0
     #: a per-sensor linear term: ΔB_i += W_i B_sim,i, one 3 × 3 matrix per sensor in its own
@@ -207,7 +207,7 @@ class PIRNet(nn.Module):
         """The intermediate maps: ``cnn``, ``phy`` (when used), ``sigma`` (gated) and
         ``fusion`` — for tests and for looking inside. ``pose`` (P, 6 + n_descriptor): the
         scaled pose and, for a shared prior, the magnet descriptor
-        (:meth:`pirnet.training.Scaling.pose_in`)."""
+        (:meth:`pirnet.scaling.Scaling.pose_in`)."""
         if pose.shape[-1] != self.cfg.pose_inputs:
             extra = (f"6 pose values and {self.cfg.n_descriptor} magnet-descriptor values (a shared prior: "
                      "bind it to a magnet, Checkpoint.for_magnet)" if self.cfg.n_descriptor else "6 pose values")
@@ -270,7 +270,7 @@ class ResNetBaseline(nn.Module):
 
     The same encoder as PIRNet's CNN branch (layer count, widths, residual blocks, coordinate
     channels), then a flatten + two-layer head to 6 numbers: the scaled position (3) and an
-    unnormalised axis (3) that :func:`pirnet.training.resnet_pose` normalises.
+    unnormalised axis (3) that :meth:`pirnet.scaling.Scaling.resnet_pose` normalises.
     """
 
     def __init__(self, cfg: NetConfig, hidden: int = 128) -> None:

@@ -9,15 +9,12 @@ or the physics a diagnosis fitted. The Jacobian of ΔB with respect to the ambie
 field the network reads (``pirnet.dipole.dipole_field_torch``), the field scaling, both
 network branches and the output scaling; the base brings its own. float64 by default.
 
-Checkpoints are a plain dict — ``{"format", "state_dict": {name: tensor}, "meta_json"}`` —
-saved with ``torch.save`` to the path given (the ``calib`` commands give a temporary path and
-publish it atomically, ``calib.data.files.atomic_path``) and loaded with
-``torch.load(weights_only=True)``: no pickled classes, so a checkpoint cannot run code. ``meta_json`` holds the array geometry, the magnet, the scaling, the network config,
-the training config and logs, the sha256 of the data used and the software versions.
-:func:`check_compatible` refuses (:class:`CheckpointError`, one line) a model used with
+A :class:`Checkpoint` is a trained network with what it was made for (the array geometry, the
+magnet, the scaling, the network config, the training's record); its file format is
+:mod:`calib.learning.checkpoint`'s. :func:`check_compatible` refuses (:class:`CheckpointError`, one line) a model used with
 another array (sensor positions > 1e-6 m apart, other grid shape or sensor rotations) or
 another magnet (shape, dimensions, count or moment). A *shared prior* (a pretraining over a
-range of magnets whose network reads a magnet descriptor, :class:`pirnet.training.MagnetRange`;
+range of magnets whose network reads a magnet descriptor, :class:`pirnet.scaling.MagnetRange`;
 ``meta["shared_prior"]`` says which range) is accepted for any magnet inside its range and
 refused for one outside; :meth:`Checkpoint.for_magnet` binds it to one magnet, and a
 fine-tuning from it belongs to that magnet alone.
@@ -27,9 +24,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import math
-import os
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -41,13 +36,12 @@ from .augmented import survey_effects
 from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
-from .network import NetConfig, PIRNet, ResBlock, build, require_grid
+from .network import NetConfig, PIRNet, ResBlock, require_grid
 from .pose import tangent_basis
+from .scaling import MagnetRange, Scaling, kernel_fields
 from .survey import SurveyMismatch, compare_surveys, survey_change
-from .training import DESCRIPTOR_NAMES, MagnetRange, Scaling, kernel_fields
 from .workspace import Workspace
 
-FORMAT = "pirnet-checkpoint/1"
 MOMENT_RTOL = 1e-6
 
 
@@ -135,107 +129,6 @@ class Checkpoint:
             return self
         check_compatible(self, self.array, magnet)
         return replace(self, scaling=self.scaling.for_magnet(magnet), magnet=magnet)
-
-
-def package_version() -> str:
-    """This toolkit's version (``pirnet-calib``), or "unknown" when it is not installed."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("pirnet-calib")
-    except PackageNotFoundError:  # pragma: no cover - not installed
-        return "unknown (not installed)"
-
-
-def software_versions() -> dict:
-    """The versions a result depends on: the one provenance record of checkpoints, tables and
-    reports."""
-    import platform
-
-    import h5py
-    import numba
-
-    return {"pirnet-calib": package_version(), "python": platform.python_version(), "numpy": np.__version__,
-            "torch": torch.__version__, "h5py": h5py.__version__, "numba": numba.__version__}
-
-
-def save_checkpoint(path: str | os.PathLike, net: torch.nn.Module, *, kind: str, net_config: NetConfig,
-                    scaling: Scaling, array: SensorArray, magnet: MagnetSpec, meta: dict | None = None) -> str:
-    """Write weights + metadata to ``path`` as given (no temporary file, no folder made: a
-    caller that must never leave a half-written checkpoint under its name writes to a
-    temporary path and publishes it); returns the path."""
-    path = os.fspath(path)
-    if net_config.n_descriptor != (scaling.n_descriptor if kind == "pirnet" else 0):
-        raise ValueError(f"network of {net_config.n_descriptor} magnet-descriptor inputs with a scaling "
-                         f"that defines {scaling.n_descriptor}")
-    info = dict(meta or {})
-    r = scaling.magnet_range
-    if kind == "pirnet" and r is not None and scaling.is_shared_prior:
-        info["shared_prior"] = {"covers": r.describe(), "magnet_range": r.to_dict(),
-                                "descriptor": list(DESCRIPTOR_NAMES)}
-    else:
-        info.pop("shared_prior", None)
-    info.update({
-        "kind": kind,
-        "net_config": net_config.to_dict(),
-        "scaling": scaling.to_dict(),
-        "array": array_to_dict(array),
-        "magnet": magnet_to_dict(magnet),
-        "software": info.get("software", software_versions()),
-    })
-    state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-    obj = {"format": FORMAT, "state_dict": state, "meta_json": json.dumps(info, allow_nan=True)}
-    torch.save(obj, path)
-    return path
-
-
-def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
-    """Read a checkpoint with ``torch.load(weights_only=True)``; CheckpointError if it is not one."""
-    p = os.fspath(path)
-    if not os.path.exists(p):
-        raise CheckpointError(f"{p}: no such checkpoint")
-    try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception:  # torch's own message advises weights_only=False: never shown
-        raise CheckpointError(f"{p}: {_not_a_checkpoint(p)}") from None
-    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not a {FORMAT} file")
-    try:
-        meta = json.loads(obj["meta_json"])
-        cfg = NetConfig.from_dict(meta["net_config"])
-        net = build(cfg, meta["kind"])
-        net.load_state_dict(obj["state_dict"])
-        scaling = Scaling.from_dict(meta["scaling"])
-        if meta["kind"] == "pirnet" and scaling.n_descriptor != cfg.n_descriptor:
-            raise ValueError(f"{cfg.n_descriptor} magnet-descriptor inputs, scaling for {scaling.n_descriptor}")
-        ck = Checkpoint(meta["kind"], net.eval(), cfg, scaling,
-                        array_from_dict(meta["array"]), magnet_from_dict(meta["magnet"]),
-                        {k: v for k, v in meta.items()
-                         if k not in ("kind", "net_config", "scaling", "array", "magnet")}, p)
-    except CheckpointError:
-        raise
-    except Exception as e:
-        raise CheckpointError(f"{p}: damaged checkpoint ({type(e).__name__}: {e})") from None
-    return ck
-
-
-def _not_a_checkpoint(path: str) -> str:
-    """What a file that torch's weights-only load refused is, in words for the user."""
-    import zipfile
-
-    import h5py
-
-    try:
-        if h5py.is_hdf5(path):
-            return f"an HDF5 file (a dataset or a table?), not a {FORMAT} checkpoint"
-    except OSError:
-        pass
-    if os.path.getsize(path) == 0:
-        return "an empty file, not a checkpoint"
-    if not zipfile.is_zipfile(path):
-        return f"not a PyTorch checkpoint file (a {FORMAT} checkpoint is written by calib pretrain or finetune)"
-    return (f"a PyTorch file that holds more than weights (pickled objects or code, which are never "
-            f"loaded here), not a {FORMAT} checkpoint")
 
 
 def check_compatible(ck: Checkpoint, array: SensorArray, magnet: MagnetSpec | None = None,
@@ -348,13 +241,12 @@ class PIRNetModel:
             self.static_reading = self.base.static_reading  # the LM seeds on B minus it
 
     @classmethod
-    def from_checkpoint(cls, path_or_ck: Any, array: SensorArray | None = None,
+    def from_checkpoint(cls, ck: Checkpoint, array: SensorArray | None = None,
                         magnet: MagnetSpec | None = None, *, array_id: str | None = None,
                         max_survey_move_m: float | None = None, **kw) -> PIRNetModel:
         """The checkpoint's model on ``array`` (its survey; default the checkpoint's own),
         checked by :func:`check_compatible`; its base is the physics stored with it
         (``meta["physics"]``, written by a fine-tuning on a diagnosis), else the point dipole."""
-        ck = path_or_ck if isinstance(path_or_ck, Checkpoint) else load_checkpoint(path_or_ck)
         if ck.kind != "pirnet":
             raise CheckpointError(f"{ck.path}: a {ck.kind} model is not a forward model")
         if array is not None:

@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from calib.cli import app
 from calib.demo import SHIPPED_PRIOR, plan_steps
+from calib.learning.checkpoint import load_checkpoint
 from calib.reports.browser import inspect_page, review_problems
-from pirnet.pirnet_model import load_checkpoint
 
 runner = CliRunner()
 

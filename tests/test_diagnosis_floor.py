@@ -17,8 +17,8 @@ from calib.config.sim import EffectConfig
 from calib.data.dataset import read_dataset
 from calib.diagnosis.data import estimate_tracker_sigma, prepare
 from calib.diagnosis.engine import diagnose
-from calib.diagnosis.report import floor_sentence, verdict_lines
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN, tracker_sigma_true, truth_residual_rms
+from calib.diagnosis.text import floor_sentence, verdict_lines
 from calib.sim.effects import FLOOR
 from calib.sim.simulate import simulate_dataset
 from pirnet.augmented import Physics

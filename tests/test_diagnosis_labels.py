@@ -21,8 +21,9 @@ from calib.data.dataset import read_dataset
 from calib.data.writer import write_dataset
 from calib.diagnosis import report
 from calib.diagnosis.data import MIN_BACKGROUND_READINGS, TO_MEASURE_NOISE, marker_sigma, prepare
-from calib.diagnosis.engine import MARKER_PLAUSIBLE, diagnose
+from calib.diagnosis.engine import diagnose
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
+from calib.diagnosis.tracker import MARKER_PLAUSIBLE
 from calib.sim.effects import FLOOR
 from calib.sim.simulate import simulate_dataset
 

@@ -20,11 +20,13 @@ from calib.config.plan import load_plan
 from calib.config.sim import EffectConfig
 from calib.data.dataset import read_dataset
 from calib.data.writer import write_dataset
-from calib.diagnosis import report
+from calib.diagnosis import text as report  # the report's words
 from calib.diagnosis.data import DiagnosisData
-from calib.diagnosis.engine import P_SIGNIFICANT, UNEXPLAINED_RATIO, diagnose, holm, offset_free, unexplained_status
+from calib.diagnosis.engine import diagnose
 from calib.diagnosis.files import write_outputs
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
+from calib.diagnosis.significance import P_SIGNIFICANT
+from calib.diagnosis.verdict import UNEXPLAINED_RATIO, holm, offset_free, unexplained_status
 from calib.sim.effects import FLOOR
 from calib.sim.simulate import simulate_dataset
 

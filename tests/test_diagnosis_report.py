@@ -25,9 +25,10 @@ from calib.config.plan import Plan, grid_plan_poses  # noqa: E402
 from calib.config.sim import EffectConfig  # noqa: E402
 from calib.data.dataset import read_dataset  # noqa: E402
 from calib.diagnosis import report  # noqa: E402
-from calib.diagnosis.engine import P_SIGNIFICANT, diagnose  # noqa: E402
+from calib.diagnosis.engine import diagnose  # noqa: E402
 from calib.diagnosis.files import write_outputs  # noqa: E402
 from calib.diagnosis.selftest import BASE  # noqa: E402
+from calib.diagnosis.significance import P_SIGNIFICANT  # noqa: E402
 from calib.reports import inspect_page, review_problems, screenshot  # noqa: E402
 from calib.reports.heights import height_groups  # noqa: E402
 from calib.sim.simulate import simulate_dataset  # noqa: E402

@@ -13,7 +13,7 @@ from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
 from pirnet.pirnet_model import PIRNetModel
-from pirnet.training import Scaling
+from pirnet.scaling import Scaling
 
 ARR = SensorArray.grid(5, 5, 0.04)
 RING = MagnetSpec.paper_ring()

@@ -14,7 +14,8 @@ from calib.config.bench import load_bench
 from calib.config.plan import DEFAULT_PLAN, Plan, grid_plan_poses, load_plan
 from calib.data.dataset import Dataset
 from calib.data.subsets import SubsetError, read_subset, select, select_dataset, write_subset
-from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, pirnet_model, prepare
+from calib.learning.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from calib.learning.evaluation import evaluate_pirnet
 from calib.learning.pretrain import (
     CORPUS_GRID,
     RANDOMIZED_EFFECTS,
@@ -26,20 +27,14 @@ from calib.learning.pretrain import (
     save_pretrained,
     source_from_bench,
 )
+from calib.learning.tuning import FINETUNE_DEFAULTS, finetune, pirnet_model, prepare
 from calib.sim.simulate import simulate_dataset
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import (
-    FORMAT,
-    Checkpoint,
-    CheckpointError,
-    PIRNetModel,
-    check_compatible,
-    load_checkpoint,
-    save_checkpoint,
-)
-from pirnet.training import Scaling, TrainConfig, TrainLog
+from pirnet.pirnet_model import Checkpoint, CheckpointError, PIRNetModel, check_compatible
+from pirnet.scaling import Scaling
+from pirnet.training import TrainConfig, TrainLog
 
 runner = CliRunner()
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
@@ -230,7 +225,7 @@ def test_checkpoint_refuses_another_array_or_magnet(tmp_path):
     with pytest.raises(CheckpointError, match="moment"):
         check_compatible(back, ARRAY, MagnetSpec("ring", 0.010, 0.005, 0.010, grade="N52"))
     with pytest.raises(CheckpointError, match="another array"):
-        PIRNetModel.from_checkpoint(path, moved, MAGNET)
+        PIRNetModel.from_checkpoint(load_checkpoint(path), moved, MAGNET)
 
 
 def test_checkpoints_load_weights_only(tmp_path):
@@ -295,7 +290,7 @@ def test_tiny_finetune_learns_a_gain_and_improves_the_loop():
 def test_resnet_reading_split_trains_and_scores_disjoint_readings():
     """The seen-pose protocol: the first readings train, the last ones are scored."""
     from calib.data.subsets import Subset
-    from calib.learning.finetune import reading_means, resnet_scaling, train_resnet
+    from calib.learning.resnet_baseline import reading_means, resnet_scaling, train_resnet
     from pirnet.training import TrainConfig
 
     prep = prepare(gain_dataset(n_configs=6, samples=5))
@@ -310,7 +305,7 @@ def test_resnet_reading_split_trains_and_scores_disjoint_readings():
 
 
 def test_per_reading_rows_give_the_same_gradient_as_weighted_means():
-    from calib.learning.finetune import mean_rows, sample_rows
+    from calib.learning.tuning import mean_rows, sample_rows
     from pirnet.training import pirnet_loss
 
     prep = prepare(gain_dataset(n_configs=6, samples=5))
@@ -372,7 +367,7 @@ def test_pretrain_select_finetune_end_to_end(small_run):
     assert "validation" in log["evaluation"]
     ft = load_checkpoint(out)
     assert ft.meta["stage"] == "finetuned" and len(ft.meta["data_sha256"]) == 64
-    m = PIRNetModel.from_checkpoint(out, ft.array, ft.magnet)
+    m = PIRNetModel.from_checkpoint(load_checkpoint(out), ft.array, ft.magnet)
     assert m.field(np.array([[0, 0, 0.1, 0, 0, 1.0]])).shape == (1, 25, 3)
 
 

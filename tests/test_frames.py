@@ -13,7 +13,7 @@ from calib.data.dataset import Dataset, DatasetError, read_dataset
 from calib.data.frames import SATURATION_MARGIN, prepare_frames, prepare_readings
 from calib.data.writer import write_dataset
 from calib.diagnosis.data import prepare as diagnosis_prepare
-from calib.learning.finetune import prepare as finetune_prepare
+from calib.learning.tuning import prepare as finetune_prepare
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 

@@ -11,11 +11,11 @@ from typer.testing import CliRunner
 from calib.cli import app
 from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses
+from calib.learning.checkpoint import load_checkpoint, save_checkpoint
 from calib.learning.gain import P_GAIN, paired_gain, shrink_factor, shrink_head, significant, verdict_line
 from calib.sim.simulate import simulate_dataset
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import load_checkpoint, save_checkpoint
-from pirnet.training import Scaling
+from pirnet.scaling import Scaling
 
 runner = CliRunner()
 
@@ -68,7 +68,7 @@ def test_the_held_out_configurations_are_at_positions_training_never_saw():
     from types import SimpleNamespace
 
     from calib.data.subsets import Subset
-    from calib.learning.finetune import held_out_configs, position_groups
+    from calib.learning.judgement import held_out_configs, position_groups
 
     pos = np.repeat(np.array([[0.0, 0, 0.1], [0.02, 0, 0.1], [0.04, 0, 0.1], [0.06, 0, 0.1]]), 2, axis=0)
     pose = np.c_[pos + np.r_[0, 0, 3e-4][None] * (np.arange(8) % 2)[:, None], np.tile([0, 0, 1.0], (8, 1))]

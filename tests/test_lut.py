@@ -16,6 +16,7 @@ from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR, ProcedureError
 from calib.data.files import OutputError
 from calib.diagnosis.files import PHYSICS_SCHEMA, magnet_fingerprint
+from calib.learning.checkpoint import save_checkpoint
 from calib.lut import executors as job
 from calib.lut.build import build_lut
 from calib.lut.grid import LUTError, load_grid
@@ -36,7 +37,6 @@ from pirnet.lut import (
     LUTGrid,
     compute_entries,
 )
-from pirnet.pirnet_model import save_checkpoint
 from pirnet.pose import angles_to_axis, axis_to_angles, quat_angle, quat_mul, quat_slerp, quat_to_matrix, rotvec_to_quat
 
 runner = CliRunner()

@@ -12,22 +12,17 @@ from calib.cli import app
 from calib.config.plan import grid_plan_poses
 from calib.data.dataset import Dataset
 from calib.data.subsets import Subset
-from calib.learning.finetune import finetune, pirnet_model, prepare, save_finetuned
+from calib.learning.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from calib.learning.finetune_files import save_finetuned
 from calib.learning.pretrain import RANDOMIZED_EFFECTS, Source, make_corpus, pretrain, random_magnet, save_pretrained
+from calib.learning.tuning import finetune, pirnet_model, prepare
 from pirnet.dipole import dipole_field
 from pirnet.finite_magnet import finite_magnet_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import (
-    FORMAT,
-    Checkpoint,
-    CheckpointError,
-    PIRNetModel,
-    check_compatible,
-    load_checkpoint,
-    save_checkpoint,
-)
-from pirnet.training import MagnetRange, Scaling, TrainConfig
+from pirnet.pirnet_model import Checkpoint, CheckpointError, PIRNetModel, check_compatible
+from pirnet.scaling import MagnetRange, Scaling
+from pirnet.training import TrainConfig
 
 runner = CliRunner()
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
@@ -176,7 +171,7 @@ def test_an_old_format_checkpoint_loads_and_gives_the_same_correction(tmp_path):
                 "meta_json": json.dumps(meta)}, path)
     ck = load_checkpoint(path)
     assert ck.net_config.n_descriptor == 0 and ck.scaling.magnet_range is None and ck.shared_prior is None
-    model = PIRNetModel.from_checkpoint(path, ARRAY, RING)
+    model = PIRNetModel.from_checkpoint(load_checkpoint(path), ARRAY, RING)
     ref = old_delta(net, POSES, RING.nominal_moment_Am2, sd)
     assert np.abs(ref).max() > 1e-7  # a real correction, not zero
     np.testing.assert_allclose(model.delta(POSES), ref, rtol=1e-10, atol=1e-15)
@@ -205,7 +200,7 @@ def test_a_prior_accepts_its_range_and_refuses_the_rest(tmp_path):
     with pytest.raises(CheckpointError, match="another array"):
         check_compatible(back, SensorArray.grid(5, 5, 0.05), CYL)
     with pytest.raises(CheckpointError, match="outside"):
-        PIRNetModel.from_checkpoint(path, ARRAY, big)
+        PIRNetModel.from_checkpoint(load_checkpoint(path), ARRAY, big)
 
 
 def _cyl_dataset(magnet=CYL, n_configs=20, samples=3, seed=0) -> Dataset:
@@ -235,7 +230,7 @@ def test_a_finetuning_from_a_prior_belongs_to_one_magnet(tmp_path):
     with pytest.raises(CheckpointError, match="another magnet"):
         check_compatible(back, ARRAY, RING)  # inside the prior's range, but not this model's magnet
     # the same network in the loop, from the file and from memory
-    m_file = PIRNetModel.from_checkpoint(out, ARRAY, CYL)
+    m_file = PIRNetModel.from_checkpoint(load_checkpoint(out), ARRAY, CYL)
     m_mem = pirnet_model(ft.net, ft.checkpoint, prep)
     np.testing.assert_allclose(m_file.delta(POSES), m_mem.delta(POSES), rtol=1e-6, atol=1e-14)
 

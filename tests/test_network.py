@@ -10,7 +10,8 @@ from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import VARIANTS, GridError, NetConfig, PIRNet, ResNetBaseline, grid_flat, grid_image, require_grid
 from pirnet.pirnet_model import PIRNetModel
-from pirnet.training import Scaling, kernel_fields, pdiv_penalty, pseudo_divergence, resnet_loss
+from pirnet.scaling import Scaling, kernel_fields
+from pirnet.training import pdiv_penalty, pseudo_divergence, resnet_loss
 
 MOMENT = MagnetSpec.paper_ring().nominal_moment_Am2
 SMALL = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False)
@@ -170,7 +171,7 @@ def test_scaling_jvp_is_the_derivative_of_pirnet_in_and_delta_out(kernel, descri
     """The closed-form tangents of the scaling (what PIRNet-in-the-Loop linearises with) are
     torch's forward-mode derivatives of pirnet_in / delta_out, one direction or T at once."""
     from pirnet.dipole import dipole_field_torch
-    from pirnet.training import MagnetRange
+    from pirnet.scaling import MagnetRange
 
     rng = np.random.default_rng(11)
     arr = SensorArray.grid(5, 5, 0.04)

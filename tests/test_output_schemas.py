@@ -16,11 +16,12 @@ from calib.data.dataset import read_dataset
 from calib.data.files import sha256_file, write_json
 from calib.data.subsets import select_dataset, write_subset
 from calib.diagnosis.files import physics_file_document
+from calib.learning.checkpoint import save_checkpoint
 from calib.sim.simulate import simulate_dataset
 from pirnet.augmented import Physics
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import save_checkpoint
-from pirnet.training import Scaling, TrainConfig
+from pirnet.scaling import Scaling
+from pirnet.training import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_NET = dict(channels=8, stem_channels=4, blocks=1, mlp_hidden=8, kernel_channels=False)
@@ -82,7 +83,8 @@ def assert_hashes(doc: dict, files: dict) -> None:
 
 
 def test_finetune_log_names_its_schema_and_every_input_by_sha256(run):
-    from calib.learning.finetune import finetune_job, log_paths, run_finetune
+    from calib.learning.finetune import finetune_job, run_finetune
+    from calib.learning.finetune_files import log_paths
 
     out = run["dir"] / "models" / "ft.pt"
     job = finetune_job(run["pretrained"], run["data"], subset=run["subset"], physics=run["physics"], out=out)
@@ -102,7 +104,7 @@ def test_finetune_log_names_its_schema_and_every_input_by_sha256(run):
 
 
 def test_resnet_log_names_its_schema_and_its_inputs_by_sha256(run):
-    from calib.learning.finetune import log_paths
+    from calib.learning.finetune_files import log_paths
     from calib.learning.resnet import resnet_job, run_resnet
 
     out = run["dir"] / "rn.pt"

@@ -16,14 +16,17 @@ from calib.config.plan import Plan, grid_plan_poses
 from calib.data.dataset import read_dataset
 from calib.data.frames import prepare_frames
 from calib.data.subsets import Subset
-from calib.learning.finetune import FINETUNE_DEFAULTS, evaluate_pirnet, finetune, mean_rows, pirnet_model, prepare
+from calib.learning.checkpoint import load_checkpoint
+from calib.learning.evaluation import evaluate_pirnet
+from calib.learning.tuning import FINETUNE_DEFAULTS, finetune, mean_rows, pirnet_model, prepare
 from calib.sim.simulate import simulate_dataset
 from calib.studies.few_shot import UNMODELLED_BENCH
 from pirnet.augmented import Physics
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import NetConfig, PIRNet
-from pirnet.pirnet_model import Checkpoint, PIRNetModel, load_checkpoint
-from pirnet.training import Scaling, TrainConfig, fit_pirnet
+from pirnet.pirnet_model import Checkpoint, PIRNetModel
+from pirnet.scaling import Scaling
+from pirnet.training import TrainConfig, fit_pirnet
 
 runner = CliRunner()
 ARRAY = SensorArray.grid(5, 5, 0.04)
@@ -219,7 +222,7 @@ def test_diagnose_a_subset_then_finetune_on_its_physics(run):
     assert "not held-out scores" in " ".join(r.output.split())  # the physics saw the validation configs
     ck = load_checkpoint(out)
     assert ck.meta["physics"]["params"].keys() == phys["params"].keys()
-    m = PIRNetModel.from_checkpoint(out, ck.array, ck.magnet)
+    m = PIRNetModel.from_checkpoint(load_checkpoint(out), ck.array, ck.magnet)
     assert isinstance(m.base, Physics)
     assert not set(m.base.params) & {"magnet_offset", "magnetization_tilt"}  # for localization
     r = runner.invoke(app, ["finetune", "--pretrained", str(pre), str(data), "--subset", str(sub),

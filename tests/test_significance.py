@@ -14,8 +14,9 @@ from calib.config.bench import load_bench
 from calib.config.plan import Plan, grid_plan_poses, load_plan
 from calib.config.sim import EffectConfig
 from calib.data.dataset import read_dataset
-from calib.diagnosis.engine import P_SIGNIFICANT, diagnose, signed_rank_p
+from calib.diagnosis.engine import diagnose
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
+from calib.diagnosis.significance import P_SIGNIFICANT, signed_rank_p
 from calib.sim.effects import FLOOR
 from calib.sim.simulate import simulate_dataset
 

@@ -153,3 +153,25 @@ def test_sensors_an_interferer_distorts_are_left_out():
     assert calm.rejected_sensors.mean() < 0.2
     assert position_error(calm.pose, poses).mean() < 1.2 * position_error(
         track_stream(clean, t, m, noise_T=sigma, center_m=arr.positions.mean(0)).pose, poses).mean()
+
+
+def test_the_track_step_without_the_command_line(stream, tmp_path):
+    """calib.track.run.open_track + TrackRun.run: what calib track does, as a library call —
+    the summary scored against the tracker's poses, the filtered track drawn beside the raw
+    one, and a method without its material refused by the option's name before any work."""
+    from calib.localize import MethodError
+    from calib.track.run import open_track
+
+    _, _, rec = stream
+    tr = open_track(rec, "lm")
+    assert tr.result is None and tr.method.label == "dipole LM"
+    tr.run(kalman=True)
+    s = tr.summary
+    assert s["n_frames"] == 300 and s["dataset"] == str(rec) and len(s["dataset_sha256"]) == 64
+    assert tr.pose_gt is not None and tr.pose_gt.shape == (300, 6)
+    assert s["track"]["filtered"]["frechet_mm"] is not None
+    assert list(tr.figure_poses()) == ["dipole LM", "dipole LM, filtered"]
+    assert float(np.nanmedian(position_error(tr.result.pose, tr.pose_gt))) < 2e-3  # m: the dipole LM on a sim stream
+    assert not tr.result.untrusted
+    with pytest.raises(MethodError, match="--method physics needs --physics"):
+        open_track(rec, "physics")

@@ -11,11 +11,11 @@ from calib.config.plan import load_plan
 from calib.config.workspace import DEFAULT_WORKSPACE, load_workspace
 from calib.data.dataset import read_dataset
 from calib.diagnosis.selftest import PATCH_BENCH, PATCH_PLAN
+from calib.learning.checkpoint import load_checkpoint
 from calib.lut.grid import grid_for_workspace
 from calib.lut.table_file import read_table
 from calib.sim.simulate import simulate_dataset
-from pirnet.pirnet_model import load_checkpoint
-from pirnet.training import Scaling
+from pirnet.scaling import Scaling
 from pirnet.workspace import Workspace
 
 runner = CliRunner()

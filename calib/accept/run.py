@@ -45,7 +45,7 @@ from calib.data.files import read_json_document, sha256_file
 from calib.errors import CalibError, UserError
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
 from calib.messages import one_line
-from pirnet.pirnet_model import software_versions
+from calib.provenance import software_versions
 
 SCHEMA = "pirnet-acceptance/1"
 
@@ -78,7 +78,7 @@ class HeldOut:
 
 def _checkpoint_seen(path, option: str, data, data_sha: str) -> tuple[list[int] | None, list[str]]:
     """The configurations of ``data`` a checkpoint was trained on (None: none of them), and notes."""
-    from pirnet.pirnet_model import load_checkpoint
+    from calib.learning.checkpoint import load_checkpoint
 
     ck = load_checkpoint(path)
     meta, notes = ck.meta, []

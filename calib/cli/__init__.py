@@ -32,7 +32,7 @@ app = typer.Typer(
 
 def _version(value: bool) -> None:
     if value:
-        from pirnet.pirnet_model import package_version
+        from calib.provenance import package_version
 
         typer.echo(f"calib (pirnet-calib) {package_version()}")
         raise typer.Exit()

@@ -76,13 +76,7 @@ def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=
         bar.stop()
     for note in b.notes:
         console.print(f"note: {note}", highlight=False)
-    g = b.grid
-    console.print(f"wrote {b.out}: {g.n_entries} entries ({' × '.join(map(str, g.shape))}), {b.source.base_label}; "
-                  f"{b.shards_computed} of {b.shards} shards computed here"
-                  + (f" ({b.shards_resumed} resumed)" if b.shards_resumed else "")
-                  + f" in {b.seconds:.0f} s ({b.executor})"
-                  + (f"; {b.not_converged} entries did not converge (flagged in queries)" if b.not_converged else ""),
-                  highlight=False)
+    console.print(f"wrote {b.out}: {b.describe()}", highlight=False)
     return b
 
 
@@ -124,11 +118,9 @@ def pretrain(
     from calib.learning.pretrain import pretrain as run
 
     check_request(bench=bench, like=like, corpus=corpus, variant=variant, epochs=epochs)
-    ws = None
-    if workspace is not None:
-        from calib.config.workspace import load_workspace
+    from calib.config.workspace import load_workspace
 
-        ws = load_workspace(workspace)
+    ws = load_workspace(workspace) if workspace is not None else None
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     torch.set_num_threads(max(1, threads))
     src = corpus_source(bench, like, ws)

@@ -16,7 +16,6 @@ from calib.cli.common import (
     _emit,
     _mm,
     _prepare_outputs,
-    _reasons,
     _user_errors,
     console,
     out,
@@ -55,47 +54,30 @@ def track(
     """Track a stream frame by frame at the sensor's rate: warm-started localization, the
     quality verdict per frame, optional interference separation and Kalman filter; errors
     against the tracker's poses (their clock's lag estimated) when the recording has them."""
-    import torch
-
-    from calib.data.dataset import read_dataset
-    from calib.data.frames import prepare_stream
-    from calib.localize import build_method
     from calib.track.figure import track_figure
-    from calib.track.run import RejectConfig, check_request, track_stream, write_track
-    from calib.track.truth import track_summary
-    from pirnet.tracking.bss import SeparatorConfig
-    from pirnet.tracking.filter import FilterConfig
+    from calib.track.run import check_request, open_track, write_track
 
     if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
                      rate_hz=rate_hz, outputs=(out_path, json_path, plot)):
         replay = _record_live(bench, plan, record, overwrite=overwrite)
         realtime = True  # the recorded frames, at the times they came
-    ds = read_dataset(str(replay))
-    sf = prepare_stream(ds)
-    meth = build_method(method, ds, physics=physics, model=model, lut=lut, max_survey_move_m=_mm(max_survey_move_mm))
+    tr = open_track(replay, method, physics=physics, model=model, lut=lut, max_survey_move_m=_mm(max_survey_move_mm))
     _prepare_outputs((out_path, "--out"), (json_path, "--json"), (plot, "--plot"), overwrite=overwrite)
-    for note in sf.notes:
+    for note in tr.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
-    torch.set_num_threads(threads)
-    with _track_display(len(sf.t), meth.label) as show:
-        res = track_stream(sf.B, sf.t, meth, noise_T=sf.noise_T, valid=sf.valid,
-                           filter=FilterConfig() if filter_ is TrackFilter.kalman else None,
-                           separator=SeparatorConfig() if bss else None, realtime=realtime, rate_hz=rate_hz,
-                           progress=show, reject=RejectConfig() if reject_interfered else None)
-    summary, gt = track_summary(sf, res, replay)
-    _print_track(summary)
+    with _track_display(len(tr.frames.t), tr.method.label) as show:
+        tr.run(kalman=filter_ is TrackFilter.kalman, bss=bss, reject_interfered=reject_interfered, realtime=realtime,
+               rate_hz=rate_hz, threads=threads, progress=show)
+    _print_track(tr.summary)
     if out_path is not None:
-        write_track(out_path, res, pose_gt=gt, dataset=replay, overwrite=overwrite)
+        write_track(out_path, tr.result, pose_gt=tr.pose_gt, dataset=replay, overwrite=overwrite)
         console.print(f"wrote {out_path}", highlight=False, soft_wrap=True)
     if plot is not None:
-        track_figure(plot, sf.t, gt, {meth.label: res.pose, **({f"{meth.label}, filtered": res.pose_filtered}
-                                                              if res.pose_filtered is not None else {})},
-                     title=Path(replay).name, overwrite=overwrite)
+        track_figure(plot, tr.frames.t, tr.pose_gt, tr.figure_poses(), title=Path(replay).name, overwrite=overwrite)
         console.print(f"wrote {plot}", highlight=False, soft_wrap=True)
-    _emit(json_path, summary, overwrite=overwrite)
-    if res.untrusted:
-        console.print(f"[bold red]error:[/] {summary['flagged']['count']} of {summary['n_frames']} frames cannot be "
-                      f"trusted ({_reasons(summary['flagged']['reasons'])})", highlight=False, soft_wrap=True)
+    _emit(json_path, tr.summary, overwrite=overwrite)
+    if tr.result.untrusted:
+        console.print(f"[bold red]error:[/] {tr.untrusted_message()}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
 
 

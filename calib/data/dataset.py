@@ -29,8 +29,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from calib.data.checking import hdf5_reason
 from calib.data.schema import CONFIG_NAMES
-from calib.data.validate import hdf5_reason, inspect_file
+from calib.data.validate import inspect_file
 from calib.errors import CalibError
 from calib.messages import one_line
 from pirnet.geometry import MagnetSpec, SensorArray

@@ -8,6 +8,10 @@ datasets are *all* written; it is updated and the file flushed after each config
 Rows beyond ``n_complete`` (a crash in the middle of an append) are ignored by the reader
 and truncated by a resuming writer. ``/background`` carries its own ``n_complete``. A new
 file is built beside its name and published atomically (:mod:`calib.data.files`).
+
+This module holds the two writers; the groups they write (a new file's start, a whole
+dataset's groups, a background capture, the stream) and the checks of the values given are
+in :mod:`calib.data.write_parts`.
 """
 
 from __future__ import annotations
@@ -31,29 +35,33 @@ from calib.data.dataset import (
 )
 from calib.data.files import OutputError, atomic_path
 from calib.data.schema import (
-    AXIS_TOL,
     CONFIG,
     CONFIG_NAMES,
-    MAGNET_ATTRS,
     N_COMPLETE,
     OPTIONAL_CONFIG,
-    SCHEMA,
     SOURCES,
     STREAM_TMP,
     Entry,
-    axis_errors,
-    entries,
     entry,
     numpy_dtype,
     shape_text,
     sizes_of,
     unmarked_nonfinite,
 )
-from calib.data.validate import inspect_file, survey_problem
+from calib.data.validate import inspect_file
+from calib.data.write_parts import (
+    BACKGROUND,
+    append_background,
+    attr_to_store,
+    check_pose,
+    checked_array,
+    per_config,
+    put_stream,
+    set_attrs,
+    start_file,
+    write_whole,
+)
 from pirnet.geometry import MagnetSpec, SensorArray
-
-_BACKGROUND = entries("background", "dataset")
-_STREAM = {e.name: e for e in entries("stream", "dataset")}
 
 
 def _now_iso() -> str:
@@ -62,129 +70,6 @@ def _now_iso() -> str:
 
 def _refuse_existing(path: str) -> DatasetError:
     return DatasetError(f"{path}: /: file exists; refusing to overwrite it")
-
-
-def _attr_value(name: str, where: str, key: str, value: Any) -> Any:
-    if isinstance(value, (str, bool, int, float, np.generic, np.ndarray, bytes)):
-        return value
-    if isinstance(value, (list, tuple)):
-        return np.asarray(value)
-    raise DatasetError(f"{name}: {where}@{key}: cannot store a {type(value).__name__} as an attribute")
-
-
-def _set_attrs(name: str, obj: Any, where: str, attrs: dict) -> None:
-    for k, v in attrs.items():
-        if v is not None:
-            obj.attrs[k] = _attr_value(name, where, k, v)
-
-
-def _write_array(grp: h5py.Group, array: SensorArray) -> None:
-    grp.create_dataset("positions", data=np.asarray(array.positions, dtype=np.float64))
-    if array.rotations is not None:
-        grp.create_dataset("rotations", data=np.asarray(array.rotations, dtype=np.float64))
-    if array.grid_shape is not None:
-        grp.attrs["grid_shape"] = np.asarray(array.grid_shape, dtype=np.int64)
-    if array.sensor_model is not None:
-        grp.attrs["sensor_model"] = str(array.sensor_model)
-    if array.labels is not None:
-        grp.create_dataset("labels", data=np.array(array.labels, dtype=object),
-                           dtype=h5py.string_dtype())
-    for key in ("full_scale_T", "lsb_T"):
-        v = getattr(array, key)
-        if v is not None:
-            grp.attrs[key] = float(v)
-
-
-def _write_survey(name: str, grp: h5py.Group, survey: tuple[Any, Any] | None) -> None:
-    """/array/survey_rms_m and /array/survey_count (both or neither), checked."""
-    if survey is None or all(x is None for x in survey):
-        return
-    if any(x is None for x in survey):
-        raise DatasetError(f"{name}: /array/survey_rms_m: survey_rms_m and survey_count go together")
-    N = grp["positions"].shape[0]
-    rms = _as(name, "/array/survey_rms_m", survey[0], (N,), np.float64)
-    count = np.asarray(survey[1])
-    if count.dtype.kind not in "iu":
-        raise DatasetError(f"{name}: /array/survey_count: must be integers, got {count.dtype}")
-    count = _as(name, "/array/survey_count", count, (N,), np.int64)
-    problem = survey_problem(rms, count)
-    if problem:
-        raise DatasetError(f"{name}: {problem[0]}: {problem[1]}")
-    grp.create_dataset("survey_rms_m", data=rms)
-    grp.create_dataset("survey_count", data=count)
-
-
-def _write_magnet(name: str, grp: h5py.Group, magnet: MagnetSpec) -> None:
-    try:
-        moment = float(magnet.nominal_moment_Am2)
-    except ValueError as e:
-        raise DatasetError(f"{name}: /magnet@moment_Am2: cannot determine the moment ({e})") from None
-    grp.attrs["shape"] = magnet.shape
-    if magnet.shape != "dipole":
-        grp.attrs["outer_diameter_m"] = float(magnet.outer_diameter_m)
-        grp.attrs["inner_diameter_m"] = float(magnet.inner_diameter_m)
-        grp.attrs["length_m"] = float(magnet.length_m)
-    grp.attrs["count"] = int(magnet.count)
-    if magnet.grade is not None:
-        grp.attrs["grade"] = str(magnet.grade)
-    if magnet.remanence_T is not None:
-        grp.attrs["remanence_T"] = float(magnet.remanence_T)
-    grp.attrs["moment_Am2"] = moment
-    _set_attrs(name, grp, "/magnet", {k: v for k, v in (magnet.extras or {}).items()
-                                      if k not in MAGNET_ATTRS})
-
-
-def _start_file(name: str, f: h5py.File, array: SensorArray, magnet: MagnetSpec,
-                attrs: dict, n_complete: int, survey: tuple[Any, Any] | None = None) -> h5py.Group:
-    """Root attributes, /array (with the sensor survey's scatter, ``(rms_m, count)``) and
-    /magnet of a new file; returns the empty /configs."""
-    f.attrs["schema"] = SCHEMA
-    _set_attrs(name, f, "/", attrs)
-    f.attrs[N_COMPLETE] = n_complete
-    _write_array(f.create_group("array"), array)
-    _write_survey(name, f["array"], survey)
-    _write_magnet(name, f.create_group("magnet"), magnet)
-    return f.create_group("configs")
-
-
-def _per_config(grp: h5py.Group, key: str, tail: tuple[int, ...], dtype: Any,
-                data: np.ndarray | None = None) -> h5py.Dataset:
-    """A dataset resizable along its first axis, one row (configuration) per chunk."""
-    tail = tuple(int(x) for x in tail)
-    shape = (0,) + tail if data is None else data.shape
-    chunks = (1,) + tail if all(x > 0 for x in tail) else None
-    return grp.create_dataset(key, shape=shape, maxshape=(None,) + tail, chunks=chunks or True,
-                              dtype=dtype, data=data)
-
-
-def _store_dtype(e: Entry, arr: np.ndarray) -> np.dtype:
-    """The dtype entry ``e`` is stored with: a ``float`` one keeps a floating dtype."""
-    return numpy_dtype(e, arr.dtype if arr.dtype.kind == "f" else np.float64)
-
-
-def _check_pose(name: str, where: str, pose: Any, shape: tuple[int, ...]) -> np.ndarray:
-    p = np.asarray(pose, dtype=np.float64)
-    if p.shape != shape:
-        raise DatasetError(f"{name}: {where}: pose has shape {p.shape}, expected {shape}")
-    rows = p.reshape(-1, 6)
-    if not np.isfinite(rows).all():
-        raise DatasetError(f"{name}: {where}: pose contains non-finite values")
-    badi = axis_errors(rows)
-    if badi.size:
-        i = int(badi[0])
-        raise DatasetError(f"{name}: {where}: axis {rows[i, 3:6].tolist()} has norm "
-                           f"{np.linalg.norm(rows[i, 3:6]):.9g}, not 1 within {AXIS_TOL:g}")
-    return p
-
-
-def _as(name: str, where: str, value: Any, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as e:
-        raise DatasetError(f"{name}: {where}: cannot convert to {np.dtype(dtype)} ({e})") from None
-    if arr.shape != shape:
-        raise DatasetError(f"{name}: {where}: got shape {arr.shape}, expected {shape}")
-    return arr
 
 
 def _close(a: float | None, b: float | None) -> bool:
@@ -298,10 +183,10 @@ class DatasetWriter:
         try:
             with atomic_path(self.path, overwrite=overwrite) as tmp:
                 with h5py.File(tmp, "w") as f:
-                    g = _start_file(self._name, f, self.array, self.magnet, root, 0, self.survey)
+                    g = start_file(self._name, f, self.array, self.magnet, root, 0, self.survey)
                     for e in CONFIG:
                         if e.required or e.name in optional:
-                            _per_config(g, e.name, self._tail(e), numpy_dtype(e, dtype))
+                            per_config(g, e.name, self._tail(e), numpy_dtype(e, dtype))
         except OutputError:
             raise _refuse_existing(self.path) from None
         self._f = h5py.File(self.path, "r+")
@@ -346,7 +231,7 @@ class DatasetWriter:
                           stacklevel=4)
 
     def _truncate_background(self, bg: h5py.Group, K: int) -> None:
-        for e in _BACKGROUND:
+        for e in BACKGROUND:
             obj = bg.get(e.name)
             if obj is not None and obj.maxshape[0] is None and obj.shape[0] > K:
                 obj.resize(K, axis=0)
@@ -376,7 +261,7 @@ class DatasetWriter:
                 del f[STREAM_TMP]
             f.attrs[N_COMPLETE] = C
             attrs.pop("created", None)
-            _set_attrs(self._name, f, "/", attrs)
+            set_attrs(self._name, f, "/", attrs)
             f.flush()
         except BaseException:
             f.close()
@@ -412,7 +297,7 @@ class DatasetWriter:
             raise DatasetError(f"{self._name}: {where}: declare extra datasets before the first "
                                "configuration is appended")
         tail = tuple(int(x) for x in shape_tail)
-        _per_config(f["configs"], name, tail, np.dtype(dtype))
+        per_config(f["configs"], name, tail, np.dtype(dtype))
         self._extra[name] = (tail, np.dtype(dtype))
         f.flush()
 
@@ -433,9 +318,9 @@ class DatasetWriter:
                     raise DatasetError(f"{name}: {e.path}: declared for this run but not given")
                 value = np.ones(tail, dtype=bool)
             if e.name == "pose":
-                rows[e.name] = _check_pose(name, e.path, value, tail)
+                rows[e.name] = check_pose(name, e.path, value, tail)
             else:
-                rows[e.name] = _as(name, e.path, value, tail, numpy_dtype(e, g["B"].dtype))
+                rows[e.name] = checked_array(name, e.path, value, tail, numpy_dtype(e, g["B"].dtype))
         for key in extra:
             if key not in self._extra:
                 raise DatasetError(f"{name}: /configs/{key}: not declared "
@@ -443,7 +328,7 @@ class DatasetWriter:
         for key, (tail, dt) in self._extra.items():
             if key not in extra:
                 raise DatasetError(f"{name}: /configs/{key}: declared for this run but not given")
-            rows[key] = _as(name, f"/configs/{key}", extra[key], tail, dt)
+            rows[key] = checked_array(name, f"/configs/{key}", extra[key], tail, dt)
         return rows
 
     def append(self, pose: Any, B: Any, t: Any, *, valid: Any = None, pose_std: Any = None,
@@ -471,67 +356,12 @@ class DatasetWriter:
 
     def write_background(self, B: Any, t: Any) -> None:
         """Append one background capture: B (S', N, 3) tesla, t (S',) s."""
-        f = self._file()
-        name = self._name
-        Bv = np.asarray(B)
-        if Bv.ndim != 3 or Bv.shape[1:] != (self.N, 3) or Bv.shape[0] < 1:
-            raise DatasetError(f"{name}: /background/B: capture has shape {Bv.shape}, "
-                               f"expected (S, {self.N}, 3)")
-        Sb = Bv.shape[0]
-        if "background" not in f:
-            g = f.create_group("background")
-            for e in _BACKGROUND:
-                _per_config(g, e.name, sizes_of(e.tail, S=Sb, N=self.N),
-                            numpy_dtype(e, f["configs/B"].dtype))
-            g.attrs[N_COMPLETE] = 0
-        g = f["background"]
-        if g["B"].shape[1] != Sb:
-            raise DatasetError(f"{name}: /background/B: capture has {Sb} samples, earlier "
-                               f"captures {g['B'].shape[1]}")
-        given = {"B": Bv, "t": t}
-        rows = {e.name: _as(name, e.path, given[e.name], sizes_of(e.tail, S=Sb, N=self.N),
-                            numpy_dtype(e, g["B"].dtype)) for e in _BACKGROUND}
-        if not np.isfinite(rows["B"]).all():
-            raise DatasetError(f"{name}: /background/B: capture contains non-finite readings")
-        k = int(g.attrs.get(N_COMPLETE, g["B"].shape[0]))
-        for key, row in rows.items():
-            g[key].resize(k + 1, axis=0)
-            g[key][k] = row
-        g.attrs[N_COMPLETE] = k + 1
-        f.flush()
+        append_background(self._file(), self._name, self.N, B, t)
 
     def write_stream(self, B: Any, t: Any, pose: Any = None, pose_t: Any = None) -> None:
         """Write (or replace) the continuous recording: B (F, N, 3), t (F,), pose (G, 6),
         pose_t (G,). The group is built aside and moved into place, so it is never half there."""
-        f = self._file()
-        name = self._name
-        Bv = np.asarray(B)
-        if Bv.ndim != 3 or Bv.shape[1:] != (self.N, 3):
-            raise DatasetError(f"{name}: /stream/B: has shape {Bv.shape}, expected (F, {self.N}, 3)")
-        F = Bv.shape[0]
-        rows = {"B": _as(name, "/stream/B", Bv, Bv.shape, f["configs/B"].dtype),
-                "t": _as(name, "/stream/t", t, (F,), numpy_dtype(_STREAM["t"]))}
-        if not np.isfinite(rows["B"]).all():
-            raise DatasetError(f"{name}: /stream/B: contains non-finite readings")
-        if (pose is None) != (pose_t is None):
-            raise DatasetError(f"{name}: /stream/pose: pose and pose_t go together")
-        if pose is not None:
-            pv = np.asarray(pose, dtype=np.float64)
-            if pv.ndim != 2 or pv.shape[1] != 6:
-                raise DatasetError(f"{name}: /stream/pose: has shape {pv.shape}, expected (G, 6)")
-            rows["pose"] = _check_pose(name, "/stream/pose", pv, pv.shape)
-            rows["pose_t"] = _as(name, "/stream/pose_t", pose_t, (pv.shape[0],),
-                                 numpy_dtype(_STREAM["pose_t"]))
-        if STREAM_TMP in f:
-            del f[STREAM_TMP]
-        g = f.create_group(STREAM_TMP)
-        for key, row in rows.items():
-            g.create_dataset(key, data=row)
-        f.flush()
-        if "stream" in f:
-            del f["stream"]
-        f.move(STREAM_TMP, "stream")
-        f.flush()
+        put_stream(self._file(), self._name, self.N, B, t, pose, pose_t)
 
     def set_attr(self, key: str, value: Any) -> None:
         """Set a root attribute (not ``schema`` or ``n_complete``)."""
@@ -540,7 +370,7 @@ class DatasetWriter:
             raise DatasetError(f"{self._name}: /@{key}: set by the writer")
         if key == "source" and value not in SOURCES:
             raise DatasetError(f"{self._name}: /@source: {value!r} is not one of {', '.join(SOURCES)}")
-        f.attrs[key] = _attr_value(self._name, "/", key, value)
+        f.attrs[key] = attr_to_store(self._name, "/", key, value)
         f.flush()
 
     def close(self) -> None:
@@ -562,45 +392,6 @@ class DatasetWriter:
             self.close()
         except Exception:
             pass
-
-
-def _write_whole(name: str, f: h5py.File, ds: Dataset, attrs: dict, B: np.ndarray) -> None:
-    """Every group of ``ds`` into the new file ``f`` (B already floating-point)."""
-    C = B.shape[0]
-    g = _start_file(name, f, ds.array, ds.magnet, attrs, C, (ds.survey_rms_m, ds.survey_count))
-
-    def put(grp: h5py.Group, key: str, arr: np.ndarray) -> None:
-        if arr.ndim >= 1:
-            _per_config(grp, key, arr.shape[1:], arr.dtype, data=arr)
-        else:
-            grp.create_dataset(key, data=arr)
-
-    for e in CONFIG:
-        value = B if e.name == "B" else getattr(ds, e.name)
-        if value is not None:
-            value = np.asarray(value)
-            put(g, e.name, value.astype(_store_dtype(e, value), copy=False))
-    for key, value in (ds.extras or {}).items():
-        if key in CONFIG_NAMES or "/" in key:
-            raise DatasetError(f"{name}: /configs/{key}: extra name is taken or not allowed")
-        arr = np.asarray(value)
-        if arr.ndim >= 1 and arr.shape[0] == C:
-            put(g, key, arr)
-        else:
-            g.create_dataset(key, data=arr)
-    given = {"B": ds.background_B, "t": ds.background_t}
-    if any(v is not None for v in given.values()):
-        bg = f.create_group("background")
-        for e in _BACKGROUND:
-            if given[e.name] is not None:
-                value = np.asarray(given[e.name])
-                put(bg, e.name, value.astype(_store_dtype(e, value), copy=False))
-    if ds.stream is not None:
-        st = f.create_group("stream")
-        for key, value in ds.stream.items():
-            arr = np.asarray(value)
-            dt = _store_dtype(_STREAM[key], arr) if key in _STREAM else np.float64
-            st.create_dataset(key, data=arr.astype(dt, copy=False))
 
 
 def write_dataset(path: Any, ds: Dataset, *, overwrite: bool = False) -> None:
@@ -628,7 +419,7 @@ def write_dataset(path: Any, ds: Dataset, *, overwrite: bool = False) -> None:
     try:
         with atomic_path(path, overwrite=overwrite) as tmp:
             with h5py.File(tmp, "w") as f:
-                _write_whole(name, f, ds, attrs, B)
+                write_whole(name, f, ds, attrs, B)
             with h5py.File(tmp, "r") as f:
                 problems = inspect_file(name, f).problems
             if problems:

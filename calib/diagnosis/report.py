@@ -2,16 +2,14 @@
 builders (:mod:`calib.reports.html`: the page, its sections, tables, embedded figures and the
 verdict banner), so that it looks like, and is checked like, every other report.
 
-- **The verdict first** (:func:`headline`): PASS only when nothing that is left is
-  significant, pooled or in any region (``unexplained.status`` "at_floor") — "the gap is
-  explained: … selected; held-out residual 6.11 → 0.21 µT (floor 0.188 µT)"; FAIL otherwise
-  — "a gap remains unexplained: 0.9 µT left, 1.9× the floor, at sensors 5, 8, 2", or in one
-  region, "a gap remains unexplained at height 42–60 mm: 3.44 µT vs floor 1.58 µT, 2.18×, p
-  1e-09", or, where a p is significant but the residual is within the ratio guard ("within_
-  floor_uncertainty"), "the residual is 1.05× the floor: significant (p 3e-06) but within the
-  floor's own uncertainty (up to 1.2×)". Sensors are named by their labels (the lab's own
-  numbering, ``/array/labels``). Every number is a field of the diagnosis' report dict
-  (``diagnosis.json``), formatted, never recomputed.
+- **The verdict first**: the banner says :func:`calib.diagnosis.text.headline` — PASS only when
+  nothing that is left is significant, pooled or in any region (``unexplained.status``
+  "at_floor"), FAIL otherwise — and the verdict and what is left follow in the words the
+  printed table uses too (:mod:`calib.diagnosis.text`). Every number is a field of the
+  diagnosis' report dict (``diagnosis.json``), formatted, never recomputed.
+- **The tables**: before and after (:func:`summary_table`), each run withheld
+  (:func:`runs_section`), what is left region by region (:func:`regions_table`), the effects
+  (:func:`effects_table`) and the steps of the selection (:func:`steps_table`).
 - **The figures** are built as matplotlib :class:`~matplotlib.figure.Figure` objects by
   :func:`figures` (one builder each, so that a test can look at the axes) and embedded by
   :func:`render`. Every map — the residual per sensor and the pose error over the workspace —
@@ -27,7 +25,18 @@ import os
 
 import numpy as np
 
-from calib.diagnosis.engine import DiagnosisResult, region_order
+from calib.diagnosis.engine import DiagnosisResult
+from calib.diagnosis.text import (
+    floor_sentence,
+    fmt_p,
+    fmt_ratio,
+    fmt_times,
+    fmt_uT,
+    headline,
+    region_name,
+    sensor_list,
+    verdict_lines,
+)
 from calib.reports.heights import height_groups
 from calib.reports.html import Raw, esc, figure, figure_uri, page, section, table, verdict_banner
 
@@ -36,38 +45,12 @@ _DARK_BELOW = 0.6
 #: more distinct heights than this are binned into HEIGHT_BINS quantile bands
 MAX_HEIGHT_PANELS = 6
 HEIGHT_BINS = 4
-#: the significant regions the verdict's "what is left" names (the most significant first)
-MAX_REGIONS_SAID = 3
 
 
-# -- numbers as the page shows them ------------------------------------------------------------
-
-def _uT(t) -> str:
-    """A field in T as µT text (3 significant digits)."""
-    return f"{t * 1e6:.3g}"
-
-
-def _ratio(ratio) -> str:
-    """A ratio to the floor as text ("1.11"); a floor of zero makes it "unbounded" (never
-    "inf" on the page)."""
-    return f"{ratio:.3g}" if math.isfinite(ratio) else "unbounded"
-
-
-def _times(ratio) -> str:
-    """A ratio to the floor as "1.11×" (or "unbounded×")."""
-    return f"{_ratio(ratio)}×"
-
+# -- numbers only the page shows -----------------------------------------------------------------
 
 def _pm(stats: dict, fmt: str) -> str:
     return f"{stats['mean']:{fmt}} ± {stats['std']:{fmt}}"
-
-
-def _sensor_list(labels) -> str:
-    return ", ".join(str(x) for x in labels)
-
-
-def _p(p) -> str:
-    return f"{p:.1g}"
 
 
 def _length(m) -> str:
@@ -75,152 +58,7 @@ def _length(m) -> str:
     return f"{round(m * 1e6, 3):.3g} µm" if abs(m) < 1e-3 else f"{m * 1e3:.3g} mm"
 
 
-def region_name(g: dict) -> str:
-    """A region of ``unexplained.regions`` in words: "height 42–60 mm", "10–25 mm from the
-    nearest sensor", "sensor 10" (its label)."""
-    if g["kind"] == "sensor":
-        return f"sensor {g['sensor_label']}"
-    lo, hi = (x * 1e3 for x in g["range_m"])
-    span = f"{lo:.0f}–{hi:.0f} mm"
-    return f"height {span}" if g["kind"] == "height" else f"{span} from the nearest sensor"
-
-
-def _flagged(un: dict, key: str) -> list[dict]:
-    """The regions flagged by ``key`` ("significant", or "p_holm" below the level), most
-    significant first."""
-    level = un["region_test"]["level"]
-    rows = [g for g in un["regions"] if (g["significant"] if key == "significant" else g["p_holm"] < level)]
-    return sorted(rows, key=region_order)
-
-
-def region_sentence(g: dict) -> str:
-    """One region's excess: "at height 42–60 mm: 3.44 µT vs floor 1.58 µT, 2.18×, p 1e-09"."""
-    return (f"at {region_name(g)}: {_uT(g['rms_T'])} µT vs floor {_uT(g['floor_T'])} µT, {_times(g['ratio'])}, "
-            f"p {_p(g['p_holm'])}")
-
-
-# -- the sentences -------------------------------------------------------------------------------
-
-def floor_sentence(rep: dict) -> str:
-    """What the floor is made of, and which parts were measured, assumed (from what, and
-    what would measure it) or estimated; and, where the file has repeated sensor surveys,
-    the marker scatter they show beside the tracker's error."""
-    parts = rep["floor_parts_T"]
-    src = rep["noise_source"]
-    tr = rep.get("tracker_sigma_m") or {"source": "file", "value": None}
-    per = "burst mean" if src["kind"] == "bursts" else "reading"
-    # the floor's part also holds the error of the subtracted background mean (and, for bursts,
-    # is per mean): where that makes it differ from the source's σ of one reading, say so
-    with_bg = (f" (with the error of the subtracted background mean; {_uT(src['sigma_T'])} µT per reading alone)"
-               if src["kind"] != "bursts" and abs(parts["sensor_noise"] - src["sigma_T"]) > 0.01 * src["sigma_T"]
-               else "")
-    noise = (f"sensor noise {_uT(parts['sensor_noise'])} µT per {per}{with_bg}, {src['about']}" if src["measured"] else
-             f"sensor noise {_uT(parts['sensor_noise'])} µT per reading{with_bg}, assumed: {src['about']} "
-             f"(nothing measured or declared it; {src['to_measure']})")
-    how = {"file": "from the file's /configs/pose_std",
-           "option": "as given by --tracker-sigma-mm",
-           "bench": "from the bench file's [tracker] sigma_m",
-           "estimated": "estimated from the data (the file does not say it)"}[tr["source"]]
-    sig = f" ({tr['value'] * 1e3:.3g} mm per axis)" if tr.get("value") is not None else ""
-    marker = tr.get("survey_marker_sigma_m")
-    survey = ""
-    if marker is not None:
-        survey = (f" The file's repeated sensor surveys scatter by {marker * 1e3:.3g} mm per axis per marker: "
-                  "a rigid body of several markers is tracked at least that well, so this bounds the tracker's "
-                  "error from above without measuring it")
-        if tr.get("plausible_against_survey") is False:
-            survey += f"; the estimate is {tr['value'] / marker:.2g}× that, implausibly large"
-        survey += "."
-    return (f"The noise floor ({_uT(rep['noise_floor_T'])} µT RMS): {noise}; and the tracker's pose "
-            f"error{sig}, {how}, through the field gradient: {_uT(parts['tracker_pose'])} µT RMS.{survey}")
-
-
-def within_sentence(rep: dict) -> str:
-    """What is significant but within the floor's own uncertainty (``unexplained.status``
-    "within_floor_uncertainty"): the pooled residual, or the most significant region."""
-    un = rep["unexplained"]
-    guard, level = _times(un["region_test"]["ratio_above"]), un["region_test"]["level"]
-    if un["p"] < level:
-        return (f"the residual is {_times(un['ratio_to_floor'])} the floor: significant (p {_p(un['p'])}) but "
-                f"within the floor's own uncertainty (up to {guard})")
-    g = _flagged(un, "p_holm")[0]
-    return (f"at {region_name(g)} the residual is {_times(g['ratio'])} its floor: significant (p {_p(g['p_holm'])}) "
-            f"but within the floor's own uncertainty (up to {guard})")
-
-
-def verdict_lines(rep: dict) -> tuple[str, str]:
-    """The verdict (which effects were found) and what is left, as plain text, never at odds
-    with each other (nor with the banner: "at the floor" only where nothing is significant)."""
-    un = rep["unexplained"]
-    ratio = un["ratio_to_floor"]
-    status = un["status"]
-    regions = _flagged(un, "significant")
-    if rep["selected"]:
-        verdict = "selected, in order: " + ", ".join(rep["selected"])
-    elif un["pooled_significant"]:
-        verdict = (f"no catalog effect is significant, but the residual is {_times(ratio)} the noise floor and "
-                   "significantly above it")
-    elif status == "unexplained":
-        verdict = (f"no catalog effect is significant, but the residual is significantly above the floor "
-                   f"{region_sentence(regions[0])}")
-    elif status == "within_floor_uncertainty":
-        verdict = f"no catalog effect is significant; {within_sentence(rep)}"
-    else:
-        verdict = "nothing significant: the data agree with the point dipole within the noise floor"
-    if status == "unexplained":
-        where = (f" ({_times(ratio)} the floor)" if un["pooled_significant"] else "")
-        more = [region_sentence(g) for g in regions[:MAX_REGIONS_SAID]]
-        rest = len(regions) - len(more)
-        left = (f"still significant{where} — an effect outside the catalog, or one it cannot separate"
-                + (f"; {'; '.join(more)}" if more else "")
-                + (f"; and {rest} more region{'s' if rest > 1 else ''} (the table of regions)" if rest > 0 else ""))
-    elif status == "within_floor_uncertainty":
-        left = within_sentence(rep)
-    else:
-        tr = rep["floor_parts_T"]["tracker_pose"]
-        share = (tr**2 / rep["noise_floor_T"] ** 2) if rep["noise_floor_T"] > 0 else 0.0
-        left = (f"not significant ({_times(ratio)} the floor, nor in any region): the residual is at the floor"
-                + (f", {share * 100:.0f} % of whose variance is the tracker's pose error" if share >= 0.05 else ""))
-    return verdict, left
-
-
-def headline(rep: dict) -> tuple[bool, str, str]:
-    """The verdict banner's ``(passed, headline, detail)``: passed only when nothing that is
-    left is significant (``unexplained.status`` "at_floor": no p below the level, pooled or in
-    a region). The headline says it in one line, from the report's own fields: what was
-    selected and how far the held-out residual fell; or how much is left, how many times the
-    floor, and at which sensors (the worst three, by label); or the region where it is left;
-    or that a p is significant but the residual within the floor's own uncertainty. The
-    detail adds the pose errors before → after."""
-    fin, un = rep["final"], rep["unexplained"]
-    sel = rep["selected"]
-    before, after, floor = fin["heldout_rms_before_T"], fin["heldout_rms_after_T"], rep["noise_floor_T"]
-    passed = un["status"] == "at_floor"
-    if passed and sel:
-        head = (f"the gap is explained: {', '.join(sel)} selected; held-out residual {_uT(before)} → "
-                f"{_uT(after)} µT (floor {_uT(floor)} µT)")
-    elif passed:
-        head = (f"no gap: the data agree with the point dipole within the noise floor; held-out residual "
-                f"{_uT(before)} µT (floor {_uT(floor)} µT)")
-    elif un["pooled_significant"]:
-        head = (f"a gap remains unexplained: {_uT(after)} µT left, {_times(un['ratio_to_floor'])} the floor, "
-                f"at sensors {_sensor_list(un['where']['worst_sensor_labels'])}")
-    elif un["status"] == "unexplained":
-        head = f"a gap remains unexplained {region_sentence(_flagged(un, 'significant')[0])}"
-    else:
-        head = within_sentence(rep)
-    pe_b, pe_a = fin["pose_error_before_mm"], fin["pose_error_after_mm"]
-    or_b, or_a = fin["orientation_error_before_deg"], fin["orientation_error_after_deg"]
-    if sel:
-        detail = (f"Position error {pe_b['mean']:.3f} → {pe_a['mean']:.3f} mm, orientation {or_b['mean']:.2f}° → "
-                  f"{or_a['mean']:.2f}° (mean; dipole LM → LM on the selected effects, held out)"
-                  + ("" if passed else f"; selected: {', '.join(sel)}, held-out residual {_uT(before)} → "
-                                       f"{_uT(after)} µT") + ".")
-    else:
-        detail = (f"Position error {pe_b['mean']:.3f} mm, orientation {or_b['mean']:.2f}° (mean, dipole LM); "
-                  "no catalog effect selected.")
-    return passed, head, detail
-
+# -- the page's parts -----------------------------------------------------------------------------
 
 def scope_paragraph(rep: dict) -> str:
     """What was diagnosed and how it was scored: one dataset by K folds of configurations,
@@ -239,9 +77,9 @@ def summary_table(rep: dict) -> str:
     """Before (the point dipole) and after (the selected effects), held out: the residual, the
     floor, the pose errors."""
     fin, un = rep["final"], rep["unexplained"]
-    rows = [["held-out residual RMS (µT)", _uT(fin["heldout_rms_before_T"]), _uT(fin["heldout_rms_after_T"])],
-            ["noise floor (µT)", _uT(rep["noise_floor_T"]), _uT(rep["noise_floor_T"])],
-            ["ratio to the floor", "—", _ratio(un["ratio_to_floor"])],
+    rows = [["held-out residual RMS (µT)", fmt_uT(fin["heldout_rms_before_T"]), fmt_uT(fin["heldout_rms_after_T"])],
+            ["noise floor (µT)", fmt_uT(rep["noise_floor_T"]), fmt_uT(rep["noise_floor_T"])],
+            ["ratio to the floor", "—", fmt_ratio(un["ratio_to_floor"])],
             ["position error, mean ± std (mm)", _pm(fin["pose_error_before_mm"], ".3f"),
              _pm(fin["pose_error_after_mm"], ".3f")],
             ["orientation error, mean ± std (°)", _pm(fin["orientation_error_before_deg"], ".2f"),
@@ -266,7 +104,7 @@ def runs_section(rep: dict) -> str:
     surveys = rep["survey_vs_run_1"]
     rows = [[r["run"], Raw(f"<code>{esc(os.path.basename(str(r['dataset'])))}</code>"), r["n_configs"],
              *_survey_cells(sv),
-             f"{_uT(r['heldout_rms_before_T'])} → {_uT(r['heldout_rms_after_T'])}", _uT(r["noise_floor_T"]),
+             f"{fmt_uT(r['heldout_rms_before_T'])} → {fmt_uT(r['heldout_rms_after_T'])}", fmt_uT(r["noise_floor_T"]),
              f"{r['pose_error_before_mm']['mean']:.3f} → {r['pose_error_after_mm']['mean']:.3f}",
              f"{r['orientation_error_before_deg']['mean']:.2f} → {r['orientation_error_after_deg']['mean']:.2f}"]
             for r, sv in zip(rep["runs"], surveys)]
@@ -290,16 +128,16 @@ def regions_table(rep: dict) -> str:
     the region's own floor and its parts, the ratio, the test's p and its Holm-adjusted p."""
     un = rep["unexplained"]
     test = un["region_test"]
-    rows = [[region_name(g), g["n"], _uT(g["rms_T"]), _uT(g["floor_T"]), _uT(g["floor_parts_T"]["sensor_noise"]),
-             _uT(g["floor_parts_T"]["tracker_pose"]), _ratio(g["ratio"]), _p(g["p"]), _p(g["p_holm"]),
+    rows = [[region_name(g), g["n"], fmt_uT(g["rms_T"]), fmt_uT(g["floor_T"]), fmt_uT(g["floor_parts_T"]["sensor_noise"]),
+             fmt_uT(g["floor_parts_T"]["tracker_pose"]), fmt_ratio(g["ratio"]), fmt_p(g["p"]), fmt_p(g["p_holm"]),
              "yes" if g["significant"] else "no"] for g in un["regions"]]
     return (f"<p>What is left, judged region by region as the whole is (each configuration's χ² per reading "
             f"under its full covariance against 1, one-sided signed-rank; a sensor's readings under their own "
             f"block of it), against the region's own floor: the halves and thirds of the heights and of the "
             f"distances to the nearest sensor, and each sensor. Significant: the p Holm-adjusted over the "
-            f"{test['family']} regions below {test['level']:g} and the residual above {_times(test['ratio_above'])} "
-            f"the region's floor. Pooled: {_uT(rep['final']['heldout_rms_after_T'])} µT against "
-            f"{_uT(rep['noise_floor_T'])} µT, p {_p(un['p'])}.</p>\n"
+            f"{test['family']} regions below {test['level']:g} and the residual above {fmt_times(test['ratio_above'])} "
+            f"the region's floor. Pooled: {fmt_uT(rep['final']['heldout_rms_after_T'])} µT against "
+            f"{fmt_uT(rep['noise_floor_T'])} µT, p {fmt_p(un['p'])}.</p>\n"
             + table(["region", "configurations", "held-out RMS (µT)", "floor (µT)", "of which sensor noise (µT)",
                      "of which tracker (µT)", "ratio", "p", "p (Holm)", "significant"], rows, cls="regions"))
 
@@ -316,9 +154,9 @@ def effects_table(rep: dict) -> str:
             continue
         at = eff["p_at_selection"]
         rows.append([eff["name"], eff["verdict"],
-                     "—" if at is None else f"{_p(at)} (step {eff['selected_at_step']})", _p(eff["p"]),
+                     "—" if at is None else f"{fmt_p(at)} (step {eff['selected_at_step']})", fmt_p(eff["p"]),
                      f"{eff['explained_fraction'] * 100:.1f} %",
-                     _uT(eff["heldout_rms_before_T"]), _uT(eff["heldout_rms_after_T"]),
+                     fmt_uT(eff["heldout_rms_before_T"]), fmt_uT(eff["heldout_rms_after_T"]),
                      ", ".join(eff["confounded_with"]) or "—"])
     out = table(["effect", "verdict", "p at selection", "p alone (first step)", "explained alone",
                  "RMS before (µT)", "RMS after alone (µT)", "confounded with"], rows, cls="effects")
@@ -328,7 +166,7 @@ def effects_table(rep: dict) -> str:
 
 
 def steps_table(rep: dict) -> str:
-    rows = [[s["step"], s["added"], f"{s['p']:.1g}", _uT(s["heldout_rms_after_T"]),
+    rows = [[s["step"], s["added"], f"{s['p']:.1g}", fmt_uT(s["heldout_rms_after_T"]),
              f"{s['pose_error_after_mm']['mean']:.3f}", ", ".join(s["chosen_over"]) or "—"] for s in rep["steps"]]
     if not rows:
         return "<p>No effect selected: the point dipole is the model.</p>"
@@ -558,7 +396,7 @@ def render(res: DiagnosisResult) -> str:
                       "selected effects",
                       "Each square is a sensor at its position in the array frame (x across, y up), coloured and "
                       "labelled by its residual RMS in µT; left: the point dipole, right: held out after the "
-                      "selected effects" + (f", the worst sensors ({_sensor_list(worst)}) framed" if worst else "")
+                      "selected effects" + (f", the worst sensors ({sensor_list(worst)}) framed" if worst else "")
                       + ". Each panel has its own colour scale.")
              + figure(uris["where"], "residual against height, lateral distance, axis and field",
                       "Residual RMS (µT, log scale) of the configurations binned by height, lateral distance, the "

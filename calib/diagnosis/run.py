@@ -15,6 +15,7 @@ from pathlib import Path
 from calib.data.dataset import read_dataset
 from calib.data.files import OutputError, write_json
 from calib.data.subsets import check_subset_matches, read_subset
+from calib.diagnosis.document import add_provenance
 from calib.diagnosis.engine import DiagnosisResult, diagnose
 from calib.diagnosis.files import OUTPUT_FILES, write_outputs
 from calib.diagnosis.selftest import run_self_test
@@ -141,11 +142,7 @@ def diagnose_dataset(dataset: str | os.PathLike, out_dir: str | os.PathLike, *, 
     if subset is not None and log:
         log(f"diagnosing the {ds.n_configs} configurations of {subset}")
     res = diagnose(ds, folds=folds, seed=seed, progress=progress, **tracker)
-    from calib.data.files import sha256_file
-
-    for role, path in (("subset", subset), ("bench", bench)):  # provenance of what shaped it
-        if path is not None:
-            res.report[f"{role}_file"], res.report[f"{role}_sha256"] = os.fspath(path), sha256_file(path)
+    add_provenance(res.report, subset=subset, bench=bench)  # the files that shaped it
     return res, write_outputs(res, out, overwrite=overwrite)
 
 

@@ -33,8 +33,10 @@ import numpy as np
 from calib.data.dataset import Dataset, DatasetError
 from calib.data.files import sha256_file
 from calib.diagnosis.data import DiagnosisData, NoiseSource, prepare
-from calib.diagnosis.engine import DiagnosisResult, _stats, diagnose_data
+from calib.diagnosis.document import add_runs
+from calib.diagnosis.engine import DiagnosisResult, diagnose_data
 from calib.diagnosis.files import identifier, magnet_fingerprint, same_magnet
+from calib.diagnosis.where import stats
 from pirnet.augmented import EFFECTS, Context, Physics
 from pirnet.geometry import SensorArray
 from pirnet.rigid import Transform, fit_rigid, transform_error
@@ -242,10 +244,10 @@ def per_run_table(res: DiagnosisResult, d: RunsData) -> list[dict]:
             "noise_floor_T": d.floor_rms(idx),
             "heldout_rms_before_T": _weighted_rms(gap[idx], n_used[idx]),
             "heldout_rms_after_T": _weighted_rms(left[idx], n_used[idx]),
-            "pose_error_before_mm": _stats(res.before["pos_mm"][idx]),
-            "pose_error_after_mm": _stats(res.after["pos_mm"][idx]),
-            "orientation_error_before_deg": _stats(res.before["ori_deg"][idx]),
-            "orientation_error_after_deg": _stats(res.after["ori_deg"][idx]),
+            "pose_error_before_mm": stats(res.before["pos_mm"][idx]),
+            "pose_error_after_mm": stats(res.after["pos_mm"][idx]),
+            "orientation_error_before_deg": stats(res.before["ori_deg"][idx]),
+            "orientation_error_after_deg": stats(res.after["ori_deg"][idx]),
         })
     return rows
 
@@ -333,16 +335,9 @@ def diagnose_jointly(datasets: Sequence[Dataset], *, seed: int = 0, candidates: 
                        arrays=tuple(ds.array for ds in datasets),
                        backgrounds=tuple(ds.background_mean() for ds in datasets))
     res = diagnose_data(d, base, seed=seed, candidates=candidates, progress=progress)
-    rep = res.report
-    rep["dataset"] = names
-    rep["dataset_sha256"] = [sha256_file(n) if os.path.isfile(n) else None for n in names]
-    rep["n_runs"] = len(datasets)
     # the engine may return the data with the tracker's error estimated into the floor
-    rep["runs"] = per_run_table(res, res.data if isinstance(res.data, RunsData) else d)
-    rep["survey_vs_run_1"], rep["survey_frames"] = survey_comparison(datasets)
-    rep["method"]["folds"] = f"leave one run out ({len(datasets)} runs)"
-    rep["method"]["runs"] = ("joint fit, one set of parameters for every run; each run on its own surveyed "
-                             "array; geometry effects are corrections to each run's survey")
+    runs = per_run_table(res, res.data if isinstance(res.data, RunsData) else d)
+    add_runs(res.report, names, runs, *survey_comparison(datasets))
     res.physics = res.physics.member(0)
     return res
 

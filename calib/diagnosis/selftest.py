@@ -150,7 +150,7 @@ def run_case(case: Case, tmp_dir, *, seed: int, quick: bool = False) -> dict:
     res = diagnose(read_dataset(path), seed=seed)
     r = res.report
     sel = r["selected"]
-    from calib.diagnosis.engine import SEPARATE
+    from calib.diagnosis.selection import SEPARATE
 
     conf = {e["name"]: set(e["confounded_with"]) for e in r["effects"]}
     for pair in SEPARATE:  # the declared confounds count as well

@@ -14,12 +14,12 @@ its early stopping saw. After a fine-tuning:
    or re-registered pose), and the field residual RMS of each at the recorded pose. For each
    quantity: the means, the relative gain ``1 − model / base`` with a paired bootstrap 95 %
    interval over configurations, and the one-sided Wilcoxon signed-rank p-value of "the model's
-   error is smaller" (:func:`calib.diagnosis.engine.signed_rank_p`, the diagnosis' own test).
+   error is smaller" (:func:`calib.diagnosis.significance.signed_rank_p`, the diagnosis' own test).
 3. **The verdict**: PIRNet *improves* when its position error is smaller with p <
    :data:`P_GAIN` and the interval's lower end is above 0; otherwise it does not, and the
    fine-tuning writes its base (the head zeroed: ΔB ≡ 0) unless asked to keep the weights.
 
-Which configurations are held out (:func:`calib.learning.finetune.held_out_configs`): those of
+Which configurations are held out (:func:`calib.learning.judgement.held_out_configs`): those of
 the run at positions the subset did not select; with fewer than 10 left, every configuration by
 5-fold cross-validation with folds by position (each fold scored by a fine-tuning that never saw
 its positions); with several runs, each run scored by a fine-tuning without it.
@@ -82,7 +82,7 @@ def paired_gain(base: np.ndarray, model: np.ndarray, *, seed: int = 0) -> dict:
     """Per-configuration errors of the base and of the model (same configurations, same
     truth): means, the gain ``1 − mean(model)/mean(base)`` with a paired bootstrap 95 %
     interval, and the one-sided signed-rank p-value of the model being better."""
-    from calib.diagnosis.engine import signed_rank_p
+    from calib.diagnosis.significance import signed_rank_p
 
     b, m = np.asarray(base, float), np.asarray(model, float)
     ok = np.isfinite(b) & np.isfinite(m)
@@ -121,7 +121,7 @@ def field_rms_per_config(prep, model, configs) -> np.ndarray:
 def errors_per_config(model, prep, configs) -> dict:
     """Position error (m) of LM on the base and of PIRNet-in-the-Loop (``model``), and the
     field residual (T) of each, per configuration of ``configs``."""
-    from calib.learning.finetune import LOOP_OPTIONS, LOOP_OPTIONS_F32, localize_with
+    from calib.learning.evaluation import LOOP_OPTIONS, LOOP_OPTIONS_F32, localize_with
     from pirnet.forward import DipoleModel
 
     c = np.asarray(configs, int)

@@ -29,7 +29,7 @@ Two corpora, both computed through :mod:`pirnet.dipole` only:
 
 * ``inventory`` (the shared prior, for every magnet of the array): the randomized corpus
   with a random *magnet* per block as well — rings and cylinders drawn over a
-  :class:`pirnet.training.MagnetRange` (default: Ø3–15 mm, length 2–15 mm, inner/outer
+  :class:`pirnet.scaling.MagnetRange` (default: Ø3–15 mm, length 2–15 mm, inner/outer
   diameter 0–0.7, grades N35–N52, moment 0.02–1.5 A·m²; :func:`random_magnet`) — and the
   magnet's finite-size field (``finite_size`` on: magpylib, :mod:`pirnet.finite_magnet`) in
   every reading. B_sim is the point dipole of that magnet's nominal moment; the network reads
@@ -63,12 +63,14 @@ from calib.config.plan import fibonacci_directions
 from calib.config.sim import EFFECTS, EffectConfig
 from calib.data.files import atomic_path, sha256_file
 from calib.errors import UserError
+from calib.learning.checkpoint import save_checkpoint
 from calib.sim.plant import Plant
 from pirnet.dipole import dipole_field
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.network import VARIANTS, NetConfig, PIRNet, require_grid
-from pirnet.pirnet_model import magnet_to_dict, save_checkpoint
-from pirnet.training import MagnetRange, Scaling, TrainConfig, TrainLog, field_set, fit_pirnet, kernel_fields
+from pirnet.pirnet_model import magnet_to_dict
+from pirnet.scaling import MagnetRange, Scaling, kernel_fields
+from pirnet.training import TrainConfig, TrainLog, field_set, fit_pirnet
 from pirnet.workspace import Workspace
 
 #: the corpus grid's counts; its box is the source's workspace (the paper's by default)

@@ -4,7 +4,7 @@ The network (:class:`pirnet.network.ResNetBaseline`) maps one frame's readings t
 directly — no physics, no pretraining, no L_p-div. It is trained from scratch on the single
 readings of a subset's training configurations against their recorded poses, with early
 stopping on the validation configurations' burst means
-(:func:`calib.learning.finetune.train_resnet`), and written as a ``kind = "resnet"``
+(:func:`calib.learning.resnet_baseline.train_resnet`), and written as a ``kind = "resnet"``
 checkpoint (``weights_only`` loadable, as every checkpoint) that ``calib localize --method
 resnet`` and ``calib benchmark paradigms --resnet`` read. Beside it, ``<out>.log.json``
 (schema ``pirnet-resnet-log/1``, docs/outputs.md): the checkpoint's metadata — the dataset
@@ -22,9 +22,11 @@ from pathlib import Path
 from calib.data.dataset import read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json
 from calib.data.subsets import Subset, check_subset_matches, read_subset, select_dataset
-from calib.learning.finetune import RESNET_DEFAULTS, evaluate_resnet, log_paths, prepare, resnet_scaling, train_resnet
+from calib.learning.checkpoint import save_checkpoint
+from calib.learning.finetune_files import log_paths
+from calib.learning.resnet_baseline import RESNET_DEFAULTS, evaluate_resnet, resnet_scaling, train_resnet
+from calib.learning.tuning import prepare
 from pirnet.network import NetConfig
-from pirnet.pirnet_model import save_checkpoint
 
 LOG_SCHEMA = "pirnet-resnet-log/1"  # <out>.log.json
 

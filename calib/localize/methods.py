@@ -50,7 +50,7 @@ class Method:
         B = np.asarray(B, dtype=np.float64)
         single = B.ndim == 2
         if self.name == "resnet":
-            from pirnet.training import predict_pose
+            from pirnet.resnet_pose import predict_pose
 
             Bb = B[None] if single else B
             vb = None if valid is None else (np.asarray(valid)[None] if single else valid)
@@ -101,7 +101,8 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
     elif name == "loop":
         import torch
 
-        from pirnet.pirnet_model import PIRNetModel, check_compatible, checkpoint_physics, load_checkpoint
+        from calib.learning.checkpoint import load_checkpoint
+        from pirnet.pirnet_model import PIRNetModel, check_compatible, checkpoint_physics
 
         ck = load_checkpoint(model)
         m.notes += check_compatible(ck, ds.array, ds.magnet, what=ds.path or "the dataset", **survey)
@@ -122,7 +123,8 @@ def build_method(name: str, ds: Dataset, *, physics=None, model=None, lut=None, 
                    + (" on the diagnosed physics" if m.registration is not None else ""))
         m.files["lut"] = os.fspath(lut)
     else:
-        from pirnet.pirnet_model import CheckpointError, check_compatible, load_checkpoint
+        from calib.learning.checkpoint import load_checkpoint
+        from pirnet.pirnet_model import CheckpointError, check_compatible
 
         ck = load_checkpoint(resnet)
         if ck.kind != "resnet":

@@ -50,6 +50,16 @@ class LUTBuild:
     def entries_per_s(self) -> float:
         return self.entries_computed / self.seconds if self.seconds > 0 else float("nan")
 
+    def describe(self) -> str:
+        """What was built, in one line: entries, the grid's shape, the base, the shards computed
+        here and resumed, the time, the executor, the entries that did not converge."""
+        g = self.grid
+        return (f"{g.n_entries} entries ({' × '.join(map(str, g.shape))}), {self.source.base_label}; "
+                f"{self.shards_computed} of {self.shards} shards computed here"
+                + (f" ({self.shards_resumed} resumed)" if self.shards_resumed else "")
+                + f" in {self.seconds:.0f} s ({self.executor})"
+                + (f"; {self.not_converged} entries did not converge (flagged in queries)" if self.not_converged else ""))
+
 
 def default_table_path(source) -> Path:
     """Where a table built from ``source`` (a checkpoint or a physics file) goes by default:

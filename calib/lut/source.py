@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from calib.data.files import sha256_file
+from calib.learning.checkpoint import load_checkpoint
 from calib.lut.grid import LUTError
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
@@ -23,7 +24,6 @@ from pirnet.pirnet_model import (
     PIRNetModel,
     array_from_dict,
     array_to_dict,
-    load_checkpoint,
     magnet_from_dict,
     magnet_to_dict,
 )
@@ -82,7 +82,7 @@ def model_from_spec(spec: dict):
     import torch
 
     from pirnet.network import NetConfig, build
-    from pirnet.training import Scaling
+    from pirnet.scaling import Scaling
 
     net = build(NetConfig.from_dict(spec["net_config"]), "pirnet")
     net.load_state_dict(torch.load(io.BytesIO(spec["state"]), map_location="cpu", weights_only=True))

@@ -24,13 +24,10 @@ import numpy as np
 from calib.data.files import atomic_path
 from calib.lut.grid import LUTError
 from calib.lut.source import Source
+from calib.provenance import software_versions
 from pirnet import lm
 from pirnet.lut import STATUS_NOT_COMPUTED, LookupTable, LUTGrid
-from pirnet.pirnet_model import (
-    array_to_dict,
-    magnet_to_dict,
-    software_versions,
-)
+from pirnet.pirnet_model import array_to_dict, magnet_to_dict
 
 SCHEMA = "pirnet-lut/1"
 DSETS = ("dp", "q", "status")  # the table's datasets, contiguous (memory-mapped by read_table)

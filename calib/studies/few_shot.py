@@ -48,19 +48,10 @@ from calib.data.dataset import read_dataset
 from calib.data.files import atomic_path, check_output, sha256_file, write_json, write_text
 from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
-from calib.learning.finetune import (
-    FINETUNE_DEFAULTS,
-    PAPER_LAMBDA_PDIV,
-    RESNET_DEFAULTS,
-    Prepared,
-    evaluate_pirnet,
-    evaluate_resnet,
-    finetune,
-    pirnet_model,
-    prepare,
-    train_resnet,
-)
+from calib.learning.evaluation import evaluate_pirnet
 from calib.learning.pretrain import pretrain, source_from_bench
+from calib.learning.resnet_baseline import RESNET_DEFAULTS, evaluate_resnet, train_resnet
+from calib.learning.tuning import FINETUNE_DEFAULTS, PAPER_LAMBDA_PDIV, Prepared, finetune, pirnet_model, prepare
 from calib.sim.simulate import simulate_dataset
 from pirnet.network import NetConfig
 

@@ -25,7 +25,7 @@ from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error
 from pirnet.network import NetConfig, build
 from pirnet.pirnet_model import PIRNetModel
-from pirnet.training import Scaling
+from pirnet.scaling import Scaling
 
 #: the acceptance rule before issue 11: a start is accepted only below the χ² threshold
 ABSOLUTE_ONLY = lm.LMOptions(residual_accept=0.0, agree_rtol=0.0)

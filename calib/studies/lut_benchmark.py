@@ -23,9 +23,7 @@ from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
 from pirnet.geometry import MagnetSpec, SensorArray
 from pirnet.lut import DEFAULT_BATCH, STATUS_OK, Axis, LUTGrid, ShardResult, compute_shard
-from pirnet.pirnet_model import (
-    PIRNetModel,
-)
+from pirnet.pirnet_model import PIRNetModel
 
 
 def perturbed_pirnet(array: SensorArray, magnet: MagnetSpec, *, rel: float = 0.03, seed: int = 0,
@@ -36,7 +34,7 @@ def perturbed_pirnet(array: SensorArray, magnet: MagnetSpec, *, rel: float = 0.0
 
     from pirnet.dipole import dipole_field
     from pirnet.network import NetConfig, PIRNet
-    from pirnet.training import Scaling
+    from pirnet.scaling import Scaling
 
     kw = dict(channels=16, stem_channels=8, blocks=1, mlp_hidden=16, kernel_channels=False) if small else {}
     cfg = NetConfig(grid_shape=array.grid_shape, zero_head=False, **kw)

@@ -43,14 +43,15 @@ from calib.config.sim import EffectConfig
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import sha256_file, write_json
 from calib.data.subsets import Subset, select
-from calib.learning.finetune import FINETUNE_DEFAULTS, LOOP_OPTIONS_F32, finetune, localize_with, pirnet_model, prepare
+from calib.learning.checkpoint import load_checkpoint
+from calib.learning.evaluation import LOOP_OPTIONS_F32, localize_with
+from calib.learning.tuning import FINETUNE_DEFAULTS, finetune, pirnet_model, prepare
 from calib.sim.effects import FLOOR
 from calib.sim.simulate import simulate_dataset
 from pirnet import lm
 from pirnet.dipole import dipole_field
 from pirnet.forward import DipoleModel
 from pirnet.metrics import orientation_error_deg, position_error
-from pirnet.pirnet_model import load_checkpoint
 from pirnet.pose import quat_to_matrix
 
 SCHEMA = "pirnet-paper-recipe/1"

@@ -180,7 +180,7 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
     end the recording (the arm stopped, what was recorded kept) and are in
     ``result.stopped``. Raises, before anything connects: EnvelopeError (the trajectory or
     the park pose leaves the envelope), OutputError (``out`` exists without ``overwrite``, or
-    its folder is missing), :class:`~calib.sim.stream.StreamError` (a simulated bench asked
+    its folder is missing), :class:`~calib.config.trajectory.StreamError` (a simulated bench asked
     for rates it cannot give: :func:`bench_for_trajectory`).
 
     ``on_frame(k, t_s, B)`` is called in this thread for every frame of the motion: ``k``

@@ -512,3 +512,66 @@ def write_track(path, result: TrackResult, *, pose_gt=None, dataset=None, overwr
             if r.pose_filtered is not None:
                 f["pos_err_filtered_m"] = position_error(r.pose_filtered, gt)
                 f["ori_err_filtered_deg"] = orientation_error_deg(r.pose_filtered, gt)
+
+
+@dataclass
+class TrackRun:
+    """One ``calib track``: the stream of ``dataset`` prepared, the method built and checked
+    against it (:func:`open_track`), then tracked (:meth:`run`); after it, the result, its
+    summary (:func:`calib.track.truth.track_summary`) and the tracker's poses on the array's
+    clock (None: the recording has none)."""
+
+    dataset: os.PathLike
+    frames: object  # calib.data.frames.StreamFrames
+    method: Method
+    result: TrackResult | None = None
+    summary: dict | None = None
+    pose_gt: np.ndarray | None = None
+
+    @property
+    def notes(self) -> list[str]:
+        return list(self.frames.notes)
+
+    def run(self, *, kalman: bool = False, bss: bool = False, reject_interfered: bool = False,
+            realtime: bool = False, rate_hz: float | None = None, threads: int = 1, progress=None) -> TrackRun:
+        """Track the stream (:func:`track_stream` with the filter, separation and rejection
+        asked for, on ``threads`` torch threads) and score it."""
+        import torch
+
+        from calib.track.truth import track_summary
+
+        torch.set_num_threads(threads)
+        sf = self.frames
+        self.result = track_stream(sf.B, sf.t, self.method, noise_T=sf.noise_T, valid=sf.valid,
+                                   filter=FilterConfig() if kalman else None,
+                                   separator=SeparatorConfig() if bss else None, realtime=realtime,
+                                   rate_hz=rate_hz, progress=progress,
+                                   reject=RejectConfig() if reject_interfered else None)
+        self.summary, self.pose_gt = track_summary(sf, self.result, self.dataset)
+        return self
+
+    def figure_poses(self) -> dict:
+        """The tracks ``--plot`` draws: the method's, and the filtered one when there is one."""
+        res, label = self.result, self.method.label
+        return {label: res.pose, **({f"{label}, filtered": res.pose_filtered} if res.pose_filtered is not None else {})}
+
+    def untrusted_message(self) -> str:
+        """Why the run exits 1 (:attr:`TrackResult.untrusted`), in one line."""
+        s = self.summary
+        reasons = ", ".join(f"{k}: {n}" for k, n in s["flagged"]["reasons"].items())
+        return f"{s['flagged']['count']} of {s['n_frames']} frames cannot be trusted ({reasons})"
+
+
+def open_track(dataset, method: str, *, physics=None, model=None, lut=None,
+               max_survey_move_m: float | None = None) -> TrackRun:
+    """The stream of ``dataset`` prepared (:func:`calib.data.frames.prepare_stream`) and the
+    method ``method`` built from the files given and checked against it — everything
+    ``calib track`` reads before its outputs are checked and the work starts."""
+    from calib.data.dataset import read_dataset
+    from calib.data.frames import prepare_stream
+    from calib.localize import build_method
+
+    ds = read_dataset(os.fspath(dataset))
+    frames = prepare_stream(ds)
+    meth = build_method(method, ds, physics=physics, model=model, lut=lut, max_survey_move_m=max_survey_move_m)
+    return TrackRun(dataset, frames, meth)

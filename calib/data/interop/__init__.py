@@ -6,7 +6,9 @@
 * :mod:`calib.data.interop.specs` — the parts of a validated mapping
   (:class:`~calib.data.interop.specs.Mapping` and its tables, one dataclass each);
 * :mod:`calib.data.interop.mapping` — the mapping TOML (``procedures/import/*.toml``) parsed
-  into a :class:`~calib.data.interop.specs.Mapping` (:func:`~calib.data.interop.mapping.load_mapping`);
+  into a :class:`~calib.data.interop.specs.Mapping` (:func:`~calib.data.interop.mapping.load_mapping`),
+  with :mod:`calib.data.interop.mapping_keys` (the small readers of its keys) and
+  :mod:`calib.data.interop.mapping_sensors` (its ``[sensors]`` table);
 * :mod:`calib.data.interop.orient` — orientation conventions (axis, rotation vector,
   quaternions, rotation matrices) to magnetization axes and sensor rotations;
 * :mod:`calib.data.interop.grouping` — long and wide rows into frames, frames into

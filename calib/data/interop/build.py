@@ -76,15 +76,15 @@ def _survey_scatter(m: Mapping, raw: Raw, notes: list[str]) -> tuple[np.ndarray 
     """Each sensor's survey scatter and count: measured from [sensors.survey] (the rule kept
     noted), or as the mapping gives them (an export's), or None."""
     s = m.sensors
-    if raw.survey is not None:
+    if raw.survey_count is not None:
         sv = s.survey
         kept = ("the mean of each sensor's surveys" if sv.reduce == "mean" else
                 "the first survey of each sensor")
-        if raw.survey.count.max() > 1:
+        if raw.survey_count.max() > 1:
             notes.append(f"sensor positions: {kept} (sensors.survey.reduce = {sv.reduce!r}); a survey "
                          f"beyond {sv.tol_m * 1e3:g} mm or {sv.tol_deg:g}° of it is refused "
                          "(sensors.survey.tol_m, tol_deg)")
-        return raw.survey.rms_m, raw.survey.count
+        return raw.survey_rms_m, raw.survey_count
     return s.survey_rms_m, s.survey_count
 
 
@@ -155,8 +155,8 @@ def build_dataset(m: Mapping, raw: Raw, attrs: dict) -> tuple[Dataset, list[str]
     attrs = dict(attrs, source="imported", import_time=raw.time_source)
     ds = Dataset(path=None, attrs=attrs, array=array, magnet=m.magnet, pose=pose, B=B, t=raw.t,
                  valid=raw.valid, pose_std=pose_std, temperature=raw.temperature, tcp=raw.tcp,
-                 background_B=None if raw.bg_B is None else raw.bg_B.astype(bg_dtype),
-                 background_t=raw.bg_t, extras=dict(raw.extras), survey_rms_m=rms,
+                 background_B=None if raw.background_B is None else raw.background_B.astype(bg_dtype),
+                 background_t=raw.background_t, extras=dict(raw.extras), survey_rms_m=rms,
                  survey_count=count)
     if not np.isfinite(pose).all():
         raise DatasetError(f"{m.file}: pose: non-finite magnet pose after conversion")

@@ -43,7 +43,21 @@ class Survey:
 
 @dataclass
 class Raw:
-    """A run as read from the table, SI units, the table's frame, sensors 0..N-1."""
+    """A run as read from the table, SI units, the table's frame, sensors 0..N-1: what the
+    import has before the array frame is built and the mapping's sensors, magnet and
+    attributes are added (:func:`calib.data.interop.build.build_dataset`, the one place that
+    turns it into a :class:`~calib.data.dataset.Dataset`).
+
+    A quantity the dataset also holds has the dataset's field name: ``B``, ``t``, ``pose``,
+    ``valid``, ``temperature``, ``pose_std``, ``tcp``, ``background_B``, ``background_t``,
+    ``extras``, and ``survey_rms_m`` / ``survey_count`` (a survey of the table's, measured
+    here; the dataset takes them, else the mapping's). Only the frame differs: ``pose`` is in
+    the table's frame until ``frame.build = "from_sensors"`` moves it. ``positions`` and
+    ``rotations`` are the table's sensor positions and rotations (a survey or a MATLAB
+    variable; None when the mapping gives them), the dataset's ``array.positions`` and
+    ``array.rotations`` once in the array frame. ``n_rows``, ``n_frames``, ``time_source``
+    and ``notes`` are the import's own account of what it read.
+    """
 
     B: np.ndarray  # (C, S, N, 3) T, sensor axes
     t: np.ndarray  # (C, S) s
@@ -52,11 +66,12 @@ class Raw:
     temperature: np.ndarray | None = None
     pose_std: np.ndarray | None = None
     tcp: np.ndarray | None = None
-    bg_B: np.ndarray | None = None
-    bg_t: np.ndarray | None = None
+    background_B: np.ndarray | None = None
+    background_t: np.ndarray | None = None
     positions: np.ndarray | None = None  # (N, 3) from the table (survey or variable)
     rotations: np.ndarray | None = None  # (N, 3, 3) from the table
-    survey: Survey | None = None  # the sensor survey the positions were reduced from
+    survey_rms_m: np.ndarray | None = None  # (N,) the scatter of the sensor survey measured here
+    survey_count: np.ndarray | None = None  # (N,) how many surveys each sensor's position came from
     extras: dict = field(default_factory=dict)
     n_rows: int = 0
     n_frames: int = 0

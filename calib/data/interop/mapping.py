@@ -8,6 +8,11 @@ dataclasses it is parsed into are in :mod:`calib.data.interop.specs`.
 A mapping may ``extends = "base.toml"`` another (tables merged key by key), so a per-run
 mapping can amend a lab's base mapping. Column keys name table columns in the ``long`` and
 ``wide`` layouts and MATLAB variables (whole arrays) in the ``arrays`` layout.
+
+This module parses the mapping's tables and :func:`load_mapping` puts them together; the
+small readers every table uses (column names, units, exclusive keys, orientations) are in
+:mod:`calib.data.interop.mapping_keys`, the ``[sensors]`` table (with its survey) in
+:mod:`calib.data.interop.mapping_sensors`.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from calib.config.loader import Table, load_toml_extending
-from calib.data.interop.orient import CONVENTIONS, ROTATIONS, OrientationError, axes_matrix, signed_axis
-from calib.data.interop.orient import rotations as to_rotations
+from calib.data.interop import mapping_keys as keys
+from calib.data.interop.mapping_sensors import sensors as parse_sensors
+from calib.data.interop.orient import CONVENTIONS
 from calib.data.interop.specs import (
     BACKGROUND_ROWS,
     CAPTURES,
@@ -30,9 +36,6 @@ from calib.data.interop.specs import (
     GROUPINGS,
     LAYOUTS,
     RESERVED_ATTRS,
-    SENSOR_ROTATION_TOL,
-    SURVEY_REDUCE,
-    SURVEY_TOLERANCES,
     BackgroundSpec,
     ConfigSpec,
     ExtraSpec,
@@ -41,12 +44,10 @@ from calib.data.interop.specs import (
     Orientation,
     PoseSpec,
     ReadingSpec,
-    SensorSpec,
-    SurveySpec,
     TableSpec,
 )
 from calib.data.interop.tables import FORMATS
-from calib.data.interop.units import ANGLE_UNITS, FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS, TIME_UNITS, scale_values
+from calib.data.interop.units import FIELD_UNITS, LENGTH_UNITS, TEMPERATURE_UNITS, TIME_UNITS, scale_values
 from calib.data.schema import CONFIG_NAMES
 from pirnet.geometry import MAGNET_SHAPES, MagnetSpec
 
@@ -54,114 +55,6 @@ __all__ = ["Mapping", "Orientation", "ExtraSpec", "load_mapping"]
 
 _TOP = {"description", "table", "attrs", "field", "sensors", "pose", "configs", "background",
         "readings", "frame", "magnet"}
-
-# --------------------------------------------------------------------------------------
-# small readers on top of loader.Table
-# --------------------------------------------------------------------------------------
-
-
-def _names(t: Table, key: str, n: int | None = None) -> tuple[str, ...] | None:
-    if key not in t.data:
-        return None
-    v = t.data[key]
-    if not isinstance(v, list) or not v or not all(isinstance(x, str) and x.strip() for x in v):
-        raise t.fail(key, f"expected a list of column names, got {v!r}")
-    if n is not None and len(v) != n:
-        raise t.fail(key, f"expected {n} column names, got {len(v)}: {v!r}")
-    return tuple(x.strip() for x in v)
-
-
-def _cols(t: Table, key: str, n: int, layout: str) -> tuple[str, ...] | str | None:
-    """n column names (long, wide) or one variable name (arrays)."""
-    if key not in t.data:
-        return None
-    if layout == "arrays":
-        v = t.get(key, str)
-        if not v.strip():
-            raise t.fail(key, "expected a MATLAB variable name")
-        return v.strip()
-    return _names(t, key, n)
-
-
-def _opt_str(t: Table, key: str) -> str | None:
-    v = t.get(key, str, None)
-    if v is not None and not v.strip():
-        raise t.fail(key, "must not be empty")
-    return None if v is None else v.strip()
-
-
-def _unit(t: Table, key: str, units: dict, default: Any = ...) -> tuple[int, str]:
-    if key not in t.data and default is not ...:
-        return units[default], default
-    u = t.get(key, str)
-    if u not in units:
-        raise t.fail(key, f"unknown unit {u!r} (one of {', '.join(units)})")
-    return units[u], u
-
-
-def _pos_float(t: Table, key: str, default: Any = None) -> float | None:
-    v = t.get(key, float, default)
-    if v is not None and not v > 0:
-        raise t.fail(key, f"must be positive, got {v!r}")
-    return v
-
-
-def _template(t: Table, key: str) -> str | None:
-    v = _opt_str(t, key)
-    if v is not None:
-        try:
-            v.format(stem="run")
-        except (KeyError, IndexError, ValueError):
-            raise t.fail(key, f"{v!r}: the only placeholder is {{stem}} (the table's file "
-                              "name without extension)") from None
-    return v
-
-
-def _only(t: Table, layouts: tuple[str, ...], layout: str, *keys: str) -> None:
-    for k in keys:
-        if k in t.data and layout not in layouts:
-            raise t.fail(k, f"only for layout = {' or '.join(layouts)} (this mapping: {layout})")
-
-
-def _exclusive(t: Table, *keys: str) -> None:
-    given = [k for k in keys if k in t.data]
-    if len(given) > 1:
-        raise t.fail(given[1], f"ambiguous: {t.where(given[0])} and {t.where(given[1])} "
-                               "both say it; keep one")
-
-
-def _pattern(t: Table, key: str) -> str | None:
-    v = _opt_str(t, key)
-    if v is not None and ("{i}" not in v or "{axis}" not in v):
-        raise t.fail(key, f"{v!r} must contain {{i}} (sensor index) and {{axis}}")
-    return v
-
-
-def _orientation(t: Table, layout: str, *, need_full: bool = False) -> Orientation:
-    conv = t.get("orientation", str, choices=tuple(CONVENTIONS))
-    if need_full and conv not in ROTATIONS:
-        raise t.fail("orientation", f"{conv!r} gives no full rotation (one of {', '.join(ROTATIONS)})")
-    cols = _names(t, "columns", CONVENTIONS[conv]) if layout != "arrays" else None
-    axis = None
-    if conv == "axis":
-        if "magnetic_axis" in t.data:
-            raise t.fail("magnetic_axis", 'only for a rotation convention (orientation = "axis" '
-                                          "gives the magnetization axis itself)")
-    elif not need_full:
-        text = t.get("magnetic_axis", str)
-        axis = signed_axis(text)
-        if axis is None:
-            raise t.fail("magnetic_axis", f"{text!r} is not a signed body axis such as \"+z\" or \"-x\"")
-    elif "magnetic_axis" in t.data:
-        raise t.fail("magnetic_axis", "a sensor has no magnetic axis")
-    if "angle_unit" in t.data and conv != "rotvec":
-        raise t.fail("angle_unit", "only for orientation = \"rotvec\"")
-    if "matrix_order" in t.data and conv != "matrix":
-        raise t.fail("matrix_order", "only for orientation = \"matrix\"")
-    tol = _pos_float(t, "unit_tol", 1e-3)
-    return Orientation(t.prefix, conv, cols, axis, t.get("angle_unit", str, "rad", choices=ANGLE_UNITS),
-                       t.get("matrix_order", str, "row", choices=("row", "column")), tol)
-
 
 # --------------------------------------------------------------------------------------
 # the tables of a mapping
@@ -179,189 +72,38 @@ def _table(t: Table) -> TableSpec:
             raise t.fail("delimiter", f"expected one character (or \"tab\"), got {delim!r}")
         if fmt == "mat":
             raise t.fail("delimiter", "a .mat file has no delimiter")
-    _only(t, ("long",), layout, "frame")
-    _only(t, ("long", "wide"), layout, "variable")
-    _exclusive(t, "struct", "variable")
-    return TableSpec(layout, fmt, delim, _opt_str(t, "struct"), _opt_str(t, "frame"),
+    keys.only(t, ("long",), layout, "frame")
+    keys.only(t, ("long", "wide"), layout, "variable")
+    keys.exclusive(t, "struct", "variable")
+    return TableSpec(layout, fmt, delim, keys.opt_str(t, "struct"), keys.opt_str(t, "frame"),
                      t.get("comment", str, ""), t.get("skip_rows", int, 0, lo=0),
-                     _opt_str(t, "variable"))
+                     keys.opt_str(t, "variable"))
 
 
 def _field(t: Table, layout: str) -> FieldSpec:
     t.unknown({"columns", "pattern", "axes", "variable", "unit", "dtype"})
-    exp10, unit = _unit(t, "unit", FIELD_UNITS)
+    exp10, unit = keys.unit(t, "unit", FIELD_UNITS)
     dtype = t.get("dtype", str, "float64", choices=("float64", "float32"))
-    _only(t, ("long",), layout, "columns")
-    _only(t, ("wide",), layout, "pattern", "axes")
-    _only(t, ("arrays",), layout, "variable")
+    keys.only(t, ("long",), layout, "columns")
+    keys.only(t, ("wide",), layout, "pattern", "axes")
+    keys.only(t, ("arrays",), layout, "variable")
     need = {"long": "columns", "wide": "pattern", "arrays": "variable"}[layout]
     if need not in t.data:
         raise t.fail(need, f"missing (layout = {layout} needs field.{need})")
-    axes = _names(t, "axes", 3) or ("x", "y", "z")
+    axes = keys.names(t, "axes", 3) or ("x", "y", "z")
     if len(set(axes)) != 3:
         raise t.fail("axes", f"the three axis names must differ, got {list(axes)!r}")
-    return FieldSpec(exp10, unit, dtype, _names(t, "columns", 3), _pattern(t, "pattern"), axes,
-                     _opt_str(t, "variable"))
-
-
-def _survey(t: Table, layout: str) -> SurveySpec:
-    t.unknown({"table", "variable", "index", "position", "position_pattern", "orientation",
-               "columns", "matrix_order", "angle_unit", "unit_tol", "reduce", "tol_m", "tol_deg"})
-    if layout == "arrays":
-        raise t.fail("table", "layout = arrays takes sensors.positions_variable, not a survey")
-    table = _template(t, "table")
-    variable = _opt_str(t, "variable")
-    own = table is not None or variable is not None  # a survey table of its own
-    if not own:
-        _only(t, ("long",), layout, "position", "index")
-        _only(t, ("wide",), layout, "position_pattern")
-    elif "position_pattern" in t.data:
-        raise t.fail("position_pattern", "a survey table is long (a row per sensor): use position")
-    _exclusive(t, "position", "position_pattern")
-    pos = _names(t, "position", 3)
-    pattern = _pattern(t, "position_pattern")
-    if pos is None and pattern is None:
-        raise t.fail("position", "missing (the columns of the surveyed sensor positions)")
-    if own and "index" not in t.data:
-        raise t.fail("index", "missing (the survey table's sensor index column)")
-    orient = None
-    if "orientation" in t.data:
-        if not own and layout == "wide":
-            raise t.fail("orientation", "per-frame sensor orientations need layout = long or a "
-                                        "survey table")
-        orient = _orientation(t, "long", need_full=True)
-    reduce = t.get("reduce", str, "mean", choices=SURVEY_REDUCE)
-    tol_m, tol_deg = SURVEY_TOLERANCES[reduce]
-    return SurveySpec(table, _opt_str(t, "index"), pos, pattern, orient, reduce,
-                      t.get("tol_m", float, tol_m, lo=0.0), t.get("tol_deg", float, tol_deg, lo=0.0),
-                      variable)
-
-
-def _sensor_names(t: Table) -> tuple[str, ...] | None:
-    if "names" not in t.data:
-        return None
-    v = t.data["names"]
-    if not isinstance(v, list) or not v or not all(isinstance(x, str) and x.strip() for x in v):
-        raise t.fail("names", f"expected a list of sensor names (non-empty strings), got {v!r}")
-    names = tuple(x.strip() for x in v)
-    twice = [x for i, x in enumerate(names) if x in names[:i]]
-    if twice:
-        raise t.fail("names", f"{twice[0]!r} names more than one sensor")
-    return names
-
-
-def _survey_scatter(t: Table) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """``survey_rms_m`` and ``survey_count``: a reduced survey's scatter, as calib export
-    writes it beside inline positions."""
-    given = [k for k in ("survey_rms_m", "survey_count") if k in t.data]
-    if not given:
-        return None, None
-    if len(given) == 1:
-        other = "survey_count" if given[0] == "survey_rms_m" else "survey_rms_m"
-        raise t.fail(other, "missing (survey_rms_m and survey_count go together)")
-    if "survey" in t.data:
-        raise t.fail("survey_rms_m", "[sensors.survey] measures the scatter itself; keep one")
-    rms, count = t.data["survey_rms_m"], t.data["survey_count"]
-    if not (isinstance(rms, list) and rms and all(_is_number(x) and math.isfinite(x) and x >= 0
-                                                  for x in rms)):
-        raise t.fail("survey_rms_m", f"expected a list of finite distances >= 0 (m), got {rms!r}")
-    if not (isinstance(count, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 1
-                                            for x in count)):
-        raise t.fail("survey_count", f"expected a list of survey counts >= 1, got {count!r}")
-    if len(count) != len(rms):
-        raise t.fail("survey_count", f"{len(count)} counts, but survey_rms_m has {len(rms)} values")
-    return np.asarray(rms, dtype=np.float64), np.asarray(count, dtype=np.int64)
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _sensors(t: Table, layout: str) -> SensorSpec:
-    t.unknown({"count", "index", "index_base", "names", "unit", "positions", "grid_shape", "pitch",
-               "axes", "rotations", "positions_variable", "rotations_variable", "survey",
-               "survey_rms_m", "survey_count", "sensor_model", "full_scale_T", "lsb_T"})
-    count = t.get("count", int, None, lo=1)
-    _only(t, ("long",), layout, "index")
-    if layout == "long" and "index" not in t.data and count != 1:
-        raise t.fail("index", "missing (layout = long needs the column holding the sensor index)")
-    _exclusive(t, "positions", "survey", "positions_variable", "pitch")
-    _exclusive(t, "axes", "rotations", "rotations_variable")
-    survey = _survey(t.table("survey"), layout) if "survey" in t.data else None
-    if survey is not None and survey.orientation is not None:
-        for k in ("axes", "rotations", "rotations_variable"):
-            if k in t.data:
-                raise t.fail(k, "ambiguous: sensors.survey.orientation also gives the sensor "
-                                "orientations; keep one")
-    needs_unit = any(k in t.data for k in ("positions", "pitch", "survey", "positions_variable"))
-    exp10 = _unit(t, "unit", LENGTH_UNITS)[0] if needs_unit or "unit" in t.data else 0
-    grid = None
-    if "grid_shape" in t.data:
-        g = t.data["grid_shape"]
-        if not (isinstance(g, list) and len(g) == 2 and all(isinstance(x, int) and not
-                                                            isinstance(x, bool) and x > 0 for x in g)):
-            raise t.fail("grid_shape", f"expected [rows, cols] positive integers, got {g!r}")
-        grid = (g[0], g[1])
-    pitch = None
-    if "pitch" in t.data:
-        if grid is None:
-            raise t.fail("pitch", "needs sensors.grid_shape (the sensors form a regular grid)")
-        p = t.data["pitch"]
-        p = [p, p] if isinstance(p, (int, float)) and not isinstance(p, bool) else p
-        try:
-            arr = np.asarray(p, dtype=float)
-        except (TypeError, ValueError):
-            raise t.fail("pitch", f"expected a number or [pitch_x, pitch_y], got {p!r}") from None
-        if arr.shape != (2,) or not np.all(np.isfinite(arr) & (arr > 0)):
-            raise t.fail("pitch", f"expected a positive number or [pitch_x, pitch_y], got {p!r}")
-        sx, sy = scale_values(arr, exp10)
-        pitch = (float(sx), float(sy))
-    positions = None
-    if "positions" in t.data:
-        try:
-            arr = np.asarray(t.data["positions"], dtype=float)
-        except (TypeError, ValueError):
-            arr = np.zeros((0,))
-        if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 1 or not np.isfinite(arr).all():
-            raise t.fail("positions", "expected a list of [x, y, z] (one per sensor, finite)")
-        positions = scale_values(arr, exp10)
-    rot = None
-    if "axes" in t.data:
-        a = t.data["axes"]
-        per = a if isinstance(a, list) and a and all(isinstance(x, list) for x in a) else [a]
-        mats = []
-        for k, names in enumerate(per):
-            R, why = axes_matrix(names if isinstance(names, list) else [names])
-            if R is None:
-                raise t.fail("axes", why + (f" (sensor {k + t.data.get('index_base', 0)})"
-                                            if len(per) > 1 else ""))
-            mats.append(R)
-        rot = mats[0] if len(per) == 1 and not isinstance(a[0], list) else np.stack(mats)
-    if "rotations" in t.data:
-        try:
-            arr = np.asarray(t.data["rotations"], dtype=float)
-        except (TypeError, ValueError):
-            arr = np.zeros((0,))
-        if arr.ndim != 2 or arr.shape[1] != 9 or not np.isfinite(arr).all():
-            raise t.fail("rotations", "expected a list of 9-number rows (row-major R, one per sensor)")
-        try:
-            rot = to_rotations("matrix", arr, tol=SENSOR_ROTATION_TOL)
-        except OrientationError as e:
-            raise t.fail("rotations", f"sensor {e.row + t.data.get('index_base', 0)}: {e.what}") from None
-    return SensorSpec(count, _opt_str(t, "index"), t.get("index_base", int, 0), exp10, positions,
-                      grid, pitch, rot, _opt_str(t, "positions_variable"),
-                      _opt_str(t, "rotations_variable"), survey, _opt_str(t, "sensor_model"),
-                      _pos_float(t, "full_scale_T"), _pos_float(t, "lsb_T"), _sensor_names(t),
-                      *_survey_scatter(t))
+    return FieldSpec(exp10, unit, dtype, keys.names(t, "columns", 3), keys.pattern(t, "pattern"), axes,
+                     keys.opt_str(t, "variable"))
 
 
 def _pose(t: Table, layout: str) -> PoseSpec:
     t.unknown({"position", "unit", "orientation", "columns", "magnetic_axis", "angle_unit",
                "matrix_order", "unit_tol", "variable", "std", "agree_tol_m", "agree_tol_deg"})
-    exp10 = _unit(t, "unit", LENGTH_UNITS)[0]
-    _only(t, ("long", "wide"), layout, "position", "columns")
-    _only(t, ("arrays",), layout, "variable")
-    orient = _orientation(t, layout)
+    exp10 = keys.unit(t, "unit", LENGTH_UNITS)[0]
+    keys.only(t, ("long", "wide"), layout, "position", "columns")
+    keys.only(t, ("arrays",), layout, "variable")
+    orient = keys.orientation(t, layout)
     if layout == "arrays":
         if "variable" not in t.data:
             raise t.fail("variable", f"missing (layout = arrays: the (C, {3 + CONVENTIONS[orient.convention]}) "
@@ -371,9 +113,9 @@ def _pose(t: Table, layout: str) -> PoseSpec:
     elif "columns" not in t.data:
         raise t.fail("columns", f"missing (the {CONVENTIONS[orient.convention]} "
                                 f"{orient.convention} columns)")
-    return PoseSpec(exp10, orient, _names(t, "position", 3), _opt_str(t, "variable"),
-                    _cols(t, "std", 6, layout), _pos_float(t, "agree_tol_m", 1e-3),
-                    _pos_float(t, "agree_tol_deg", 1.0))
+    return PoseSpec(exp10, orient, keys.names(t, "position", 3), keys.opt_str(t, "variable"),
+                    keys.cols(t, "std", 6, layout), keys.pos_float(t, "agree_tol_m", 1e-3),
+                    keys.pos_float(t, "agree_tol_deg", 1.0))
 
 
 def _extra_shape(t: Table, n_columns: int | None) -> tuple[int, ...] | None:
@@ -417,18 +159,18 @@ def _extra(parent: Table, name: str, layout: str) -> ExtraSpec:
             if k in t.data:
                 raise t.fail(k, "layout = arrays: the variable holds the whole array "
                                 "(configurations first)")
-        var = _opt_str(t, "variable")
+        var = keys.opt_str(t, "variable")
         if var is None:
             raise t.fail("variable", f"missing (the MATLAB variable holding /configs/{name})")
         return ExtraSpec(name, variable=var, shape=_extra_shape(t, None), dtype=dtype)
     if "variable" in t.data:
         raise t.fail("variable", "only for layout = arrays (a table names columns)")
     per = t.get("per", str, "configuration", choices=EXTRA_PER)
-    _exclusive(t, "column", "columns", "pattern")
+    keys.exclusive(t, "column", "columns", "pattern")
     if "pattern" in t.data:
         if layout != "wide" or per != "sensor":
             raise t.fail("pattern", 'only for per = "sensor" in layout = wide (a column per sensor)')
-        pattern = _opt_str(t, "pattern")
+        pattern = keys.opt_str(t, "pattern")
         if "{i}" not in pattern:
             raise t.fail("pattern", f"{pattern!r} must contain {{i}} (sensor index)")
         shape = _extra_shape(t, None) or ()
@@ -440,11 +182,11 @@ def _extra(parent: Table, name: str, layout: str) -> ExtraSpec:
         raise t.fail("pattern", 'missing (per = "sensor" in layout = wide: a column per sensor, '
                                 "e.g. \"overflow{i}\")")
     if "column" in t.data:
-        cols = (_opt_str(t, "column") or "",)
+        cols = (keys.opt_str(t, "column") or "",)
         if not cols[0]:
             raise t.fail("column", "must not be empty")
     else:
-        cols = _names(t, "columns")
+        cols = keys.names(t, "columns")
         if cols is None:
             raise t.fail("columns", f"missing (the column(s) holding /configs/{name})")
     return ExtraSpec(name, per, columns=cols, shape=_extra_shape(t, len(cols)),
@@ -459,7 +201,7 @@ def _configs(t: Table, layout: str) -> ConfigSpec:
         for k in ("by", "column", "frames", "sample", "pad_short"):
             if k in t.data:
                 raise t.fail(k, "layout = arrays: configurations are the first axis of field.variable")
-        return ConfigSpec("frame", tcp=_cols(t, "tcp", 6, layout), extras=extras)
+        return ConfigSpec("frame", tcp=keys.cols(t, "tcp", 6, layout), extras=extras)
     by = t.get("by", str, choices=GROUPINGS)
     if by == "column" and "column" not in t.data:
         raise t.fail("column", 'missing (by = "column" needs the configuration id column)')
@@ -469,9 +211,9 @@ def _configs(t: Table, layout: str) -> ConfigSpec:
         raise t.fail("frames", 'missing (by = "every" needs the number of frames per configuration)')
     if by != "every" and "frames" in t.data:
         raise t.fail("frames", f'only with by = "every" (this mapping: by = "{by}")')
-    return ConfigSpec(by, _opt_str(t, "column"), t.get("frames", int, None, lo=1),
-                      _opt_str(t, "sample"), t.get("pad_short", bool, False),
-                      _cols(t, "tcp", 6, layout), extras=extras)
+    return ConfigSpec(by, keys.opt_str(t, "column"), t.get("frames", int, None, lo=1),
+                      keys.opt_str(t, "sample"), t.get("pad_short", bool, False),
+                      keys.cols(t, "tcp", 6, layout), extras=extras)
 
 
 def _flag_values(t: Table) -> tuple:
@@ -495,10 +237,10 @@ def _flag_values(t: Table) -> tuple:
 def _background(t: Table, layout: str) -> BackgroundSpec:
     t.unknown({"column", "values", "table", "capture", "frames", "variable", "time_variable", "dtype",
                "unit", "rows"})
-    _only(t, ("long", "wide"), layout, "column", "values", "table", "capture", "frames")
-    _only(t, ("arrays",), layout, "time_variable")
-    _exclusive(t, "column", "table")
-    _exclusive(t, "column", "variable")
+    keys.only(t, ("long", "wide"), layout, "column", "values", "table", "capture", "frames")
+    keys.only(t, ("arrays",), layout, "time_variable")
+    keys.exclusive(t, "column", "table")
+    keys.exclusive(t, "column", "variable")
     if "values" in t.data and "column" not in t.data:
         raise t.fail("values", "only with background.column")
     if "unit" in t.data and not t.data.keys() & {"table", "variable"}:
@@ -516,10 +258,10 @@ def _background(t: Table, layout: str) -> BackgroundSpec:
                                  "background.variable)")
     if layout != "arrays" and not t.data.keys() & {"column", "table", "variable"} and t.data:
         raise t.fail("column", "missing (background rows need a flag column, a table or a variable)")
-    exp10 = _unit(t, "unit", FIELD_UNITS)[0] if "unit" in t.data else None
-    return BackgroundSpec(_opt_str(t, "column"), _flag_values(t), _template(t, "table"), capture,
-                          t.get("frames", int, None, lo=1), _opt_str(t, "variable"),
-                          _opt_str(t, "time_variable"),
+    exp10 = keys.unit(t, "unit", FIELD_UNITS)[0] if "unit" in t.data else None
+    return BackgroundSpec(keys.opt_str(t, "column"), _flag_values(t), keys.template(t, "table"), capture,
+                          t.get("frames", int, None, lo=1), keys.opt_str(t, "variable"),
+                          keys.opt_str(t, "time_variable"),
                           t.get("dtype", str, None, choices=("float64", "float32")), exp10,
                           t.get("rows", str, None, choices=BACKGROUND_ROWS))
 
@@ -527,17 +269,17 @@ def _background(t: Table, layout: str) -> BackgroundSpec:
 def _readings(t: Table) -> ReadingSpec:
     t.unknown({"time", "time_unit", "period_s", "time_origin", "valid", "temperature",
                "temperature_unit"})
-    _exclusive(t, "time", "period_s")
+    keys.exclusive(t, "time", "period_s")
     if "time" not in t.data and "period_s" not in t.data:
         raise t.fail("time", "missing: name the time column, or give period_s (t = frame "
                              "index × period)")
     if "time_unit" in t.data and "time" not in t.data:
         raise t.fail("time_unit", "only with readings.time")
-    exp10 = _unit(t, "time_unit", TIME_UNITS, "s")[0]
+    exp10 = keys.unit(t, "time_unit", TIME_UNITS, "s")[0]
     tunit = t.get("temperature_unit", str, "C", choices=tuple(TEMPERATURE_UNITS))
-    return ReadingSpec(_opt_str(t, "time"), exp10, _pos_float(t, "period_s"),
+    return ReadingSpec(keys.opt_str(t, "time"), exp10, keys.pos_float(t, "period_s"),
                        t.get("time_origin", str, "table", choices=("table", "first")),
-                       _opt_str(t, "valid"), _opt_str(t, "temperature"), TEMPERATURE_UNITS[tunit])
+                       keys.opt_str(t, "valid"), keys.opt_str(t, "temperature"), TEMPERATURE_UNITS[tunit])
 
 
 def _magnet(t: Table) -> MagnetSpec:
@@ -553,7 +295,7 @@ def _magnet(t: Table) -> MagnetSpec:
     for k in dims:
         if k not in t.data:
             raise t.fail(k, f"missing (a {shape} needs {', '.join(dims)})")
-    exp10 = _unit(t, "unit", LENGTH_UNITS)[0] if dims else 0
+    exp10 = keys.unit(t, "unit", LENGTH_UNITS)[0] if dims else 0
     kw: dict[str, Any] = {}
     for k in ("outer_diameter", "inner_diameter", "length"):
         if k in t.data:
@@ -564,9 +306,9 @@ def _magnet(t: Table) -> MagnetSpec:
     if shape != "dipole":
         kw.setdefault("inner_diameter_m", 0.0)
         kw.setdefault("length_m", kw["outer_diameter_m"])
-    grade = _opt_str(t, "grade")
-    rem = _pos_float(t, "remanence_T")
-    moment = _pos_float(t, "moment_Am2")
+    grade = keys.opt_str(t, "grade")
+    rem = keys.pos_float(t, "remanence_T")
+    moment = keys.pos_float(t, "moment_Am2")
     extras = t.table("extras", required=False)
     for k, v in extras.data.items():
         if not isinstance(v, (str, int, float, bool)):
@@ -607,7 +349,7 @@ def load_mapping(path: str | Path) -> Mapping:
     root.unknown(_TOP)
     table = _table(root.table("table"))
     layout = table.layout
-    sensors = _sensors(root.table("sensors", required=False), layout)
+    sensors = parse_sensors(root.table("sensors", required=False), layout)
     frame = root.table("frame", required=False)
     frame.unknown({"build", "x_from"})
     build = frame.get("build", str, "given", choices=("given", "from_sensors"))

@@ -262,11 +262,12 @@ def raw_from_table(m: Mapping, tab: DataTable, *, bg_tab: DataTable | None = Non
         (bg_B, note), bg_t = constant, np.zeros((1, 1))
         notes.append(note)
     raw = Raw(B=B, t=t, pose=pose, valid=valid, temperature=temperature, pose_std=pose_std, tcp=tcp,
-              bg_B=bg_B, bg_t=bg_t, extras=extras, n_rows=ctx["rows"], n_frames=F,
+              background_B=bg_B, background_t=bg_t, extras=extras, n_rows=ctx["rows"], n_frames=F,
               time_source=time_source, notes=notes)
     if m.sensors.survey is not None:
-        raw.survey = survey(m, tab if survey_tab is None else survey_tab, N)
-        raw.positions, raw.rotations = raw.survey.positions, raw.survey.rotations
+        sv = survey(m, tab if survey_tab is None else survey_tab, N)
+        raw.positions, raw.rotations = sv.positions, sv.rotations
+        raw.survey_rms_m, raw.survey_count = sv.rms_m, sv.count
     return raw
 
 
@@ -343,16 +344,16 @@ def raw_from_arrays(m: Mapping, variables: dict, path: str, N_hint: int | None) 
     constant = None
     if b.time_variable is not None:
         bB = array_variable(m, variables, b.variable, "background.variable", path, (None, None, N, 3), "f")
-        raw.bg_B = scale_values(bB, m.background_exp10)
-        raw.bg_t = array_variable(m, variables, b.time_variable, "background.time_variable", path,
+        raw.background_B = scale_values(bB, m.background_exp10)
+        raw.background_t = array_variable(m, variables, b.time_variable, "background.time_variable", path,
                                   bB.shape[:2]).astype(np.float64)
     elif b.variable is not None:  # no times: a constant 3 × N or N × 3 matrix
         constant = constant_background(m, mat_variable(m, variables, b.variable, "background.variable",
                                                        path), N, f"{path}: {b.variable}")
     raw.extras = array_extras(m, variables, path, C)
-    raw.t, raw.bg_t, raw.time_source = _time_origin(m, raw.t, raw.bg_t, raw.time_source)
+    raw.t, raw.background_t, raw.time_source = _time_origin(m, raw.t, raw.background_t, raw.time_source)
     if constant is not None:
-        (raw.bg_B, note), raw.bg_t = constant, np.zeros((1, 1))
+        (raw.background_B, note), raw.background_t = constant, np.zeros((1, 1))
         raw.notes.append(note)
     s = m.sensors
     if s.positions_variable is not None:
