@@ -87,6 +87,7 @@ class _Session:
         self._mcu0: int | None = None
         self._mcu_last = 0
         self._wraps = 0
+        self.background_T: np.ndarray | None = None  # (N, 3) this session's background capture, mean
 
     # time of a burst since the run started: the MCU clock, unwrapped across bursts
     def _times(self, burst: Burst) -> np.ndarray:
@@ -150,6 +151,7 @@ class _Session:
         finally:
             self.bench.set_magnet_present(True, operator)
         self.w.write_background(b.B_T, self._times(b))
+        self.background_T = np.nanmean(np.asarray(b.B_T, dtype=np.float64), axis=0)
 
 
 def collect(
@@ -246,9 +248,12 @@ def _run(cfg, plan, out, writer, tcp_base, tcp_park, digest, faults, progress, o
                 res.n_done = writer.n_written
                 res.saturated_readings += int(burst.overflow.sum())
                 res.frames_lost += burst.lost
-                if progress:
+                if progress:  # the burst's readings (sensor axes, T) for a live view (calib collect --view)
                     progress(res.n_done, plan.n_configs, {"retakes": res.retakes,
-                                                          "saturated": res.saturated_readings})
+                                                          "saturated": res.saturated_readings,
+                                                          "frames_lost": res.frames_lost, "burst_T": burst.B_T,
+                                                          "overflow": burst.overflow, "pose": pose,
+                                                          "background_T": ses.background_T})
             if "after" in plan.background and not f.attrs.get("background_after_done", False):
                 ses.background(tcp_park, operator)
                 writer.set_attr("background_after_done", True)

@@ -312,7 +312,8 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
     the method's model); ``realtime``: replay at the recorded times (or every 1/``rate_hz``
     s, realtime only), dropping what cannot be kept up with; ``progress(k, F, status)``:
     called after each solved frame (``status``: t_s, pose, pose_filtered, latency_s,
-    reasons, processed, dropped, rate_hz so far); ``warm_start=False``: every frame cold
+    reasons, processed, dropped, rate_hz so far; B, valid: the frame as solved — after the
+    separator — and the validity rule's mask, for a live view); ``warm_start=False``: every frame cold
     (the reference); ``center_m``: the array's centre for the ``far`` verdict (default: of
     the method's model's array); ``clock``: what a realtime replay runs on (an object with
     ``now()`` and ``sleep(s)``; default the wall clock); ``reject``: leave out the sensors an
@@ -433,7 +434,8 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
                 el = t1 - start
                 progress(k, F, {"t_s": float(t[k]), "pose": pose[k], "pose_filtered": None if filt is None else filt[k],
                                 "latency_s": float(latency[k]), "reasons": int(reasons[k]), "processed": n_done,
-                                "dropped": len(dropped), "rate_hz": n_done / el if el > 0 else math.nan})
+                                "dropped": len(dropped), "rate_hz": n_done / el if el > 0 else math.nan,
+                                "B": Bk, "valid": ok[k]})
         wall = clock.now() - start
     finally:
         if gc_was_on:
