@@ -18,7 +18,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from calib.cli import accept, bench, benchmark, data, demo, diagnose, learning, localize, register, study, track
+from calib.cli import accept, bench, benchmark, data, demo, diagnose, learning, localize, register, study, track, view
 from calib.cli.common import console
 
 app = typer.Typer(
@@ -67,6 +67,7 @@ app.command("select")(data.select_cmd)
 app.command()(learning.finetune)
 app.command("train-resnet")(learning.train_resnet_cmd)
 app.command()(track.track)
+app.command()(view.view)
 app.command()(accept.accept)
 app.command()(demo.demo)
 app.add_typer(benchmark.benchmark_app, name="benchmark")

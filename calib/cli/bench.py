@@ -22,9 +22,11 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
+from calib.cli.view import ViewHost, ViewPort, finish_view, start_view, stopped_by, view_request
 from calib.config.bench import DEFAULT_BENCH
 from calib.config.plan import DEFAULT_PLAN
 from calib.errors import UserError
+from calib.view.feeds import chain
 
 bench_app = typer.Typer(help="The bench: check the devices, study the simulated plant.",
                         no_args_is_help=True)
@@ -96,6 +98,9 @@ def collect(
     plan: Annotated[Path | None, typer.Option(help="Collection plan (TOML; default procedures/plans/paper-288.toml; with --resume, the plan the run was collected with).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted run in --out (its plan is taken from the file).")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out (a new run).")] = False,
+    view: Annotated[bool, typer.Option("--view", help="Show the collection live in a browser (calib view): configuration k of N, the current burst, retakes, time left; the address is printed, and the server shuts down when the collection ends.")] = False,
+    view_port: ViewPort = None,
+    view_host: ViewHost = None,
 ):
     """Move, settle, record a burst with the tracker pose, check it, and write it — for every
     configuration of the plan. Ctrl-C or a fault stops cleanly and keeps what was collected."""
@@ -105,6 +110,7 @@ def collect(
     from calib.config.bench import load_bench
 
     check_request(out_path, resume=resume, overwrite=overwrite)
+    view_request(view, view_host=view_host, view_port=view_port)
     cfg = load_bench(bench)
     p, plan, own = plan_to_collect(out_path, plan, resume=resume)
     if own:
@@ -116,13 +122,29 @@ def collect(
     _prepare_outputs((out_path, "--out"), overwrite=True)
     console.print(f"bench {cfg.name} ({cfg.kind}), plan {p.name}: {p.n_configs} configurations × "
                   f"{p.samples_per_config} readings → {out_path}")
+    session = feed = None
+    if view:
+        from calib.view.feeds import CollectFeed
+        from calib.view.messages import setup_message
+
+        session = start_view(setup_message(cfg.array, source=f"calib collect {out_path.name} (bench {cfg.name}, plan "
+                                           f"{p.name})", kind="collect", n_configs=p.n_configs),
+                             host=view_host, port=view_port, host_option="--view-host", port_option="--view-port")
+        feed = CollectFeed(session.broadcaster, cfg.array)
+        session.feeds.append(feed)
+        feed.start(p.n_configs)
     try:
         with progress_bar() as bar:
             task = bar.add_task("collecting", total=p.n_configs)
-            res = run(cfg, p, str(out_path), resume=resume, overwrite=overwrite, progress=_collect_progress(bar, task),
-                      operator=_operator(bar))
-    except EnvelopeError as e:
-        raise UserError(f"{plan}: {e}") from None
+            step = _collect_progress(bar, task)
+            res = run(cfg, p, str(out_path), resume=resume, overwrite=overwrite,
+                      progress=step if feed is None else chain(step, feed), operator=_operator(bar))
+    except BaseException as e:
+        finish_view(session, stopped=stopped_by(e))
+        if isinstance(e, EnvelopeError):
+            raise UserError(f"{plan}: {e}") from None
+        raise
+    finish_view(session, stopped=res.stopped)
     _print_collected(res, out_path)
     if res.stopped:
         console.print(f"[bold red]stopped:[/] {res.stopped}", highlight=False, soft_wrap=True)

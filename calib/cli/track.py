@@ -22,7 +22,9 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
+from calib.cli.view import KeepOpen, ViewHost, ViewPort, finish_view, start_view, stopped_by, view_request
 from calib.errors import UserError
+from calib.view.feeds import chain
 
 
 class TrackFilter(StrEnum):
@@ -51,10 +53,15 @@ def track(
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (loop).")] = 1,
     max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
+    view: Annotated[bool, typer.Option("--view", help="Show the track live in a browser (calib view): the address is printed; a slow or closed page never slows the track.")] = False,
+    view_port: ViewPort = None,
+    view_host: ViewHost = None,
+    keep_open: KeepOpen = False,
 ):
     """Track a stream frame by frame at the sensor's rate: warm-started localization, the
     quality verdict per frame, optional interference separation and Kalman filter; errors
-    against the tracker's poses (their clock's lag estimated) when the recording has them."""
+    against the tracker's poses (their clock's lag estimated) when the recording has them.
+    With --view the page shows it as it is tracked (live: once recorded, at the recorded pace)."""
     import torch
 
     from calib.data.dataset import read_dataset
@@ -66,6 +73,7 @@ def track(
     from pirnet.tracking.bss import SeparatorConfig
     from pirnet.tracking.filter import FilterConfig
 
+    view_request(view, view_host=view_host, view_port=view_port, keep_open=keep_open)
     if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
                      rate_hz=rate_hz, outputs=(out_path, json_path, plot)):
         replay = _record_live(bench, plan, record, overwrite=overwrite)
@@ -77,11 +85,27 @@ def track(
     for note in sf.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
     torch.set_num_threads(threads)
-    with _track_display(len(sf.t), meth.label) as show:
-        res = track_stream(sf.B, sf.t, meth, noise_T=sf.noise_T, valid=sf.valid,
-                           filter=FilterConfig() if filter_ is TrackFilter.kalman else None,
-                           separator=SeparatorConfig() if bss else None, realtime=realtime, rate_hz=rate_hz,
-                           progress=show, reject=RejectConfig() if reject_interfered else None)
+    session = None
+    if view:
+        from calib.track.run import TRACK_FLAGS
+        from calib.view.messages import setup_message
+        from calib.view.session import tracker_at_frames
+
+        session = start_view(setup_message(ds.array, source=f"calib track {Path(replay).name}", kind="stream",
+                                           method=meth.label, n_frames=len(sf.t)),
+                             host=view_host, port=view_port, host_option="--view-host", port_option="--view-port")
+    try:
+        with _track_display(len(sf.t), meth.label) as show:
+            feed = None if session is None else session.track_feed(ds.array, TRACK_FLAGS,
+                                                                    tracker=tracker_at_frames(sf.t, sf.pose_t, sf.pose))
+            res = track_stream(sf.B, sf.t, meth, noise_T=sf.noise_T, valid=sf.valid,
+                               filter=FilterConfig() if filter_ is TrackFilter.kalman else None,
+                               separator=SeparatorConfig() if bss else None, realtime=realtime, rate_hz=rate_hz,
+                               progress=show if feed is None else chain(show, feed),
+                               reject=RejectConfig() if reject_interfered else None)
+    except BaseException as e:
+        finish_view(session, stopped=stopped_by(e))
+        raise
     summary, gt = track_summary(sf, res, replay)
     _print_track(summary)
     if out_path is not None:
@@ -93,6 +117,7 @@ def track(
                      title=Path(replay).name, overwrite=overwrite)
         console.print(f"wrote {plot}", highlight=False, soft_wrap=True)
     _emit(json_path, summary, overwrite=overwrite)
+    finish_view(session, keep_open=keep_open)
     if res.untrusted:
         console.print(f"[bold red]error:[/] {summary['flagged']['count']} of {summary['n_frames']} frames cannot be "
                       f"trusted ({_reasons(summary['flagged']['reasons'])})", highlight=False, soft_wrap=True)
