@@ -181,3 +181,30 @@ def benchmark_tracking_cmd(
         for p in tracking_figures(tracks, figures, overwrite=overwrite):
             console.print(f"wrote {p}", highlight=False, soft_wrap=True)
     _json_line(res, json_path, overwrite)
+
+
+@benchmark_app.command("view")
+@_user_errors
+def benchmark_view_cmd(
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
+    duration: Annotated[float, typer.Option(min=1.0, max=600.0, help="Length of the simulated stream, s (at 200 Hz).")] = 30.0,
+    repeats: Annotated[int, typer.Option(min=1, max=100, help="Runs of each of the three ways, interleaved (the median is kept).")] = 5,
+    slow_read: Annotated[float, typer.Option(min=0.01, max=10.0, help="The slow page reads one message every this many seconds.")] = 0.25,
+):
+    """The bench loop's rate (calib track over a stream, full speed) with no view, with the
+    view and no page, and with a slow page connected; the ratios say whether watching slows
+    the bench (1.0: not at all)."""
+    from calib.studies.view_benchmark import benchmark_view
+
+    _prepare_outputs((json_path, "--json"), overwrite=overwrite)
+    with _stages("benchmarking the view…") as say:
+        res = benchmark_view(duration_s=duration, repeats=repeats, slow_read_s=slow_read, progress=say)
+    t = Table(title=f"the bench loop's rate, {res['frames']} frames at full speed (median of {res['repeats']})")
+    t.add_column("")
+    t.add_column("frames/s", justify="right")
+    t.add_column("ratio", justify="right")
+    for mode, v in res["rate_hz"].items():
+        t.add_row(mode.replace("_", " "), f"{v:.0f}", f"{res['ratio'].get(mode, 1.0):.3f}")
+    console.print(t)
+    _json_line(res, json_path, overwrite)
