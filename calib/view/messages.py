@@ -157,19 +157,18 @@ def frame_message(array: SensorArray, plane: dict, B, *, k: int, t_s: float, val
     level = field_level(mag, lo, hi)
     colors = level_color(level)
     states = sensor_states(B, valid, saturated)
-    sensors = []
-    for i in range(len(Ba)):
-        b = Ba[i]
-        ok = bool(np.isfinite(b).all())
-        sensors.append({"i": i, "state": states[i], "B_T": _vec(b) if ok else None,
-                        "inplane_T": [float(b @ e1), float(b @ e2)] if ok else None,
-                        "normal_T": float(b @ n) if ok else None, "magnitude_T": _num(mag[i]) if ok else None,
-                        "level": float(level[i]) if ok else 0.0, "color": colors[i] if ok else "#9e9e9e"})
+    finite = np.isfinite(Ba).all(axis=1).tolist()
+    b_l, ip_l = Ba.tolist(), (Ba @ np.stack([e1, e2]).T).tolist()
+    n_l, m_l, lv_l = (Ba @ n).tolist(), mag.tolist(), level.tolist()
+    sensors = [{"i": i, "state": states[i], "B_T": b_l[i], "inplane_T": ip_l[i], "normal_T": n_l[i],
+                "magnitude_T": m_l[i], "level": lv_l[i], "color": colors[i]} if finite[i] else
+               {"i": i, "state": states[i], "B_T": None, "inplane_T": None, "normal_T": None, "magnitude_T": None,
+                "level": 0.0, "color": "#9e9e9e"} for i in range(len(Ba))]
     est, trk = _pose(pose), _pose(tracker)
     error = None
     if est is not None and trk is not None:
-        error = {"position_m": float(position_error(np.asarray(pose), np.asarray(tracker))),
-                 "axis_deg": float(orientation_error_deg(np.asarray(pose), np.asarray(tracker)))}
+        pe, te = np.asarray(pose, dtype=float)[None], np.asarray(tracker, dtype=float)[None]
+        error = {"position_m": float(position_error(pe, te)[0]), "axis_deg": float(orientation_error_deg(pe, te)[0])}
     msg = {"type": "frame", "k": int(k), "n_frames": n_frames, "t_s": _num(t_s), "sensors": sensors,
            "magnet": est, "tracker": trk, "error": error,
            "quality": None if reasons is None else {"ok": not reasons, "reasons": list(reasons)},
