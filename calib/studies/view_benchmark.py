@@ -10,7 +10,10 @@ three ways, interleaved and repeated (the median of each is kept):
 - ``view_slow_client`` — the same with a page connected that takes one message every
   ``slow_read_s`` seconds (a slow browser or network): its frames are dropped, counted.
 
-The ratios are each rate over ``no_view``'s (1.0: unchanged). The feed builds a message at
+The ratios are each rate over ``no_view``'s (1.0: unchanged); on a shared machine they carry
+the other processes' noise (``spread``: the range of the repeats over their median), so the
+time the loop spends in the view's callback is measured too (``feed_share``: of the loop's wall
+time) — the loop's own cost of the view, whatever else runs. The feed builds a message at
 most :data:`calib.view.feeds.DISPLAY_RATE_HZ` times a second, which is what keeps the cost
 small; a page's slowness never reaches the loop (:mod:`calib.view.broadcast`).
 """
@@ -79,11 +82,19 @@ def _run(rep, mode: str, slow_read_s: float) -> dict:
             while session.broadcaster.stats()["clients"] == 0 and time.monotonic() < deadline:
                 time.sleep(0.01)
         feed = session.track_feed(rep.ds.array, TRACK_FLAGS, tracker=rep.tracker)
-        res = track_stream(rep.B, rep.t, rep.method, noise_T=rep.noise_T, valid=rep.valid, progress=feed)
+        spent = [0.0]
+
+        def timed(k, F, state):  # the time the loop spends in the view's callback
+            t0 = time.perf_counter()
+            feed(k, F, state)
+            spent[0] += time.perf_counter() - t0
+
+        res = track_stream(rep.B, rep.t, rep.method, noise_T=rep.noise_T, valid=rep.valid, progress=timed)
         session.finish()
         st = session.broadcaster.stats()
         out = {"rate_hz": len(rep.t) / res.wall_s, "shown": feed.shown, "skipped": feed.skipped,
-               "dropped": st["dropped"], "feed_errors": feed.errors + st["errors"]}
+               "dropped": st["dropped"], "feed_errors": feed.errors + st["errors"],
+               "feed_share": spent[0] / res.wall_s}
         if page is not None:
             out["received"] = page.received
         return out
@@ -125,6 +136,7 @@ def benchmark_view(*, duration_s: float = 30.0, repeats: int = 5, slow_read_s: f
         "rate_hz": {m: round(v, 1) for m, v in rate.items()},
         "ratio": {m: round(rate[m] / rate["no_view"], 4) for m in MODES[1:]},
         "spread": {m: round(float(np.ptp([x["rate_hz"] for x in runs[m]]) / rate[m]), 4) for m in MODES},
+        "feed_share": {m: round(statistics.median(x["feed_share"] for x in runs[m]), 5) for m in MODES[1:]},
         "display_rate_hz": DISPLAY_RATE_HZ,
         "slow_client": {"read_interval_s": slow_read_s,
                         "frames_shown": int(statistics.median(x["shown"] for x in slow)),
