@@ -420,6 +420,7 @@ def _spy_sessions(monkeypatch):
 
     monkeypatch.setattr(cli_track, "start_view", spy)
     monkeypatch.setattr(cli_bench, "start_view", spy)
+    monkeypatch.setattr(cli_view, "start_view", spy)
     return seen
 
 
@@ -484,3 +485,22 @@ def test_the_collect_feed_never_raises_into_the_collection(grid):
     feed = CollectFeed(Broadcaster(), grid)
     feed(1, 8, {"retakes": 0, "burst_T": "not an array"})
     assert feed.errors == 1
+
+
+def test_view_replay_of_a_collected_run_shows_every_configuration_with_its_recorded_pose(tmp_path, monkeypatch):
+    from calib.data.dataset import read_dataset
+
+    plan, run = tmp_path / "plan.toml", tmp_path / "run.h5"
+    plan.write_text(PLAN)
+    assert runner.invoke(app, ["simulate", "--plan", str(plan), "--out", str(run)]).exit_code == 0
+    sessions = _spy_sessions(monkeypatch)
+    r = runner.invoke(app, ["view", "--replay", str(run), "--port", "0", "--speed", "1000"])
+    assert r.exit_code == 0, r.output
+    assert "replayed 8 configurations" in r.output
+    frames = sessions[0].received("frame")
+    assert [f["k"] for f in frames] == list(range(8))  # every one, in order, however fast
+    recorded = read_dataset(str(run)).pose
+    for f in frames:
+        assert f["tracker"]["position_m"] == pytest.approx(list(recorded[f["k"], :3]))
+        assert f["error"]["position_m"] < 0.005 and f["quality"]["ok"]
+    assert sessions[0].received("end")[-1]["state"] == "done"

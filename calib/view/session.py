@@ -148,6 +148,8 @@ def run_replay(rep: Replay, session: ViewSession, *, speed: float, progress=None
     Returns the :class:`calib.track.run.TrackResult`."""
     from calib.track.run import TRACK_FLAGS, track_stream
 
-    feed = session.track_feed(rep.ds.array, TRACK_FLAGS, tracker=rep.tracker)
+    # a run's configurations are few and seconds apart: each one is shown, however fast the replay
+    feed = session.track_feed(rep.ds.array, TRACK_FLAGS, tracker=rep.tracker,
+                              rate_hz=None if rep.kind == "stream" else 1e9)
     return track_stream(rep.B, rep.t, rep.method, noise_T=rep.noise_T, valid=rep.valid,
                         progress=chain(feed, progress, Pacer(rep.t, speed)))
