@@ -5,6 +5,7 @@ commands (calib view --replay, calib track --view, calib collect --view with Ctr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import threading
@@ -381,7 +382,7 @@ class _Watcher:
 
         self.session = session
         self.messages: list[dict] = []
-        self.ws = connect(f"ws://127.0.0.1:{session.server.port}/ws", max_size=None)
+        self.ws = connect(f"ws://127.0.0.1:{session.server.port}/ws", max_size=None).__enter__()
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
 
@@ -393,7 +394,8 @@ class _Watcher:
                 m = json.loads(text)
                 self.messages.append(m)
                 if m["type"] == "frame":
-                    self.ws.send("ack")  # as the page does once it has drawn a frame
+                    with contextlib.suppress(ConnectionClosed):  # (the server may be closing: read on)
+                        self.ws.send("ack")  # as the page does once it has drawn a frame
         except ConnectionClosed:
             pass
 

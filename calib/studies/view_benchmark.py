@@ -53,7 +53,7 @@ class _SlowPage:
                 text = self.ws.recv(timeout=1.0)
                 self.received += 1
                 if '"type":"frame"' in text[:20]:
-                    self.ws.send("ack")  # as the page does once it has drawn a frame
+                    self.ws.send("ack")  # as the page does once it has drawn a frame (closed: the loop ends)
             except TimeoutError:
                 continue
             except Exception:

@@ -44,9 +44,11 @@ class Client:
         self.dropped = 0  # frames dropped because this page had not taken the older ones
         self.sent = 0
         self.in_flight = 0  # frames sent, not yet acknowledged
+        self.sending = 0  # messages taken from the mailbox and not yet written to the socket
         self.event = asyncio.Event()
         self._wake_pending = False
         self.closed = False
+        self.closing = False  # the server is stopping: send what waits, then close
 
     def _wake(self) -> None:  # in the server's loop
         self.event.set()
@@ -64,6 +66,7 @@ class Client:
                 self.states.clear()
             self._wake_pending = False
             self.event.clear()
+            self.sending += len(out)
         return out
 
 
@@ -142,6 +145,19 @@ class Broadcaster:
             self.clients_seen += 1
         return c
 
+    def close_all(self) -> None:
+        """Ask every page's sender to send what waits, then close its websocket (a clean close:
+        a page's last messages are not lost to a reset connection)."""
+        with self._lock:
+            clients = list(self._clients)
+            for c in clients:
+                c.closing = True
+        for c in clients:
+            try:
+                c.loop.call_soon_threadsafe(c._wake)
+            except RuntimeError:
+                c.closed = True
+
     def disconnect(self, client: Client) -> None:
         with self._lock:
             if client in self._clients:
@@ -155,9 +171,9 @@ class Broadcaster:
         return client.take(self._lock, max_frames)
 
     def pending(self) -> int:
-        """Messages waiting in all mailboxes."""
+        """Messages waiting in all mailboxes or being written to a page."""
         with self._lock:
-            return sum(len(c.frames) + len(c.states) for c in self._clients)
+            return sum(len(c.frames) + len(c.states) + c.sending for c in self._clients)
 
     def stats(self) -> dict:
         """Frames published, pages connected now and ever, frames dropped (in all, and for the

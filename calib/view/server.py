@@ -156,11 +156,18 @@ def build_app(broadcaster: Broadcaster, bind: Bind):
                 first = client.sent == 0
                 reported = client.dropped
                 for kind, text in broadcaster.take(client, WINDOW - client.in_flight):
-                    await websocket.send_text(text)
+                    try:
+                        await websocket.send_text(text)
+                    finally:
+                        client.sending -= 1
                     client.sent += 1
                     client.in_flight += kind == FRAME
                 if first or client.dropped != reported:  # this page's own losses, when they change
                     await websocket.send_text(f'{{"type":"stats","dropped":{client.dropped}}}')
+                if client.closing and not client.frames and not client.states:
+                    await websocket.close(code=1000)  # the close handshake: the page reads everything first
+                    await asyncio.wait({reader}, timeout=2.0)
+                    break
         except (WebSocketDisconnect, RuntimeError, OSError):
             pass
         finally:
@@ -239,6 +246,9 @@ class ViewServer:
             return
         deadline = time.monotonic() + grace_s
         while self.broadcaster.pending() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        self.broadcaster.close_all()  # each page closed cleanly, after its last messages
+        while self.broadcaster.has_clients and time.monotonic() < deadline + 1.0:
             time.sleep(0.02)
         self._server.should_exit = True
         if self._thread is not None:
