@@ -21,7 +21,9 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
+from calib.cli.view import KeepOpen, ViewHost, ViewPort, finish_view, start_view, stopped_by, view_request
 from calib.errors import UserError
+from calib.view.feeds import chain
 
 
 class TrackFilter(StrEnum):
@@ -50,13 +52,19 @@ def track(
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (loop).")] = 1,
     max_survey_move_mm: MaxSurveyMoveMm = None,
     overwrite: Annotated[bool, typer.Option(help="Replace existing outputs.")] = False,
+    view: Annotated[bool, typer.Option("--view", help="Show the track live in a browser (calib view): the address is printed; a slow or closed page never slows the track.")] = False,
+    view_port: ViewPort = None,
+    view_host: ViewHost = None,
+    keep_open: KeepOpen = False,
 ):
     """Track a stream frame by frame at the sensor's rate: warm-started localization, the
     quality verdict per frame, optional interference separation and Kalman filter; errors
-    against the tracker's poses (their clock's lag estimated) when the recording has them."""
+    against the tracker's poses (their clock's lag estimated) when the recording has them.
+    With --view the page shows it as it is tracked (live: once recorded, at the recorded pace)."""
     from calib.track.figure import track_figure
     from calib.track.run import check_request, open_track, write_track
 
+    view_request(view, view_host=view_host, view_port=view_port, keep_open=keep_open)
     if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
                      rate_hz=rate_hz, outputs=(out_path, json_path, plot)):
         replay = _record_live(bench, plan, record, overwrite=overwrite)
@@ -65,9 +73,15 @@ def track(
     _prepare_outputs((out_path, "--out"), (json_path, "--json"), (plot, "--plot"), overwrite=overwrite)
     for note in tr.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
-    with _track_display(len(tr.frames.t), tr.method.label) as show:
-        tr.run(kalman=filter_ is TrackFilter.kalman, bss=bss, reject_interfered=reject_interfered, realtime=realtime,
-               rate_hz=rate_hz, threads=threads, progress=show)
+    session = _track_view(tr, replay, view_host, view_port) if view else None
+    try:
+        with _track_display(len(tr.frames.t), tr.method.label) as show:
+            tr.run(kalman=filter_ is TrackFilter.kalman, bss=bss, reject_interfered=reject_interfered,
+                   realtime=realtime, rate_hz=rate_hz, threads=threads,
+                   progress=show if session is None else chain(show, session.feed))
+    except BaseException as e:
+        finish_view(session and session.view, stopped=stopped_by(e))
+        raise
     _print_track(tr.summary)
     if out_path is not None:
         write_track(out_path, tr.result, pose_gt=tr.pose_gt, dataset=replay, overwrite=overwrite)
@@ -76,9 +90,26 @@ def track(
         track_figure(plot, tr.frames.t, tr.pose_gt, tr.figure_poses(), title=Path(replay).name, overwrite=overwrite)
         console.print(f"wrote {plot}", highlight=False, soft_wrap=True)
     _emit(json_path, tr.summary, overwrite=overwrite)
+    finish_view(session and session.view, keep_open=keep_open)
     if tr.result.untrusted:
         console.print(f"[bold red]error:[/] {tr.untrusted_message()}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
+
+
+def _track_view(tr, replay: Path, view_host, view_port):
+    """The page of ``calib track --view``: started, and the feed that sends it each frame."""
+    from types import SimpleNamespace
+
+    from calib.track.run import TRACK_FLAGS
+    from calib.view.messages import setup_message
+    from calib.view.session import tracker_at_frames
+
+    sf = tr.frames
+    view = start_view(setup_message(tr.array, source=f"calib track {Path(replay).name}", kind="stream",
+                                    method=tr.method.label, n_frames=len(sf.t)),
+                      host=view_host, port=view_port, host_option="--view-host", port_option="--view-port")
+    return SimpleNamespace(view=view, feed=view.track_feed(tr.array, TRACK_FLAGS,
+                                                           tracker=tracker_at_frames(sf.t, sf.pose_t, sf.pose)))
 
 
 @contextlib.contextmanager
