@@ -86,8 +86,26 @@ class CompiledCore:
             v = v + self.post
         return v
 
+    def static_reading_flat(self) -> np.ndarray | None:
+        """:meth:`static_reading` as one row (1, 3N), or None where it is zero (the dipole):
+        what the seeds subtract, made once per core."""
+        if "_static_flat" not in self.__dict__:
+            v = self.static_reading().reshape(1, -1)
+            self.__dict__["_static_flat"] = v if v.any() else None
+        return self.__dict__["_static_flat"]
+
     def kernel_args(self, field_rem: bool = False, reading_rem: bool = False):
-        """(core tuple, cpar, cflag) as :func:`pirnet.lm_kernels.core_frame` takes them."""
+        """(core tuple, cpar, cflag) as :func:`pirnet.lm_kernels.core_frame` takes them: made
+        once per core and flags (a frame's solve is ~50 µs of compiled work; building these
+        arrays each time was a fifth of it). The arrays are shared: callers copy ``cflag``
+        before changing it."""
+        cache = self.__dict__.setdefault("_kernel_args", {})  # a frozen dataclass: its own dict
+        key = (bool(field_rem), bool(reading_rem))
+        if key not in cache:
+            cache[key] = self._make_kernel_args(*key)
+        return cache[key]
+
+    def _make_kernel_args(self, field_rem: bool, reading_rem: bool):
         N = self.n
         z = np.zeros((N, 3))
         rot = self.sens_rot if self.sens_rot is not None else np.zeros((N, 3, 3))
@@ -142,12 +160,17 @@ class Remainder:
         return Remainder(f(self.field), f(self.field_jac), f(self.reading), f(self.reading_jac))
 
 
+_ABSENT: dict[int, tuple] = {}  # N → the kernels' read-only 1-row zeros for absent stages
+
+
 def _remainder_arrays(rem: Remainder | None, xref: np.ndarray, N: int):
     """Contiguous (rin, Jin, rout, Jout, xref) for the kernels; 1-row zeros where absent."""
-    z, zj = np.zeros((1, N, 3)), np.zeros((1, N, 3, 6))
+    if N not in _ABSENT:
+        _ABSENT[N] = (np.zeros((1, N, 3)), np.zeros((1, N, 3, 6)), np.zeros((1, 6)))
+    z, zj, zx = _ABSENT[N]
     c = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
     if rem is None:
-        return z, zj, z, zj, np.zeros((1, 6))
+        return z, zj, z, zj, zx
     rin, Jin = (z, zj) if rem.field is None else (c(rem.field), c(rem.field_jac))
     rout, Jout = (z, zj) if rem.reading is None else (c(rem.reading), c(rem.reading_jac))
     return rin, Jin, rout, Jout, c(np.asarray(xref)[..., :6])
@@ -187,7 +210,10 @@ class DipoleModel:
         )
 
     def compiled_core(self) -> CompiledCore:
-        return CompiledCore.dipole(self.array, self.moment)
+        core = self.__dict__.get("_core")  # made once (a frozen dataclass: its own dict)
+        if core is None:
+            core = self.__dict__["_core"] = CompiledCore.dipole(self.array, self.moment)
+        return core
 
     def remainder(self, poses: np.ndarray) -> None:
         return None

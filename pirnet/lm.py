@@ -33,6 +33,7 @@ fallback.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -104,6 +105,16 @@ class LMOptions:
         if self.n_starts < 1:
             raise ValueError(f"n_starts must be >= 1, got {self.n_starts}")
 
+    def acceptance(self) -> np.ndarray:
+        """The acceptance rule as the kernels take it: (χ², residual, agreement); made once
+        (the options are frozen), read only."""
+        acc = self.__dict__.get("_acceptance")
+        if acc is None:
+            acc = np.array([self.chi2_accept, self.residual_accept, self.agree_rtol])
+            acc.flags.writeable = False
+            object.__setattr__(self, "_acceptance", acc)
+        return acc
+
 
 @dataclass
 class LMResult:
@@ -151,16 +162,19 @@ def _weights(B: np.ndarray, noise_T, valid) -> tuple[np.ndarray, bool, bool]:
     """1/σ per reading (P, 3N), 0 for invalid or non-finite readings; noise known; B finite."""
     P, N = B.shape[0], B.shape[1]
     known = noise_T is not None
-    sig = np.asarray(noise_T if known else NOMINAL_SIGMA_T, dtype=np.float64)
-    if sig.ndim == 0:
-        w = np.full((P, N, 3), 1.0 / float(sig))
+    sig = noise_T if known else NOMINAL_SIGMA_T
+    if isinstance(sig, float | int) or np.ndim(sig) == 0:
+        w = np.empty((P, N, 3))
+        w.fill(1.0 / float(sig))
     else:
         w = np.empty((P, N, 3))
-        np.divide(1.0, sig, out=w)
+        np.divide(1.0, np.asarray(sig, dtype=np.float64), out=w)
     if valid is not None:
         v = np.asarray(valid, dtype=bool)
         w *= v[..., None] if v.ndim == 2 else v
-    finite = bool(np.isfinite(B).all())
+    # a finite sum means every reading is finite (one NaN or inf makes it NaN or inf); an
+    # overflowing sum of finite readings falls back to the element-wise check
+    finite = math.isfinite(float(B.sum())) or bool(np.isfinite(B).all())
     if not finite:
         w[~np.isfinite(B)] = 0.0
     return w.reshape(P, 3 * N), known, finite
@@ -316,10 +330,10 @@ def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_
     """
     P, nx = x_out.shape
     use_bg, use_scale = opts.estimate_background, opts.estimate_scale
-    static = core.static_reading().reshape(1, -1)
-    bseed = bm if not static.any() else np.ascontiguousarray(bm - static)
+    static = core.static_reading_flat()
+    bseed = bm if static is None else np.ascontiguousarray(bm - static)
     ktuple, cpar, cflag0 = core.kernel_args()
-    acc = np.array([opts.chi2_accept, opts.residual_accept, opts.agree_rtol])
+    acc = opts.acceptance()
     n_grid = min(opts.n_starts, seeder.centers.shape[0])
     N = core.n
 

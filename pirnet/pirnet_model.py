@@ -36,6 +36,7 @@ from .augmented import survey_effects
 from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
+from .inference import FusedPIRNet
 from .network import NetConfig, PIRNet, ResBlock, require_grid
 from .pose import tangent_basis
 from .scaling import MagnetRange, Scaling, kernel_fields
@@ -207,14 +208,21 @@ class PIRNetModel:
     the diagnosis left unexplained. The network input is B_sim in either case.
 
     The network is copied, frozen, and cast to ``dtype`` (float64 by default; float32 runs
-    the network ~10× faster on CPU). B_sim, the scaling and the sum are always float64, so a
+    the network ~10× faster on CPU). ``inference``: how its value and tangents are evaluated
+    on the latency path (:meth:`delta_value`, :meth:`delta_and_jacobian`) — ``"fused"`` (the
+    default, :class:`pirnet.inference.FusedPIRNet`: its weights laid out for numpy's BLAS on
+    one thread) or ``"eager"`` (torch, :func:`pirnet_jvp`: the reference the benchmarks and
+    tests compare with); both give the same numbers to rounding. B_sim, the scaling and the sum are always float64, so a
     float32 network only rounds ΔB (a few % of the field) to ~1e-7 of itself. The Jacobian is
     the base's plus ΔB's by forward-mode autodiff (ΔB depends on the pose directly and through
     B_sim).
     """
 
     def __init__(self, array: SensorArray, moment: float, net: torch.nn.Module, scaling: Scaling, *,
-                 base: Any = None, dtype: torch.dtype = torch.float64, chunk: int = 1024) -> None:
+                 base: Any = None, dtype: torch.dtype = torch.float64, chunk: int = 1024,
+                 inference: str = "fused") -> None:
+        if inference not in ("fused", "eager"):
+            raise ValueError(f"inference must be 'fused' or 'eager', got {inference!r}")
         gs = require_grid(array)
         if tuple(scaling.grid_shape) != gs:
             raise CheckpointError(f"network built for a {scaling.grid_shape} grid, array is {gs}")
@@ -235,6 +243,8 @@ class PIRNetModel:
         self._rot = None if array.rotations is None else torch.as_tensor(array.rotations,
                                                                           dtype=torch.float64)
         self._kernel = bool(getattr(getattr(net, "cfg", None), "kernel_channels", False))
+        self.inference = inference if isinstance(self.net, PIRNet) else "eager"
+        self._fused: FusedPIRNet | None = None
         # ΔB's Jacobian and ΔB itself (as the aux output) from one forward-mode pass
         self._jac = torch.func.vmap(torch.func.jacfwd(self._delta_twice, has_aux=True))
         if hasattr(self.base, "static_reading"):
@@ -354,10 +364,32 @@ class PIRNetModel:
                 Bs = torch.from_numpy(dipole_field(q, pos, self.moment, rot))
                 K = torch.from_numpy(kernel_fields(q, pos, self.moment, rot)) if self._kernel else None
                 b, pin, s = self.scaling.pirnet_in(Bs, torch.from_numpy(q), K)
-                b = b.to(self.dtype).contiguous(memory_format=torch.channels_last)
-                y = self.net(b, pin.to(self.dtype)).to(torch.float64)
-                out[i:i + self.chunk] = self.scaling.delta_out(y, s).numpy()
+                out[i:i + self.chunk] = self.scaling.delta_out(self._network_value(b, pin), s).numpy()
         return out
+
+    def fused(self) -> FusedPIRNet:
+        """The network's fused form (:mod:`pirnet.inference`), made on first use and again
+        whenever the network's weights changed since."""
+        if self._fused is None or not self._fused.current(self.net):
+            np_dtype = np.float32 if self.dtype == torch.float32 else np.float64
+            self._fused = FusedPIRNet(self.net, np_dtype)
+        return self._fused
+
+    def _network_value(self, b: torch.Tensor, pin: torch.Tensor) -> torch.Tensor:
+        """The network's scaled output (float64) for scaled float64 inputs."""
+        if self.inference == "fused":
+            return torch.from_numpy(self.fused().value(b.numpy(), pin.numpy())).to(torch.float64)
+        b = b.to(self.dtype).contiguous(memory_format=torch.channels_last)
+        return self.net(b, pin.to(self.dtype)).to(torch.float64)
+
+    def _network_jvp(self, b, bt, pin, pint) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network's output and its tangents (float64), :func:`pirnet_jvp`'s contract."""
+        if self.inference == "fused":
+            y, yt = self.fused().value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
+            return torch.from_numpy(y).to(torch.float64), torch.from_numpy(yt).to(torch.float64)
+        dt = self.dtype
+        y, yt = pirnet_jvp(self.net, b.to(dt), bt.to(dt), pin.to(dt), pint.to(dt))
+        return y.to(torch.float64), yt.to(torch.float64)
 
     def delta_and_jacobian(self, poses: np.ndarray, axis_tangent: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """ΔB (P, N, 3) and its Jacobian (P, N, 3, 6) w.r.t. the ambient pose by forward-mode
@@ -421,9 +453,7 @@ class PIRNetModel:
             (b, pin, s), (bt, pint, st) = self.scaling.pirnet_in_jvp(t(Bs), dirs(Js), pose, dpose, K, JK)
             bt = bt.reshape((T * P,) + bt.shape[2:])  # tangent k of frame i at row k·P + i
             pint = pint.expand(T, P, pint.shape[-1]).reshape(T * P, -1)
-            dt = self.dtype
-            y, yt = pirnet_jvp(self.net, b.to(dt), bt.to(dt), pin.to(dt), pint.to(dt))
-            y, yt = y.to(torch.float64), yt.to(torch.float64)
+            y, yt = self._network_jvp(b, bt, pin, pint)
             d, dd = self.scaling.delta_out_jvp(y, yt.view((T, P) + y.shape[1:]), s, st)
         dB = d.numpy().copy()
         J = np.moveaxis(dd.numpy(), 0, -1)

@@ -1,0 +1,239 @@
+"""PIRNet's forward pass and its forward-mode tangents, made for small batches on a CPU.
+
+The network is tiny (a few 3×3 convolutions over the 5 × 5 sensor grid, a 64-wide MLP), so in
+eager torch most of a single frame's cost is per-operator overhead and a GEMM path that is slow
+on this hardware (torch's MKL and oneDNN on an AMD core), not arithmetic. :class:`FusedPIRNet`
+holds the network's weights once, laid out for matrix products, and evaluates
+
+* the value at P poses (one row per pose), and
+* the value with T tangents per pose (the rows PIRNet-in-the-Loop linearises with: 1 + T rows
+  per pose, primal first, tangent k of pose i at row P + k·P + i),
+
+as a handful of numpy matrix products on OpenBLAS held to **one thread** for the call (the
+latency path: a frame's solve runs on one core, and OpenBLAS' own threads would fight the
+solver and any other process for the machine). Each 3×3 convolution is one product of the
+map's 3×3 neighbourhoods (``im2col``, through one gather of the zero-padded map) with the
+kernel; ReLU passes a tangent where its primal is positive; biases go on primal rows only; the
+gate's sigmoid multiplies a tangent by σ(1 − σ) — the same rules as
+:func:`pirnet.pirnet_model.pirnet_jvp`, the eager reference it is tested against (to 1e-6
+relative in float32, to rounding in float64). One saving the eager form cannot make: the pose
+branch's features are constant over the map, so their half of the gate's 3×3 convolution is
+folded into one (C, r·c·C) matrix per network (the taps that fall inside the map, summed per
+pixel) and costs a 1×1 product instead of a 3×3 one.
+
+docs/solver.md says what else was tried (a frozen TorchScript graph, torch's own matrix
+products, a numba convolution) and what each measured.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from .network import SENSOR_LINEAR_SCALE, PIRNet
+
+_BLAS: list[Any] = []  # threadpoolctl's controllers of numpy's BLAS, found once
+
+
+def _blas_controllers() -> list:
+    if not _BLAS:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS.append(ThreadpoolController().select(user_api="blas").lib_controllers)
+    return _BLAS[0]
+
+
+class _OneThread:
+    """numpy's BLAS on one thread for the duration (a few µs to set and restore)."""
+
+    def __enter__(self):
+        self.libs = _blas_controllers()
+        self.before = [lib.num_threads for lib in self.libs]
+        for lib in self.libs:
+            if lib.num_threads != 1:
+                lib.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        for lib, n in zip(self.libs, self.before):
+            if n != 1:
+                lib.set_num_threads(n)
+        return False
+
+
+def _np(t: torch.Tensor, dtype) -> np.ndarray:
+    return t.detach().to(torch.float64).cpu().numpy().astype(dtype)
+
+
+def _conv3_weight(conv: Any, dtype) -> np.ndarray:
+    """(C_out, C_in, 3, 3) → (9·C_in, C_out), rows ordered (tap row, tap column, channel)."""
+    w = _np(conv.weight, dtype)
+    return np.ascontiguousarray(w.transpose(2, 3, 1, 0).reshape(-1, w.shape[0]))
+
+
+def _conv1_weight(conv: Any, dtype) -> np.ndarray:
+    w = _np(conv.weight, dtype)
+    return np.ascontiguousarray(w.reshape(w.shape[0], -1).T)
+
+
+def _bias(m: Any, dtype) -> np.ndarray | None:
+    b = getattr(m, "bias", None)
+    return None if b is None else _np(b, dtype)
+
+
+def _folded_taps(w: np.ndarray, r: int, c: int) -> np.ndarray:
+    """A 3×3 convolution's weights (C_out, C, 3, 3) applied to a map constant over (r, c)
+    with zero padding, as one matrix (C, r·c·C_out): per pixel the sum of the taps inside."""
+    out = np.zeros((r, c, w.shape[1], w.shape[0]))
+    for i in range(r):
+        for j in range(c):
+            for di in range(3):
+                for dj in range(3):
+                    if 0 <= i + di - 1 < r and 0 <= j + dj - 1 < c:
+                        out[i, j] += w[:, :, di, dj].T
+    return np.ascontiguousarray(out.transpose(2, 0, 1, 3).reshape(w.shape[1], -1))
+
+
+class FusedPIRNet:
+    """``net``'s weights in ``dtype`` (numpy float32 or float64), for :meth:`value` and
+    :meth:`value_and_tangents`. A snapshot: :meth:`current` tells whether ``net``'s parameters
+    changed since (torch counts in-place updates), and :class:`pirnet.pirnet_model.PIRNetModel`
+    makes a new one when they did."""
+
+    def __init__(self, net: PIRNet, dtype=np.float32) -> None:
+        if not isinstance(net, PIRNet):
+            raise TypeError(f"FusedPIRNet takes a PIRNet, not {type(net).__name__}")
+        self.dtype = dt = np.dtype(dtype)
+        self.net, self._params = net, list(net.parameters())
+        self._versions = self._param_versions()
+        enc = net.cnn
+        r, c = self.r, self.c = net.cfg.grid_shape
+        self.coords = (np.ascontiguousarray(_np(enc.coords, dt).transpose(1, 2, 0))
+                       if enc.coord_channels else None)
+        # each pixel's 3×3 neighbourhood as indices into the zero-padded map, flattened
+        self._taps = np.array([(i + di) * (c + 2) + (j + dj) for i in range(r) for j in range(c)
+                               for di in range(3) for dj in range(3)], dtype=np.intp)
+        self.stem = (_conv3_weight(enc.stem, dt), _bias(enc.stem, dt))
+        self.blocks = []
+        for m in enc.blocks:
+            short = None if isinstance(m.shortcut, torch.nn.Identity) else (
+                _conv1_weight(m.shortcut, dt), _bias(m.shortcut, dt))
+            self.blocks.append(((_conv3_weight(m.conv1, dt), _bias(m.conv1, dt)),
+                                (_conv3_weight(m.conv2, dt), _bias(m.conv2, dt)), short))
+        self.fusion = net.fusion if net.use_physics else "none"
+        C = enc.out_channels
+        if net.use_physics:
+            self.phy = [(np.ascontiguousarray(_np(lin.weight, dt).T), _np(lin.bias, dt))
+                        for lin in net.phy if isinstance(lin, torch.nn.Linear)]
+        if self.fusion == "gated":
+            w = net.gate.weight.detach().to(torch.float64).numpy()
+            self.gate_cnn = np.ascontiguousarray(w[:, :C].transpose(2, 3, 1, 0).reshape(-1, w.shape[0]), dtype=dt)
+            self.gate_phy = _folded_taps(w[:, C:], r, c).astype(dt)
+            self.gate_bias = _bias(net.gate, dt)
+        elif self.fusion == "concat":
+            w = _conv1_weight(net.mix, dt)  # (2C, C)
+            self.mix_cnn, self.mix_phy, self.mix_bias = w[:C].copy(), w[C:].copy(), _bias(net.mix, dt)
+        self.head = (_conv1_weight(net.head, dt), _bias(net.head, dt))
+        self.sensor_lin = (_np(net.sensor_lin, dt) * dt.type(SENSOR_LINEAR_SCALE)
+                           if net.cfg.sensor_linear else None)
+
+    def _param_versions(self) -> tuple:
+        return tuple(p._version for p in self._params)
+
+    def current(self, net: torch.nn.Module) -> bool:
+        """Whether this snapshot still holds ``net``'s weights (torch bumps a tensor's version
+        at each in-place change)."""
+        return net is self.net and self._param_versions() == self._versions
+
+    # ------------------------------------------------------------------ layers
+    def _conv3(self, X: np.ndarray, w: np.ndarray, b: np.ndarray | None, P: int) -> np.ndarray:
+        R, r, c, C = X.shape
+        xp = np.zeros((R, (r + 2) * (c + 2), C), self.dtype)
+        xp.reshape(R, r + 2, c + 2, C)[:, 1:-1, 1:-1] = X
+        out = (xp[:, self._taps].reshape(R * r * c, 9 * C) @ w).reshape(R, r, c, -1)
+        if b is not None:
+            out[:P] += b
+        return out
+
+    @staticmethod
+    def _conv1(X: np.ndarray, w: np.ndarray, b: np.ndarray | None, P: int) -> np.ndarray:
+        out = (X.reshape(-1, X.shape[-1]) @ w).reshape(X.shape[:-1] + (w.shape[1],))
+        if b is not None:
+            out[:P] += b
+        return out
+
+    @staticmethod
+    def _relu(X: np.ndarray, P: int) -> np.ndarray:
+        """In place: every row where its primal row is positive (the primal: plain ReLU)."""
+        V = X.reshape((X.shape[0] // P, P) + X.shape[1:])
+        V *= V[0] > 0
+        return X
+
+    # ------------------------------------------------------------------ the network
+    def _rows(self, b: np.ndarray, pin: np.ndarray, P: int) -> np.ndarray:
+        """The network on stacked rows: ``b`` (R, C_in, r, c), ``pin`` (R, n), the first P
+        primal → (R, 3, r, c)."""
+        dt, (r, c) = self.dtype, (self.r, self.c)
+        R = b.shape[0]
+        X = np.ascontiguousarray(b.transpose(0, 2, 3, 1), dtype=dt)
+        if self.coords is not None:
+            co = np.zeros((R, r, c, 2), dt)
+            co[:P] = self.coords
+            X = np.concatenate([X, co], axis=-1)
+        X = self._relu(self._conv3(X, *self.stem, P), P)
+        for conv1, conv2, short in self.blocks:
+            s = X if short is None else self._conv1(X, *short, P)
+            X = self._relu(s + self._conv3(self._relu(self._conv3(X, *conv1, P), P), *conv2, P), P)
+        if self.fusion == "none":
+            F = X
+        else:
+            v = np.asarray(pin, dtype=dt)
+            for w, bias in self.phy:
+                v = v @ w
+                v[:P] += bias
+                self._relu(v, P)
+            F = self._fuse(X, v, P)
+        y = self._conv1(F, *self.head, P)
+        if self.sensor_lin is not None:  # linear in the input: the same map on every row
+            sim = np.ascontiguousarray(b[:, :3].transpose(0, 2, 3, 1), dtype=dt)  # the B_sim channels
+            y += np.einsum("rcab,nrcb->nrca", self.sensor_lin, sim)
+        return y.transpose(0, 3, 1, 2)
+
+    def _fuse(self, f_cnn: np.ndarray, v: np.ndarray, P: int) -> np.ndarray:
+        R, r, c, C = f_cnn.shape
+        fp = v.reshape(R, 1, 1, C)
+        if self.fusion == "sum":
+            return f_cnn + fp
+        if self.fusion == "concat":
+            mixed = self._conv1(f_cnn, self.mix_cnn, self.mix_bias, P) + (v @ self.mix_phy).reshape(R, 1, 1, C)
+            return self._relu(mixed, P)
+        g = self._conv3(f_cnn, self.gate_cnn, self.gate_bias, P) + (v @ self.gate_phy).reshape(R, r, c, C)
+        T = R // P - 1
+        sg = 1.0 / (1.0 + np.exp(-g[:P]))
+        fc, fv = f_cnn.reshape((T + 1, P) + f_cnn.shape[1:]), fp.reshape((T + 1, P) + fp.shape[1:])
+        diff = fc[0] - fv[0]
+        F = np.empty_like(fc)
+        F[0] = fv[0] + sg * diff
+        if T:
+            gt = g[P:].reshape((T, P) + g.shape[1:]) * (sg * (1.0 - sg))
+            F[1:] = gt * diff + sg * fc[1:] + (1.0 - sg) * fv[1:]
+        return F.reshape(f_cnn.shape)
+
+    def value(self, b: np.ndarray, pin: np.ndarray) -> np.ndarray:
+        """The scaled output (P, 3, r, c) for the scaled inputs ``b`` (P, C_in, r, c) and
+        ``pin`` (P, n): ``net(b, pin)``."""
+        with _OneThread():
+            return self._rows(b, pin, b.shape[0])
+
+    def value_and_tangents(self, b: np.ndarray, bt: np.ndarray, pin: np.ndarray,
+                           pint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The output (P, 3, r, c) and its tangents (T·P, 3, r, c) for input tangents ``bt``
+        (T·P, C_in, r, c), ``pint`` (T·P, n), tangent k of pose i at row k·P + i — in one
+        pass of (1 + T)·P rows (:func:`pirnet.pirnet_model.pirnet_jvp`'s contract)."""
+        P = b.shape[0]
+        with _OneThread():
+            y = self._rows(np.concatenate([b, bt]), np.concatenate([pin, pint]), P)
+        return y[:P], y[P:]
+

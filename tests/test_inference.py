@@ -1,0 +1,118 @@
+"""PIRNet's fused CPU inference (pirnet.inference) against the eager network: the value, the
+forward-mode tangents and the LM's poses the same to rounding, for every variant; the weights
+snapshot renewed when they change; numpy's BLAS threads given back after each call."""
+
+import numpy as np
+import pytest
+import torch
+
+from pirnet import lm
+from pirnet.geometry import SensorArray
+from pirnet.inference import FusedPIRNet, _blas_controllers
+from pirnet.network import NetConfig, build
+from pirnet.pirnet_model import PIRNetModel, pirnet_jvp
+from pirnet.scaling import Scaling
+
+VARIANTS = [NetConfig(zero_head=False, sensor_linear=True), NetConfig(zero_head=False, variant="no-gate"),
+            NetConfig(zero_head=False, variant="no-gate-concat"), NetConfig(zero_head=False, variant="no-physics"),
+            NetConfig(zero_head=False, n_descriptor=4, kernel_channels=False, coord_channels=False)]
+
+
+def _net(cfg: NetConfig, seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    net = build(cfg).double().eval()
+    if cfg.sensor_linear:
+        with torch.no_grad():
+            net.sensor_lin.normal_(0.0, 0.01)
+    return net
+
+
+def _inputs(cfg: NetConfig, P: int, T: int, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    c_in = 12 if cfg.kernel_channels else 3
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    return r(P, c_in, 5, 5), r(T * P, c_in, 5, 5), r(P, cfg.pose_inputs), r(T * P, cfg.pose_inputs)
+
+
+@pytest.mark.parametrize("cfg", VARIANTS, ids=lambda c: f"{c.variant}{'-sensor-linear' if c.sensor_linear else ''}"
+                         f"{'-descriptor' if c.n_descriptor else ''}")
+def test_fused_value_and_tangents_equal_the_eager_network(cfg):
+    net = _net(cfg)
+    b, bt, pin, pint = _inputs(cfg, P=3, T=5)
+    with torch.inference_mode():
+        y, yt = pirnet_jvp(net, b, bt, pin, pint)
+        y0 = net(b, pin)
+    f64 = FusedPIRNet(net, np.float64)
+    fy, fyt = f64.value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
+    np.testing.assert_allclose(fy, y.numpy(), rtol=0, atol=1e-12 * float(y.abs().max()))
+    np.testing.assert_allclose(fyt, yt.numpy(), rtol=0, atol=1e-12 * float(yt.abs().max()))
+    np.testing.assert_allclose(f64.value(b.numpy(), pin.numpy()), y0.numpy(), rtol=0, atol=1e-12 * float(y0.abs().max()))
+    # float32: within 1e-6 of the float64 network's scale (the eager float32 network is as far)
+    f32 = FusedPIRNet(net.float(), np.float32)
+    gy, _ = f32.value_and_tangents(*(a.float().numpy() for a in (b, bt, pin, pint)))
+    assert np.abs(gy - y.numpy()).max() <= 1e-6 * float(y.abs().max())
+
+
+def test_the_tangents_are_the_derivative():
+    """The fused tangents against central differences of the fused value (float64)."""
+    cfg = VARIANTS[0]
+    f = FusedPIRNet(_net(cfg), np.float64)
+    b, bt, pin, pint = _inputs(cfg, P=1, T=1, seed=4)
+    b, bt, pin, pint = (a.numpy() for a in (b, bt, pin, pint))
+    _, yt = f.value_and_tangents(b, bt, pin, pint)
+    h = 1e-6
+    fd = (f.value(b + h * bt, pin + h * pint) - f.value(b - h * bt, pin - h * pint)) / (2 * h)
+    np.testing.assert_allclose(yt, fd, rtol=0, atol=1e-6 * np.abs(yt).max())
+
+
+def test_the_snapshot_follows_the_weights():
+    net = _net(VARIANTS[0])
+    array = SensorArray.grid(5, 5, 0.04)
+    m = PIRNetModel(array, 0.2, net, Scaling())
+    p = np.array([[0.01, -0.02, 0.09, 0.0, 0.6, 0.8]])
+    before = m.delta_value(p)
+    first = m.fused()
+    with torch.no_grad():
+        m.net.head.bias.add_(0.5)  # an in-place change of the model's own copy
+    assert not first.current(m.net)
+    after = m.delta_value(p)
+    assert m.fused() is not first and np.abs(after - before).max() > 0
+    eager = PIRNetModel(array, 0.2, m.net, Scaling(), inference="eager")
+    np.testing.assert_allclose(after, eager.delta_value(p), rtol=0, atol=1e-12 * np.abs(after).max())
+
+
+def test_the_model_and_its_solves_are_the_same_fused_or_eager():
+    torch.manual_seed(3)
+    array = SensorArray.grid(5, 5, 0.04)
+    net = build(NetConfig(zero_head=False))
+    rng = np.random.default_rng(2)
+    p = np.column_stack([rng.uniform(-0.04, 0.04, 5), rng.uniform(-0.04, 0.04, 5), rng.uniform(0.07, 0.11, 5),
+                         rng.normal(size=(5, 3))])
+    p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
+    fused, eager = (PIRNetModel(array, 0.2, net, Scaling(), inference=k) for k in ("fused", "eager"))
+    (d1, j1), (d2, j2) = fused.delta_and_jacobian(p, axis_tangent=True), eager.delta_and_jacobian(p, axis_tangent=True)
+    np.testing.assert_allclose(d1, d2, rtol=0, atol=1e-12 * np.abs(d2).max())
+    np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-12 * np.abs(j2).max())
+    B = fused.field(p) + rng.normal(scale=2e-7, size=(5, array.n, 3))
+    r1, r2 = lm.solve(fused, B, noise_T=2e-7), lm.solve(eager, B, noise_T=2e-7)
+    np.testing.assert_allclose(r1.pose, r2.pose, rtol=0, atol=1e-9)  # m and unit axis: 1e-6 mm
+    with pytest.raises(ValueError, match="inference must be"):
+        PIRNetModel(array, 0.2, net, Scaling(), inference="onnx")
+
+
+def test_numpys_blas_threads_are_given_back():
+    libs = _blas_controllers()
+    if not libs:
+        pytest.skip("numpy's BLAS is not visible to threadpoolctl")
+    before = [lib.num_threads for lib in libs]
+    for lib in libs:
+        lib.set_num_threads(2)
+    try:
+        cfg = VARIANTS[0]
+        f = FusedPIRNet(_net(cfg), np.float64)
+        b, _, pin, _ = _inputs(cfg, P=2, T=0)
+        f.value(b.numpy(), pin.numpy())
+        assert [lib.num_threads for lib in libs] == [2] * len(libs)
+    finally:
+        for lib, n in zip(libs, before):
+            lib.set_num_threads(n)
