@@ -188,7 +188,8 @@ def _paradigms_of(errors_mm: dict, latency_ms: dict | None = None):
     for m, e in errors_mm.items():
         e = np.asarray(e, float)
         lat = (latency_ms or {}).get(m, 1.0)
-        rows[m] = {"label": m, "pos_err_mm": {"mean": float(e.mean())}, "latency_ms": {"median": lat}}
+        rows[m] = {"label": m, "pos_err_mm": {"mean": float(e.mean())}, "latency_ms": {"median": lat},
+                   "latency_cpu_ms": {"median": lat}}
         locs[m] = SimpleNamespace(pos_err_m=e * 1e-3)
     return SimpleNamespace(document={"methods": rows}, localizations=locs)
 

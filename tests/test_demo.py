@@ -90,6 +90,43 @@ def test_accept_exits_1_naming_the_criterion_a_calibration_fails(demo, tmp_path)
     assert doc["provenance"]["criteria_sha256"] and doc["provenance"]["model_sha256"]
 
 
+def test_accept_gives_the_same_verdict_with_two_cpu_bound_processes_beside_it(demo, tmp_path):
+    """Latency that describes the method, not the machine: the criteria read each frame's CPU
+    time (best of 3), so two busy processes on this machine's cores change no verdict — with
+    a latency bound set at 3× the quiet CPU median of the accepted method, tight enough that a
+    wall clock shared with them would be at risk."""
+    import subprocess
+    import sys
+
+    out, _ = demo
+    quiet = json.loads((out / "reports" / "magnet" / "acceptance.json").read_text())
+    acc = quiet["methods"][quiet["accepted_method"]]
+    assert acc["latency_cpu_ms"]["n"] == 100 and acc["latency_ms"]["median"] > 0
+    default = os.path.relpath(os.path.join(os.path.dirname(__file__), "..", "procedures", "acceptance",
+                                           "default.toml"), tmp_path)
+    tight = tmp_path / "tight.toml"
+    bound_s = 3 * acc["latency_cpu_ms"]["median"] * 1e-3
+    tight.write_text(f'extends = "{default}"\n[acceptance]\nname = "tight"\n'
+                     f'[criteria.latency_median]\nmax_s = {bound_s:.6g}\n')
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        r = _accept(out, "--physics", str(out / "diagnosis" / "physics.json"), "--criteria", str(tight),
+                    "--out", str(tmp_path / "rep"))
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert (tmp_path / "rep" / "acceptance.json").is_file(), r.output
+    busy = json.loads((tmp_path / "rep" / "acceptance.json").read_text())
+    assert r.exit_code == 0 and busy["verdict"] == quiet["verdict"] == "pass", r.output
+    assert busy["accepted_method"] == quiet["accepted_method"]
+    assert {c["name"]: c["pass"] for c in busy["criteria"]} == {c["name"]: c["pass"] for c in quiet["criteria"]}
+    row = busy["methods"][quiet["accepted_method"]]
+    assert row["load_1min"] is not None and row["latency_cpu_ms"]["median"] <= bound_s * 1e3
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "CPU time per frame" in html and "best of 3" in html and "load average" in html
+
+
 @pytest.mark.parametrize("args, words", [
     (["--method", "resnet"], ["--method resnet", "--resnet"]),
     (["--diagnosis", "nope.json"], ["--diagnosis", "nope.json", "no such file"]),

@@ -55,7 +55,10 @@ METRICS: dict[str, Metric] = {
     **{f"position_error.{s}": Metric("pos_err_mm", s, 1e-3, "m", f"position error, {s}") for s in _STATS},
     **{f"orientation_error.{s}": Metric("ori_err_deg", s, 1.0, "deg", f"orientation error, {s}")
        for s in _STATS},
-    **{f"latency.{s}": Metric("latency_ms", s, 1e-3, "s", f"per-frame latency, {s}")
+    # the method's own time (CPU, best of 3 per frame: calib.accept.paradigms.LATENCY_FIGURE),
+    # so that another process on the machine cannot decide the verdict; the wall-clock time
+    # is reported beside it
+    **{f"latency.{s}": Metric("latency_cpu_ms", s, 1e-3, "s", f"per-frame latency (CPU time), {s}")
        for s in ("median", "p95", "mean")},
     "flagged_fraction": Metric("flagged_fraction", None, 1.0, "1", "share of frames flagged"),
 }

@@ -20,7 +20,6 @@ import platform
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from calib.data.dataset import Dataset, read_dataset
@@ -28,6 +27,16 @@ from calib.data.files import sha256_file
 from calib.data.frames import prepare_frames
 from calib.localize import METHODS, Localization, Method, build_method, latencies, localize
 from pirnet import lm
+
+#: each frame's latency is the best of this many solves of it (FrameTimes); the verdicts use
+#: its CPU time, which other processes on the machine cannot stretch (docs/acceptance.md)
+LATENCY_REPEATS = 3
+LATENCY_FIGURE = ("the process's CPU time per frame, each frame alone and cold, best of "
+                  f"{LATENCY_REPEATS} solves (the wall-clock time beside it)")
+
+
+def _ratio(a, b) -> float | None:
+    return None if a is None or not b else a / b
 
 
 def _machine() -> dict:
@@ -99,7 +108,7 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
                  "per_sample": per_sample, "ground_truth": (
                      f"recorded poses re-registered by the diagnosed registration of the {reg_from} "
                      "material" if reg is not None else "recorded poses"),
-                 "machine": _machine(), "methods": {}}
+                 "machine": _machine(), "latency_figure": LATENCY_FIGURE, "methods": {}}
     for m in methods:
         if progress:
             progress(m.name)
@@ -109,12 +118,12 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
         m.solve(fr.B, fr.noise_T, fr.valid, opts)
         batched = (time.perf_counter() - t0) / max(1, fr.B.shape[0])
         torch.set_num_threads(threads)  # a parallel numba batch changes the shared OpenMP count
-        loc.latency_s = latencies(m, loc.frames, opts, latency_frames)
-        lat = loc.latency_s * 1e3
+        times = latencies(m, loc.frames, opts, latency_frames, repeats=LATENCY_REPEATS)
+        loc.latency_s, loc.latency_cpu_s = times.wall_s, times.cpu_s
         s = loc.summary()
         row = {"label": m.label, "name": METHODS[m.name] + (", inverse" if m.inverse else ""), "pos_err_mm": s["pos_err_mm"], "ori_err_deg": s["ori_err_deg"],
-               "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
-                              "mean": float(lat.mean()), "n": int(lat.size)},
+               "latency_ms": times.stats_ms(times.wall_s), "latency_cpu_ms": times.stats_ms(times.cpu_s),
+               "load_1min": times.load,
                "batched_ms_per_frame": batched * 1e3, "flagged_fraction": s["flagged_fraction"],
                "files": s["files"]}
         for k in ("converged_fraction", "iterations"):
@@ -126,6 +135,7 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
     base = out["methods"]["lm"]
     for row in out["methods"].values():
         row["pos_err_ratio_to_lm"] = row["pos_err_mm"]["mean"] / base["pos_err_mm"]["mean"]
-        row["latency_ratio_to_lm"] = row["latency_ms"]["median"] / base["latency_ms"]["median"]
+        row["latency_ratio_to_lm"] = _ratio(row["latency_ms"]["median"], base["latency_ms"]["median"])
+        row["latency_cpu_ratio_to_lm"] = _ratio(row["latency_cpu_ms"]["median"], base["latency_cpu_ms"]["median"])
     out["notes"] = list(fr.notes)
     return Paradigms(out, locs, built)

@@ -284,6 +284,17 @@ def _num(v, fmt: str = ".3g", scale: float = 1.0) -> str:
     return f"{v * scale:{fmt}}"
 
 
+def _latency_figure(acc: Acceptance) -> str:
+    """Which latency the criteria read, and on what machine under what load."""
+    doc = acc.paradigms.document
+    m = doc.get("machine") or {}
+    loads = [row.get("load_1min") for row in doc["methods"].values() if row.get("load_1min")]
+    load = (f", the machine's load average {min(v for pair in loads for v in pair):.2f}–"
+            f"{max(v for pair in loads for v in pair):.2f} while timing") if loads else ""
+    return (f"{doc.get('latency_figure') or 'the wall-clock time per frame'} — {m.get('cpu_count', '?')} cores, "
+            f"{m.get('torch_threads', '?')} torch thread(s), {m.get('platform', '?')}{load}")
+
+
 def criteria_table(acc: Acceptance) -> str:
     rows = []
     for r in acc.results:
@@ -298,16 +309,16 @@ def criteria_table(acc: Acceptance) -> str:
 def methods_table(acc: Acceptance) -> str:
     rows, full = [], []
     for k, row in acc.methods.items():
-        lat = row["latency_ms"]
+        lat, wall = row.get("latency_cpu_ms") or row["latency_ms"], row["latency_ms"]
         name = Raw(f"<b>{esc(row['name'])}</b> (accepted)") if k == acc.method else row["name"]
         if row["label"] != row["name"]:
             full.append(f"<b>{esc(row['name'])}</b>: {esc(row['label'])}")
         rows.append([name, _pm(row["pos_err_mm"]), _num(row["pos_err_mm"].get("p95"), ".3f"),
                      _pm(row["ori_err_deg"]), _num(row["ori_err_deg"].get("p95"), ".3f"),
-                     f"{_num(lat['median'], '.3g')} / {_num(lat['p95'], '.3g')}",
+                     f"{_num(lat['median'], '.3g')} / {_num(lat['p95'], '.3g')} ({_num(wall['median'], '.3g')})",
                      f"{_num(row['pos_err_ratio_to_lm'], '.2f')}", f"{row['flagged_fraction'] * 100:.1f} %"])
     heads = ["method", Raw("position (mm)<br>mean ± std"), Raw("position<br>p95 (mm)"),
-             Raw("orientation (°)<br>mean ± std"), Raw("orientation<br>p95 (°)"), Raw("latency (ms)<br>median / p95"),
+             Raw("orientation (°)<br>mean ± std"), Raw("orientation<br>p95 (°)"), Raw("latency (ms)<br>median / p95 (wall)"),
              Raw("position<br>× dipole LM"), "flagged"]
     return table(heads, rows, cls="methods") + (f"<p>{'; '.join(full)}.</p>" if full else "")
 
@@ -414,7 +425,8 @@ def render(acc: Acceptance, *, study: dict | None = None, diagnosis: dict | None
     body = [verdict_banner(acc.passed, headline, detail), criteria_table(acc)]
     body.append(section("Accuracy and latency per method (the paper's Table II)",
                         methods_table(acc) + f"<p>Ground truth: {esc(doc['ground_truth'])}. Latency: each frame "
-                        "solved alone and cold, as a tracker that lost the magnet sees it.</p>"
+                        "solved alone and cold, as a tracker that lost the magnet sees it; the figure the criteria "
+                        f"use is {esc(_latency_figure(acc))}.</p>"
                         + (f"<p>Why {esc(label)}: {esc(doc['accepted_because'])}.</p>"
                            if doc.get("accepted_because") else ""), id="methods"))
     figs = [figure(error_map_figure(acc), "position error over the workspace per method and height band",

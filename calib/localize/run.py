@@ -85,6 +85,7 @@ class Localization:
     dataset_sha256: str | None = None  # of the dataset's bytes, hashed once
     _files_sha256: dict | None = None
     tracker_free: np.ndarray | None = None  # (P, 6) a simulated run's noise-free tracker poses
+    latency_cpu_s: np.ndarray | None = None  # the same frames' CPU time (FrameTimes.cpu_s)
 
     def files_sha256(self) -> dict[str, str]:
         """sha256 of each material file (hashed once: a table can be large)."""
@@ -127,6 +128,7 @@ class Localization:
                 "pos_err_tracker_free_mm": summarize(position_error(self.pose, self.tracker_free) * 1e3),
                 "tracker_pos_err_mm": summarize(position_error(self.frames.gt, self.tracker_free) * 1e3)}),
             "latency_ms": summarize(self.latency_s * 1e3),
+            **({} if self.latency_cpu_s is None else {"latency_cpu_ms": summarize(self.latency_cpu_s * 1e3)}),
             "flagged_fraction": float(self.flags.mean()) if self.flags.size else 0.0,
             "flagged": {"count": int(self.flags.sum()), "reasons": reason_counts(self.reasons),
                         "meaning": {k: QUALITY_MEANING[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED,
@@ -189,30 +191,63 @@ def localize(
     pose, res, flags = method.solve(fr.B, fr.noise_T, fr.valid, options)
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
     reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0), method.workspace)
-    lat = latencies(method, fr, options, latency_frames)
+    lat = latencies(method, fr, options, latency_frames, repeats=1)
     digest = sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None
-    return Localization(method.name, fr, pose, res, reasons, lat, ds.path, method.label, dict(method.files), digest,
-                        tracker_free=free)
+    return Localization(method.name, fr, pose, res, reasons, lat.wall_s, ds.path, method.label, dict(method.files),
+                        digest, tracker_free=free, latency_cpu_s=lat.cpu_s)
 
 
-def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200) -> np.ndarray:
-    """Per-frame latency (s) of ``method`` on up to ``n`` frames spread over ``fr``, each
-    frame alone and cold (after one untimed warm-up)."""
+@dataclass
+class FrameTimes:
+    """The time a method takes per frame, each frame alone and cold, best of ``repeats`` solves
+    of it (a robust statistic: one solve that another process interrupted does not count):
+    ``wall_s`` the clock on the wall, ``cpu_s`` this process's CPU time (every thread of it:
+    the method's own work, which other processes on the machine cannot stretch; the figure a
+    verdict uses). ``load`` the machine's 1-minute load average before and after."""
+
+    wall_s: np.ndarray
+    cpu_s: np.ndarray
+    repeats: int = 1
+    load: tuple[float, float] | None = None
+
+    @staticmethod
+    def stats_ms(v: np.ndarray) -> dict:
+        ms = np.asarray(v) * 1e3
+        if not ms.size:
+            return {"median": None, "p95": None, "mean": None, "n": 0}
+        return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "mean": float(ms.mean()),
+                "n": int(ms.size)}
+
+
+def _load_1min() -> float | None:
+    try:
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):  # pragma: no cover - a platform without it
+        return None
+
+
+def latencies(method: Method, fr: Frames, options: lm.LMOptions, n: int = 200, repeats: int = 3) -> FrameTimes:
+    """Per-frame time of ``method`` on up to ``n`` frames spread over ``fr``, each frame alone
+    and cold (after one untimed warm-up), best of ``repeats`` solves of each (:class:`FrameTimes`)."""
     P = fr.B.shape[0]
     idx = np.linspace(0, P - 1, min(P, n)).astype(int)
-    lat = np.empty(idx.size)
+    wall, cpu = np.full(idx.size, np.inf), np.full(idx.size, np.inf)
     if idx.size == 0:
-        return lat
+        return FrameTimes(wall, cpu, repeats)
 
     def one(i):
         method.solve(fr.B[i], None if fr.noise_T is None else fr.noise_T[i], fr.valid[i], options)
 
+    before = _load_1min()
     one(0)
-    for k, i in enumerate(idx):
-        t0 = time.perf_counter()
-        one(i)
-        lat[k] = time.perf_counter() - t0
-    return lat
+    for _ in range(max(1, repeats)):  # interleaved: a burst of load spoils one trial of a frame, not all
+        for k, i in enumerate(idx):
+            c0, t0 = time.process_time(), time.perf_counter()
+            one(i)
+            t1, c1 = time.perf_counter(), time.process_time()
+            wall[k], cpu[k] = min(wall[k], t1 - t0), min(cpu[k], c1 - c0)
+    after = _load_1min()
+    return FrameTimes(wall, cpu, max(1, repeats), None if before is None or after is None else (before, after))
 
 
 def _correct_ground_truth(ds: Dataset, fr: Frames, physics) -> None:
