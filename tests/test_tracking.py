@@ -217,11 +217,12 @@ class FakeClock:
 
 @pytest.mark.parametrize("cost_s", [0.0256, 0.0047])
 def test_realtime_replay_counts_every_dropped_frame(cost_s):
+    """A buffer of one frame: the solver always takes the newest, the older ones are lost."""
     t, _, B = line_stream(F=60)
     period = 0.01
     clock = FakeClock()
     res = track_stream(B, t, SlowMethod(clock, cost_s), noise_T=SIGMA, realtime=True, clock=clock,
-                       filter=FilterConfig())
+                       filter=FilterConfig(), buffer_frames=1)
     F = len(t)
     if cost_s < period:  # keeps up: every frame is solved, each waits for its arrival
         expected = np.arange(F)
@@ -322,3 +323,49 @@ def test_separation_on_the_plants_moving_instrument_does_no_harm():
     assert e_lm.mean() > 1.5 * e_clean.mean()  # the instrument does disturb the LM
     assert e_bss.mean() <= 1.05 * e_lm.mean()
     assert sep.summary()["separator"]["learnings"] >= 1
+
+
+class StallingMethod(SlowMethod):
+    """``cost_s`` per frame, and one stall of ``stall_s`` at frame ``at``."""
+
+    def __init__(self, clock, cost_s, stall_s, at):
+        super().__init__(clock, cost_s)
+        self.stall_s, self.at, self.calls = stall_s, at, 0
+
+    def solve(self, *a, **k):
+        self.calls += 1
+        if self.calls == self.at + 2:  # +1: the untimed warm-up solve before the clock starts
+            self.clock.t += self.stall_s
+        return super().solve(*a, **k)
+
+
+def test_after_a_stall_the_solver_catches_up_and_loses_nothing():
+    """A 120 ms stall at 100 Hz: 12 frames wait in the buffer and are all solved, in order,
+    once the solver is free; the worst latency shows the stall, the p99 reported beside it."""
+    t, _, B = line_stream(F=60)
+    clock = FakeClock()
+    res = track_stream(B, t, StallingMethod(clock, 0.002, 0.120, at=20), noise_T=SIGMA, realtime=True, clock=clock)
+    assert res.dropped.size == 0 and res.processed.all()
+    s = res.summary()
+    assert s["dropped"]["count"] == 0
+    assert s["latency_ms"]["max"] == pytest.approx(122.0, abs=1e-6)  # the stalled frame: stall + its solve
+    assert s["latency_ms"]["p99"] <= s["latency_ms"]["max"] and s["latency_ms"]["median"] == pytest.approx(2.0)
+    # caught up: a few frames after the stall the latency is one solve again
+    assert res.latency_s[40:].max() == pytest.approx(0.002, abs=1e-9)
+
+
+def test_a_buffer_overflow_loses_the_oldest_frames_and_says_so():
+    """The same stall with a buffer of 4: of the 12 frames that arrive meanwhile the oldest go."""
+    t, _, B = line_stream(F=60)
+    clock = FakeClock()
+    res = track_stream(B, t, StallingMethod(clock, 0.002, 0.120, at=20), noise_T=SIGMA, realtime=True, clock=clock,
+                       buffer_frames=4)
+    assert res.dropped.size > 0 and res.dropped.min() > 20
+    assert ((res.reasons[res.dropped] & TRACK_FLAGS["dropped"]) != 0).all()
+    after = np.flatnonzero(res.processed)
+    assert (np.diff(after) >= 1).all() and res.processed[-1]
+    # frames 21–32 arrived while frame 20 stalled (it ends at 0.322 s): the buffer kept the
+    # four newest, 29–32, and the eight older ones were lost
+    np.testing.assert_array_equal(res.dropped, np.arange(21, 29))
+    with pytest.raises(ValueError, match="buffer_frames"):
+        track_stream(B, t, lm_method(), noise_T=SIGMA, realtime=True, buffer_frames=0)

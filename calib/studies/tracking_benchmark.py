@@ -8,8 +8,10 @@ scores its own recordings:
 
 * ``rate_hz``: sustained frames per second on one core (1 / mean solve time, warm-started)
   of the dipole LM and the LUT (and the loop, with a model) on the circle trajectory;
-* ``realtime``: the same streams replayed at the sensor's 200 Hz and at 100 Hz: frames the
-  solver could not keep up with are dropped and counted (``dropped_frames``);
+* ``realtime``: the same streams replayed at the sensor's 200 Hz and at 100 Hz through the
+  realtime buffer (:data:`calib.track.run.BUFFER_FRAMES`): frames lost because more waited
+  than it holds are counted (``dropped_frames``), and the latency from arrival to pose —
+  median, p95, p99 and the worst — says how far behind a stall put the output;
 * ``jitter_ratio``: filtered over unfiltered RMS frame-to-frame position change on a static
   hold (the adaptive Kalman filter's smoothing);
 * ``interference``: the soft-magnetic instrument crossing the volume (``sim-interference``
@@ -36,7 +38,7 @@ from calib.data.frames import StreamFrames, prepare_stream
 from calib.localize import METHODS, build_method
 from calib.sim.stream import simulate_stream
 from calib.track.figure import track_figure
-from calib.track.run import RejectConfig, frame_jitter_m, track_stream
+from calib.track.run import BUFFER_FRAMES, RejectConfig, frame_jitter_m, track_stream
 from calib.track.truth import TRACK_LENGTH_RATE_HZ, ground_truth, track_metrics
 from pirnet.metrics import position_error
 from pirnet.tracking.bss import SeparatorConfig
@@ -132,8 +134,11 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
     for name, rate in (("lm", 200.0), ("lm", 100.0), ("lut", 100.0), *((("loop", 100.0),) if "loop" in methods else ())):
         say(f"realtime replay: {name} at {rate:g} Hz")
         r = run(name, circle, realtime=True, rate_hz=rate)
+        lat = r.summary()["latency_ms"]
         doc["realtime"][f"{name}_{rate:g}hz"] = {"dropped": int(r.dropped.size), "frames": int(len(r.t)),
-                                                 "output_rate_hz": r.summary()["output_rate_hz"]}
+                                                 "output_rate_hz": r.summary()["output_rate_hz"],
+                                                 "latency_ms": {k: lat[k] for k in ("median", "p95", "p99", "max")},
+                                                 "buffer_frames": BUFFER_FRAMES}
     doc["dropped_frames"] = int(sum(v["dropped"] for v in doc["realtime"].values()))
     # ---- jitter on a static hold
     say("jitter on a static hold")

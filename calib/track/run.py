@@ -20,10 +20,13 @@ frames are processed as fast as they come; in a realtime replay, from the frame'
 its output, waiting included) are measured per frame.
 
 **Realtime replay** (``realtime=True``): frames arrive at their recorded times (or every
-1/``rate_hz`` s). A frame that arrives while the previous one is being solved waits; when the
-solver gets free and more than one frame is waiting, it takes the newest and the older ones
-are **dropped, counted and listed** (``TrackResult.dropped``, flag ``dropped``), never
-silently: the output stays current instead of falling behind.
+1/``rate_hz`` s) into a bounded buffer (:data:`BUFFER_FRAMES`). A frame that arrives while
+the solver is busy waits there; the solver takes the oldest waiting frame, so after a stall (a
+slow frame, another process taking the core) it catches up on every frame that waited. A
+frame is **lost** only when more than the buffer holds are waiting: the oldest go, **dropped,
+counted and listed** (``TrackResult.dropped``, flag ``dropped``), never silently. The
+latency from a frame's arrival to its pose — the worst, p95 and p99 — says how far behind
+the output fell.
 
 Output: :func:`write_track` writes the ``pirnet-track/1`` file (HDF5, the ``/stream`` style:
 one row per frame), atomically through :func:`calib.data.files.atomic_path`.
@@ -62,12 +65,15 @@ from pirnet.tracking.filter import FilterConfig, PoseFilter
 TRACK_METHODS = ("lm", "physics", "loop", "lut")  # the methods that track a stream
 TRACK_SCHEMA = "pirnet-track/1"
 SUMMARY_SCHEMA = "pirnet-track-summary/1"
+#: a realtime replay's buffer of arrived frames waiting for the solver (1.28 s at the sensor's 200 Hz):
+#: after a stall the solver catches up on all of them; only frames beyond it are lost
+BUFFER_FRAMES = 256
 
 #: the per-frame flag bits: calib.localize's quality verdict, and the tracker's own
 TRACK_FLAGS = {**QUALITY, "dropped": 32, "gated": 64}
 TRACK_FLAG_MEANING = {
     **QUALITY_MEANING,
-    "dropped": "not solved: newer frames were waiting when the solver got free (realtime replay)",
+    "dropped": "lost: more frames were waiting than the realtime buffer holds (realtime replay)",
     "gated": "the filter rejected it: its innovation failed the χ² gate",
 }
 #: verdicts that keep a frame out of the filter (the LUT's uncorrected pose still measures)
@@ -173,7 +179,7 @@ class TrackResult:
             "input_rate_hz": (F - 1) / span if span > 0 else None,
             "rate_hz": 1.0 / mean_compute if mean_compute > 0 else None,
             "output_rate_hz": (n - 1) / span if span > 0 and n > 1 else None,
-            "latency_ms": summarize(self.latency_s * 1e3),
+            "latency_ms": {**summarize(self.latency_s * 1e3), "p99": _p99(self.latency_s * 1e3)},
             "compute_ms": summarize(self.compute_s * 1e3),
             "iterations": summarize(np.where(self.iterations >= 0, self.iterations, np.nan)),
             "warm_started": int(self.warm.sum()),
@@ -253,6 +259,11 @@ def reject_interfered(method: Method, B, sigma, valid, options, pose, res, tflag
     return out
 
 
+def _p99(v: np.ndarray) -> float | None:
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, 99)) if v.size else None
+
+
 def frame_jitter_m(pose) -> float:
     """RMS frame-to-frame position change (m) over consecutive frames that both have a
     pose: on a static hold, the tracker's jitter."""
@@ -301,7 +312,7 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
                  separator: InterferenceSeparator | SeparatorConfig | None = None, realtime: bool = False,
                  rate_hz: float | None = None, progress=None, options: lm.LMOptions = lm.LMOptions(),
                  warm_start: bool = True, center_m=None, clock=None,
-                 reject: RejectConfig | None = None) -> TrackResult:
+                 reject: RejectConfig | None = None, buffer_frames: int = BUFFER_FRAMES) -> TrackResult:
     """Track the frames ``frames_B`` (F, N, 3) T at times ``t_s`` (F,) s with ``method``
     (:func:`calib.localize.build_method`); module docstring.
 
@@ -317,7 +328,10 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
     (the reference); ``center_m``: the array's centre for the ``far`` verdict (default: of
     the method's model's array); ``clock``: what a realtime replay runs on (an object with
     ``now()`` and ``sleep(s)``; default the wall clock); ``reject``: leave out the sensors an
-    interferer distorts (:func:`reject_interfered`) and solve again."""
+    interferer distorts (:func:`reject_interfered`) and solve again; ``buffer_frames``: in a
+    realtime replay, how many arrived frames wait for the solver, oldest first (a bounded
+    buffer: after a stall the solver catches up on every frame that waited; a frame is lost —
+    flagged ``dropped`` — only when more than this many wait; 1: always the newest)."""
     B = np.asarray(frames_B, dtype=np.float64)
     if B.ndim != 3 or B.shape[2] != 3:
         raise ValueError(f"frames_B must be (F, N, 3), got {B.shape}")
@@ -329,6 +343,8 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
         raise ValueError("no frames to track")
     if not np.isfinite(t).all() or (np.diff(t) < 0).any():
         raise ValueError("t_s must be finite and non-decreasing")
+    if int(buffer_frames) < 1:
+        raise ValueError(f"buffer_frames must be >= 1, got {buffer_frames!r}")
     if rate_hz is not None:
         if not realtime:
             raise ValueError("rate_hz is the replay rate of a realtime replay: give realtime=True")
@@ -388,7 +404,8 @@ def track_stream(frames_B, t_s, method: Method, *, noise_T=None, valid=None, fil
                 while arrival[k_next] - now > 1e-9:  # a tolerance: the clock's sums round
                     clock.sleep(arrival[k_next] - now)
                     now = clock.now() - start
-                k = max(k_next, int(np.searchsorted(arrival, now, side="right")) - 1)
+                newest = int(np.searchsorted(arrival, now, side="right")) - 1
+                k = max(k_next, newest - int(buffer_frames) + 1)  # the oldest the buffer still holds
                 dropped.extend(range(k_next, k))
                 reasons[k_next:k] |= TRACK_FLAGS["dropped"]
             else:
