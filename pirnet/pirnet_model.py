@@ -44,6 +44,10 @@ from .survey import SurveyMismatch, compare_surveys, survey_change
 from .workspace import Workspace
 
 MOMENT_RTOL = 1e-6
+#: the fused inference's range (network rows in one call: 1 + 5 per pose when linearising):
+#: from ~24 rows its matrices leave the core's cache and eager torch is faster (measured on
+#: 2-core AMD EPYC, one thread: docs/solver.md), so a batch takes the eager network
+FUSED_MAX_ROWS = 18
 
 
 class CheckpointError(Exception):
@@ -211,7 +215,8 @@ class PIRNetModel:
     the network ~10× faster on CPU). ``inference``: how its value and tangents are evaluated
     on the latency path (:meth:`delta_value`, :meth:`delta_and_jacobian`) — ``"fused"`` (the
     default, :class:`pirnet.inference.FusedPIRNet`: its weights laid out for numpy's BLAS on
-    one thread) or ``"eager"`` (torch, :func:`pirnet_jvp`: the reference the benchmarks and
+    one thread, for up to :data:`FUSED_MAX_ROWS` network rows — a frame or two; a batch takes
+    the eager network) or ``"eager"`` (torch, :func:`pirnet_jvp`: the reference the benchmarks and
     tests compare with); both give the same numbers to rounding. B_sim, the scaling and the sum are always float64, so a
     float32 network only rounds ΔB (a few % of the field) to ~1e-7 of itself. The Jacobian is
     the base's plus ΔB's by forward-mode autodiff (ΔB depends on the pose directly and through
@@ -377,14 +382,14 @@ class PIRNetModel:
 
     def _network_value(self, b: torch.Tensor, pin: torch.Tensor) -> torch.Tensor:
         """The network's scaled output (float64) for scaled float64 inputs."""
-        if self.inference == "fused":
+        if self.inference == "fused" and b.shape[0] <= FUSED_MAX_ROWS:
             return torch.from_numpy(self.fused().value(b.numpy(), pin.numpy())).to(torch.float64)
         b = b.to(self.dtype).contiguous(memory_format=torch.channels_last)
         return self.net(b, pin.to(self.dtype)).to(torch.float64)
 
     def _network_jvp(self, b, bt, pin, pint) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's output and its tangents (float64), :func:`pirnet_jvp`'s contract."""
-        if self.inference == "fused":
+        if self.inference == "fused" and b.shape[0] + bt.shape[0] <= FUSED_MAX_ROWS:
             y, yt = self.fused().value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
             return torch.from_numpy(y).to(torch.float64), torch.from_numpy(yt).to(torch.float64)
         dt = self.dtype

@@ -90,14 +90,29 @@ def test_the_model_and_its_solves_are_the_same_fused_or_eager():
                          rng.normal(size=(5, 3))])
     p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
     fused, eager = (PIRNetModel(array, 0.2, net, Scaling(), inference=k) for k in ("fused", "eager"))
-    (d1, j1), (d2, j2) = fused.delta_and_jacobian(p, axis_tangent=True), eager.delta_and_jacobian(p, axis_tangent=True)
-    np.testing.assert_allclose(d1, d2, rtol=0, atol=1e-12 * np.abs(d2).max())
-    np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-12 * np.abs(j2).max())
+    calls = []
+    fused.fused().value_and_tangents = _spy(fused.fused().value_and_tangents, calls)
+    for k in range(len(p)):  # one frame at a time: the fused path's range (a batch takes the eager)
+        (d1, j1), (d2, j2) = (m.delta_and_jacobian(p[k:k + 1], axis_tangent=True) for m in (fused, eager))
+        np.testing.assert_allclose(d1, d2, rtol=0, atol=1e-12 * np.abs(d2).max())
+        np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-12 * np.abs(j2).max())
+    assert len(calls) == len(p)  # the fused inference did the work
     B = fused.field(p) + rng.normal(scale=2e-7, size=(5, array.n, 3))
-    r1, r2 = lm.solve(fused, B, noise_T=2e-7), lm.solve(eager, B, noise_T=2e-7)
-    np.testing.assert_allclose(r1.pose, r2.pose, rtol=0, atol=1e-9)  # m and unit axis: 1e-6 mm
+    for k in range(len(p)):
+        r1, r2 = lm.solve(fused, B[k], noise_T=2e-7), lm.solve(eager, B[k], noise_T=2e-7)
+        np.testing.assert_allclose(r1.pose, r2.pose, rtol=0, atol=1e-9)  # m and unit axis: 1e-6 mm
+    # a batch beyond FUSED_MAX_ROWS takes the eager network, with the same numbers
+    (d1, j1), (d2, j2) = (m.delta_and_jacobian(p, axis_tangent=True) for m in (fused, eager))
+    np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-12 * np.abs(j2).max())
     with pytest.raises(ValueError, match="inference must be"):
         PIRNetModel(array, 0.2, net, Scaling(), inference="onnx")
+
+
+def _spy(fn, calls):
+    def wrapped(*a, **k):
+        calls.append(1)
+        return fn(*a, **k)
+    return wrapped
 
 
 def test_numpys_blas_threads_are_given_back():

@@ -41,6 +41,30 @@ def benchmark_solver(
     _json_line(res, json_path, overwrite)
 
 
+@benchmark_app.command("models")
+@_user_errors
+def benchmark_models_cmd(
+    data: Annotated[Path, typer.Argument(help="A dataset (HDF5, pirnet-calib/1) whose burst means are localized.")],
+    physics: Annotated[Path | None, typer.Option(help="physics.json from calib diagnose: also the physics LM and the loop on it.")] = None,
+    single: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one, cold and warm-started.")] = 60,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
+):
+    """LM per frame on each forward model in one run: the dipole, the diagnosed physics and
+    PIRNet-in-the-Loop (a test network whose ΔB is 3 % of the field) — batched, single frame
+    cold and warm-started — with the loop's fused inference against the eager network (the
+    reference) and against a linearisation at every pass; ratios, since the machine is shared."""
+    from calib.studies.lm_benchmark import benchmark_models
+
+    _prepare_outputs((json_path, "--json"), overwrite=overwrite)
+    with _stages("benchmarking LM on each forward model…"):
+        res = benchmark_models(str(data), None if physics is None else str(physics), n_single=single)
+    for name, row in res["methods"].items():
+        console.print(f"{name:18s} batched {row['batched_ms_per_frame']:8.3f} ms/frame, cold {row['single_cold_ms']:8.3f} ms, "
+                      f"warm {row['single_warm_ms']:8.3f} ms", highlight=False)
+    _json_line(res, json_path, overwrite)
+
+
 def _json_line(res: dict, json_path: Path | None, overwrite: bool) -> None:
     """A benchmark's result: one JSON line on standard output (for scripts), and --json's
     file; with --json - the indented document replaces the line."""

@@ -27,6 +27,8 @@ from pirnet.network import NetConfig, build
 from pirnet.pirnet_model import PIRNetModel
 from pirnet.scaling import Scaling
 
+SCHEMA = "pirnet-models-benchmark/1"
+
 #: the acceptance rule before issue 11: a start is accepted only below the χ² threshold
 ABSOLUTE_ONLY = lm.LMOptions(residual_accept=0.0, agree_rtol=0.0)
 #: passes that linearise the remainder every time (no value or chord passes)
@@ -34,7 +36,7 @@ RELINEARISE = lm.LMOptions(chord_radius=0.0)
 
 
 def test_network(array, moment: float, delta_rel: float = 0.03, seed: int = 0, base=None,
-                 dtype=torch.float32) -> PIRNetModel:
+                 dtype=torch.float32, inference: str = "fused") -> PIRNetModel:
     """A freshly built PIRNet whose head is randomised and scaled so that ΔB is ``delta_rel``
     of the field (RMS) on the workspace: a stand-in for a fine-tuned checkpoint."""
     torch.manual_seed(seed)
@@ -48,7 +50,7 @@ def test_network(array, moment: float, delta_rel: float = 0.03, seed: int = 0, b
     with torch.no_grad():
         net.head.weight.mul_(f)
         net.head.bias.mul_(f)
-    return PIRNetModel(array, moment, net, Scaling(), base=base, dtype=dtype)
+    return PIRNetModel(array, moment, net, Scaling(), base=base, dtype=dtype, inference=inference)
 
 
 def _trajectory(start: np.ndarray, n: int, step_m: float = 0.5e-3, step_rad: float = np.radians(0.5)):
@@ -125,6 +127,8 @@ def benchmark_models(dataset: str, physics: str | None = None, *, n_single: int 
         phys = physics_for_dataset(physics, ds).physics.for_localization()
         models["physics"] = phys
     models["loop"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed)
+    # the same network through eager torch: the reference of the fused inference (pirnet.inference)
+    models["loop_eager"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed, inference="eager")
     if phys is not None:
         models["loop_physics"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed, base=phys)
     out = {name: _time_model(m, fr, n_single, sigma, rng, threads=torch_threads) for name, m in models.items()}
@@ -135,9 +139,11 @@ def benchmark_models(dataset: str, physics: str | None = None, *, n_single: int 
     for r in out.values():
         for k in ("batched_ms_per_frame", "single_cold_ms", "single_warm_ms"):
             r[k.replace("_ms", "").replace("_per_frame", "") + "_over_lm"] = r[k] / ref[k]
-    lo, lr = out["loop"], out["loop_relinearise"]
+    lo, lr, le = out["loop"], out["loop_relinearise"], out["loop_eager"]
     for k in ("batched_ms_per_frame", "single_cold_ms", "single_warm_ms"):
         lo[k.replace("_ms", "").replace("_per_frame", "") + "_over_relinearise"] = lo[k] / lr[k]
+        lo[k.replace("_ms", "").replace("_per_frame", "") + "_over_eager"] = lo[k] / le[k]
+    lo["pos_err_mm_mean_minus_eager"] = lo["pos_err_mm_mean"] - le["pos_err_mm_mean"]
     # the acceptance rule, before and after, on the same frames
     old = lm.solve(dip, fr.B, noise_T=fr.noise_T, valid=fr.valid, options=ABSOLUTE_ONLY)
     new = lm.solve(dip, fr.B, noise_T=fr.noise_T, valid=fr.valid)
@@ -145,7 +151,7 @@ def benchmark_models(dataset: str, physics: str | None = None, *, n_single: int 
                         "pos_err_mm_mean": float(position_error(r.pose, fr.gt).mean() * 1e3),
                         "ori_err_deg_mean": float(orientation_error_deg(r.pose, fr.gt).mean())}
                   for tag, r in (("absolute_chi2", old), ("relative", new))}
-    return {"benchmark": "lm-models", "dataset": str(dataset), "physics": physics,
+    return {"schema": SCHEMA, "benchmark": "models", "dataset": str(dataset), "physics": physics,
             "frames": int(fr.B.shape[0]), "torch_threads": torch_threads, "delta_rel": delta_rel,
             "methods": out, "acceptance": acceptance,
             "machine": f"{platform.processor() or platform.machine()}"}
