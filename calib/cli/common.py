@@ -13,6 +13,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from typer.core import TyperGroup
 
 from calib.errors import CalibError, UserError
 
@@ -21,24 +22,111 @@ out = Console()  # the results: tables, verdicts
 
 
 def _user_errors(fn):
-    """Turn the errors a user can fix (:class:`calib.errors.CalibError`, and the checkpoint and
-    grid errors of ``pirnet``, which cannot derive from it) into one line on stderr and their
-    exit code (2)."""
+    """Run a command in its :func:`~calib.data.files.command_scope` (the outputs it checks are
+    locked until it ends) and turn the errors a user can fix (:class:`calib.errors.CalibError`,
+    and the checkpoint and grid errors of ``pirnet``, which cannot derive from it) into one
+    line on stderr and their exit code (2); Ctrl-C into one line saying what was kept, exit 130."""
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
+        from calib.data.files import command_scope
         from pirnet.network import GridError
         from pirnet.pirnet_model import CheckpointError
 
         _made_folders.clear()
-        try:
-            return fn(*a, **kw)
-        except (CalibError, CheckpointError, GridError) as e:
-            _remove_empty_made_folders()
-            console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(getattr(e, "exit_code", 2)) from None
+        with command_scope(_command_name(fn), note=_say_note) as scope:
+            try:
+                return fn(*a, **kw)
+            except (CalibError, CheckpointError, GridError) as e:
+                _remove_empty_made_folders()
+                console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+                raise typer.Exit(getattr(e, "exit_code", 2)) from None
+            except KeyboardInterrupt:
+                _remove_empty_made_folders()
+                kept = ", ".join(scope.published)
+                console.print(f"interrupted (Ctrl-C): {'kept ' + kept if kept else 'nothing written'} "
+                              "(every output is published whole or not at all)", highlight=False, soft_wrap=True)
+                raise typer.Exit(130) from None
 
     return wrapper
+
+
+def _command_name(fn) -> str:
+    """The running command as ``calib NAME`` (for the lock an output carries)."""
+    import click
+
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        return " ".join(["calib", *ctx.command_path.split()[1:]])
+    return f"calib {fn.__name__}"
+
+
+def _say_note(text: str) -> None:
+    console.print(f"note: {escape(text)}", highlight=False, soft_wrap=True)
+
+
+MACHINE_INT = 2**63 - 1
+
+
+class CheckedGroup(TyperGroup):
+    """The root group: checks the numbers the command about to run was given
+    (:func:`_check_numbers`) before its options are parsed."""
+
+    def invoke(self, ctx):
+        _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
+        return super().invoke(ctx)
+
+
+def _check_numbers(ctx, args: list[str]) -> None:
+    """Every number option of the command about to run, checked as typed, before anything
+    parses it: NaN and infinity are refused, and so is an integer beyond a machine integer —
+    one line naming the option, exit 2 (a range check would say "should be ≤ 1" of NaN, and a
+    huge seed would fail deep in the work)."""
+    cmd = ctx.command
+    while hasattr(cmd, "get_command") and args:
+        cmd = cmd.get_command(ctx, args[0])
+        args = args[1:]
+        if cmd is None:
+            return
+    by_opt = {o: p for p in getattr(cmd, "params", []) if p.param_type_name == "option" for o in p.opts}
+    for i, tok in enumerate(args):
+        if tok == "--":
+            break
+        name, eq, value = tok.partition("=")
+        p = by_opt.get(name)
+        if p is None or getattr(p, "is_flag", False):
+            continue
+        if not eq:
+            if i + 1 >= len(args):
+                continue
+            value = args[i + 1]
+        problem = _number_problem(_number_kinds(p), value)
+        if problem:
+            console.print(f"[bold red]error:[/] {name} {escape(value)}: {problem}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2)
+
+
+def _number_problem(kinds: set, value: str) -> str | None:
+    """What is wrong with a number as typed (None: nothing; one that does not parse is left
+    to the option's own check)."""
+    import math
+
+    try:
+        if float in kinds and not math.isfinite(float(value)):
+            return "not a finite number"
+        if float not in kinds and int in kinds and abs(int(value)) > MACHINE_INT:
+            return f"beyond a machine integer (at most {MACHINE_INT})"
+    except ValueError:
+        pass
+    return None
+
+
+def _number_kinds(p) -> set:
+    import typing
+
+    ann = getattr(getattr(p, "type_descriptor", None), "annotation", None)
+    types = [a for a in typing.get_args(ann) if a is not type(None)] or [ann]
+    return {t for t in types if t in (int, float)}
 
 
 #: the re-survey tolerance of a model, table or physics used on another survey of its array
@@ -46,6 +134,23 @@ MaxSurveyMoveMm = Annotated[float | None, typer.Option(
     min=0.0, max=1000.0, help="How far (mm) a sensor of a re-surveyed array may have moved from the survey a "
     "model, table or physics was fitted on (default: a quarter of the smallest sensor spacing; docs/pirnet.md, "
     "'One array, several surveys').")]
+
+
+#: a step that reads a run: use one stopped before its end
+AllowIncomplete = Annotated[bool, typer.Option(
+    "--allow-incomplete", help="Use a run stopped before its end (calib validate says 'incomplete k/N'); every "
+    "output then says it was built on an incomplete run.")]
+
+
+def _whole_runs(*paths, allow: bool = False) -> None:
+    """Refuse a run stopped before its end (one line naming it and how to finish it) unless
+    ``allow``; then warn, and every output of the command carries the note."""
+    from calib.data.completeness import require_all_complete
+    from calib.data.files import add_caveat
+
+    for note in require_all_complete([p for p in paths if p is not None], allow_incomplete=allow):
+        console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=True)
+        add_caveat(note)
 
 
 def _mm(value: float | None) -> float | None:

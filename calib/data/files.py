@@ -1,11 +1,27 @@
-"""Writing output files, once for every command: atomic publication, hashes, JSON.
+"""Writing output files, once for every command: atomic publication, ownership, hashes, JSON.
 
-Every file a command writes goes through :func:`atomic_path`: the content is written to a
-temporary file beside the target, flushed to disk (fsync), given the usual permissions, and
-only then moved into place, so a crash, Ctrl-C or full disk never leaves a half-written
-file under the target's name. Without ``overwrite`` an existing target is never replaced;
-the check is made again at the moment of publication (a hard link that fails if the name
-exists), so two runs racing for one name cannot clobber each other.
+The one rule for every file a command writes: it is either **published whole** or **written
+resumably**.
+
+- Published whole (:func:`atomic_path`, :func:`publish`): the content is written to a
+  temporary file beside the target, flushed to disk (fsync), given the usual permissions,
+  and only then moved into place (the folder flushed too), so a crash, Ctrl-C, SIGKILL or
+  full disk never leaves a half-written file under the target's name. A temporary file is
+  named ``.<name>.<pid>.<random>.tmp``: the next run of any command on that output
+  (:func:`check_output`, :func:`temp_beside`) removes those whose writer is no longer
+  running (:func:`remove_stale_temps`). Without ``overwrite`` an existing target is never
+  replaced; the check is made again at the moment of publication (a hard link that fails
+  if the name exists), so two runs racing for one name cannot clobber each other.
+- Written resumably (``calib collect``'s :class:`~calib.data.writer.DatasetWriter`, the
+  LUT's ``<out>.partial``): each unit flushed to disk, the file a valid prefix that says how
+  many units were planned, and ``--resume`` continues it.
+
+**An output is owned while it is written**: inside a command (:func:`command_scope`, which
+the command line opens around every command) :func:`check_output` takes a lock beside the
+output, ``.<name>.lock``, made atomically (it holds the writer's pid and command); a second
+writer of the same output is refused in one line naming the other process
+(:class:`OutputBusy`), a lock whose process is gone is taken over with a note, and the
+scope's end releases it.
 
 JSON is written by :func:`write_json`: numpy values become Python values and non-finite
 floats become ``null``, so the file opens in any JSON reader (MATLAB's ``jsondecode``,
@@ -19,8 +35,11 @@ import hashlib
 import json
 import math
 import os
+import re
 import tempfile
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +47,207 @@ import numpy as np
 
 from calib.errors import CalibError
 
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
 
 class OutputError(CalibError):
     """An output path that cannot be written (exists, folder missing, not a file); one line."""
+
+
+class OutputBusy(OutputError):
+    """An output another running process is writing (its lock is held); one line naming it."""
+
+
+# ---------------------------------------------------------------- writers and their pids
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` is running (a zombie, killed but not yet reaped, is not)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+        return state not in (b"Z", b"X")
+    except (OSError, IndexError):
+        return True
+
+
+def _temp_pattern(name: str) -> re.Pattern:
+    return re.compile(r"\." + re.escape(name) + r"\.(\d+)\.[A-Za-z0-9_]+\.tmp")
+
+
+def remove_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of ``path`` (``.<name>.<pid>.<random>.tmp…``) whose writer
+    is no longer running — what a killed run left; returns those removed."""
+    p = Path(os.path.abspath(os.fspath(path)))
+    folder, pattern = p.parent, _temp_pattern(p.name)
+    removed: list[Path] = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for n in names:
+        m = pattern.match(n)
+        if m and int(m.group(1)) != os.getpid() and not pid_alive(int(m.group(1))):
+            try:
+                os.unlink(folder / n)
+                removed.append(folder / n)
+            except OSError:
+                pass
+    return removed
+
+
+# ---------------------------------------------------------------- who owns an output
+@dataclass
+class CommandScope:
+    """One command's run: its name (written in its locks), where its notes go, the locks it
+    took (released when it ends) and what it published."""
+
+    command: str
+    note: Callable[[str], None] | None = None
+    locks: list[Path] = field(default_factory=list)
+    published: list[str] = field(default_factory=list)
+    caveats: list[str] = field(default_factory=list)  # carried by every JSON and HDF5 output
+
+
+def add_caveat(text: str) -> None:
+    """Something every output of the running command must say (it was built on an
+    incomplete run): a JSON document written gets a ``caveats`` list, an HDF5 file a
+    ``/@caveats`` attribute (:func:`json_text`, :func:`publish`)."""
+    scope = current_scope()
+    if scope is not None and text not in scope.caveats:
+        scope.caveats.append(text)
+
+
+def _caveats() -> list[str]:
+    return [c for s in _scopes for c in s.caveats]
+
+
+_scopes: list[CommandScope] = []
+_held: set[str] = set()  # lock files this process holds
+
+
+@contextlib.contextmanager
+def command_scope(command: str, note: Callable[[str], None] | None = None) -> Iterator[CommandScope]:
+    """Run a command: the outputs it checks are locked until it ends (nested scopes — a step
+    of ``calib demo`` — release only the locks they took)."""
+    scope = CommandScope(command, note)
+    _scopes.append(scope)
+    try:
+        yield scope
+    finally:
+        _scopes.remove(scope)
+        for lock in reversed(scope.locks):
+            _release(lock)
+
+
+def current_scope() -> CommandScope | None:
+    return _scopes[-1] if _scopes else None
+
+
+def lock_path(path: str | os.PathLike) -> Path:
+    """The lock of an output: ``.<name>.lock`` beside it."""
+    p = Path(os.path.abspath(os.fspath(path)))
+    return p.parent / f".{p.name}.lock"
+
+
+def _read_lock(lock: Path) -> tuple[int, str]:
+    try:
+        text = lock.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return 0, ""
+    head, _, rest = text.partition("\n")
+    pid, _, command = head.partition(" ")
+    try:
+        return int(pid), command.strip() or "?"
+    except ValueError:
+        return 0, "?"
+
+
+def _link_lock(lock: Path, body: str) -> bool:
+    """Make ``lock`` with ``body`` atomically (it appears whole, or not at all); False when
+    it exists."""
+    fd, tmp = tempfile.mkstemp(prefix=f"{lock.name}.{os.getpid()}.", suffix=".tmp", dir=lock.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(body)
+        try:
+            os.link(tmp, lock)
+        except FileExistsError:
+            return False
+        except OSError:  # a filesystem without hard links
+            try:
+                fd2 = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd2, "w", encoding="utf-8") as f:
+                f.write(body)
+        return True
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+def own_output(path: str | os.PathLike, said: str = "") -> None:
+    """Take the lock of output ``path`` for the running command (no-op outside a
+    :func:`command_scope`, or when this process holds it already). :class:`OutputBusy` when a
+    running process holds it; a lock left by a process that is gone is taken over with a
+    note. ``said`` names the output as the user typed it."""
+    scope = current_scope()
+    if scope is None:
+        return
+    lock = lock_path(path)
+    if str(lock) in _held or not lock.parent.is_dir():
+        return
+    said = said or os.fspath(path)
+    body = f"{os.getpid()} {scope.command}\n{time.strftime('%Y-%m-%d %H:%M:%S')}\n"
+    for _ in range(5):
+        if _link_lock(lock, body):
+            _held.add(str(lock))
+            scope.locks.append(lock)
+            return
+        pid, command = _read_lock(lock)
+        if pid == os.getpid():  # ours, from an earlier command of this process that did not end cleanly
+            _held.add(str(lock))
+            scope.locks.append(lock)
+            return
+        if pid and pid_alive(pid):
+            raise OutputBusy(f"{said}: being written by process {pid} ({command}); wait for it to finish or "
+                             "stop it, then run again")
+        if not pid and lock.exists() and time.time() - lock.stat().st_mtime < 5.0:
+            time.sleep(0.2)  # a lock being made this instant
+            continue
+        stale = lock.with_name(f"{lock.name}.{os.getpid()}.stale")
+        try:
+            os.rename(lock, stale)  # only one taker wins the rename
+        except FileNotFoundError:
+            continue
+        if _read_lock(stale)[0] != pid:  # we took a live lock made meanwhile: give it back
+            with contextlib.suppress(OSError):
+                os.link(stale, lock)
+            with contextlib.suppress(OSError):
+                os.unlink(stale)
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(stale)
+        if scope.note is not None:
+            scope.note(f"{said}: took over the lock of process {pid or '?'} ({command}), which is no longer "
+                       "running; what it left is checked as usual")
+    raise OutputBusy(f"{said}: cannot take its lock {lock}; another process keeps taking it")
+
+
+def _release(lock: Path) -> None:
+    _held.discard(str(lock))
+    if _read_lock(lock)[0] == os.getpid():
+        with contextlib.suppress(OSError):
+            lock.unlink()
 
 
 def check_output(path: str | os.PathLike, *, overwrite: bool = False, option: str = "",
@@ -41,6 +258,9 @@ def check_output(path: str | os.PathLike, *, overwrite: bool = False, option: st
     came from, so the message says what the user typed."""
     p = Path(path)
     said = f"{option} {path}" if option else str(path)
+    if p.parent.is_dir() and not p.is_dir():
+        own_output(p, said)  # before the checks: a second writer is refused here
+        remove_stale_temps(p)
     if p.is_dir():
         raise OutputError(f"{said}: is a folder; give a file name")
     if p.exists() and not overwrite:
@@ -69,16 +289,18 @@ def prepare_outputs(outputs, *, overwrite: bool = False) -> list[Path]:
     for p, o in todo:
         check_output(p, overwrite=overwrite, option=o, new_folder=True)
     made: list[Path] = []
-    for p, _ in todo:
+    for p, o in todo:
         parent = Path(p).parent
         if str(parent) and not parent.is_dir():
             parent.mkdir(parents=True)
             made.append(parent)
+        own_output(p, f"{o} {p}" if o else str(p))  # those in a folder just made
     return made
 
 
 def fsync_file(path: str | os.PathLike) -> None:
-    """Flush a file's content to disk (best effort on filesystems that cannot)."""
+    """Flush a file's content (or a folder's entries) to disk (best effort on filesystems
+    that cannot)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -99,10 +321,13 @@ def _usual_mode() -> int:
 
 def temp_beside(path: str | os.PathLike, suffix: str = "") -> str:
     """A new empty temporary file in the target's folder (same filesystem, so the final
-    rename is atomic). ``suffix`` keeps an extension that a writer looks at (``.png``)."""
+    rename is atomic), named ``.<name>.<pid>.<random>.tmp<suffix>`` so that a later run
+    removes it if this process dies first (:func:`remove_stale_temps`, done here too).
+    ``suffix`` keeps an extension that a writer looks at (``.png``)."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp" + suffix,
+    remove_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.{os.getpid()}.", suffix=".tmp" + suffix,
                                dir=folder)
     os.close(fd)
     os.chmod(tmp, _usual_mode())  # mkstemp's 0600 → the permissions a plain open() gives
@@ -113,7 +338,30 @@ def publish(tmp: str | os.PathLike, path: str | os.PathLike, *, overwrite: bool 
     """Move a finished temporary file to ``path`` atomically, after flushing it to disk.
     Without ``overwrite`` an existing ``path`` is never replaced (:class:`OutputError`)."""
     tmp, path = os.fspath(tmp), os.fspath(path)
+    _mark_caveats(tmp)
     fsync_file(tmp)
+    _put_in_place(tmp, path, overwrite)
+    fsync_file(os.path.dirname(os.path.abspath(path)))  # the new name survives a power cut too
+    scope = current_scope()
+    if scope is not None:
+        scope.published.append(path)
+
+
+def _mark_caveats(tmp: str) -> None:
+    """An HDF5 output of a command with caveats says them (``/@caveats``)."""
+    caveats = _caveats()
+    if not caveats:
+        return
+    with open(tmp, "rb") as f:
+        if f.read(8) != HDF5_SIGNATURE:
+            return
+    import h5py
+
+    with h5py.File(tmp, "a") as h:
+        h.attrs["caveats"] = "; ".join(caveats)
+
+
+def _put_in_place(tmp: str, path: str, overwrite: bool) -> None:
     if overwrite:
         os.replace(tmp, path)
         return
@@ -170,7 +418,11 @@ def json_safe(obj: Any) -> Any:
 
 
 def json_text(obj: Any, *, indent: int | None = 1) -> str:
-    """The JSON text :func:`write_json` writes (strict JSON: no NaN or Infinity)."""
+    """The JSON text :func:`write_json` writes (strict JSON: no NaN or Infinity); a document
+    (an object) written by a command with caveats carries them (``caveats``)."""
+    caveats = _caveats()
+    if caveats and isinstance(obj, dict) and "caveats" not in obj:
+        obj = {**obj, "caveats": caveats}
     return json.dumps(json_safe(obj), indent=indent, allow_nan=False) + ("\n" if indent is not None else "")
 
 
