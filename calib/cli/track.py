@@ -148,7 +148,7 @@ def _record_live(bench: Path, plan: Path, record: Path, *, overwrite: bool) -> P
     from calib.bench.devices.robot.envelope import EnvelopeError
     from calib.config.bench import load_bench
     from calib.config.trajectory import StreamError, load_trajectory
-    from calib.track.record import record_stream
+    from calib.track.record import record_stream, recording_outcome
 
     cfg = load_bench(bench)
     traj = load_trajectory(plan)
@@ -161,8 +161,8 @@ def _record_live(bench: Path, plan: Path, record: Path, *, overwrite: bool) -> P
                                                             f"CRC errors {info['crc_errors']})"))
     except (EnvelopeError, StreamError) as e:
         raise UserError(f"{plan}: {e}") from None
-    console.print(f"recorded {record}", highlight=False, soft_wrap=True)
-    if res.stopped:
-        console.print(f"[bold red]stopped:[/] {res.stopped}; the frames recorded until then are kept in {record}",
-                      highlight=False, soft_wrap=True)
+    for line, code in recording_outcome(res, record):
+        console.print(line, highlight=False, soft_wrap=True)
+        if code is not None:
+            raise typer.Exit(code)
     return record

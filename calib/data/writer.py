@@ -9,6 +9,13 @@ Rows beyond ``n_complete`` (a crash in the middle of an append) are ignored by t
 and truncated by a resuming writer. ``/background`` carries its own ``n_complete``. A new
 file is built beside its name and published atomically (:mod:`calib.data.files`).
 
+``whole=True`` (``calib simulate``, a live recording) publishes instead the finished file
+only: it is written as a temporary file beside its name and published when the writer is
+done (:meth:`DatasetWriter.publish`, or leaving its ``with`` block without an exception);
+closed otherwise, it is removed. An interrupted run then leaves nothing, never a cut file.
+Every write is a :func:`calib.interrupts.critical` section: a Ctrl-C is raised between two
+configurations, never inside h5py.
+
 This module holds the two writers; the groups they write (a new file's start, a whole
 dataset's groups, a background capture, the stream) and the checks of the values given are
 in :mod:`calib.data.write_parts`.
@@ -16,6 +23,7 @@ in :mod:`calib.data.write_parts`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import warnings
@@ -33,7 +41,7 @@ from calib.data.dataset import (
     open_checked,
     path_name,
 )
-from calib.data.files import OutputError, atomic_path
+from calib.data.files import OutputError, atomic_path, publish, temp_beside
 from calib.data.schema import (
     CONFIG,
     CONFIG_NAMES,
@@ -61,6 +69,7 @@ from calib.data.write_parts import (
     start_file,
     write_whole,
 )
+from calib.interrupts import critical
 from pirnet.geometry import MagnetSpec, SensorArray
 
 
@@ -133,15 +142,23 @@ class DatasetWriter:
     continues at :attr:`n_written`; the file's optional datasets are used whatever
     ``optional`` says, but asking for one the file lacks is refused. ``resume=False`` on an
     existing file is refused unless ``overwrite=True``.
+
+    ``whole=True``: the file is written as a temporary file and published whole (see the
+    module); not with ``resume``.
     """
 
     def __init__(self, path: Any, *, array: SensorArray, magnet: MagnetSpec, n_samples: int,
                  source: str, attrs: dict | None = None, resume: bool = False,
                  dtype: Any = np.float32, optional: set[str] | frozenset = frozenset(),
-                 overwrite: bool = False, survey: tuple[Any, Any] | None = None) -> None:
+                 overwrite: bool = False, survey: tuple[Any, Any] | None = None,
+                 whole: bool = False) -> None:
         self.path = path_name(path)
         self._name = self.path
         self._f: h5py.File | None = None
+        self._tmp: str | None = None  # whole: the temporary file, until published
+        self._overwrite = overwrite
+        if whole and resume:
+            raise ValueError("DatasetWriter: a file published whole cannot be resumed")
         if not isinstance(array, SensorArray):
             raise TypeError("array must be a SensorArray")
         if not isinstance(magnet, MagnetSpec):
@@ -163,13 +180,17 @@ class DatasetWriter:
         self.N = array.n
         self._extra: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
         exists = os.path.exists(self.path)
-        if resume and exists:
-            self._resume(source, set(optional), attrs)
-        else:
-            if exists and not overwrite:
-                raise DatasetError(f"{self._name}: /: file exists; refusing to overwrite it "
-                                   "(pass resume=True to continue the run, or overwrite=True)")
-            self._create(source, set(optional), attrs, np.dtype(dtype), overwrite=exists)
+        with critical():
+            if resume and exists:
+                self._resume(source, set(optional), attrs)
+            else:
+                if exists and not overwrite:
+                    raise DatasetError(f"{self._name}: /: file exists; refusing to overwrite it "
+                                       "(--resume continues the run, --overwrite replaces it)")
+                if whole:
+                    self._create_whole(source, set(optional), attrs, np.dtype(dtype))
+                else:
+                    self._create(source, set(optional), attrs, np.dtype(dtype), overwrite=exists)
 
     # setup -----------------------------------------------------------------------------
     def _tail(self, e: Entry) -> tuple[int, ...]:
@@ -192,6 +213,44 @@ class DatasetWriter:
         self._f = h5py.File(self.path, "r+")
         self._optional = set(optional)
         self._n = 0
+
+    def _create_whole(self, source: str, optional: set[str], attrs: dict, dtype: np.dtype) -> None:
+        if dtype.kind != "f":
+            raise DatasetError(f"{self._name}: /configs/B: dtype must be floating-point, got {dtype}")
+        root = {"created": str(attrs.pop("created", None) or _now_iso()), "source": source, **attrs}
+        self._tmp = temp_beside(self.path)
+        try:
+            f = h5py.File(self._tmp, "w")
+            g = start_file(self._name, f, self.array, self.magnet, root, 0, self.survey)
+            for e in CONFIG:
+                if e.required or e.name in optional:
+                    per_config(g, e.name, self._tail(e), numpy_dtype(e, dtype))
+        except BaseException:
+            os.unlink(self._tmp)
+            self._tmp = None
+            raise
+        self._f = f
+        self._optional = set(optional)
+        self._n = 0
+
+    def publish(self) -> None:
+        """A whole file's end: close it and move it into place (refused, and the file
+        removed, when its name has been taken meanwhile without ``overwrite``)."""
+        if self._tmp is None:
+            raise DatasetError(f"{self._name}: /: not a file published whole, or published already")
+        with critical():
+            f = self._file()
+            f.flush()
+            f.close()
+            self._f = None
+            tmp, self._tmp = self._tmp, None
+            try:
+                publish(tmp, self.path, overwrite=self._overwrite)
+            except OutputError:
+                raise _refuse_existing(self.path) from None
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
 
     def _check_resumable(self, ds: Dataset, source: str) -> None:
         name = self._name
@@ -297,9 +356,10 @@ class DatasetWriter:
             raise DatasetError(f"{self._name}: {where}: declare extra datasets before the first "
                                "configuration is appended")
         tail = tuple(int(x) for x in shape_tail)
-        per_config(f["configs"], name, tail, np.dtype(dtype))
-        self._extra[name] = (tail, np.dtype(dtype))
-        f.flush()
+        with critical():
+            per_config(f["configs"], name, tail, np.dtype(dtype))
+            self._extra[name] = (tail, np.dtype(dtype))
+            f.flush()
 
     def _rows(self, given: dict[str, Any], extra: dict[str, Any]) -> dict[str, np.ndarray]:
         """One configuration's rows, checked: the table's datasets, then the extra ones."""
@@ -344,24 +404,29 @@ class DatasetWriter:
                                f"configuration {self._n} must be marked invalid")
         n = self._n
         g = f["configs"]
-        for key, row in rows.items():  # a crash in here leaves n_complete at n
-            ds = g[key]
-            if ds.shape[0] != n + 1:
-                ds.resize(n + 1, axis=0)
-            ds[n] = row
-        f.attrs[N_COMPLETE] = n + 1
-        f.flush()
-        self._n = n + 1
+        with critical():  # a Ctrl-C waits for the configuration to be whole
+            for key, row in rows.items():  # a crash in here leaves n_complete at n
+                ds = g[key]
+                if ds.shape[0] != n + 1:
+                    ds.resize(n + 1, axis=0)
+                ds[n] = row
+            f.attrs[N_COMPLETE] = n + 1
+            f.flush()
+            if self._tmp is None:  # a resumable file: each configuration on disk (a power cut)
+                os.fsync(f.id.get_vfd_handle())
+            self._n = n + 1
         return n
 
     def write_background(self, B: Any, t: Any) -> None:
         """Append one background capture: B (S', N, 3) tesla, t (S',) s."""
-        append_background(self._file(), self._name, self.N, B, t)
+        with critical():
+            append_background(self._file(), self._name, self.N, B, t)
 
     def write_stream(self, B: Any, t: Any, pose: Any = None, pose_t: Any = None) -> None:
         """Write (or replace) the continuous recording: B (F, N, 3), t (F,), pose (G, 6),
         pose_t (G,). The group is built aside and moved into place, so it is never half there."""
-        put_stream(self._file(), self._name, self.N, B, t, pose, pose_t)
+        with critical():
+            put_stream(self._file(), self._name, self.N, B, t, pose, pose_t)
 
     def set_attr(self, key: str, value: Any) -> None:
         """Set a root attribute (not ``schema`` or ``n_complete``)."""
@@ -370,21 +435,30 @@ class DatasetWriter:
             raise DatasetError(f"{self._name}: /@{key}: set by the writer")
         if key == "source" and value not in SOURCES:
             raise DatasetError(f"{self._name}: /@source: {value!r} is not one of {', '.join(SOURCES)}")
-        f.attrs[key] = attr_to_store(self._name, "/", key, value)
-        f.flush()
+        with critical():
+            f.attrs[key] = attr_to_store(self._name, "/", key, value)
+            f.flush()
 
     def close(self) -> None:
-        if self._f is not None:
-            try:
-                self._f.flush()
-            finally:
-                self._f.close()
-                self._f = None
+        """Close the file (a whole file not published is removed)."""
+        with critical():
+            if self._f is not None:
+                try:
+                    self._f.flush()
+                finally:
+                    self._f.close()
+                    self._f = None
+            if self._tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(self._tmp)
+                self._tmp = None
 
     def __enter__(self) -> DatasetWriter:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, kind: Any, *exc: Any) -> None:
+        if kind is None and self._tmp is not None:
+            self.publish()
         self.close()
 
     def __del__(self) -> None:

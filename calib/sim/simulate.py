@@ -166,7 +166,7 @@ def simulate_dataset(out: str, cfg: BenchConfig, plan: Plan, *, ideal: bool = Fa
     with DatasetWriter(out, array=cfg.array, magnet=cfg.magnet, n_samples=plan.samples_per_config,
                        source="sim", attrs=attrs,
                        optional={"pose_std", "temperature"} if record else {"temperature"},
-                       overwrite=overwrite) as w:
+                       overwrite=overwrite, whole=True) as w:  # published whole: never a cut run
         w.add_config_dataset("overflow", (plan.samples_per_config, cfg.array.n), np.bool_)
         w.add_config_dataset("target_pose", (6,), np.float64)
         w.add_config_dataset("body_quat_wxyz", (4,), np.float64)

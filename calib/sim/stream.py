@@ -170,7 +170,7 @@ def simulate_stream(out: str | os.PathLike, cfg: BenchConfig, traj: Trajectory, 
         "interference_interval_s": None if interval is None else np.asarray(interval, float),
     }
     with DatasetWriter(out, array=cfg.array, magnet=cfg.magnet, n_samples=1, source="sim",
-                       attrs=attrs, overwrite=overwrite) as w:
+                       attrs=attrs, overwrite=overwrite, whole=True) as w:
         w.write_background(bg_before, t_before)
         w.write_stream(B, t, pose, pose_t)
         w.write_background(bg_after, t_after)

@@ -56,6 +56,7 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -77,7 +78,7 @@ from calib.config.trajectory import (
     check_sim_rates,
     check_trajectory_envelope,
 )
-from calib.data.files import atomic_path, check_output
+from calib.data.files import check_output
 from calib.data.writer import DatasetWriter
 from calib.messages import one_line
 from calib.track.feeds import ArrayClock, LiveTrackerFeed, SimTrackerFeed
@@ -137,12 +138,6 @@ class StreamResult:
     @property
     def crc_errors(self) -> int:
         return int(self.link.get("crc_errors", 0))
-
-
-class _NothingRecorded(Exception):
-    def __init__(self, result: StreamResult):
-        super().__init__("nothing recorded")
-        self.result = result
 
 
 # --------------------------------------------------------------------------------------
@@ -211,25 +206,46 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
                                     speed=cfg.speed_m_s, accel=cfg.accel_m_s2)[0][0]
     out = os.fspath(out)
     check_output(out, overwrite=overwrite)
+    # published whole: what was recorded when the motion ends (completed, stopped by a fault
+    # or Ctrl-C: marked /@stream_complete = false), nothing if killed
+    writer = DatasetWriter(out, array=cfg.array, magnet=cfg.magnet, n_samples=1,
+                           source="sim" if cfg.kind == "sim" else "bench",
+                           attrs=_root_attrs(run_cfg, traj), overwrite=overwrite, whole=True)
     try:
-        with atomic_path(out, overwrite=overwrite) as tmp:
-            writer = DatasetWriter(tmp, array=cfg.array, magnet=cfg.magnet, n_samples=1,
-                                   source="sim" if cfg.kind == "sim" else "bench",
-                                   attrs=_root_attrs(run_cfg, traj), overwrite=True)
-            try:
-                res = _Recording(run_cfg, traj, path, tcp_park, writer, background, operator,
-                                 on_background).run(faults, progress, on_frame, stop)
-            finally:
-                writer.close()
-            res.notes[:0] = notes
-            if res.n_frames == 0:
-                raise _NothingRecorded(res)
+        res = _Recording(run_cfg, traj, path, tcp_park, writer, background, operator,
+                         on_background).run(faults, progress, on_frame, stop)
+        res.notes[:0] = notes
+        if res.n_frames == 0:
+            res.out = None
+            res.notes.append("no frame of the motion was recorded: no file written")
+        else:
+            writer.publish()
             res.out = out
-    except _NothingRecorded as e:
-        res = e.result
-        res.out = None
-        res.notes.append("no frame of the motion was recorded: no file written")
+    finally:
+        writer.close()
     return res
+
+
+def recording_outcome(res: StreamResult, record: str | os.PathLike) -> list[tuple[str, int | None]]:
+    """What ``calib track --record`` says of a recording, line by line, each with the exit
+    code that ends the command there (None: go on and track it). Ctrl-C ends it (130) with
+    what was kept; a fault that left frames tracks them, as before; nothing recorded ends it
+    (3: the bench stopped)."""
+    said = f"--record {record}"
+    interrupted = bool(res.stopped) and "Ctrl-C" in str(res.stopped)
+    if res.out is None:
+        if interrupted:
+            return [(f"interrupted (Ctrl-C) before the motion was recorded: nothing written to {said}", 130)]
+        return [(f"[bold red]stopped:[/] {res.stopped or 'no frame recorded'}; no frame of the motion was "
+                 f"recorded: nothing written to {said}", 3)]
+    if interrupted:
+        return [(f"interrupted (Ctrl-C): {res.n_frames} of {res.n_planned} frames kept in {record}, marked "
+                 f"incomplete (calib track --replay {shlex.quote(str(record))} tracks them)", 130)]
+    lines: list[tuple[str, int | None]] = [(f"recorded {record}", None)]
+    if res.stopped:
+        lines.append((f"[bold red]stopped:[/] {res.stopped}; the {res.n_frames} of {res.n_planned} frames "
+                      f"recorded until then are kept in {record}", None))
+    return lines
 
 
 def _root_attrs(cfg: BenchConfig, traj: Trajectory) -> dict:
@@ -498,4 +514,4 @@ class _Recording:
             return None
 
 
-__all__ = ["record_stream", "StreamResult", "bench_for_trajectory", "SETTLE_S", "BACKGROUND_SAMPLES"]
+__all__ = ["record_stream", "recording_outcome", "StreamResult", "bench_for_trajectory", "SETTLE_S", "BACKGROUND_SAMPLES"]
