@@ -16,9 +16,12 @@ teaches the workflow as it shows it:
 8. ``calib accept`` every method on the validation run: the report a reviewer signs.
 
 Everything goes under one folder (``--out``, default ``demo/``), laid out as the workflow's
-folders (``datasets/``, ``models/``, ``luts/``, ``reports/``); ``--resume`` skips the steps
-whose outputs exist, so an interrupted demo continues where it stopped; ``--overwrite``
-passes ``--overwrite`` to every step.
+folders (``datasets/``, ``models/``, ``luts/``, ``reports/``); ``--resume`` continues an
+interrupted demo where it stopped: a step whose outputs are whole is skipped, a run or table
+stopped half-way is resumed by its own ``--resume`` (never skipped: nothing builds on half
+the data), a step with only some of its outputs is done again, and so is every step after
+one that ran (their inputs changed); ``--overwrite`` passes ``--overwrite`` to every step.
+The demo's folder is locked while it runs (:func:`calib.data.files.own_output`).
 """
 
 from __future__ import annotations
@@ -43,6 +46,10 @@ class Step:
     title: str
     argv: list[str]
     outputs: list[Path] = field(default_factory=list)
+    #: its output is written resumably (collect's run, the LUT's <out>.partial): a stopped one is continued
+    resumable: bool = False
+    #: it reads what earlier steps made: done again when one of them ran
+    depends: bool = True
 
     def command_line(self) -> str:
         import shlex
@@ -50,7 +57,41 @@ class Step:
         return "calib " + " ".join(shlex.quote(a) for a in self.argv)
 
     def done(self) -> bool:
-        return bool(self.outputs) and all(p.exists() for p in self.outputs)
+        return self.state() == "done"
+
+    def state(self) -> str:
+        """``done`` (every output there and whole), ``partial`` (a resumable output stopped
+        half-way: a run short of its plan, a table's ``.partial``), ``some`` (only some
+        outputs there) or ``absent``."""
+        from calib.data.completeness import run_completeness
+        from calib.lut.table_file import partial_path
+
+        there = [p for p in self.outputs if p.exists()]
+        if self.resumable:
+            out = self.outputs[0]
+            if not out.exists() and partial_path(out).exists():
+                return "partial"
+            c = run_completeness(out) if out.exists() else None
+            if c is not None and not c.complete:
+                return "partial"
+        if there and len(there) == len(self.outputs):
+            return "done"
+        return "some" if there else "absent"
+
+    def to_run(self, *, resume: bool, overwrite: bool, redo: bool) -> list[str] | None:
+        """The argv to run this step with (None: skip it, it is done): under ``resume``, a
+        stopped output resumed, a half-made or stale one (``redo``: an earlier step ran)
+        made again."""
+        if overwrite:
+            return [*self.argv, "--overwrite"]
+        if not resume:
+            return list(self.argv)
+        state = self.state()
+        if state == "done" and not (redo and self.depends):
+            return None
+        if state == "partial":
+            return [*self.argv, "--resume"]
+        return [*self.argv, "--overwrite"] if state in ("done", "some") else list(self.argv)
 
 
 def plan_steps(out: Path, *, bench: Path | None = None, prior: Path | None = SHIPPED_PRIOR,
@@ -66,9 +107,10 @@ def plan_steps(out: Path, *, bench: Path | None = None, prior: Path | None = SHI
     b = ["--bench", str(bench)]
     steps = [
         Step("collect a training run: 288 configurations × 50 readings", ["collect", *b, "--plan",
-             str(plans / "paper-288.toml"), "--out", str(train)], [train]),
+             str(plans / "paper-288.toml"), "--out", str(train)], [train], resumable=True, depends=False),
         Step("collect a validation run: 120 configurations the training never visits",
-             ["collect", *b, "--plan", str(plans / "test-120.toml"), "--out", str(val)], [val]),
+             ["collect", *b, "--plan", str(plans / "test-120.toml"), "--out", str(val)], [val], resumable=True,
+             depends=False),
         Step(f"select a few-shot subset: {fraction:.0%} of the training configurations",
              ["select", str(train), "--fraction", f"{fraction:g}", "--seed", str(seed), "--out", str(subset)], [subset]),
         Step("diagnose those configurations: the bench's unmodelled effects",
@@ -85,13 +127,29 @@ def plan_steps(out: Path, *, bench: Path | None = None, prior: Path | None = SHI
               str(diag / "physics.json"), "--max-time", f"{finetune_s:g}", "--seed", str(seed), "--out", str(model)],
              [model]),
         Step("build a coarse lookup table from the fine-tuned model",
-             ["lut", "--model", str(model), "--grid", str(PROCEDURES_DIR / "lut" / "coarse.toml"), "--out", str(lut)], [lut]),
+             ["lut", "--model", str(model), "--grid", str(PROCEDURES_DIR / "lut" / "coarse.toml"), "--out", str(lut)], [lut],
+             resumable=True),
         Step("accept: every method on the validation run, and the report a reviewer signs",
              ["accept", str(val), "--model", str(model), "--lut", str(lut), "--physics", str(diag / "physics.json"),
               "--diagnosis", str(diag / "diagnosis.json"), "--out", str(report), *(["--pdf"] if pdf else [])],
              [report / "acceptance.json", report / "report.html"]),
     ]
     return steps
+
+
+def check_demo_folder(out: Path) -> None:
+    """``--out`` must be a folder or a name one can be made at; it is then locked for this
+    demo (a second demo on it is refused, naming the first)."""
+    from calib.data.files import OutputError, own_output
+
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file; give a folder for the demo")
+    for up in out.parents:
+        if up.exists():
+            if not up.is_dir():
+                raise OutputError(f"--out {out}: {up} is a file, not a folder")
+            break
+    own_output(out, f"--out {out}")
 
 
 def existing_outputs(steps: list[Step]) -> list[Path]:
@@ -107,6 +165,7 @@ def demo_steps(out: Path, *, pretrain: bool = False, resume: bool = False, overw
     already, ``resume`` continues it or ``overwrite`` redoes it."""
     if resume and overwrite:
         raise UserError("--resume keeps a previous demo's outputs and --overwrite replaces them: give one of them")
+    check_demo_folder(out)
     prior = None if pretrain or not SHIPPED_PRIOR.is_file() else SHIPPED_PRIOR
     steps = plan_steps(out, prior=prior, fraction=fraction, finetune_s=finetune_s, seed=seed, pdf=pdf)
     found = existing_outputs(steps)

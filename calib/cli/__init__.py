@@ -19,11 +19,12 @@ import typer
 from rich.markup import escape
 
 from calib.cli import accept, bench, benchmark, data, demo, diagnose, learning, localize, register, study, track
-from calib.cli.common import console
+from calib.cli.common import CheckedGroup, console
 
 app = typer.Typer(
     help="Magnetic capsule tracking calibration: simulate, collect, localize, diagnose, fine-tune.",
     no_args_is_help=True,
+    cls=CheckedGroup,
     add_completion=False,
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
@@ -52,6 +53,7 @@ def _root(version: Annotated[bool, typer.Option("--version", callback=_version, 
     import warnings
 
     warnings.showwarning = _show_warning
+
 
 
 app.command()(bench.simulate)

@@ -11,11 +11,13 @@ from rich.markup import escape
 from rich.table import Table
 
 from calib.cli.common import (
+    AllowIncomplete,
     MaxSurveyMoveMm,
     _mm,
     _prepare_outputs,
     _stages,
     _user_errors,
+    _whole_runs,
     console,
     out,
 )
@@ -37,6 +39,7 @@ def accept(
     latency_frames: Annotated[int, typer.Option(min=1, max=100000, help="Frames timed one by one per method.")] = 100,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads (1: the latency a tracker on this machine sees; more slow a busy 2-core machine many-fold).")] = 1,
     max_survey_move_mm: MaxSurveyMoveMm = None,
+    allow_incomplete: AllowIncomplete = False,
     overwrite: Annotated[bool, typer.Option(help="Replace the outputs that exist in --out.")] = False,
 ):
     """Run every method there is material for on validation configurations training never saw,
@@ -47,6 +50,7 @@ def accept(
 
     crit = check_inputs(criteria, method=method, model=model, lut=lut, physics=physics, resnet=resnet,
                         diagnosis=diagnosis, study=study, pdf=pdf)
+    _whole_runs(dataset, allow=allow_incomplete)
     if out_dir is None:
         out_dir = default_report_dir(dataset)
     _prepare_outputs(*((p, "--out") for p in report_paths(out_dir, pdf=pdf)), overwrite=overwrite)

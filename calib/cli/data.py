@@ -9,10 +9,12 @@ from typing import Annotated
 import typer
 
 from calib.cli.common import (
+    AllowIncomplete,
     _positive_fraction,
     _prepare_outputs,
     _stages,
     _user_errors,
+    _whole_runs,
     console,
 )
 from calib.errors import UserError
@@ -104,12 +106,14 @@ def select_cmd(
     seed: Annotated[int, typer.Option(min=0, help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
     val_fraction: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of the chosen configurations held out for early stopping.")] = 0.2,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing subset file.")] = False,
+    allow_incomplete: AllowIncomplete = False,
 ):
     """Choose a few-shot subset by configuration (a configuration's readings never split between
     training and validation) and write it as JSON with the dataset's sha256."""
     _positive_fraction(fraction)
     from calib.data.subsets import select_dataset, write_subset
 
+    _whole_runs(dataset, allow=allow_incomplete)
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     write_subset(out_path, sub, overwrite=overwrite)

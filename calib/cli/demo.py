@@ -54,25 +54,31 @@ def demo(
 def _run_steps(steps, out_dir: Path, *, resume: bool, overwrite: bool) -> int:
     """Each step as typed, said and timed; 1 when the acceptance failed (the report says why:
     the demo itself did its work), 0 otherwise. A step that fails stops the demo with its code."""
+    import shlex
     import time
 
-    verdict_code = 0
+    verdict_code, redo, made = 0, False, False
     for i, step in enumerate(steps, 1):
         console.rule(f"step {i}/{len(steps)}: {step.title}")
-        console.print(f"$ {step.command_line()}", highlight=False, soft_wrap=True, markup=False)
-        if resume and step.done():
+        argv = step.to_run(resume=resume, overwrite=overwrite, redo=redo)
+        console.print(f"$ calib {shlex.join(argv if argv is not None else step.argv)}", highlight=False,
+                      soft_wrap=True, markup=False)
+        if argv is None:
             console.print("done already: skipped (--resume)", highlight=False)
+            made = True
             continue
         t0 = time.perf_counter()
-        code = _run_step(step.argv + (["--overwrite"] if overwrite else []))
+        code, redo = _run_step(argv), True
         console.print(f"[dim]{time.perf_counter() - t0:.0f} s[/]", highlight=False)
         if code == 1 and step.argv[0] == "accept":
             verdict_code = 1
         elif code != 0:
-            console.print(f"[bold red]error:[/] step {i} ({step.argv[0]}) stopped with exit code {code}; what the "
-                          f"earlier steps made is kept: calib demo --out {out_dir} --resume continues", highlight=False,
-                          soft_wrap=True)
+            kept = (f"what the earlier steps made is kept: calib demo --out {shlex.quote(str(out_dir))} --resume "
+                    "continues") if made or code == 130 else "nothing was made"
+            console.print(f"[bold red]error:[/] step {i} ({step.argv[0]}) stopped with exit code {code}; {kept}",
+                          highlight=False, soft_wrap=True)
             raise typer.Exit(code)
+        made = True
     return verdict_code
 
 

@@ -8,10 +8,12 @@ from typing import Annotated
 import typer
 
 from calib.cli.common import (
+    AllowIncomplete,
     _mm,
     _say_made_folder,
     _stages,
     _user_errors,
+    _whole_runs,
     console,
     out,
     progress_bar,
@@ -30,6 +32,7 @@ def diagnose(
     bench: Annotated[Path | None, typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
     self_test: Annotated[bool, typer.Option("--self-test", help="Check the diagnosis on simulated data whose effect is withheld.")] = False,
     quick: Annotated[bool, typer.Option(help="With --self-test: fewer, smaller cases.")] = False,
+    allow_incomplete: AllowIncomplete = False,
     overwrite: Annotated[bool, typer.Option(help="Replace the outputs that exist in --out.")] = False,
 ):
     """Where the sim-to-real gap lies, which unmodelled effect causes it, and how far it
@@ -37,6 +40,7 @@ def diagnose(
     from calib.diagnosis.run import check_request, default_out_dir, diagnose_dataset
 
     check_request(datasets, self_test=self_test, folds=folds, subset=subset)
+    _whole_runs(*(datasets or []), allow=allow_incomplete)
     if out_dir is None:
         out_dir = default_out_dir(datasets, self_test=self_test)
     if self_test:

@@ -11,12 +11,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from calib.cli.common import (
+    AllowIncomplete,
     MaxSurveyMoveMm,
     _mm,
     _positive_fraction,
     _prepare_outputs,
     _the_dataset,
     _user_errors,
+    _whole_runs,
     console,
     out,
     progress_bar,
@@ -165,6 +167,7 @@ def finetune(
     lut_grid: Annotated[Path | None, typer.Option(help="Then regenerate the magnet's lookup table on this grid (procedures/lut/*.toml, or auto[:STEP_MM[,STEP_DEG]] over the model's workspace) from the new checkpoint, as calib lut does.")] = None,
     lut_out: Annotated[Path | None, typer.Option(help="Where that table goes (default luts/<checkpoint name>.h5).")] = None,
     max_survey_move_mm: MaxSurveyMoveMm = None,
+    allow_incomplete: AllowIncomplete = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing checkpoint (its log and plot with it) and --lut-out table.")] = False,
 ):
     """Fine-tune a pretrained PIRNet on a few configurations of a dataset (every reading of a
@@ -176,6 +179,7 @@ def finetune(
     from calib.lut.build import table_to_build
 
     runs = _finetune_runs(datasets, data, fraction=fraction, subset=subset)
+    _whole_runs(*runs, allow=allow_incomplete)
     torch.set_num_threads(max(1, threads))
     cfg = finetune_config(seed=seed, epochs=epochs, max_time_s=max_time, lambda_pdiv=lambda_pdiv)
     job = finetune_job(pretrained, runs, fraction=fraction, subset=subset, out=out_path, physics=physics,

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from calib.cli.common import (
+    AllowIncomplete,
     MaxSurveyMoveMm,
     _emit,
     _mm,
@@ -15,6 +16,7 @@ from calib.cli.common import (
     _reasons,
     _stages,
     _user_errors,
+    _whole_runs,
     console,
     out,
 )
@@ -37,6 +39,7 @@ def localize(
     estimate_scale: Annotated[bool, typer.Option(help="Fit a moment scale per frame (LM methods).")] = False,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads for the networks (loop, resnet); 1 is fastest for one frame at a time.")] = 1,
     max_survey_move_mm: MaxSurveyMoveMm = None,
+    allow_incomplete: AllowIncomplete = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --out or --json file.")] = False,
 ):
     """Localize every configuration and print its errors against the ground truth."""
@@ -48,6 +51,7 @@ def localize(
 
     method = check_request(method, physics=physics, poses=out_path, lut_inverse=lut_inverse,
                            fits_background_or_scale=estimate_background or estimate_scale)
+    _whole_runs(dataset, allow=allow_incomplete)
     ds = read_dataset(str(dataset))
     meth = build_method(method, ds, physics=physics, model=model, lut=lut, resnet=resnet, inverse=lut_inverse,
                         max_survey_move_m=_mm(max_survey_move_mm))
