@@ -30,13 +30,13 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
         console.print(f"[red]✗[/] {p}", highlight=False, soft_wrap=True)
     if problems:
         raise typer.Exit(2)
-    import h5py
+    from calib.data.completeness import run_completeness
 
-    with h5py.File(dataset, "r") as f:
-        planned, done = f.attrs.get("n_planned"), f.attrs.get("n_complete")
-    if planned is not None and done is not None and int(done) < int(planned):
-        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {int(done)}/{int(planned)} "
-                      "configurations[/] (calib collect --resume continues it)", highlight=False)
+    c = run_completeness(dataset)
+    if c is not None and not c.complete:
+        how = f" ({c.resume} continues it)" if c.resume else " (a recording stopped before its end)"
+        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {c.text()}[/]{how}",
+                      highlight=False, soft_wrap=True)
     else:
         console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
     for line in summary_lines(dataset):
