@@ -374,3 +374,19 @@ def test_write_report_prints_the_pdf_beside_the_page(run, tmp_path):
     assert paths["pdf"] == tmp_path / "report.pdf" and paths["pdf"].read_bytes().startswith(b"%PDF")
     html = paths["report"].read_text()
     assert 'id="field"' not in html and len(re.findall(r"<img", html)) == 2  # no model: no field correction
+
+
+def test_benchmark_paradigms_leaves_out_what_the_material_saw_as_accept_does(run):
+    """Defect 6: benchmark paradigms scored every configuration, those --physics was fitted on
+    included, with no note; now it scores those accept validates on, and says so."""
+    quarter = run["quarter"]
+    res = runner.invoke(app, ["benchmark", "paradigms", str(run["data"]), "--physics", str(run["physics"]),
+                              "--latency-frames", str(LAT), "--json", "-"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    kept = run["n"] - len(set(quarter.train + quarter.val))
+    assert doc["held_out"] == {"n_configs": kept, "of": run["n"], "left_out_by": {"--physics": len(set(quarter.train + quarter.val))}}
+    assert doc["n_frames"] == kept
+    said = " ".join(res.stderr.split())
+    assert f"--physics was fitted on {len(set(quarter.train + quarter.val))} configurations" in said
+    assert f"validating on the {kept} of {run['n']} configurations" in said

@@ -22,7 +22,7 @@ from calib.track.record import StreamResult, recording_outcome
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
-CALIB = [sys.executable, "-m", "calib.cli"]
+CALIB = [sys.executable, "-m", "calib"]
 
 
 def _plan(folder: Path, name: str, *, nx=2, ny=2, nz=2, samples=5) -> Path:
@@ -137,6 +137,19 @@ def test_simulate_interrupted_while_writing_leaves_no_cut_run(tmp_path, sig):
     res = runner.invoke(app, ["simulate", "--plan", str(small), "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert _temps(tmp_path, "s.h5") == [] and _stray(tmp_path) == []  # … removed by the next run
+
+
+@pytest.mark.parametrize("after_s", [0.6, 1.2])
+def test_ctrl_c_while_the_command_starts_is_one_line_and_130(tmp_path, after_s):
+    p = subprocess.Popen([*CALIB, "simulate", "--out", str(tmp_path / "s.h5")], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(after_s)
+    p.send_signal(signal.SIGINT)
+    text, _ = p.communicate(timeout=60)
+    assert p.returncode == 130, text
+    assert "Traceback" not in text and len(text.strip().splitlines()) <= 2, text  # the bar's line, then ours
+    assert "interrupted (Ctrl-C)" in text
+    assert _stray(tmp_path) == [] and not (tmp_path / "s.h5").exists()
 
 
 # ------------------------------------------------------------------ locks (defect 5)
@@ -331,10 +344,18 @@ def test_a_stopped_recording_is_incomplete_to_every_step(tmp_path):
 
 
 # ------------------------------------------------------------------ the kill harness
+def _lock_pid(out: Path) -> int | None:
+    try:
+        return int(lock_path(out).read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _kill_once(plan: Path, out: Path, rng: random.Random, first: bool) -> tuple[int, str]:
     argv = [*CALIB, "collect", "--plan", str(plan), "--out", str(out)] + ([] if first else ["--resume"])
     p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    _wait_for(lambda: lock_path(out).exists() or p.poll() is not None)
+    if rng.random() < 0.9:  # mostly once it writes (a killed run's lock may still be there: its own pid)
+        _wait_for(lambda: _lock_pid(out) == p.pid or p.poll() is not None)
     time.sleep(rng.uniform(0.0, 1.5))
     if p.poll() is None:
         p.send_signal(rng.choice([signal.SIGKILL, signal.SIGKILL, signal.SIGINT]))

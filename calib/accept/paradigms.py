@@ -56,10 +56,21 @@ def benchmark_paradigms(data, *, model=None, lut=None, physics=None, resnet=None
                         max_survey_move_m: float | None = None) -> dict:
     """``{"methods": {name: {"pos_err_mm": {...}, "ori_err_deg": {...}, "latency_ms": {...},
     ...}}, ...}`` for every method there is material for. ``progress(name)`` is called as
-    each method starts."""
-    return run_paradigms(read_dataset(str(data)), data=data, model=model, lut=lut, physics=physics,
-                         resnet=resnet, latency_frames=latency_frames, per_sample=per_sample,
-                         progress=progress, max_survey_move_m=max_survey_move_m).document
+    each method starts. Scored, as ``calib accept`` scores, on the configurations none of the
+    material was trained or fitted on (:func:`calib.accept.run.held_out_configs`); the
+    document says which (``held_out``) and why (``notes``)."""
+    from calib.accept.run import held_out_configs
+
+    ds_file = read_dataset(str(data))
+    held = held_out_configs(data, ds_file, model=model, lut=lut, physics=physics, resnet=resnet)
+    ds = ds_file if held.all else ds_file.take(held.configs)
+    doc = run_paradigms(ds, data=data, model=model, lut=lut, physics=physics,
+                        resnet=resnet, latency_frames=latency_frames, per_sample=per_sample,
+                        progress=progress, max_survey_move_m=max_survey_move_m).document
+    doc["held_out"] = {"n_configs": int(len(held.configs)), "of": int(held.n_file),
+                       "left_out_by": {k: len(v) for k, v in held.left_out.items()}}
+    doc["notes"] = [*doc.get("notes", []), *held.notes]
+    return doc
 
 
 def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None, resnet=None,

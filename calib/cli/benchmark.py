@@ -100,7 +100,7 @@ def benchmark_lut_cmd(
 @benchmark_app.command("paradigms")
 @_user_errors
 def benchmark_paradigms(
-    dataset: Annotated[Path | None, typer.Argument(metavar="DATASET", help="Held-out dataset (configurations no model was trained on).")] = None,
+    dataset: Annotated[Path | None, typer.Argument(metavar="DATASET", help="Held-out dataset: the configurations a model, table, physics or ResNet was trained or fitted on are left out, as calib accept leaves them out (and said).")] = None,
     data: Annotated[Path | None, typer.Option("--data", hidden=True, help="The dataset's old spelling (give it as DATASET).")] = None,
     model: Annotated[Path | None, typer.Option(help="Fine-tuned PIRNet checkpoint: PIRNet-in-the-Loop.")] = None,
     lut: Annotated[Path | None, typer.Option(help="Lookup table from calib lut: PIRNet-LUT.")] = None,
@@ -124,6 +124,8 @@ def benchmark_paradigms(
     with _stages("benchmarking…") as say:
         res = bench(data, model=model, lut=lut, physics=physics, resnet=resnet, latency_frames=latency_frames,
                     progress=lambda name: say(f"benchmarking {name}…"), max_survey_move_m=_mm(max_survey_move_mm))
+    for note in res["notes"]:
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
     t = Table(title=f"{res['n_frames']} frames of {data}; ground truth: {res['ground_truth']}")
     for col in ("method", "position error (mm)", "orientation error (°)", "latency median (ms)", "p95 (ms)",
                 "batched (ms/frame)"):

@@ -29,19 +29,21 @@ def _user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from calib.data.files import command_scope
-        from pirnet.network import GridError
-        from pirnet.pirnet_model import CheckpointError
+        from calib.data.files import command_scope, release_locks
 
         _made_folders.clear()
         with command_scope(_command_name(fn), note=_say_note) as scope:
             try:
                 return fn(*a, **kw)
-            except (CalibError, CheckpointError, GridError) as e:
+            except Exception as e:
+                if not isinstance(e, _fixable()):
+                    raise
+                release_locks(scope)
                 _remove_empty_made_folders()
                 console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
                 raise typer.Exit(getattr(e, "exit_code", 2)) from None
             except KeyboardInterrupt:
+                release_locks(scope)
                 _remove_empty_made_folders()
                 kept = ", ".join(scope.published)
                 console.print(f"interrupted (Ctrl-C): {'kept ' + kept if kept else 'nothing written'} "
@@ -49,6 +51,15 @@ def _user_errors(fn):
                 raise typer.Exit(130) from None
 
     return wrapper
+
+
+def _fixable() -> tuple[type, ...]:
+    """The errors a user can fix (imported when one is met: pirnet's import torch, which
+    takes a second, is not made before the command runs, so a Ctrl-C then is the command's)."""
+    from pirnet.network import GridError
+    from pirnet.pirnet_model import CheckpointError
+
+    return (CalibError, CheckpointError, GridError)
 
 
 def _command_name(fn) -> str:
@@ -70,11 +81,16 @@ MACHINE_INT = 2**63 - 1
 
 class CheckedGroup(TyperGroup):
     """The root group: checks the numbers the command about to run was given
-    (:func:`_check_numbers`) before its options are parsed."""
+    (:func:`_check_numbers`) before its options are parsed, and ends a Ctrl-C that comes
+    before the command runs with one line and 130, as the command would."""
 
     def invoke(self, ctx):
         _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
-        return super().invoke(ctx)
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:  # before the command's own handling began (_user_errors)
+            console.print("interrupted (Ctrl-C): nothing done", highlight=False)
+            raise typer.Exit(130) from None
 
 
 def _check_numbers(ctx, args: list[str]) -> None:

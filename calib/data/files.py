@@ -144,8 +144,14 @@ def command_scope(command: str, note: Callable[[str], None] | None = None) -> It
         yield scope
     finally:
         _scopes.remove(scope)
-        for lock in reversed(scope.locks):
-            _release(lock)
+        release_locks(scope)
+
+
+def release_locks(scope: CommandScope) -> None:
+    """Release the locks ``scope`` took (a command that failed does so before taking back
+    the folders it made)."""
+    while scope.locks:
+        _release(scope.locks.pop())
 
 
 def current_scope() -> CommandScope | None:
