@@ -3,6 +3,7 @@ start (importing typer, numpy, torch, h5py takes seconds) ending it as one anywh
 — one line, exit 130 — instead of a traceback of the import. This module imports nothing
 heavy before the ``try``."""
 
+import os
 import sys
 
 
@@ -13,7 +14,10 @@ def main() -> None:
         code = app()  # typer: a Ctrl-C inside the command line is its exit 130, said by the command
     except KeyboardInterrupt:  # before the command line took over: importing it, building it
         sys.stderr.write("interrupted (Ctrl-C) while starting: nothing done\n")
-        code = 130
+        sys.stderr.flush()
+        # nothing was opened or written; a plain exit would let CPython, which saw the
+        # KeyboardInterrupt in the import machinery, end by SIGINT instead of 130
+        os._exit(130)
     sys.exit(code)
 
 

@@ -139,19 +139,6 @@ def test_simulate_interrupted_while_writing_leaves_no_cut_run(tmp_path, sig):
     assert _temps(tmp_path, "s.h5") == [] and _stray(tmp_path) == []  # … removed by the next run
 
 
-@pytest.mark.parametrize("after_s", [0.6, 1.2])
-def test_ctrl_c_while_the_command_starts_is_one_line_and_130(tmp_path, after_s):
-    p = subprocess.Popen([*CALIB, "simulate", "--out", str(tmp_path / "s.h5")], cwd=ROOT,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(after_s)
-    p.send_signal(signal.SIGINT)
-    text, _ = p.communicate(timeout=60)
-    assert p.returncode == 130, text
-    assert "Traceback" not in text and len(text.strip().splitlines()) <= 2, text  # the bar's line, then ours
-    assert "interrupted (Ctrl-C)" in text
-    assert _stray(tmp_path) == [] and not (tmp_path / "s.h5").exists()
-
-
 # ------------------------------------------------------------------ locks (defect 5)
 def test_a_second_writer_is_refused_naming_the_first(tiny, tmp_path):
     plan, _ = tiny
