@@ -9,10 +9,12 @@ from typing import Annotated
 import typer
 
 from calib.cli.common import (
+    AllowIncomplete,
     _positive_fraction,
     _prepare_outputs,
     _stages,
     _user_errors,
+    _whole_runs,
     console,
 )
 from calib.errors import UserError
@@ -28,13 +30,13 @@ def validate(dataset: Annotated[Path, typer.Argument(help="Dataset file to check
         console.print(f"[red]✗[/] {p}", highlight=False, soft_wrap=True)
     if problems:
         raise typer.Exit(2)
-    import h5py
+    from calib.data.completeness import run_completeness
 
-    with h5py.File(dataset, "r") as f:
-        planned, done = f.attrs.get("n_planned"), f.attrs.get("n_complete")
-    if planned is not None and done is not None and int(done) < int(planned):
-        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {int(done)}/{int(planned)} "
-                      "configurations[/] (calib collect --resume continues it)", highlight=False)
+    c = run_completeness(dataset)
+    if c is not None and not c.complete:
+        how = f" ({c.resume} continues it)" if c.resume else " (a recording stopped before its end)"
+        console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1, [yellow]incomplete: {c.text()}[/]{how}",
+                      highlight=False, soft_wrap=True)
     else:
         console.print(f"[green]✓[/] {dataset}: valid pirnet-calib/1")
     for line in summary_lines(dataset):
@@ -104,12 +106,14 @@ def select_cmd(
     seed: Annotated[int, typer.Option(min=0, help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
     val_fraction: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of the chosen configurations held out for early stopping.")] = 0.2,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing subset file.")] = False,
+    allow_incomplete: AllowIncomplete = False,
 ):
     """Choose a few-shot subset by configuration (a configuration's readings never split between
     training and validation) and write it as JSON with the dataset's sha256."""
     _positive_fraction(fraction)
     from calib.data.subsets import select_dataset, write_subset
 
+    _whole_runs(dataset, allow=allow_incomplete)
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     write_subset(out_path, sub, overwrite=overwrite)
