@@ -102,13 +102,18 @@ def test_registration_of_the_model_is_applied_to_the_ground_truth(run):
 
 
 def test_benchmark_paradigms_json_has_every_method_with_material(run, tmp_path):
-    js = tmp_path / "p.json"
-    r = runner.invoke(app, ["benchmark", "paradigms", str(run["data"]), "--model", str(run["model"]),
+    """On another run of the bench (the material saw none of it: every configuration is scored)."""
+    js, other = tmp_path / "p.json", tmp_path / "other.h5"
+    poses = grid_plan_poses((-0.06, 0.06, 4), (-0.06, 0.06, 4), (0.07, 0.12, 2), 1, (30, 150), 6)
+    simulate_dataset(str(other), load_bench(), Plan("small-32", poses, samples_per_config=6, background_samples=6),
+                     seed=5, run=1)
+    r = runner.invoke(app, ["benchmark", "paradigms", str(other), "--model", str(run["model"]),
                             "--physics", str(run["physics"]), "--resnet", str(run["resnet"]), "--lut", str(run["lut"]),
                             "--json", str(js), "--latency-frames", "3"])
     assert r.exit_code == 0, r.output
     res = json.loads(js.read_text())
     assert set(res["methods"]) == {"lm", "physics", "loop", "lut", "lut_inverse", "resnet"}
+    assert res["held_out"]["n_configs"] == res["held_out"]["of"] == 32
     for row in res["methods"].values():
         for k in ("mean", "std"):
             assert np.isfinite(row["pos_err_mm"][k]) and np.isfinite(row["ori_err_deg"][k])
@@ -118,7 +123,7 @@ def test_benchmark_paradigms_json_has_every_method_with_material(run, tmp_path):
     if {"magnet_offset", "magnetization_tilt"} & set(effects):
         assert res["ground_truth"].startswith("recorded poses re-registered")
     # the --json file is not overwritten without --overwrite, and that is said before any work
-    r = runner.invoke(app, ["benchmark", "paradigms", str(run["data"]), "--json", str(js)])
+    r = runner.invoke(app, ["benchmark", "paradigms", str(other), "--json", str(js)])
     assert r.exit_code == 2 and "--overwrite" in r.output
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import time
 from collections import deque
 
 FRAME = "frame"
@@ -174,6 +175,19 @@ class Broadcaster:
         """Messages waiting in all mailboxes or being written to a page."""
         with self._lock:
             return sum(len(c.frames) + len(c.states) + c.sending for c in self._clients)
+
+    def wait_sent(self, timeout_s: float = 1.0) -> bool:
+        """Wait until every page's queue of frames is empty (sent), at most ``timeout_s``; True
+        when it is. Only for a source that may wait for its pages — a replay of a collected run,
+        never the bench loop, which must not."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                if all(not c.frames for c in self._clients):
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
 
     def stats(self) -> dict:
         """Frames published, pages connected now and ever, frames dropped (in all, and for the

@@ -151,5 +151,8 @@ def run_replay(rep: Replay, session: ViewSession, *, speed: float, progress=None
     # a run's configurations are few and seconds apart: each one is shown, however fast the replay
     feed = session.track_feed(rep.ds.array, TRACK_FLAGS, tracker=rep.tracker,
                               rate_hz=None if rep.kind == "stream" else 1e9)
+    # ... and sent before the next: a replay of a run is no bench loop, it may wait for its pages
+    # (a second at most each, so that a page that hangs cannot hold it)
+    sent = (lambda k, F, st: session.broadcaster.wait_sent(1.0)) if rep.kind == "run" else None
     return track_stream(rep.B, rep.t, rep.method, noise_T=rep.noise_T, valid=rep.valid,
-                        progress=chain(feed, progress, Pacer(rep.t, speed)))
+                        progress=chain(feed, sent, progress, Pacer(rep.t, speed)))
