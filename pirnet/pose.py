@@ -417,6 +417,9 @@ def rotation_angle(R):
 # --------------------------------------------------------------------------------------
 
 
+_EYE3 = np.eye(3)
+
+
 def tangent_basis(u):
     """Orthonormal basis ``(e1, e2)`` of the tangent plane at axes ``u (..., 3)``. numpy only.
 
@@ -430,12 +433,12 @@ def tangent_basis(u):
     """
     u = np.asarray(u, dtype=float)
     u = u / np.linalg.norm(u, axis=-1, keepdims=True)
-    k = np.argmin(np.abs(u), axis=-1)
-    h = np.zeros_like(u)
-    np.put_along_axis(h, k[..., None], 1.0, axis=-1)
+    h = _EYE3[np.argmin(np.abs(u), axis=-1)]
     e1 = h - np.sum(h * u, axis=-1, keepdims=True) * u
     e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(u, e1)
+    # u × e1 by components: np.cross costs ~10× as much on the few poses of a frame's solve
+    u0, u1, u2, a0, a1, a2 = u[..., 0], u[..., 1], u[..., 2], e1[..., 0], e1[..., 1], e1[..., 2]
+    e2 = np.stack([u1 * a2 - u2 * a1, u2 * a0 - u0 * a2, u0 * a1 - u1 * a0], axis=-1)
     return e1, e2
 
 
