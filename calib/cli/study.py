@@ -29,8 +29,9 @@ def study_few_shot(
     seed: Annotated[int | None, typer.Option(min=0, help="Plant seed (default: the bench's).")] = None,
     kernel_channels: Annotated[bool, typer.Option(help="PIRNet with the unit-axis dipole fields as extra input channels (--no-kernel-channels: B_sim only, the paper's input).")] = True,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads.")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace the figure, the runs and few-shot.json in --work, and the few-shot section of --results, when they exist.")] = False,
 ):
-    """The paper's few-shot study (Fig. 6) and ablation (Table III) on the simulated bench: PIRNet
+    """The paper's few-shot study (its figure 6) and ablation (its table III) on the simulated bench: PIRNet
     (plain and randomized priors) and the ResNet baseline at 0/5/10/20/50/100 % of 288
     configurations, the ablation over three seeds, and PIRNet on the physics diagnosed from the
     same few configurations (also on sim-unmodelled.toml), scored on a held-out simulated run of
@@ -41,7 +42,7 @@ def study_few_shot(
     st = StudySettings.quick_settings(**kw) if quick else StudySettings(**kw)
     target = results if results is not None else (None if quick else Path("docs/results.md"))
     cmd = "calib study few-shot" + (" --quick" if quick else "") + ("" if kernel_channels else " --no-kernel-channels")
-    few_shot_study(st, work, figure, target, cmd, log=lambda s: console.print(s, highlight=False))
+    few_shot_study(st, work, figure, target, cmd, log=lambda s: console.print(s, highlight=False), overwrite=overwrite)
     console.print(f"wrote {figure} and {work / 'few-shot.json'}", highlight=False)
     if target is not None:
         console.print(f"wrote the few-shot section of {target}", highlight=False)

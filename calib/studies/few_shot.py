@@ -45,9 +45,10 @@ from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import DEFAULT_PLAN, Plan, load_plan
 from calib.data.dataset import read_dataset
-from calib.data.files import atomic_path, check_output, sha256_file, write_json, write_text
+from calib.data.files import atomic_path, prepare_outputs, sha256_file, write_json, write_text
 from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
+from calib.errors import UserError
 from calib.learning.evaluation import evaluate_pirnet
 from calib.learning.pretrain import pretrain, source_from_bench
 from calib.learning.resnet_baseline import RESNET_DEFAULTS, evaluate_resnet, train_resnet
@@ -125,20 +126,41 @@ def _row(ev: dict) -> dict:
 
 def few_shot_study(st: StudySettings, work: str | os.PathLike, figure: str | os.PathLike,
                    results_md: str | os.PathLike | None = None, command: str = "calib study few-shot", *,
-                   log: Log = print) -> dict:
+                   log: Log = print, overwrite: bool = False) -> dict:
     """``calib study few-shot``: the study (:func:`run_study`) into ``work``, its figure, and
-    (``results_md``) the Markdown section of that file, headed by ``command``. The outputs
-    are checked before the study starts."""
+    (``results_md``) the Markdown section of that file, headed by ``command``. Every output
+    is checked before the study starts (:func:`study_outputs`): an existing one is replaced
+    only with ``overwrite`` (``--overwrite``)."""
     figure = Path(figure)
-    figure.parent.mkdir(parents=True, exist_ok=True)
-    check_output(figure, overwrite=True, option="--figure")
-    if results_md is not None:
-        check_output(results_md, overwrite=True, option="--results")
+    check_results_section(results_md, overwrite)
+    prepare_outputs(study_outputs(st, work, figure), overwrite=overwrite)
     res = run_study(st, work, log=log)
     plot(res, figure)
     if results_md is not None:
         write_section(results_md, markdown(res, os.path.relpath(figure, Path(results_md).parent), command))
     return res
+
+
+def study_outputs(st: StudySettings, work: str | os.PathLike, figure: str | os.PathLike) -> list[tuple[Path, str]]:
+    """Every file the study writes, with the option it comes from: the figure, and in
+    ``work`` the simulated runs and few-shot.json."""
+    work = Path(work)
+    runs = ["train.h5", "test.h5"]
+    if st.unmodelled_bench and st.unmodelled_fractions:
+        runs += ["train-unmodelled.h5", "test-unmodelled.h5"]
+    return [(Path(figure), "--figure"), *((work / n, "--work") for n in (*runs, "few-shot.json"))]
+
+
+def check_results_section(results_md: str | os.PathLike | None, overwrite: bool) -> None:
+    """The Markdown file whose few-shot section the study writes: one that has the section
+    already is rewritten only with ``overwrite``; a folder is refused."""
+    if results_md is None:
+        return
+    p = Path(results_md)
+    if p.is_dir():
+        raise UserError(f"--results {results_md}: is a folder; give a Markdown file")
+    if not overwrite and p.is_file() and MARK_BEGIN in p.read_text(encoding="utf-8", errors="replace"):
+        raise UserError(f"--results {results_md}: has a few-shot section already; pass --overwrite to replace it")
 
 
 def study_inputs(st: StudySettings) -> dict:
