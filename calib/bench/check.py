@@ -15,12 +15,24 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.bench.connect import open_bench
+from calib.bench.devices.array_link import ArrayLinkError
 from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+from calib.bench.devices.robot.faults import RobotFault
+from calib.bench.devices.tracker.base import TrackerError
 from calib.config.bench import BenchConfig
 from calib.config.plan import Plan
 from calib.config.registrations import REGISTRATIONS
+from calib.errors import CalibError
+from calib.messages import one_line
 from pirnet.forward import DipoleModel
 from pirnet.rigid import Transform
+
+
+class BenchUnreachable(CalibError):
+    """A device of the bench that cannot be opened or read (exit 3, as a collection the bench
+    stopped); one line."""
+
+    exit_code = 3
 
 
 @dataclass
@@ -160,6 +172,17 @@ def check_bench(cfg: BenchConfig, plan: Plan, *, frames: int = 200) -> BenchRepo
             f"{margin * 100:.0f} % (peak {peak[k] * 1e6:.0f} µT of {fs * 1e6:.0f} µT)",
             f"configuration {k} at z = {plan.poses[k, 2] * 1e3:.0f} mm"
             + ("" if margin > 0 else ": readings will saturate; use the ±8 G range or a higher plan"))
+    try:
+        _device_checks(cfg, rep, park, frames)
+    except (RobotFault, TrackerError, ArrayLinkError) as e:
+        raise BenchUnreachable(f"--bench {cfg.path}: the bench could not be checked: {one_line(e)}") from None
+    return rep
+
+
+def _device_checks(cfg: BenchConfig, rep: BenchReport, park, frames: int) -> None:
+    """The checks that talk to the devices: the link's rate, integrity and noise, the
+    background field, the tracker, the robot."""
+    fs = cfg.array.full_scale_T
     with open_bench(cfg) as bench:
         if park is not None:
             bench.robot.move_to(park)
@@ -210,4 +233,3 @@ def check_bench(cfg: BenchConfig, plan: Plan, *, frames: int = 200) -> BenchRepo
             rep.add("tracker", False, "no valid sample", f"is body {cfg.tracker_body!r} visible?")
         bench.robot.check_ok()
         rep.add("robot", True, "connected, no protective stop")
-    return rep
