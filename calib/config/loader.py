@@ -23,6 +23,11 @@ class ProcedureError(CalibError):
     """A procedure file that cannot be used; the message is one line."""
 
 
+def numbers_text(values) -> str:
+    """Numbers as a reader typed them, ``[0.08, 0.14, 3]`` (not ``np.float64(0.08)``)."""
+    return "[" + ", ".join(f"{float(v):g}" for v in values) + "]"
+
+
 class Table:
     """A TOML table that remembers where it came from, for error messages."""
 

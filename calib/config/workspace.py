@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from calib.config.loader import PROCEDURES_DIR, load_toml_extending
+from calib.config.loader import PROCEDURES_DIR, load_toml_extending, numbers_text
 from pirnet.workspace import Workspace
 
 DEFAULT_WORKSPACE = PROCEDURES_DIR / "workspaces" / "paper.toml"
@@ -28,9 +28,9 @@ def load_workspace(path: str | os.PathLike) -> Workspace:
     for key in ("x_m", "y_m", "z_m"):
         lo, hi = w.vector(key, 2)
         if not lo < hi:
-            raise w.fail(key, f"expected [lo, hi] with lo < hi, got {[lo, hi]}")
+            raise w.fail(key, f"expected [lo, hi] with lo < hi, got {numbers_text([lo, hi])}")
         if abs(lo) > 10 or abs(hi) > 10:
-            raise w.fail(key, f"expected metres (|value| ≤ 10), got {[lo, hi]}")
+            raise w.fail(key, f"expected metres (|value| ≤ 10), got {numbers_text([lo, hi])}")
         box.append((float(lo), float(hi)))
     name = w.get("name", str, Path(path).stem)
     return Workspace(*box, source=f"workspace file {path} ({name})")

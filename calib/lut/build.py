@@ -93,8 +93,9 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
     fit, as the runtime does. Existing ``out`` refused unless ``overwrite``, before any work;
     ``make_folder``: a missing folder of ``out`` is made once the inputs are checked."""
     out = Path(out)
-    if not (make_folder and not out.parent.is_dir()):
-        check_output(out, overwrite=overwrite, option="--out")
+    if resume and overwrite:
+        raise LUTError("--resume continues <out>.partial and --overwrite starts the table again: give one of them")
+    check_output(out, overwrite=overwrite, option="--out", new_folder=make_folder)
     if ray is not None:
         import_ray()
     auto = is_auto_grid(grid)

@@ -7,7 +7,7 @@ import math
 import os
 from pathlib import Path
 
-from calib.config.loader import PROCEDURES_DIR, ProcedureError, load_toml_extending
+from calib.config.loader import PROCEDURES_DIR, ProcedureError, load_toml_extending, numbers_text
 from calib.errors import CalibError
 from pirnet.lut import Axis, LUTGrid
 
@@ -71,13 +71,17 @@ def load_grid(path: str | os.PathLike) -> LUTGrid:
     t.unknown(_GRID_KEYS)
 
     def axis(key: str) -> Axis:
-        lo, hi, n = t.vector(key, 3)
+        v = t.vector(key, 3)
+        lo, hi, n = v
+        got = numbers_text(v)
         if n != int(n) or n < 2 or not lo < hi:
-            raise t.fail(key, f"expected [lo, hi, n] with lo < hi and whole n >= 2, got {[lo, hi, n]}")
+            raise t.fail(key, f"expected [lo, hi, n] with lo < hi and whole n >= 2, got {got}")
+        if key == "z_m" and not lo > 0.0:
+            raise t.fail(key, f"heights must be above the array (z > 0), got {got}")
         if key == "polar_deg" and not (0.0 <= lo and hi <= 180.0):
-            raise t.fail(key, f"expected [lo, hi, n] within [0, 180], got {[lo, hi, n]}")
+            raise t.fail(key, f"expected [lo, hi, n] within [0, 180], got {got}")
         if key == "azimuth_deg" and not (0.0 <= lo and hi < 360.0):
-            raise t.fail(key, f"expected [lo, hi, n] within [0, 360), got {[lo, hi, n]}")
+            raise t.fail(key, f"expected [lo, hi, n] within [0, 360), got {got}")
         scale = math.pi / 180.0 if key.endswith("_deg") else 1.0
         try:
             return Axis.count(lo * scale, hi * scale, int(n), periodic_turn=key == "azimuth_deg")
