@@ -34,7 +34,7 @@ def lut_cmd(
     out_path: Annotated[Path | None, typer.Option("--out", help="Table to write (HDF5, pirnet-lut/1); default luts/<model or physics file name>.h5. An unfinished build stays as <out>.partial.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue <out>.partial: compute only the shards it lacks.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing table (or start a partial one again).")] = False,
-    ray: Annotated[str | None, typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (pip install -e '.[cluster]').")] = None,
+    ray: Annotated[str | None, typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (needs Ray: pip install -e '.\\[cluster]').")] = None,
     batch: Annotated[int | None, typer.Option(min=1, help="Poses per network call (default 256; a resume must use the same).")] = None,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads in this process (default 1: more help only on an idle machine and slow a build many-fold on a busy one, docs/lut.md; --ray auto uses every core, one thread per task).")] = 1,
 ):

@@ -218,6 +218,8 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
                               "ray_identical": all(np.array_equal(a.dp, b.dp) and np.array_equal(a.q, b.q)
                                                    and np.array_equal(a.status, b.status)
                                                    for a, b in zip(inproc, rays))})
+        else:
+            build["ray"] = "not timed (calib benchmark lut --ray times it)"
         res["build"] = build
 
         # ---- load and query on a paper-size file
