@@ -77,7 +77,7 @@ def test_missing_and_malformed_files(tmp_path):
         load_bench(bad)
     h5 = tmp_path / "run.h5"  # a dataset given where a TOML file is expected: one line, no traceback
     h5.write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(range(256)))
-    with pytest.raises(ProcedureError, match=r"run.h5: not a TOML file \(binary: an HDF5 file"):
+    with pytest.raises(ProcedureError, match=r"run.h5: an HDF5 file, not a TOML file$"):
         load_bench(h5)
     with pytest.raises(ProcedureError, match="a folder, not a TOML file"):
         load_bench(tmp_path)

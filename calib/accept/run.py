@@ -112,8 +112,9 @@ def _checkpoint_seen(path, option: str, data, data_sha: str) -> tuple[list[int] 
 
 
 def _physics_seen(path, option: str, data) -> tuple[list[int] | None, list[str]]:
-    from calib.diagnosis.files import fitted_on_configs, fitted_on_file
+    from calib.diagnosis.files import fitted_on_configs, fitted_on_file, read_physics_document
 
+    read_physics_document(path, AcceptanceError, said=f"{option} {path}")  # a physics file at all
     if not fitted_on_file(path, data):
         return None, []
     configs = fitted_on_configs(path)

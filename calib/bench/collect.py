@@ -305,6 +305,8 @@ def check_request(out: Path, *, resume: bool, overwrite: bool) -> None:
     bench is read."""
     if resume and overwrite:
         raise UserError("--resume continues --out and --overwrite replaces it: give one of them")
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a folder; give a file name")
     if resume and not out.is_file():
         raise UserError(f"--out {out}: no such file to resume (leave out --resume to start a new run)")
 

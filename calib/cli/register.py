@@ -170,10 +170,11 @@ def register_from_diagnosis(
     Refused when the data were collected with another registration than --bench's (the
     correction is relative to it), or on another array or magnet."""
     from calib.config.bench import load_bench
+    from calib.data.files import not_what_expected
     from calib.register.from_diagnosis import from_diagnosis
 
     if not physics.is_file():
-        raise UserError(f"{physics}: no such file")
+        raise UserError(not_what_expected(physics, "a physics.json of calib diagnose"))
     _register_outputs(bench, out_path, in_place, overwrite)
     cfg = load_bench(bench)
     outcomes, notes = from_diagnosis(cfg, physics, bench=str(bench))

@@ -99,24 +99,13 @@ def load_toml(path: str | Path) -> Table:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise ProcedureError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ProcedureError(f"{path}: a folder, not a TOML file") from None
-    except UnicodeDecodeError:
-        raise ProcedureError(f"{path}: not a TOML file (binary: {_binary_kind(path)})") from None
+    except (IsADirectoryError, UnicodeDecodeError):
+        from calib.data.files import not_what_expected
+
+        raise ProcedureError(not_what_expected(path, "a TOML file")) from None
     except tomllib.TOMLDecodeError as e:
         raise ProcedureError(f"{path}: not valid TOML: {e}") from None
     return Table(data, str(path), "")
-
-
-def _binary_kind(path: Path) -> str:
-    """What a binary file given as a procedure file probably is, in words."""
-    with open(path, "rb") as fh:
-        head = fh.read(8)
-    if head.startswith(b"\x89HDF"):
-        return "an HDF5 file, such as a dataset or a table"
-    if head.startswith(b"PK"):
-        return "a zip file, such as a checkpoint"
-    return "not text"
 
 
 def merge_tables(base: dict, over: dict) -> dict:

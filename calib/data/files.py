@@ -446,6 +446,81 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+# ---------------------------------------------------------------- what a path is
+def path_kind(path: str | os.PathLike) -> str:
+    """What is at ``path``, in words, for a message saying it is not what an option expects:
+    ``no such file``, ``a folder``, ``a PyTorch checkpoint``, ``an HDF5 file (schema
+    pirnet-lut/1)``, ``a JSON file (schema pirnet-physics/1)``, ``a TOML file``, ``a text
+    file`` or ``a binary file`` — read from the file's first bytes, never from its name."""
+    p = Path(path)
+    if p.is_dir():
+        return "a folder"
+    if not p.exists():
+        return "no such file"
+    try:
+        with open(p, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError as e:
+        return f"a file that cannot be read ({os.strerror(e.errno) if e.errno else e})"
+    if head.startswith(HDF5_SIGNATURE):
+        return _hdf5_kind(p)
+    if head.startswith(b"PK\x03\x04") or head[:2] in (b"\x80\x02", b"\x80\x04", b"\x80\x05"):
+        return "a PyTorch checkpoint" if head.startswith(b"\x80") or b"data.pkl" in head else "a zip file"
+    return _text_kind(p, head)
+
+
+def _hdf5_kind(p: Path) -> str:
+    try:
+        import h5py
+
+        with h5py.File(p, "r") as h:
+            schema = h.attrs.get("schema")
+    except Exception:  # noqa: BLE001 - a damaged file is still named by its signature
+        return "an HDF5 file"
+    if isinstance(schema, bytes):
+        schema = schema.decode("utf-8", errors="replace")
+    return f"an HDF5 file (schema {schema})" if schema else "an HDF5 file"
+
+
+def _text_kind(p: Path, head: bytes) -> str:
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as e:
+        if e.start < len(head) - 4:  # not a character cut at the end of what was read
+            return "a binary file"
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        pass
+    else:
+        schema = doc.get("schema") if isinstance(doc, dict) else None
+        return f"a JSON file (schema {schema})" if isinstance(schema, str) else "a JSON file without a schema"
+    import tomllib
+
+    try:
+        tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "a text file"
+    return "a TOML file"
+
+
+def is_hdf5(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a file that starts with HDF5's signature."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == HDF5_SIGNATURE
+    except OSError:
+        return False
+
+
+def not_what_expected(path: str | os.PathLike, expected: str, said: str = "") -> str:
+    """``<said>: <what it is>, not <expected>`` (``<said>: no such file`` when nothing is
+    there), ``said`` naming it as the user typed it (default the path)."""
+    said = said or os.fspath(path)
+    kind = path_kind(path)
+    return f"{said}: no such file" if kind == "no such file" else f"{said}: {kind}, not {expected}"
+
+
 def read_json_document(path: str | os.PathLike, schema: str, error: type[Exception], *, said: str = "",
                        prefix: bool = False) -> dict:
     """The JSON object of an input file of a known ``schema`` (one of ours: a subset, a
@@ -455,10 +530,13 @@ def read_json_document(path: str | os.PathLike, schema: str, error: type[Excepti
     from calib.messages import one_line
 
     said = said or str(path)
+    p = Path(path)
+    if not p.is_file():
+        raise error(not_what_expected(p, f"a {schema}{'…' if prefix else ''} file", said))
     try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise error(f"{said}: no such file") from None
+        doc = json.loads(p.read_text())
+    except UnicodeDecodeError:
+        raise error(not_what_expected(p, f"a {schema}{'…' if prefix else ''} file (JSON)", said)) from None
     except (OSError, ValueError) as e:
         raise error(f"{said}: not a JSON file ({one_line(e)})") from None
     found = doc.get("schema") if isinstance(doc, dict) else None

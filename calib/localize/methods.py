@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.data.dataset import Dataset
+from calib.data.files import is_hdf5, not_what_expected
 from calib.errors import CalibError
 from calib.lut.table_file import read_table
 from calib.messages import one_line
@@ -144,6 +145,8 @@ def _read_table(path, ds: Dataset, **survey):
 
     from pirnet.pirnet_model import array_from_dict, check_compatible, checkpoint_physics, magnet_from_dict
 
+    if not is_hdf5(path):
+        raise MethodError(not_what_expected(path, "a lookup table of calib lut (HDF5)", f"--lut {path}"))
     try:
         table = read_table(path)
     except (OSError, ValueError, KeyError) as e:
