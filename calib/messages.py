@@ -12,3 +12,11 @@ def one_line(x: Any) -> str:
     if not text and isinstance(x, BaseException):
         return type(x).__name__
     return text
+
+
+def command_line(*words: Any) -> str:
+    """A command to type again, each word quoted for a shell where it needs it (a path with
+    spaces or quotes)."""
+    import shlex
+
+    return " ".join(shlex.quote(str(w)) for w in words)

@@ -157,8 +157,11 @@ def _collect_view(cfg, p, out_path: Path, view_host, view_port):
 def _stopped(why: str, bench: Path, plan: Path, out_path: Path):
     """A collection that stopped: why, how to continue, and its exit code (130 Ctrl-C, 3 the bench)."""
     console.print(f"[bold red]stopped:[/] {why}", highlight=False, soft_wrap=True)
-    console.print(f"nothing collected is lost; to continue: calib collect --bench {bench} "
-                  f"--plan {plan} --out {out_path} --resume", highlight=False, soft_wrap=True)
+    from calib.messages import command_line
+
+    console.print("nothing collected is lost; to continue: " + escape(command_line(
+        "calib", "collect", "--bench", bench, "--plan", plan, "--out", out_path, "--resume")),
+        highlight=False, soft_wrap=True)
     raise typer.Exit(130 if "Ctrl-C" in why else 3)
 
 
