@@ -129,3 +129,95 @@ def test_study_short_help_is_a_whole_sentence():
     res = runner.invoke(app, ["study", "--help"], env={"COLUMNS": "250"})
     line = next(ln for ln in res.output.splitlines() if "few-shot" in ln)
     assert "(Fig." not in line and "ablation" in line
+
+
+# ------------------------------------------------------------------ defects 7, 9: paths named as what they are
+@pytest.fixture(scope="module")
+def kinds(tmp_path_factory):
+    """A run, a folder, a checkpoint and a TOML file, each to give where another kind is expected."""
+    d = tmp_path_factory.mktemp("kinds")
+    plan = d / "tiny.toml"
+    s = (ROOT / "procedures/plans/test-120.toml").read_text()
+    for a, b in (("x_m = [-0.072, 0.072, 5]", "x_m = [-0.04, 0.04, 2]"), ("y_m = [-0.075, 0.075, 6]", "y_m = [-0.04, 0.04, 2]"),
+                 ("z_m = [0.07, 0.13, 4]", "z_m = [0.08, 0.1, 2]"), ("samples_per_config = 50", "samples_per_config = 5"),
+                 ("background_samples = 50", "background_samples = 5")):
+        s = s.replace(a, b)
+    plan.write_text(s)
+    run = d / "run.h5"
+    assert runner.invoke(app, ["simulate", "--plan", str(plan), "--out", str(run)]).exit_code == 0
+    (d / "DIR").mkdir()
+    ck = d / "model.pt"
+    ck.write_bytes((ROOT / "calib/sim/priors/sim-plain.pt").read_bytes())
+    return {"run": run, "dir": d / "DIR", "ck": ck, "plan": plan, "root": d}
+
+
+def test_path_kind_names_each_kind(kinds, tmp_path):
+    from calib.data.files import path_kind
+
+    (tmp_path / "p.json").write_text('{"schema": "pirnet-subset/1"}')
+    (tmp_path / "t.txt").write_text("just words [")
+    assert path_kind(kinds["dir"]) == "a folder"
+    assert path_kind(tmp_path / "none") == "no such file"
+    assert path_kind(kinds["ck"]) == "a PyTorch checkpoint"
+    assert path_kind(kinds["run"]) == "an HDF5 file (schema pirnet-calib/1)"
+    assert path_kind(tmp_path / "p.json") == "a JSON file (schema pirnet-subset/1)"
+    assert path_kind(kinds["plan"]) == "a TOML file"
+    assert path_kind(tmp_path / "t.txt") == "a text file"
+
+
+@pytest.mark.parametrize("which, said", [("ck", "a PyTorch checkpoint"), ("dir", "a folder"), ("plan", "a TOML file")])
+def test_localize_lut_names_what_it_was_given(kinds, which, said):
+    p = kinds[which]
+    res = runner.invoke(app, ["localize", str(kinds["run"]), "--method", "lut", "--lut", str(p)])
+    assert res.exit_code == 2
+    assert _text(res) == f"error: --lut {p}: {said}, not a lookup table of calib lut (HDF5)"
+    assert "signature" not in res.output
+
+
+@pytest.mark.parametrize("which, said", [("ck", "a PyTorch checkpoint"), ("run", "an HDF5 file (schema pirnet-calib/1)")])
+def test_accept_physics_names_what_it_was_given(kinds, tmp_path, which, said):
+    p = kinds[which]
+    res = runner.invoke(app, ["accept", str(kinds["run"]), "--physics", str(p), "--out", str(tmp_path / "rep")])
+    assert res.exit_code == 2
+    assert _text(res).endswith(f"error: --physics {p}: {said}, not a pirnet-physics/1 file (JSON)")
+    assert "fitted on every configuration" not in res.output
+    assert os.listdir(tmp_path) == []  # the report folder it made is taken back
+
+
+def test_register_from_diagnosis_of_a_folder_says_folder(kinds, tmp_path):
+    res = runner.invoke(app, ["register", "from-diagnosis", str(kinds["dir"]), "--bench",
+                              str(ROOT / "procedures/bench/sim.toml"), "--out", str(tmp_path / "b.toml")])
+    assert res.exit_code == 2
+    assert _text(res) == f"error: {kinds['dir']}: a folder, not a physics.json of calib diagnose"
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("extra", [[], ["--resume"], ["--overwrite"]])
+def test_collect_out_a_folder_is_said_once(kinds, extra):
+    res = runner.invoke(app, ["collect", "--plan", str(kinds["plan"]), "--out", str(kinds["dir"]), *extra])
+    assert res.exit_code == 2
+    assert _text(res) == f"error: --out {kinds['dir']}: is a folder; give a file name"
+    assert os.listdir(kinds["dir"]) == []
+
+
+def test_a_toml_option_given_a_run_names_it(kinds):
+    res = runner.invoke(app, ["simulate", "--plan", str(kinds["run"]), "--out", str(kinds["root"] / "x.h5")])
+    assert res.exit_code == 2
+    assert _text(res) == f"error: {kinds['run']}: an HDF5 file (schema pirnet-calib/1), not a TOML file"
+    assert not (kinds["root"] / "x.h5").exists()
+
+
+def test_collect_stopped_hint_quotes_paths_with_spaces(kinds, tmp_path, monkeypatch):
+    import calib.bench.collect as collect_mod
+    from calib.bench.devices.robot.faults import RobotFault
+
+    def unplugged(*a, **kw):
+        raise RobotFault("the arm is not answering")
+
+    monkeypatch.setattr(collect_mod, "open_bench", unplugged)
+    plan = tmp_path / "my plan.toml"
+    plan.write_text(kinds["plan"].read_text())
+    out = tmp_path / "my runs" / "r.h5"
+    res = runner.invoke(app, ["collect", "--plan", str(plan), "--out", str(out)])
+    assert res.exit_code == 3, res.output
+    assert f"--plan '{plan}' --out '{out}' --resume" in _text(res)
