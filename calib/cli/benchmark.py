@@ -177,13 +177,16 @@ def benchmark_tracking_cmd(
     """Dynamic tracking on simulated streams: sustained rate per method on one core, frames
     dropped at 100 and 200 Hz, the filter's jitter ratio on a static hold, the error under a
     moving soft-magnetic instrument (LM, LM + filter, best paradigm + separation + filter),
-    track length and Fréchet distance of a withdrawal."""
+    track length and Fréchet distance of a withdrawal. About 5–7 minutes on 2 cores (the
+    realtime replays run at their streams' pace; 5 min measured with the defaults)."""
     from calib.studies.tracking_benchmark import FIGURE_STREAMS, benchmark_tracking, figure_path, tracking_figures
 
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)
     if figures is not None:
         for stream in FIGURE_STREAMS:
             _prepare_outputs((figure_path(figures, stream), "--figures"), overwrite=overwrite)
+    console.print("benchmarking the tracking: about 5–7 minutes on 2 cores (the realtime replays run at their "
+                  "streams' pace)", highlight=False)
     with _stages("benchmarking the tracking…") as say:
         res, tracks = benchmark_tracking(model=model, lut=lut, physics=physics, seed=seed, progress=say)
     t = Table(title="dynamic tracking (simulated streams of the default bench)")
