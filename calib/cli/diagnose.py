@@ -29,7 +29,7 @@ def diagnose(
     seed: Annotated[int, typer.Option(min=0, help="Seed of the split into folds.")] = 0,
     subset: Annotated[Path | None, typer.Option(help="Subset file from calib select: diagnose only its configurations (training and validation), e.g. the few collected for a new magnet.")] = None,
     tracker_sigma_mm: Annotated[float | None, typer.Option("--tracker-sigma-mm", min=0.0, max=10.0, help="The tracker's position error per axis (mm) of a recorded pose, where the file has no /configs/pose_std (default: from --bench, else estimated from the data).")] = None,
-    bench: Annotated[Path | None, typer.Option(help="Bench file whose [tracker] sigma_m is the tracker's position error (where the file has no pose_std).")] = None,
+    bench: Annotated[Path | None, typer.Option(help="Bench file whose tracker.sigma_m (its \\[tracker] table) is the tracker's position error, used where the file has no /configs/pose_std.")] = None,
     self_test: Annotated[bool, typer.Option("--self-test", help="Check the diagnosis on simulated data whose effect is withheld.")] = False,
     quick: Annotated[bool, typer.Option(help="With --self-test: fewer, smaller cases.")] = False,
     allow_incomplete: AllowIncomplete = False,
@@ -39,7 +39,7 @@ def diagnose(
     shrinks once that effect is modelled."""
     from calib.diagnosis.run import check_request, default_out_dir, diagnose_dataset
 
-    check_request(datasets, self_test=self_test, folds=folds, subset=subset)
+    check_request(datasets, self_test=self_test, folds=folds, subset=subset, quick=quick)
     _whole_runs(*(datasets or []), allow=allow_incomplete)
     if out_dir is None:
         out_dir = default_out_dir(datasets, self_test=self_test)

@@ -93,9 +93,13 @@ def check_folds(folds: int, n_configs: int, where: str, option: str = "--folds")
         raise DiagnoseError(f"{option} {folds}: {where} make at most {most} folds ({rule}); give {option} {give}")
 
 
-def check_request(datasets, *, self_test: bool, folds: int | None, subset) -> None:
+def check_request(datasets, *, self_test: bool, folds: int | None, subset, quick: bool = False) -> None:
     """``calib diagnose``'s options against each other, before anything is read: the
-    self-test's own data or DATASETs; several runs are the folds, of one run each."""
+    self-test's own data or DATASETs; several runs are the folds, of one run each; --quick
+    only with --self-test."""
+    if quick and not self_test:
+        raise UserError("--quick makes --self-test's cases fewer and smaller; a DATASET is diagnosed in full: "
+                        "drop --quick, or add --self-test")
     if self_test:
         if datasets:
             raise UserError("--self-test diagnoses simulated data of its own; give no DATASET with it")
