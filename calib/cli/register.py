@@ -111,8 +111,8 @@ def register_tracker_array(
     overwrite: _REG_OVERWRITE = False,
     method: Annotated[str | None, typer.Option(help="probe: the tracker's pointer on each fiducial; hand-eye: the robot carries the tracked body through poses (default: probe when \\[tracker] probe_id is set).")] = None,
     fiducials: Annotated[Path | None, typer.Option(help="The array's fiducials for --method probe (TOML with a \\[fiducials] table; default: the bench file's).")] = None,
-    poses: Annotated[int, typer.Option(min=4, max=200, help="Poses of --method hand-eye.")] = 15,
-    max_tilt_deg: Annotated[float, typer.Option(min=5.0, max=80.0, help="Largest tool tilt of --method hand-eye (deg; within the envelope's).")] = 30.0,
+    poses: Annotated[int | None, typer.Option(min=4, max=200, help="Poses of --method hand-eye (default 15).")] = None,
+    max_tilt_deg: Annotated[float | None, typer.Option(min=5.0, max=80.0, help="Largest tool tilt of --method hand-eye (deg, default 30; within the envelope's).")] = None,
     samples: Annotated[int, typer.Option(min=10, max=100000, help="Tracker samples averaged at each point or pose.")] = 100,
     max_rms_mm: _REG_MAX_RMS = 0.5,
 ):
@@ -127,13 +127,14 @@ def register_tracker_array(
     gives the tracker in the robot base and the body on the TCP, and \\[robot] array_in_base the
     tracker in the array."""
     from calib.config.bench import load_bench
-    from calib.register.run import fiducials_for, register_hand_eye, register_tracker_probe
+    from calib.register.run import fiducials_for, register_hand_eye, register_tracker_probe, tracker_array_method
 
     if method not in (None, "probe", "hand-eye"):
         raise UserError(f"--method {method}: expected probe or hand-eye")
     _register_outputs(bench, out_path, in_place, overwrite)
     cfg = load_bench(bench)
     method = method or ("probe" if cfg.tracker_probe_id else "hand-eye")
+    poses, max_tilt_deg = tracker_array_method(method, fiducials=fiducials, poses=poses, max_tilt_deg=max_tilt_deg)
     say = lambda m: console.print(m, highlight=False, soft_wrap=True)  # noqa: E731
     if method == "probe":
         fid = fiducials_for(cfg, fiducials)
@@ -142,8 +143,6 @@ def register_tracker_array(
         outcomes, notes = register_tracker_probe(cfg, fid, max_rms_m=max_rms_mm * 1e-3, samples=samples,
                                                  ask=_ask, say=say)
     else:
-        if fiducials is not None:
-            raise UserError("--fiducials is for --method probe; hand-eye uses no fiducials")
         console.print(f"bench {cfg.name} ({cfg.kind}): hand-eye, {poses} poses of body {cfg.tracker_body!r}",
                       highlight=False)
         with progress_bar() as bar:

@@ -75,6 +75,25 @@ def fiducials_for(cfg: BenchConfig, path=None) -> Fiducials:
     return cfg.fiducials
 
 
+#: --method hand-eye's --poses and --max-tilt-deg when not given
+HAND_EYE_POSES, HAND_EYE_TILT_DEG = 15, 30.0
+
+
+def tracker_array_method(method: str, *, fiducials, poses: int | None, max_tilt_deg: float | None
+                         ) -> tuple[int, float]:
+    """``calib register tracker-array``'s options for the method it runs: each option of the
+    other method refused in one line (none is silently ignored); hand-eye's poses and tilt."""
+    if method == "probe":
+        for option, value in (("--poses", poses), ("--max-tilt-deg", max_tilt_deg)):
+            if value is not None:
+                raise UserError(f"{option} is for --method hand-eye; --method probe measures the fiducials")
+        return HAND_EYE_POSES, HAND_EYE_TILT_DEG
+    if fiducials is not None:
+        raise UserError("--fiducials is for --method probe; hand-eye uses no fiducials")
+    return (HAND_EYE_POSES if poses is None else poses,
+            HAND_EYE_TILT_DEG if max_tilt_deg is None else max_tilt_deg)
+
+
 def register_robot_array(cfg: BenchConfig, fiducials: Fiducials, *, max_rms_m: float,
                          ask: Callable[[str], str] | None = None,
                          say: Callable[[str], None] | None = None) -> tuple[list[Outcome], list[str]]:
