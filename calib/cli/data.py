@@ -101,7 +101,7 @@ def export_cmd(
 def select_cmd(
     dataset: Annotated[Path, typer.Argument(help="Dataset whose configurations to choose from.")],
     fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the configurations to use, train + validation (0 < F ≤ 1).")],
-    out_path: Annotated[Path, typer.Option("--out", help="Subset file to write (JSON).")],
+    out_path: Annotated[Path, typer.Option("--out", help="Subset file to write (JSON; - is standard output).")],
     strategy: Annotated[str, typer.Option(help="'spread' (even cover of positions and axes) or 'random'.")] = "spread",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the draw (random) or of the first configuration (spread).")] = 0,
     val_fraction: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of the chosen configurations held out for early stopping.")] = 0.2,
@@ -116,6 +116,6 @@ def select_cmd(
     _whole_runs(dataset, allow=allow_incomplete)
     sub = select_dataset(dataset, fraction, strategy, seed, val_fraction)
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
-    write_subset(out_path, sub, overwrite=overwrite)
-    console.print(f"wrote {out_path}: {len(sub.train)} training + {len(sub.val)} validation of "
+    where = write_subset(out_path, sub, overwrite=overwrite)
+    console.print(f"wrote {where}: {len(sub.train)} training + {len(sub.val)} validation of "
                   f"{sub.n_configs} configurations ({strategy}, seed {seed})", highlight=False)

@@ -540,6 +540,9 @@ def export_dataset(h5_path: str | os.PathLike, out_path: str | os.PathLike, *,
     check_output(out, overwrite=overwrite)
     check_output(mp, overwrite=overwrite)
     ds = read_dataset(h5_path)
+    if ds.n_configs == 0 and ds.stream is not None:
+        raise OutputError(f"{os.fspath(h5_path)}: a stream recording (/stream) with no configuration: calib export "
+                          "writes a run's configurations and cannot export a stream; nothing written")
     notes: list[str] = []
     if ds.stream is not None:
         notes.append("/stream not exported")

@@ -23,11 +23,12 @@ fraction, validation share and seed, and the sorted train and validation indices
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from calib.data.files import read_json_document, sha256_file, write_json
+from calib.data.files import is_stdout, json_text, read_json_document, sha256_file, write_json
 from calib.errors import CalibError
 
 SCHEMA = "pirnet-subset/1"
@@ -125,10 +126,15 @@ def select_dataset(path: str | os.PathLike, fraction: float, strategy: str = "sp
                   os.fspath(path), sha256_file(path))
 
 
-def write_subset(path: str | os.PathLike, sub: Subset, *, overwrite: bool = True) -> None:
+def write_subset(path: str | os.PathLike, sub: Subset, *, overwrite: bool = True) -> str:
     """Write the subset's ``pirnet-subset/1`` JSON atomically (an existing file is replaced
-    only with ``overwrite``)."""
+    only with ``overwrite``), or to standard output for ``-``; returns where it went, in words."""
+    if is_stdout(path):
+        sys.stdout.write(json_text(sub.to_dict()))
+        sys.stdout.flush()
+        return "standard output"
     write_json(path, sub.to_dict(), overwrite=overwrite)
+    return os.fspath(path)
 
 
 def read_subset(path: str | os.PathLike) -> Subset:
