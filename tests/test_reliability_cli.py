@@ -221,3 +221,71 @@ def test_collect_stopped_hint_quotes_paths_with_spaces(kinds, tmp_path, monkeypa
     res = runner.invoke(app, ["collect", "--plan", str(plan), "--out", str(out)])
     assert res.exit_code == 3, res.output
     assert f"--plan '{plan}' --out '{out}' --resume" in _text(res)
+
+
+# ------------------------------------------------------------------ defect 10: options no longer ignored, help as it runs
+def test_register_tracker_array_refuses_hand_eye_options_with_probe(tmp_path):
+    for option, value in (("--poses", "10"), ("--max-tilt-deg", "20")):
+        res = runner.invoke(app, ["register", "tracker-array", "--bench", str(ROOT / "procedures/bench/sim.toml"),
+                                  "--out", str(tmp_path / "b.toml"), "--method", "probe", option, value])
+        assert res.exit_code == 2, res.output
+        assert _text(res) == f"error: {option} is for --method hand-eye; --method probe measures the fiducials"
+        assert os.listdir(tmp_path) == []
+
+
+def test_diagnose_quick_without_self_test_is_refused(kinds, tmp_path):
+    res = runner.invoke(app, ["diagnose", str(kinds["run"]), "--quick", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 2
+    assert _text(res) == ("error: --quick makes --self-test's cases fewer and smaller; a DATASET is diagnosed in "
+                          "full: drop --quick, or add --self-test")
+    assert os.listdir(tmp_path) == []
+
+
+def test_diagnose_bench_help_names_the_key():
+    res = runner.invoke(app, ["diagnose", "--help"], env={"COLUMNS": "250"})
+    assert "tracker.sigma_m (its [tracker] table)" in res.output
+
+
+def test_select_out_dash_is_standard_output(kinds, tmp_path, monkeypatch):
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["select", str(kinds["run"]), "--fraction", "0.5", "--out", "-"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["schema"] == "pirnet-subset/1" and len(doc["train"]) + len(doc["val"]) == 4
+    assert "wrote standard output: 3 training + 1 validation of 8 configurations" in " ".join(res.stderr.split())
+    assert os.listdir(tmp_path) == []  # no file named -
+
+
+def test_export_of_a_stream_only_file_is_refused(tmp_path):
+    stream = tmp_path / "s.h5"
+    res = runner.invoke(app, ["simulate", "--plan", str(ROOT / "procedures/trajectories/hold.toml"), "--out", str(stream)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["export", str(stream), "--out", str(tmp_path / "x" / "s.csv")])
+    assert res.exit_code == 2
+    assert _text(res).endswith(f"error: {stream}: a stream recording (/stream) with no configuration: calib export "
+                               "writes a run's configurations and cannot export a stream; nothing written")
+    assert "0 configurations" not in res.output
+    assert os.listdir(tmp_path) == ["s.h5"]  # the folder it made taken back, no table, no mapping
+
+
+def test_benchmark_tracking_says_how_long_it_takes(monkeypatch):
+    import calib.studies.tracking_benchmark as tb
+
+    def ran(*a, **kw):
+        raise RuntimeError("the benchmark started")
+
+    monkeypatch.setattr(tb, "benchmark_tracking", ran)
+    res = runner.invoke(app, ["benchmark", "tracking"])
+    assert isinstance(res.exception, RuntimeError)
+    assert res.output.startswith("benchmarking the tracking: about 5–7 minutes on 2 cores")
+    res = runner.invoke(app, ["benchmark", "tracking", "--help"], env={"COLUMNS": "250"})
+    assert "About 5–7 minutes on 2 cores" in res.output
+
+
+def test_demo_help_says_what_it_does_and_how_long():
+    res = runner.invoke(app, ["demo", "--help"], env={"COLUMNS": "250"})
+    text = _text(res)
+    assert "About 1½–2 minutes on 2 cores" in text and "5–8" not in text
+    assert "collect a training and a validation run" in text
