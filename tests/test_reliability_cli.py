@@ -289,3 +289,17 @@ def test_demo_help_says_what_it_does_and_how_long():
     text = _text(res)
     assert "About 1½–2 minutes on 2 cores" in text and "5–8" not in text
     assert "collect a training and a validation run" in text
+
+
+def test_a_lock_temp_left_by_a_killed_writer_is_removed_by_the_next_run(kinds, tmp_path):
+    """A writer killed while making its lock leaves the lock's temp; the next run removes it."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    left = tmp_path / f"..s.h5.lock.{p.pid}.abcd1234.tmp"
+    left.write_text(f"{p.pid} calib simulate\n")
+    res = runner.invoke(app, ["simulate", "--plan", str(kinds["plan"]), "--out", str(tmp_path / "s.h5")])
+    assert res.exit_code == 0, res.output
+    assert os.listdir(tmp_path) == ["s.h5"]

@@ -180,7 +180,9 @@ def _read_lock(lock: Path) -> tuple[int, str]:
 def _link_lock(lock: Path, body: str) -> bool:
     """Make ``lock`` with ``body`` atomically (it appears whole, or not at all); False when
     it exists."""
-    fd, tmp = tempfile.mkstemp(prefix=f"{lock.name}.{os.getpid()}.", suffix=".tmp", dir=lock.parent)
+    # named as any temp of the lock file (.<lock name>.<pid>.<random>.tmp): one a killed writer
+    # left is removed by the next run (remove_stale_temps(lock) in own_output)
+    fd, tmp = tempfile.mkstemp(prefix=f".{lock.name}.{os.getpid()}.", suffix=".tmp", dir=lock.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(body)
@@ -213,6 +215,7 @@ def own_output(path: str | os.PathLike, said: str = "") -> None:
     if str(lock) in _held or not lock.parent.is_dir():
         return
     said = said or os.fspath(path)
+    remove_stale_temps(lock)
     body = f"{os.getpid()} {scope.command}\n{time.strftime('%Y-%m-%d %H:%M:%S')}\n"
     for _ in range(5):
         if _link_lock(lock, body):
