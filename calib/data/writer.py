@@ -479,7 +479,7 @@ def write_dataset(path: Any, ds: Dataset, *, overwrite: bool = False) -> None:
     name = path_name(path)
     path = os.fspath(path)
     if os.path.exists(path) and not overwrite:
-        raise DatasetError(f"{name}: file exists; pass --overwrite to replace it")
+        raise DatasetError(f"{name}: file exists; refusing to overwrite it (--overwrite replaces it)")
     attrs = {k: v for k, v in (ds.attrs or {}).items() if k not in ("schema", N_COMPLETE)}
     if attrs.get("source") not in SOURCES:
         raise DatasetError(f"{name}: /@source: {attrs.get('source')!r} is not one of {', '.join(SOURCES)}")
