@@ -52,3 +52,25 @@ def needs_browser(test):
 
     return pytest.mark.skipif(_browser_or_none() is None,
                               reason="no headless Chromium (apt-get install chromium, or set CALIB_BROWSER)")(test)
+
+
+def line_trajectory(name: str) -> str:
+    """A 2 s line trajectory file's text (100 Hz sensor, 50 Hz tracker): a stream short
+    enough to simulate and replay in a test."""
+    return f"""[trajectory]
+name = "{name}"
+kind = "line"
+duration_s = 2.0
+sensor_rate_hz = 100.0
+tracker_rate_hz = 50.0
+ramp_s = 0.3
+
+[trajectory.line]
+start_m = [-0.030, -0.020, 0.090]
+end_m = [0.030, 0.020, 0.110]
+passes = 2
+
+[trajectory.axis]
+law = "fixed"
+axis = [0.0, 1.0, 0.0]
+"""

@@ -15,6 +15,7 @@ import urllib.request
 
 import numpy as np
 import pytest
+from helpers import line_trajectory
 from typer.testing import CliRunner
 
 import calib.bench.collect as collect_mod
@@ -37,23 +38,7 @@ from pirnet.geometry import SensorArray
 
 runner = CliRunner()
 
-LINE = """[trajectory]
-name = "view-line"
-kind = "line"
-duration_s = 2.0
-sensor_rate_hz = 100.0
-tracker_rate_hz = 50.0
-ramp_s = 0.3
-
-[trajectory.line]
-start_m = [-0.030, -0.020, 0.090]
-end_m = [0.030, 0.020, 0.110]
-passes = 2
-
-[trajectory.axis]
-law = "fixed"
-axis = [0.0, 1.0, 0.0]
-"""
+LINE = line_trajectory("view-line")
 
 
 @pytest.fixture(scope="module")

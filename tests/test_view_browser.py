@@ -10,29 +10,13 @@ import threading
 import time
 
 import pytest
-from helpers import needs_browser
+from helpers import line_trajectory, needs_browser
 
 from calib.reports.browser import find_browser
 from calib.view import ViewSession, bind_rule, open_replay, run_replay
 from pirnet import lm
 
-LINE = """[trajectory]
-name = "view-browser-line"
-kind = "line"
-duration_s = 2.0
-sensor_rate_hz = 100.0
-tracker_rate_hz = 50.0
-ramp_s = 0.3
-
-[trajectory.line]
-start_m = [-0.030, -0.020, 0.090]
-end_m = [0.030, 0.020, 0.110]
-passes = 2
-
-[trajectory.axis]
-law = "fixed"
-axis = [0.0, 1.0, 0.0]
-"""
+LINE = line_trajectory("view-browser-line")
 
 MAGNET = "(document.getElementById('magnet') || {getAttribute: () => null}).getAttribute('data-position')"
 
