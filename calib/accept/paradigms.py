@@ -133,7 +133,7 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
         loc.latency_s, loc.latency_cpu_s = times.wall_s, times.cpu_s
         s = loc.summary()
         row = {"label": m.label, "name": METHODS[m.name] + (", inverse" if m.inverse else ""), "pos_err_mm": s["pos_err_mm"], "ori_err_deg": s["ori_err_deg"],
-               "latency_ms": times.stats_ms(times.wall_s), "latency_cpu_ms": times.stats_ms(times.cpu_s),
+               "latency_ms": s["latency_ms"], "latency_cpu_ms": s["latency_cpu_ms"],
                "load_1min": times.load,
                "batched_ms_per_frame": batched * 1e3, "flagged_fraction": s["flagged_fraction"],
                "files": s["files"]}

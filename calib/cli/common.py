@@ -35,6 +35,8 @@ def _user_errors(fn):
         with command_scope(_command_name(fn), note=_say_note) as scope:
             try:
                 return fn(*a, **kw)
+            except typer.Exit:  # the command's own exit code: nothing to translate (and no torch import)
+                raise
             except Exception as e:
                 if not isinstance(e, _fixable()):
                     raise

@@ -61,8 +61,7 @@ def track(
     quality verdict per frame, optional interference separation and Kalman filter; errors
     against the tracker's poses (their clock's lag estimated) when the recording has them.
     With --view the page shows it as it is tracked (live: once recorded, at the recorded pace)."""
-    from calib.track.figure import track_figure
-    from calib.track.run import check_request, open_track, write_track
+    from calib.track.run import check_request, open_track
 
     view_request(view, view_host=view_host, view_port=view_port, keep_open=keep_open)
     if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
@@ -73,16 +72,29 @@ def track(
     _prepare_outputs((out_path, "--out"), (json_path, "--json"), (plot, "--plot"), overwrite=overwrite)
     for note in tr.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
-    session = _track_view(tr, replay, view_host, view_port) if view else None
-    try:
+    session = None
+    try:  # the page is told how the work ended, however it ends (a failed write included)
+        session = _track_view(tr, replay, view_host, view_port) if view else None
         with _track_display(len(tr.frames.t), tr.method.label) as show:
             tr.run(kalman=filter_ is TrackFilter.kalman, bss=bss, reject_interfered=reject_interfered,
                    realtime=realtime, rate_hz=rate_hz, threads=threads,
                    progress=show if session is None else chain(show, session.feed))
+        _print_track(tr.summary)
+        _write_outputs(tr, replay, out_path, plot, json_path, overwrite)
     except BaseException as e:
         finish_view(session and session.view, stopped=stopped_by(e))
         raise
-    _print_track(tr.summary)
+    finish_view(session and session.view, keep_open=keep_open)
+    if tr.result.untrusted:
+        console.print(f"[bold red]error:[/] {tr.untrusted_message()}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
+
+
+def _write_outputs(tr, replay: Path, out_path, plot, json_path, overwrite: bool) -> None:
+    """The track file (--out), the figure (--plot) and the summary (--json) of a tracked stream."""
+    from calib.track.figure import track_figure
+    from calib.track.run import write_track
+
     if out_path is not None:
         write_track(out_path, tr.result, pose_gt=tr.pose_gt, dataset=replay, overwrite=overwrite)
         console.print(f"wrote {out_path}", highlight=False, soft_wrap=True)
@@ -90,10 +102,6 @@ def track(
         track_figure(plot, tr.frames.t, tr.pose_gt, tr.figure_poses(), title=Path(replay).name, overwrite=overwrite)
         console.print(f"wrote {plot}", highlight=False, soft_wrap=True)
     _emit(json_path, tr.summary, overwrite=overwrite)
-    finish_view(session and session.view, keep_open=keep_open)
-    if tr.result.untrusted:
-        console.print(f"[bold red]error:[/] {tr.untrusted_message()}", highlight=False, soft_wrap=True)
-        raise typer.Exit(1)
 
 
 def _track_view(tr, replay: Path, view_host, view_port):

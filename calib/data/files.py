@@ -233,7 +233,8 @@ def own_output(path: str | os.PathLike, said: str = "") -> None:
         if not pid and lock.exists() and time.time() - lock.stat().st_mtime < 5.0:
             time.sleep(0.2)  # a lock being made this instant
             continue
-        stale = lock.with_name(f"{lock.name}.{os.getpid()}.stale")
+        # named as a temp of the lock, so that a run killed right here leaves nothing the next one keeps
+        stale = lock.with_name(f".{lock.name}.{os.getpid()}.stale.tmp")
         try:
             os.rename(lock, stale)  # only one taker wins the rename
         except FileNotFoundError:

@@ -410,10 +410,9 @@ class DatasetWriter:
                 if ds.shape[0] != n + 1:
                     ds.resize(n + 1, axis=0)
                 ds[n] = row
+            self._sync(f)  # the rows on disk before the count that says they are whole (a power cut)
             f.attrs[N_COMPLETE] = n + 1
-            f.flush()
-            if self._tmp is None:  # a resumable file: each configuration on disk (a power cut)
-                os.fsync(f.id.get_vfd_handle())
+            self._sync(f)
             self._n = n + 1
         return n
 
@@ -461,10 +460,16 @@ class DatasetWriter:
             self.publish()
         self.close()
 
+    def _sync(self, f) -> None:
+        """Flushed, and on disk for a resumable file (a whole-file temp is synced when published)."""
+        f.flush()
+        if self._tmp is None:
+            os.fsync(f.id.get_vfd_handle())
+
     def __del__(self) -> None:
         try:
             self.close()
-        except Exception:
+        except BaseException:  # a Ctrl-C held by close()'s critical section: never "Exception ignored"
             pass
 
 

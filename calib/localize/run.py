@@ -210,13 +210,6 @@ class FrameTimes:
     repeats: int = 1
     load: tuple[float, float] | None = None
 
-    @staticmethod
-    def stats_ms(v: np.ndarray) -> dict:
-        ms = np.asarray(v) * 1e3
-        if not ms.size:
-            return {"median": None, "p95": None, "mean": None, "n": 0}
-        return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "mean": float(ms.mean()),
-                "n": int(ms.size)}
 
 
 def _load_1min() -> float | None:

@@ -152,10 +152,10 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
             dsets["dp"][iz, ix] = res.dp
             dsets["q"][iz, ix] = res.q
             dsets["status"][iz, ix] = res.status
-            f.flush()  # the slab is on disk before its shard is marked done
+            _sync(f)  # the slab is on disk before its shard is marked done (a power cut too)
             f["shard_done"][res.shard] = 1
             f.attrs["build_seconds"] = float(f.attrs["build_seconds"]) + res.seconds
-            f.flush()
+            _sync(f)
             computed += 1
             entries += distinct_per
             if progress is not None:
@@ -177,3 +177,9 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
 
 # --------------------------------------------------------------------------------------
 # the benchmark
+
+
+def _sync(f) -> None:
+    """An open table file flushed and on disk (what a shard marked done promises)."""
+    f.flush()
+    os.fsync(f.id.get_vfd_handle())

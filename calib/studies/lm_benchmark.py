@@ -128,7 +128,8 @@ def benchmark_models(dataset: str, physics: str | None = None, *, n_single: int 
         models["physics"] = phys
     models["loop"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed)
     # the same network through eager torch: the reference of the fused inference (pirnet.inference)
-    models["loop_eager"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed, inference="eager")
+    loop = models["loop"]
+    models["loop_eager"] = PIRNetModel(ds.array, loop.moment, loop.net, loop.scaling, dtype=loop.dtype, inference="eager")
     if phys is not None:
         models["loop_physics"] = test_network(ds.array, ds.magnet.nominal_moment_Am2, delta_rel, seed, base=phys)
     out = {name: _time_model(m, fr, n_single, sigma, rng, threads=torch_threads) for name, m in models.items()}

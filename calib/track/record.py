@@ -80,6 +80,7 @@ from calib.config.trajectory import (
 )
 from calib.data.files import check_output
 from calib.data.writer import DatasetWriter
+from calib.interrupts import critical
 from calib.messages import one_line
 from calib.track.feeds import ArrayClock, LiveTrackerFeed, SimTrackerFeed
 
@@ -212,8 +213,8 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
                            source="sim" if cfg.kind == "sim" else "bench",
                            attrs=_root_attrs(run_cfg, traj), overwrite=overwrite, whole=True)
     try:
-        res = _Recording(run_cfg, traj, path, tcp_park, writer, background, operator,
-                         on_background).run(faults, progress, on_frame, stop)
+        rec = _Recording(run_cfg, traj, path, tcp_park, writer, background, operator, on_background)
+        res = rec.run(faults, progress, on_frame, stop)
         res.notes[:0] = notes
         if res.n_frames == 0:
             res.out = None
@@ -223,6 +224,8 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
             res.out = out
     finally:
         writer.close()
+    if rec.interrupted:  # the recording is kept whole: the Ctrl-C now
+        raise KeyboardInterrupt
     return res
 
 
@@ -276,6 +279,7 @@ class _Recording:
         self.cfg, self.traj, self.path, self.tcp_park = cfg, traj, path, tcp_park
         self.w, self.background_when, self.operator = writer, background, operator
         self.on_background = on_background
+        self.interrupted = False  # a Ctrl-C came while the recording was written
         self.clock = ArrayClock()
         self.res = StreamResult(None, n_planned=int(round(traj.duration_s * cfg.rate_hz)),
                                 sensor_rate_hz=float(cfg.rate_hz), tracker_rate_hz=float(cfg.tracker_rate_hz))
@@ -340,7 +344,11 @@ class _Recording:
                 res.stopped = res.stopped or "interrupted (Ctrl-C)"
             link1 = bench.link.stats.as_dict()
             res.link = {k: int(link1[k] - link0[k]) for k in _LINK_KEYS}
-            self.write(bench)
+            try:
+                with critical():  # a Ctrl-C while the frames are written waits until they are whole …
+                    self.write(bench)
+            except KeyboardInterrupt:
+                self.interrupted = True  # … and is raised once they are published (record_stream)
         return res
 
     def stream(self, bench: Bench, progress, on_frame, stop) -> None:

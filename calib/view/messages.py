@@ -129,12 +129,6 @@ def sensor_states(B, valid=None, saturated=None) -> list[str]:
     return ["invalid" if not f else "saturated" if s else "ok" for f, s in zip(finite, left_out)]
 
 
-def field_in_array_frame(array: SensorArray, B) -> np.ndarray:
-    """(N, 3) the readings (sensor axes) in the array frame: ``rotations[i] @ b``."""
-    B = np.asarray(B, dtype=float)
-    return B if array.rotations is None else np.einsum("nij,nj->ni", array.rotations, B)
-
-
 def _pose(p) -> dict | None:
     p = None if p is None else np.asarray(p, dtype=float).reshape(-1)
     if p is None or p.shape != (6,) or not np.isfinite(p).all():
@@ -150,7 +144,7 @@ def frame_message(array: SensorArray, plane: dict, B, *, k: int, t_s: float, val
     rule's (N,) or (N, 3) mask; ``saturated`` (N,) flags; ``pose``, ``tracker``: (6,) poses
     in the array frame (None or NaN: none); ``reasons``: why the frame cannot be trusted
     (empty: a good frame, None: not judged); ``extra``: more keys (e.g. the solver's rate)."""
-    Ba = field_in_array_frame(array, B)
+    Ba = array.to_array_frame(np.asarray(B, dtype=float))  # the readings (sensor axes) in the array frame
     e1, e2, n = (np.asarray(plane[k_]) for k_ in ("e1", "e2", "normal"))
     mag = np.linalg.norm(Ba, axis=1)
     lo, hi = field_range_T(array)
