@@ -123,7 +123,8 @@ def run_paradigms(ds: Dataset, *, data=None, model=None, lut=None, physics=None,
     for m in methods:
         if progress:
             progress(m.name)
-        loc = localize(ds, m, options=opts, latency_frames=0, frames=fr)  # also the warm-up
+        loc = localize(ds, m, options=opts, latency_frames=0, frames=fr,  # also the warm-up
+                       dataset_sha256=out["dataset_sha256"] if os.fspath(data or "") == (ds.path or "") else None)
         torch.set_num_threads(threads)
         t0 = time.perf_counter()
         m.solve(fr.B, fr.noise_T, fr.valid, opts)

@@ -177,10 +177,12 @@ def localize(
     options: lm.LMOptions = lm.LMOptions(),
     latency_frames: int = 200,
     frames: Frames | None = None,
+    dataset_sha256: str | None = None,
 ) -> Localization:
     """Localize ``ds`` with ``method`` (default: the point-dipole LM; :func:`build_method`).
     ``frames``: the prepared readings, when the caller prepared them once for several
-    methods (the registration of the ground truth is applied to a copy)."""
+    methods (the registration of the ground truth is applied to a copy); ``dataset_sha256``:
+    the file's hash, when the caller has it already (a large file is read once)."""
     method = method or build_method("lm", ds)
     fr = frames if frames is not None else prepare_frames(ds, per_sample=per_sample)
     fr = replace(fr, gt=fr.gt.copy(), notes=list(fr.notes) + list(method.notes))
@@ -192,7 +194,7 @@ def localize(
     _torch_threads(threads)  # a parallel (numba/OpenMP) batch may have changed torch's count
     reasons = quality(fr, pose, res, flags, ds.array.positions.mean(axis=0), method.workspace)
     lat = latencies(method, fr, options, latency_frames, repeats=1)
-    digest = sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None
+    digest = dataset_sha256 or (sha256_file(ds.path) if ds.path and os.path.exists(ds.path) else None)
     return Localization(method.name, fr, pose, res, reasons, lat.wall_s, ds.path, method.label, dict(method.files),
                         digest, tracker_free=free, latency_cpu_s=lat.cpu_s)
 

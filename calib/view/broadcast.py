@@ -119,8 +119,9 @@ class Broadcaster:
         for c in wake:
             try:
                 c.loop.call_soon_threadsafe(c._wake)
-            except RuntimeError:  # its loop has closed: the page is gone
+            except RuntimeError:  # its loop has closed: the page is gone, and is no longer waited for
                 c.closed = True
+                self.disconnect(c)
             except Exception as e:
                 self.errors += 1
                 self.last_error = f"{type(e).__name__}: {e}"

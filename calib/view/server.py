@@ -235,6 +235,8 @@ class ViewServer:
         deadline = time.monotonic() + timeout_s
         while not server.started:
             if not self._thread.is_alive() or time.monotonic() > deadline:
+                server.should_exit = True  # a server still starting stops too
+                self._thread.join(1.0)
                 self._close_socket()
                 raise UserError(f"the view's server did not start on {self.bind.host}:{self.port}")
             time.sleep(0.01)
