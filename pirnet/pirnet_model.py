@@ -250,6 +250,8 @@ class PIRNetModel:
         self._kernel = bool(getattr(getattr(net, "cfg", None), "kernel_channels", False))
         self.inference = inference if isinstance(self.net, PIRNet) else "eager"
         self._fused: FusedPIRNet | None = None
+        self._core_of: CompiledCore | None = None  # the base's core that self._core was made from
+        self._core: CompiledCore | None = None
         # ΔB's Jacobian and ΔB itself (as the aux output) from one forward-mode pass
         self._jac = torch.func.vmap(torch.func.jacfwd(self._delta_twice, has_aux=True))
         if hasattr(self.base, "static_reading"):
@@ -327,9 +329,13 @@ class PIRNetModel:
         core = fn() if fn is not None else None
         if core is None:
             return None
-        if not core.has_remainder:
-            core = dataclasses.replace(core, has_remainder=True)
-        return core
+        if core.has_remainder:
+            return core
+        # the base's core with a remainder, made once per base core: its kernel arguments are
+        # cached on it (CompiledCore.kernel_args), so a new copy per frame would rebuild them
+        if self._core_of is not core:
+            self._core_of, self._core = core, dataclasses.replace(core, has_remainder=True)
+        return self._core
 
     def remainder(self, poses: np.ndarray) -> Remainder:
         """ΔB at ``poses`` (P, 6) with its Jacobian at the reading stage (:meth:`delta_and_jacobian`,
