@@ -164,8 +164,7 @@ def _weights(B: np.ndarray, noise_T, valid) -> tuple[np.ndarray, bool, bool]:
     known = noise_T is not None
     sig = noise_T if known else NOMINAL_SIGMA_T
     if isinstance(sig, float | int) or np.ndim(sig) == 0:
-        w = np.empty((P, N, 3))
-        w.fill(1.0 / float(sig))
+        w = np.full((P, N, 3), 1.0 / float(sig))
     else:
         w = np.empty((P, N, 3))
         np.divide(1.0, np.asarray(sig, dtype=np.float64), out=w)
@@ -174,7 +173,7 @@ def _weights(B: np.ndarray, noise_T, valid) -> tuple[np.ndarray, bool, bool]:
         w *= v[..., None] if v.ndim == 2 else v
     # a finite sum means every reading is finite (one NaN or inf makes it NaN or inf); an
     # overflowing sum of finite readings falls back to the element-wise check
-    finite = math.isfinite(float(B.sum())) or bool(np.isfinite(B).all())
+    finite = math.isfinite(float(np.add.reduce(B, axis=None))) or bool(np.isfinite(B).all())
     if not finite:
         w[~np.isfinite(B)] = 0.0
     return w.reshape(P, 3 * N), known, finite
@@ -258,13 +257,13 @@ def solve(
     basis = np.empty((P, 2, 3))
     basis_batch(x_out, basis)
     si = 6 + 3 * use_bg
-    return LMResult(
-        pose=x_out[:, :6].copy(),
+    return LMResult(  # x_out and st_out are this call's own: views of them need no copy
+        pose=x_out[:, :6] if nx == 6 else x_out[:, :6].copy(),
         background=x_out[:, 6:9].copy() if use_bg else None,
         scale=x_out[:, si].copy() if use_scale else None,
         iterations=st_out[:, 2].astype(np.int64),
         converged=st_out[:, 1] == 1.0,
-        cost=st_out[:, 0].copy(),
+        cost=st_out[:, 0],
         rms_T=np.sqrt(ss / np.maximum(nv, 1)),
         cov=cov,
         basis=basis,

@@ -55,7 +55,10 @@ def tangent_basis_1(u0, u1, u2):
 def _build(F, Jp, x, bm, w, rot, has_rot, use_bg, use_scale, r, A, g):
     """Whitened residual → normal matrix A, gradient g; returns (cost, Σ r², n_valid).
 
-    ``r`` is a scratch row of length n."""
+    ``r`` is a scratch row of length n. The pose alone (n = 5, the common case) takes
+    :func:`_build_pose`, the same sums unrolled into registers."""
+    if not use_bg and not use_scale:
+        return _build_pose(F, Jp, x, bm, w, A, g)
     n_s = F.shape[0]
     n = A.shape[0]
     e10, e11, e12, e20, e21, e22 = tangent_basis_1(x[3], x[4], x[5])
@@ -105,6 +108,73 @@ def _build(F, Jp, x, bm, w, rot, has_rot, use_bg, use_scale, r, A, g):
     for k in range(n):
         for j in range(k + 1, n):
             A[k, j] = A[j, k]
+    return cost, ss, nv
+
+
+@_nb
+def _build_pose(F, Jp, x, bm, w, A, g):
+    """:func:`_build` for the 5 pose parameters alone (no background, no moment scale): the
+    15 sums of the normal matrix and the 5 of the gradient held in locals (registers)
+    instead of a row and a matrix in memory — the same arithmetic in the same order."""
+    e10, e11, e12, e20, e21, e22 = tangent_basis_1(x[3], x[4], x[5])
+    cost = 0.0
+    ss = 0.0
+    nv = 0
+    g0 = g1 = g2 = g3 = g4 = 0.0
+    a00 = a10 = a11 = a20 = a21 = a22 = 0.0
+    a30 = a31 = a32 = a33 = a40 = a41 = a42 = a43 = a44 = 0.0
+    for i in range(F.shape[0]):
+        for a in range(3):
+            wm = w[3 * i + a]
+            if wm == 0.0:
+                continue
+            res = F[i, a] - bm[3 * i + a]
+            nv += 1
+            ss += res * res
+            rw = wm * res
+            cost += 0.5 * rw * rw
+            r0 = wm * Jp[i, a, 0]
+            r1 = wm * Jp[i, a, 1]
+            r2 = wm * Jp[i, a, 2]
+            j3, j4, j5 = Jp[i, a, 3], Jp[i, a, 4], Jp[i, a, 5]
+            r3 = wm * (j3 * e10 + j4 * e11 + j5 * e12)
+            r4 = wm * (j3 * e20 + j4 * e21 + j5 * e22)
+            g0 += r0 * rw
+            g1 += r1 * rw
+            g2 += r2 * rw
+            g3 += r3 * rw
+            g4 += r4 * rw
+            a00 += r0 * r0
+            a10 += r1 * r0
+            a11 += r1 * r1
+            a20 += r2 * r0
+            a21 += r2 * r1
+            a22 += r2 * r2
+            a30 += r3 * r0
+            a31 += r3 * r1
+            a32 += r3 * r2
+            a33 += r3 * r3
+            a40 += r4 * r0
+            a41 += r4 * r1
+            a42 += r4 * r2
+            a43 += r4 * r3
+            a44 += r4 * r4
+    g[0], g[1], g[2], g[3], g[4] = g0, g1, g2, g3, g4
+    A[0, 0] = a00
+    A[1, 0] = A[0, 1] = a10
+    A[1, 1] = a11
+    A[2, 0] = A[0, 2] = a20
+    A[2, 1] = A[1, 2] = a21
+    A[2, 2] = a22
+    A[3, 0] = A[0, 3] = a30
+    A[3, 1] = A[1, 3] = a31
+    A[3, 2] = A[2, 3] = a32
+    A[3, 3] = a33
+    A[4, 0] = A[0, 4] = a40
+    A[4, 1] = A[1, 4] = a41
+    A[4, 2] = A[2, 4] = a42
+    A[4, 3] = A[3, 4] = a43
+    A[4, 4] = a44
     return cost, ss, nv
 
 
@@ -214,19 +284,35 @@ def _update(st, cost_c, pred, ftol):
 
 @_nb
 def _invert_spd(A, out):
-    """Covariance (JᵀWJ)⁻¹; NaN where the normal matrix is singular (unobservable)."""
+    """Covariance (JᵀWJ)⁻¹ into ``out``; NaN where the normal matrix is singular
+    (unobservable). In place, no scratch: the Cholesky factor L in out's lower triangle, L⁻¹
+    over it (column by column), then A⁻¹ = L⁻ᵀ L⁻¹ — its upper triangle first (it reads
+    only L⁻¹'s lower part), the diagonal, then the mirror."""
     n = A.shape[0]
-    L = np.zeros((n, n))
-    if not _cholesky(A, L):
+    if not _cholesky(A, out):
         out[:, :] = np.nan
         return
-    e = np.zeros(n)
-    col = np.empty(n)
-    for k in range(n):
-        e[:] = 0.0
-        e[k] = 1.0
-        _chol_solve(L, e, col)
-        out[:, k] = col
+    for j in range(n):  # L⁻¹, lower triangle: column j needs the original L right of it
+        out[j, j] = 1.0 / out[j, j]
+        for i in range(j + 1, n):
+            t = out[i, j] * out[j, j]
+            for k in range(j + 1, i):
+                t += out[i, k] * out[k, j]
+            out[i, j] = -t / out[i, i]
+    for i in range(n):
+        for j in range(i + 1, n):
+            t = 0.0
+            for k in range(j, n):
+                t += out[k, i] * out[k, j]
+            out[i, j] = t
+    for i in range(n):
+        t = 0.0
+        for k in range(i, n):
+            t += out[k, i] * out[k, i]
+        out[i, i] = t
+    for i in range(n):
+        for j in range(i + 1, n):
+            out[j, i] = out[i, j]
 
 
 # --------------------------------------------------------------------------------------
@@ -390,22 +476,32 @@ def _lm_frame(bm, w, seeds, n_seeds, core, cpar, cflag, rin, Jin, rout, Jout, xr
     n = nx - 1
     N = core[0].shape[0]
     sens_rot = core[1]
-    F = np.empty((N, 3))
-    Jp = np.empty((N, 3, 6))
-    Bq = np.empty((1, 3))
-    Jq = np.empty((1, 3, 6))
-    A = np.empty((n, n))
-    g = np.empty(n)
-    Ac = np.empty((n, n))
-    gc = np.empty(n)
-    Ms = np.empty((n, n))
-    Ls = np.zeros((n, n))
-    delta = np.empty(n)
-    rhs = np.empty(n)
-    r = np.empty(n)
-    x = np.empty(nx)
-    xc = np.empty(nx)
-    st = np.empty(6)
+    # every scratch array a view of one allocation (an allocation costs about what 2 % of
+    # a frame's solve does; there were 17 of them)
+    buf = np.empty(21 * N + 21 + 4 * n * n + 5 * n + 2 * nx + 6)
+    o = 0
+    F = buf[o:o + 3 * N].reshape((N, 3))
+    o += 3 * N
+    Jp = buf[o:o + 18 * N].reshape((N, 3, 6))
+    o += 18 * N
+    Bq = buf[o:o + 3].reshape((1, 3))
+    Jq = buf[o + 3:o + 21].reshape((1, 3, 6))
+    o += 21
+    A = buf[o:o + n * n].reshape((n, n))
+    Ac = buf[o + n * n:o + 2 * n * n].reshape((n, n))
+    Ms = buf[o + 2 * n * n:o + 3 * n * n].reshape((n, n))
+    Ls = buf[o + 3 * n * n:o + 4 * n * n].reshape((n, n))
+    Ls[:, :] = 0.0
+    o += 4 * n * n
+    g = buf[o:o + n]
+    gc = buf[o + n:o + 2 * n]
+    delta = buf[o + 2 * n:o + 3 * n]
+    rhs = buf[o + 3 * n:o + 4 * n]
+    r = buf[o + 4 * n:o + 5 * n]
+    o += 5 * n
+    x = buf[o:o + nx]
+    xc = buf[o + nx:o + 2 * nx]
+    st = buf[o + 2 * nx:o + 2 * nx + 6]
     has_rot = cflag[F_ROT] != 0
     best_cost = np.inf
     best_conv = np.inf

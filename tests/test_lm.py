@@ -166,3 +166,37 @@ def test_compiled_tangent_basis_is_the_pose_convention():
         b = tangent_basis_1(*u[i])
         np.testing.assert_allclose(b[:3], e1[i], atol=1e-15)
         np.testing.assert_allclose(b[3:], e2[i], atol=1e-15)
+
+
+def test_normal_equations_and_covariance_kernels_against_numpy(model):
+    """The pose-only normal matrix (unrolled in registers) and the in-place SPD inverse are
+    JᵀW²J, JᵀW²r and (JᵀW²J)⁻¹ computed plainly, with a masked reading left out."""
+    from pirnet.dipole import dipole_field_and_jacobian
+    from pirnet.lm_kernels import _build, _invert_spd, tangent_basis_1
+
+    rng = np.random.default_rng(7)
+    x = random_poses(rng, 1)[0]
+    F, J = dipole_field_and_jacobian(x[None], model.array.positions, MOMENT, None)
+    F, J = F[0], J[0]
+    bm = (F + rng.normal(size=F.shape) * SIGMA).ravel()
+    w = np.full(bm.size, 1 / SIGMA)
+    w[7] = 0.0
+    A, g, r = np.empty((5, 5)), np.empty(5), np.empty(5)
+    cost, ss, nv = _build(F, J, x, bm, w, np.zeros((1, 3, 3)), False, False, False, r, A, g)
+    e = np.array(tangent_basis_1(*x[3:6])).reshape(2, 3)
+    Jt = np.concatenate([J[..., :3], J[..., 3:] @ e.T], axis=-1).reshape(-1, 5) * w[:, None]
+    res = (F.ravel() - bm) * w
+    np.testing.assert_allclose(A, Jt.T @ Jt, rtol=1e-12)
+    np.testing.assert_allclose(g, Jt.T @ res, rtol=1e-10, atol=1e-12 * np.abs(Jt.T @ res).max())
+    assert nv == bm.size - 1 and cost == pytest.approx(0.5 * res @ res, rel=1e-12)
+    assert ss == pytest.approx(np.sum((F.ravel() - bm)[w > 0] ** 2), rel=1e-12)
+    cov = np.empty((5, 5))
+    _invert_spd(A, cov)
+    np.testing.assert_allclose(cov, np.linalg.inv(A), rtol=1e-9)
+    for n in (1, 3, 9):
+        M = rng.normal(size=(n, n))
+        S, out = M @ M.T + 0.1 * np.eye(n), np.empty((n, n))
+        _invert_spd(S, out)
+        np.testing.assert_allclose(out, np.linalg.inv(S), rtol=1e-9, atol=1e-12)
+    _invert_spd(np.diag([1.0, 0.0, 1.0]), out := np.empty((3, 3)))
+    assert np.isnan(out).all()  # singular: unobservable, never a number
