@@ -29,9 +29,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import numba as nb
 import numpy as np
 import torch
 
+from .dipole import dipole_frame
+from .lm_kernels import tangent_basis_1
 from .network import SENSOR_LINEAR_SCALE, PIRNet
 
 _BLAS: list[Any] = []  # threadpoolctl's controllers of numpy's BLAS, found once
@@ -45,7 +48,7 @@ def _blas_controllers() -> list:
     return _BLAS[0]
 
 
-class _OneThread:
+class OneThread:
     """numpy's BLAS on one thread for the duration (a few µs to set and restore)."""
 
     def __enter__(self):
@@ -175,9 +178,15 @@ class FusedPIRNet:
     def _rows(self, b: np.ndarray, pin: np.ndarray, P: int) -> np.ndarray:
         """The network on stacked rows: ``b`` (R, C_in, r, c), ``pin`` (R, n), the first P
         primal → (R, 3, r, c)."""
+        X = np.ascontiguousarray(b.transpose(0, 2, 3, 1), dtype=self.dtype)
+        return self.rows_last(X, pin, P).transpose(0, 3, 1, 2)
+
+    def rows_last(self, X: np.ndarray, pin: np.ndarray, P: int) -> np.ndarray:
+        """:meth:`_rows` channels-last: ``X`` (R, r, c, C_in) in this network's dtype →
+        (R, r, c, 3); numpy's BLAS on the caller's threads."""
         dt, (r, c) = self.dtype, (self.r, self.c)
-        R = b.shape[0]
-        X = np.ascontiguousarray(b.transpose(0, 2, 3, 1), dtype=dt)
+        R = X.shape[0]
+        sim = X[..., :3]  # the B_sim channels, before the coordinates join
         if self.coords is not None:
             co = np.zeros((R, r, c, 2), dt)
             co[:P] = self.coords
@@ -197,9 +206,8 @@ class FusedPIRNet:
             F = self._fuse(X, v, P)
         y = self._conv1(F, *self.head, P)
         if self.sensor_lin is not None:  # linear in the input: the same map on every row
-            sim = np.ascontiguousarray(b[:, :3].transpose(0, 2, 3, 1), dtype=dt)  # the B_sim channels
             y += np.einsum("rcab,nrcb->nrca", self.sensor_lin, sim)
-        return y.transpose(0, 3, 1, 2)
+        return y
 
     def _fuse(self, f_cnn: np.ndarray, v: np.ndarray, P: int) -> np.ndarray:
         R, r, c, C = f_cnn.shape
@@ -224,7 +232,7 @@ class FusedPIRNet:
     def value(self, b: np.ndarray, pin: np.ndarray) -> np.ndarray:
         """The scaled output (P, 3, r, c) for the scaled inputs ``b`` (P, C_in, r, c) and
         ``pin`` (P, n): ``net(b, pin)``."""
-        with _OneThread():
+        with OneThread():
             return self._rows(b, pin, b.shape[0])
 
     def value_and_tangents(self, b: np.ndarray, bt: np.ndarray, pin: np.ndarray,
@@ -233,7 +241,118 @@ class FusedPIRNet:
         (T·P, C_in, r, c), ``pint`` (T·P, n), tangent k of pose i at row k·P + i — in one
         pass of (1 + T)·P rows (:func:`pirnet.pirnet_model.pirnet_jvp`'s contract)."""
         P = b.shape[0]
-        with _OneThread():
+        with OneThread():
             y = self._rows(np.concatenate([b, bt]), np.concatenate([pin, pint]), P)
         return y[:P], y[P:]
 
+
+
+# --------------------------------------------------------------------------------------
+# the network's inputs and ΔB's Jacobian, compiled: the latency path around FusedPIRNet
+
+
+@nb.njit(cache=True, nogil=True)
+def loop_inputs(p, pos, rot, has_rot, moment, s0sq, center, half, desc, kernel, T, X, pin, s_out, ds_out, D):
+    """PIRNet's scaled inputs at poses ``p`` (P, 6), and with ``T`` = 5 their tangents along
+    (x, y, z, e1, e2) — what :meth:`pirnet.scaling.Scaling.pirnet_in_jvp` gives from
+    :func:`pirnet.dipole.dipole_field_and_jacobian` and :func:`pirnet.scaling.kernel_fields`
+    (the tests hold them equal), without a torch tensor: the dipole B_sim and the unit-axis
+    kernel fields of each pose from the compiled dipole, s = sqrt(mean_i |B_i|² + s0²),
+    ds = mean_i(B_i·dB_i)/s, d(B/s) = dB/s − B ds/s² (and K/s alike; K does not depend on
+    the axis), the pose input (p − c)/h, u [, descriptor].
+
+    Written into ``X`` (R, N, C_in) — channels-last rows, primal first, tangent t of pose q at
+    row P + t·P + q —, ``pin`` (R, 6 + len(desc)), ``s_out`` (P,), ``ds_out`` (T, P) and ``D``
+    (P, 6, T): each pose's tangent directions in the ambient pose space."""
+    P, N = p.shape[0], pos.shape[0]
+    jac = T > 0
+    F = np.empty((N, 3))
+    J = np.empty((N, 3, 6))
+    KF = np.empty((3, N, 3))
+    KJ = np.empty((3, N, 3, 6))
+    dB = np.empty((N, 3))
+    e = np.zeros(6)
+    nd = desc.shape[0]
+    for q in range(P):
+        x = p[q]
+        dipole_frame(x, pos, rot, has_rot, moment, F, J, jac)
+        if kernel:
+            for j in range(3):
+                e[0], e[1], e[2] = x[0], x[1], x[2]
+                e[3] = e[4] = e[5] = 0.0
+                e[3 + j] = 1.0
+                dipole_frame(e, pos, rot, has_rot, moment, KF[j], KJ[j], jac)
+        acc = 0.0
+        for i in range(N):
+            for a in range(3):
+                acc += F[i, a] * F[i, a]
+        s = np.sqrt(acc / N + s0sq)
+        s_out[q] = s
+        inv = 1.0 / s
+        for i in range(N):
+            for a in range(3):
+                X[q, i, a] = F[i, a] * inv
+                if kernel:
+                    for j in range(3):
+                        X[q, i, 3 + 3 * j + a] = KF[j, i, a] * inv
+        for k in range(3):
+            pin[q, k] = (x[k] - center[k]) / half[k]
+            pin[q, 3 + k] = x[3 + k]
+        for k in range(nd):
+            pin[q, 6 + k] = desc[k]
+        if not jac:
+            continue
+        e10, e11, e12, e20, e21, e22 = tangent_basis_1(x[3], x[4], x[5])
+        D[q, :, :] = 0.0
+        D[q, 0, 0] = D[q, 1, 1] = D[q, 2, 2] = 1.0
+        D[q, 3, 3], D[q, 4, 3], D[q, 5, 3] = e10, e11, e12
+        D[q, 3, 4], D[q, 4, 4], D[q, 5, 4] = e20, e21, e22
+        for t in range(T):
+            row = P + t * P + q
+            acc = 0.0
+            for i in range(N):
+                for a in range(3):
+                    v = 0.0
+                    for k in range(6):
+                        v += J[i, a, k] * D[q, k, t]
+                    dB[i, a] = v
+                    acc += F[i, a] * v
+            ds = acc / N * inv
+            ds_out[t, q] = ds
+            r = ds * inv
+            for i in range(N):
+                for a in range(3):
+                    X[row, i, a] = dB[i, a] * inv - F[i, a] * inv * r
+                    if kernel:
+                        for j in range(3):
+                            dk = KJ[j, i, a, 0] * D[q, 0, t] + KJ[j, i, a, 1] * D[q, 1, t] + KJ[j, i, a, 2] * D[q, 2, t]
+                            X[row, i, 3 + 3 * j + a] = dk * inv - KF[j, i, a] * inv * r
+            for k in range(3):
+                pin[row, k] = D[q, k, t] / half[k]
+                pin[row, 3 + k] = D[q, 3 + k, t]
+            for k in range(nd):
+                pin[row, 6 + k] = 0.0
+
+
+@nb.njit(cache=True, nogil=True)
+def loop_outputs(Y, s, ds, D, kappa, dB, J):
+    """ΔB = κ s y (P, N, 3) and, with tangent rows, its Jacobian in the ambient pose
+    (P, N, 3, 6): dΔB_t = κ (ds_t y + s y_t) along each direction t, then J = Σ_t dΔB_t D_tᵀ
+    (:meth:`pirnet.scaling.Scaling.delta_out_jvp`, then back from the tangent directions).
+    ``Y`` (R, N, 3): the network's rows as :func:`loop_inputs` stacked them."""
+    P, N = dB.shape[0], dB.shape[1]
+    T = ds.shape[0]
+    for q in range(P):
+        ks = kappa * s[q]
+        for i in range(N):
+            for a in range(3):
+                y = Y[q, i, a]
+                dB[q, i, a] = ks * y
+                if T == 0:
+                    continue
+                for k in range(6):
+                    J[q, i, a, k] = 0.0
+                for t in range(T):
+                    d = kappa * ds[t, q] * y + ks * Y[P + t * P + q, i, a]
+                    for k in range(6):
+                        J[q, i, a, k] += d * D[q, k, t]

@@ -36,7 +36,7 @@ from .augmented import survey_effects
 from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
-from .inference import FusedPIRNet
+from .inference import FusedPIRNet, OneThread, loop_inputs, loop_outputs
 from .network import NetConfig, PIRNet, ResBlock, require_grid
 from .pose import tangent_basis
 from .scaling import MagnetRange, Scaling, kernel_fields
@@ -365,8 +365,10 @@ class PIRNetModel:
         """ΔB (P, N, 3) at ``poses`` (P, 6) — :meth:`delta`'s value with the network's inputs
         from the compiled dipole (:mod:`pirnet.dipole`) instead of its torch form, under
         ``torch.inference_mode`` (the latency path of the chord passes; the two agree to
-        rounding)."""
+        rounding); a frame or two through the fused path (:meth:`_fused_delta`)."""
         p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
+        if self._fused_fits(p.shape[0], 0):
+            return self._fused_delta(p, 0)[0]
         pos, rot = self.array.positions, self.array.rotations
         out = np.empty((p.shape[0], self.array.n, 3))
         with torch.inference_mode():
@@ -377,6 +379,40 @@ class PIRNetModel:
                 b, pin, s = self.scaling.pirnet_in(Bs, torch.from_numpy(q), K)
                 out[i:i + self.chunk] = self.scaling.delta_out(self._network_value(b, pin), s).numpy()
         return out
+
+    def _fused_fits(self, P: int, T: int) -> bool:
+        """Whether P poses with T tangents each take the fused path: a PIRNet under
+        ``inference="fused"`` on at most FUSED_MAX_ROWS rows, with its magnet descriptor bound
+        (a shared prior takes the torch path, which says what is missing)."""
+        sc = self.scaling
+        return (self.inference == "fused" and (1 + T) * P <= FUSED_MAX_ROWS
+                and (sc.magnet_range is None or sc.magnet_descriptor is not None))
+
+    def _fused_delta(self, p: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """ΔB (P, N, 3) at poses ``p`` (P, 6) and, for T = 5, its Jacobian (P, N, 3, 6) with
+        the axis columns on the tangent plane (:meth:`delta_and_jacobian`'s ``axis_tangent``):
+        the inputs and the output scaling compiled (:func:`pirnet.inference.loop_inputs`,
+        :func:`~pirnet.inference.loop_outputs`), the network fused; no torch call."""
+        c = self.__dict__.get("_loop_consts")
+        if c is None:
+            sc, a = self.scaling, self.array
+            c = self._loop_consts = (
+                a.positions, np.zeros((1, 3, 3)) if a.rotations is None else a.rotations, a.rotations is not None,
+                sc.field_floor_T ** 2, np.array(sc.pos_center_m, float), np.array(sc.pos_half_range_m, float),
+                np.array(sc.magnet_descriptor or (), float))
+        pos, rot, has_rot, s0sq, center, half, desc = c
+        P, N = p.shape[0], self.array.n
+        R = (1 + T) * P
+        f = self.fused()
+        X = np.empty((R, N, 12 if self._kernel else 3))
+        pin = np.empty((R, 6 + desc.shape[0]))
+        s, ds, D = np.empty(P), np.empty((T, P)), np.empty((P, 6, T))
+        loop_inputs(p, pos, rot, has_rot, self.moment, s0sq, center, half, desc, self._kernel, T, X, pin, s, ds, D)
+        with OneThread():
+            Y = f.rows_last(X.reshape(R, f.r, f.c, -1).astype(f.dtype), pin.astype(f.dtype), P)
+        dB, J = np.empty((P, N, 3)), np.empty((P, N, 3, 6) if T else (0, 0, 0, 6))
+        loop_outputs(Y.reshape(R, N, 3), s, ds, D, float(self.scaling.delta_rel), dB, J)
+        return dB, (J if T else None)
 
     def fused(self) -> FusedPIRNet:
         """The network's fused form (:mod:`pirnet.inference`), made on first use and again
@@ -425,6 +461,9 @@ class PIRNetModel:
         :class:`pirnet.network.PIRNet` take the ``jacfwd`` route (6 ambient directions)."""
         p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
         P, n = p.shape[0], self.array.n
+        if axis_tangent and self._fused_fits(P, 5):
+            dB, J = self._fused_delta(p, 5)
+            return dB, J
         if not isinstance(self.net, PIRNet):
             B, J = np.empty((P, n, 3)), np.empty((P, n, 3, 6))
             with torch.no_grad():

@@ -91,7 +91,7 @@ def test_the_model_and_its_solves_are_the_same_fused_or_eager():
     p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
     fused, eager = (PIRNetModel(array, 0.2, net, Scaling(), inference=k) for k in ("fused", "eager"))
     calls = []
-    fused.fused().value_and_tangents = _spy(fused.fused().value_and_tangents, calls)
+    fused.fused().rows_last = _spy(fused.fused().rows_last, calls)
     for k in range(len(p)):  # one frame at a time: the fused path's range (a batch takes the eager)
         (d1, j1), (d2, j2) = (m.delta_and_jacobian(p[k:k + 1], axis_tangent=True) for m in (fused, eager))
         np.testing.assert_allclose(d1, d2, rtol=0, atol=1e-12 * np.abs(d2).max())
@@ -106,6 +106,46 @@ def test_the_model_and_its_solves_are_the_same_fused_or_eager():
     np.testing.assert_allclose(j1, j2, rtol=0, atol=1e-12 * np.abs(j2).max())
     with pytest.raises(ValueError, match="inference must be"):
         PIRNetModel(array, 0.2, net, Scaling(), inference="onnx")
+
+
+@pytest.mark.parametrize("cfg", [NetConfig(zero_head=False, sensor_linear=True),
+                                 NetConfig(zero_head=False, n_descriptor=4, kernel_channels=False)],
+                         ids=["kernel-sensor-linear", "descriptor-no-kernel"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_compiled_inputs_and_outputs_are_the_torch_scaling(cfg, dtype):
+    """The fused path's compiled inputs and output scaling (loop_inputs, loop_outputs: no torch
+    call) give the eager path's ΔB and Jacobian — rotated sensors, a bound magnet descriptor,
+    one and three frames."""
+    from helpers import random_rotations
+
+    from pirnet.geometry import MagnetSpec
+    from pirnet.scaling import MagnetRange
+
+    torch.manual_seed(5)
+    grid = SensorArray.grid(5, 5, 0.04)
+    array = SensorArray(grid.positions, random_rotations(6, grid.n) if cfg.n_descriptor else None,
+                        grid_shape=grid.grid_shape)
+    sc = Scaling()
+    if cfg.n_descriptor:
+        sc = Scaling(magnet_range=MagnetRange()).for_magnet(MagnetSpec.paper_ring())
+        assert sc.magnet_descriptor is not None and len(sc.magnet_descriptor) == cfg.n_descriptor
+    net = _net(cfg)
+    fused, eager = (PIRNetModel(array, 0.2, net, sc, dtype=dtype, inference=k) for k in ("fused", "eager"))
+    calls = []
+    fused.fused().rows_last = _spy(fused.fused().rows_last, calls)
+    rng = np.random.default_rng(8)
+    p = np.column_stack([rng.uniform(-0.04, 0.04, 3), rng.uniform(-0.04, 0.04, 3), rng.uniform(0.07, 0.11, 3),
+                         rng.normal(size=(3, 3))])
+    p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    for sl in (slice(0, 1), slice(0, 3)):
+        v1, v2 = fused.delta_value(p[sl]), eager.delta(p[sl])
+        np.testing.assert_allclose(v1, v2, rtol=0, atol=tol * np.abs(v2).max())
+        if sl.stop == 1:  # (1 + 5)·P rows within FUSED_MAX_ROWS: a linearisation of one frame
+            (d1, j1), (d2, j2) = (m.delta_and_jacobian(p[sl], axis_tangent=True) for m in (fused, eager))
+            np.testing.assert_allclose(d1, d2, rtol=0, atol=tol * np.abs(d2).max())
+            np.testing.assert_allclose(j1, j2, rtol=0, atol=tol * np.abs(j2).max())
+    assert len(calls) == 3  # the compiled path did the work (values of 1 and 3 frames, one linearisation)
 
 
 def _spy(fn, calls):
