@@ -462,8 +462,9 @@ class PIRNetModel:
         p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
         P, n = p.shape[0], self.array.n
         if axis_tangent and self._fused_fits(P, 5):
-            dB, J = self._fused_delta(p, 5)
-            return dB, J
+            dB, Jf = self._fused_delta(p, 5)
+            assert Jf is not None  # T = 5: the Jacobian comes with the value
+            return dB, Jf
         if not isinstance(self.net, PIRNet):
             B, J = np.empty((P, n, 3)), np.empty((P, n, 3, 6))
             with torch.no_grad():
