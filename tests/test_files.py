@@ -68,3 +68,32 @@ def test_sha256_file_matches_hashlib(tmp_path):
     data = os.urandom(3 << 20)
     (tmp_path / "b").write_bytes(data)
     assert sha256_file(tmp_path / "b") == hashlib.sha256(data).hexdigest()
+
+
+def test_is_hdf5_reads_the_whole_signature_where_the_format_puts_it(tmp_path):
+    """HDF5's 8-byte signature at offset 0 or after a user block (512, 1024, 2048 … bytes);
+    a file sharing only its first byte or bytes (a PNG starts with 0x89 too) is not HDF5."""
+    import h5py
+
+    from calib.data.files import HDF5_SIGNATURE, is_hdf5, path_kind
+
+    plain = tmp_path / "plain.h5"
+    with h5py.File(plain, "w") as h:
+        h.attrs["schema"] = "pirnet-calib/1"
+    for ub in (512, 2048):  # a user block before the superblock, as the spec allows
+        blocked = tmp_path / f"userblock{ub}.h5"
+        with h5py.File(blocked, "w", userblock_size=ub) as h:
+            h.attrs["schema"] = "pirnet-lut/1"
+        assert blocked.read_bytes()[:8] != HDF5_SIGNATURE
+        assert is_hdf5(blocked)
+        assert path_kind(blocked) == "an HDF5 file (schema pirnet-lut/1)"
+    assert is_hdf5(plain)
+    png = tmp_path / "figure.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(600))
+    near = tmp_path / "near.h5"
+    near.write_bytes(HDF5_SIGNATURE[:7] + b"X" + bytes(600))
+    off = tmp_path / "offset.h5"  # the signature, but at an offset the format does not allow
+    off.write_bytes(bytes(100) + HDF5_SIGNATURE + bytes(600))
+    for f in (png, near, off):
+        assert not is_hdf5(f), f
+        assert not path_kind(f).startswith("an HDF5 file"), f

@@ -362,9 +362,8 @@ def _mark_caveats(tmp: str) -> None:
     caveats = _caveats()
     if not caveats:
         return
-    with open(tmp, "rb") as f:
-        if f.read(8) != HDF5_SIGNATURE:
-            return
+    if not is_hdf5(tmp):
+        return
     import h5py
 
     with h5py.File(tmp, "a") as h:
@@ -464,9 +463,10 @@ def path_kind(path: str | os.PathLike) -> str:
     try:
         with open(p, "rb") as f:
             head = f.read(1 << 16)
+            hdf5 = _hdf5_signed(f)
     except OSError as e:
         return f"a file that cannot be read ({os.strerror(e.errno) if e.errno else e})"
-    if head.startswith(HDF5_SIGNATURE):
+    if hdf5:
         return _hdf5_kind(p)
     if head.startswith(b"PK\x03\x04") or head[:2] in (b"\x80\x02", b"\x80\x04", b"\x80\x05"):
         return "a PyTorch checkpoint" if head.startswith(b"\x80") or b"data.pkl" in head else "a zip file"
@@ -508,11 +508,26 @@ def _text_kind(p: Path, head: bytes) -> str:
     return "a TOML file"
 
 
+def _hdf5_signed(f) -> bool:
+    """Whether the open binary file ``f`` holds HDF5's 8-byte signature where the format
+    allows its superblock: at offset 0, or after a user block at 512, 1024, 2048 … (powers of
+    two from 512, as long as the file is)."""
+    size = os.fstat(f.fileno()).st_size
+    offset = 0
+    while offset + len(HDF5_SIGNATURE) <= size:
+        f.seek(offset)
+        if f.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+            return True
+        offset = 512 if offset == 0 else offset * 2
+    return False
+
+
 def is_hdf5(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a file that starts with HDF5's signature."""
+    """Whether ``path`` is a file with HDF5's whole signature where the format puts it (at
+    offset 0, or after a user block: 512, 1024, 2048 … bytes in), read from its bytes."""
     try:
         with open(path, "rb") as f:
-            return f.read(8) == HDF5_SIGNATURE
+            return _hdf5_signed(f)
     except OSError:
         return False
 
