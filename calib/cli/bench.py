@@ -70,7 +70,7 @@ def simulate(
 
 def _simulate_stream(cfg, plan: Path, out_path: Path, *, ideal: bool, seed, overwrite: bool) -> None:
     from calib.bench.devices.robot.envelope import EnvelopeError
-    from calib.config.trajectory import StreamError, check_trajectory_envelope, load_trajectory
+    from calib.config.trajectory import check_sim_rates, check_trajectory_envelope, load_trajectory
     from calib.sim.stream import simulate_stream
 
     traj = load_trajectory(plan)
@@ -78,15 +78,13 @@ def _simulate_stream(cfg, plan: Path, out_path: Path, *, ideal: bool, seed, over
         check_trajectory_envelope(traj, cfg)
     except EnvelopeError as e:
         raise UserError(f"{plan}: {e}") from None
+    check_sim_rates(cfg, traj)  # a StreamError (one line, exit 2), before any folder is made
     _prepare_outputs((out_path, "--out"), overwrite=overwrite)
     n = int(round(traj.duration_s * traj.sensor_rate_hz))
-    try:
-        with progress_bar() as bar:
-            task = bar.add_task(f"simulating {traj.name}", total=n)
-            simulate_stream(out_path, cfg, traj, seed=seed, ideal=ideal, overwrite=overwrite,
-                            progress=lambda i, total: bar.update(task, completed=i, total=total))
-    except StreamError as e:
-        raise UserError(str(e)) from None
+    with progress_bar() as bar:
+        task = bar.add_task(f"simulating {traj.name}", total=n)
+        simulate_stream(out_path, cfg, traj, seed=seed, ideal=ideal, overwrite=overwrite,
+                        progress=lambda i, total: bar.update(task, completed=i, total=total))
     console.print(f"wrote {out_path}: a {traj.duration_s:g} s stream of {traj.name} at {traj.sensor_rate_hz:g} Hz, "
                   f"the tracker at {traj.tracker_rate_hz:g} Hz{' (ideal)' if ideal else ''}", highlight=False, soft_wrap=True)
 
