@@ -60,6 +60,21 @@ def _text(res) -> str:
     return " ".join(res.output.split())
 
 
+def lock_holder(out: Path, command: str) -> subprocess.Popen:
+    """Another process writing ``out``: it holds the kernel's lock on ``out``'s lock file, its
+    pid and ``command`` written in it, as calib.data.files.own_output takes it, until killed."""
+    code = ("import fcntl, os, sys, time\n"
+            "fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT, 0o644)\n"
+            "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+            "os.write(fd, f'{os.getpid()} {sys.argv[2]}\\n2026-01-01 00:00:00\\n'.encode())\n"
+            "print('held', flush=True)\n"
+            "time.sleep(60)\n")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(lock_path(out)), command], stdout=subprocess.PIPE,
+                              text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
 def _stray(folder: Path) -> list[str]:
     return sorted(n for n in os.listdir(folder) if n.endswith(".tmp") or n.endswith(".lock"))
 
@@ -144,9 +159,8 @@ def test_a_second_writer_is_refused_naming_the_first(tiny, tmp_path):
     plan, _ = tiny
     out = tmp_path / "c.h5"
     out.write_bytes(b"the first run's data")
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    holder = lock_holder(out, "calib collect")
     try:
-        lock_path(out).write_text(f"{holder.pid} calib collect\n2026-01-01 00:00:00\n")
         for argv in (["collect", "--plan", str(plan), "--out", str(out), "--overwrite"],
                      ["simulate", "--plan", str(plan), "--out", str(out), "--overwrite"]):
             res = runner.invoke(app, argv)
@@ -206,9 +220,8 @@ def test_own_output_is_reentrant_and_scoped(tmp_path):
             own_output(out)  # held by this process: fine, and not released by the inner scope
         assert lock_path(out).exists()
     assert not lock_path(out).exists()
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    holder = lock_holder(out, "calib lut")
     try:
-        lock_path(out).write_text(f"{holder.pid} calib lut\n")
         with command_scope("calib lut"), pytest.raises(OutputBusy, match=f"process {holder.pid} \\(calib lut\\)"):
             own_output(out, "--out x.h5")
     finally:

@@ -18,10 +18,12 @@ resumably**.
 
 **An output is owned while it is written**: inside a command (:func:`command_scope`, which
 the command line opens around every command) :func:`check_output` takes a lock beside the
-output, ``.<name>.lock``, made atomically (it holds the writer's pid and command); a second
-writer of the same output is refused in one line naming the other process
-(:class:`OutputBusy`), a lock whose process is gone is taken over with a note, and the
-scope's end releases it.
+output, ``.<name>.lock``: the kernel's ``flock`` on that file, held while the command runs,
+the writer's pid and command written in it; a second writer of the same output is refused
+in one line naming the other process (:class:`OutputBusy`), a lock file left by a process
+that is gone (the kernel let go of its lock when it died) is taken over with a note, and the
+scope's end releases it. Without ``fcntl`` the file made atomically is the lock and its pid
+the rule (:func:`own_output`).
 
 JSON is written by :func:`write_json`: numpy values become Python values and non-finite
 floats become ``null``, so the file opens in any JSON reader (MATLAB's ``jsondecode``,
@@ -46,6 +48,11 @@ from typing import Any
 import numpy as np
 
 from calib.errors import CalibError
+
+try:
+    import fcntl
+except ImportError:  # no kernel file locks here (Windows): the lock file's pid is the rule
+    fcntl = None  # type: ignore[assignment]
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
@@ -131,7 +138,7 @@ def _caveats() -> list[str]:
 
 
 _scopes: list[CommandScope] = []
-_held: set[str] = set()  # lock files this process holds
+_held: dict[str, int] = {}  # lock files this process holds → the open file holding its flock (-1: none)
 
 
 @contextlib.contextmanager
@@ -179,7 +186,7 @@ def _read_lock(lock: Path) -> tuple[int, str]:
 
 def _link_lock(lock: Path, body: str) -> bool:
     """Make ``lock`` with ``body`` atomically (it appears whole, or not at all); False when
-    it exists."""
+    it exists (the pid rule, where the kernel's file locks are not there)."""
     # named as any temp of the lock file (.<lock name>.<pid>.<random>.tmp): one a killed writer
     # left is removed by the next run (remove_stale_temps(lock) in own_output)
     fd, tmp = tempfile.mkstemp(prefix=f".{lock.name}.{os.getpid()}.", suffix=".tmp", dir=lock.parent)
@@ -207,7 +214,13 @@ def own_output(path: str | os.PathLike, said: str = "") -> None:
     """Take the lock of output ``path`` for the running command (no-op outside a
     :func:`command_scope`, or when this process holds it already). :class:`OutputBusy` when a
     running process holds it; a lock left by a process that is gone is taken over with a
-    note. ``said`` names the output as the user typed it."""
+    note. ``said`` names the output as the user typed it.
+
+    The lock is the kernel's (``flock`` on ``.<name>.lock``, held while the command runs, the
+    pid and command written in it for the message a second writer gets): a writer that dies,
+    however, lets go of it, so a lock file left behind is taken over whatever process now has
+    its number. Where there is no ``fcntl`` (or the filesystem refuses ``flock``) the file
+    itself is the lock: made atomically, and taken over when its pid is not running."""
     scope = current_scope()
     if scope is None:
         return
@@ -217,16 +230,78 @@ def own_output(path: str | os.PathLike, said: str = "") -> None:
     said = said or os.fspath(path)
     remove_stale_temps(lock)
     body = f"{os.getpid()} {scope.command}\n{time.strftime('%Y-%m-%d %H:%M:%S')}\n"
+    taken = _flock_output(lock, body, said) if fcntl is not None else None
+    if taken is None:  # no kernel lock here: the pid rule
+        taken = _pid_lock_output(lock, body, said)
+    _held[str(lock)] = taken.fd
+    scope.locks.append(lock)
+    if taken.previous is not None and scope.note is not None:
+        pid, command = taken.previous
+        gone = "no longer holds it" if pid and pid_alive(pid) else "is no longer running"  # its number reused
+        scope.note(f"{said}: took over the lock of process {pid or '?'} ({command}), which {gone}; what it "
+                   "left is checked as usual")
+
+
+@dataclass
+class _Taken:
+    fd: int  # the open lock file holding the kernel's lock (-1: the pid rule, nothing open)
+    previous: tuple[int, str] | None = None  # the writer whose left lock was taken over
+
+
+def _busy(said: str, lock: Path) -> OutputBusy:
+    pid, command = _read_lock(lock)
+    for _ in range(10):  # a holder that has its lock but not yet written its pid in it
+        if pid:
+            break
+        time.sleep(0.05)
+        pid, command = _read_lock(lock)
+    return OutputBusy(f"{said}: being written by process {pid or '?'} ({command or '?'}); wait for it to finish or "
+                      "stop it, then run again")
+
+
+def _flock_output(lock: Path, body: str, said: str) -> _Taken | None:
+    """The lock taken with ``flock`` (module description); None where the filesystem has no
+    such locks (the caller falls back to the pid rule)."""
+    assert fcntl is not None
+    for _ in range(20):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except PermissionError:
+            fd = os.open(lock, os.O_RDONLY)  # another user's lock: flock works on a read-only file too
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise _busy(said, lock) from None
+        except OSError:  # ENOLCK, EOPNOTSUPP: no kernel locks on this filesystem
+            os.close(fd)
+            return None
+        try:  # a lock file its holder removed while we opened it: ours is no lock, try again
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            os.close(fd)
+            continue
+        left = _read_lock(lock)
+        previous = left if left[0] and left[0] != os.getpid() else None
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, body.encode("utf-8"), 0)
+        return _Taken(fd, previous)
+    raise OutputBusy(f"{said}: cannot take its lock {lock}; another process keeps taking it")
+
+
+def _pid_lock_output(lock: Path, body: str, said: str) -> _Taken:
+    """The lock by the pid rule: the file made atomically is the lock; one whose pid is not
+    running is taken over."""
+    previous: tuple[int, str] | None = None
     for _ in range(5):
         if _link_lock(lock, body):
-            _held.add(str(lock))
-            scope.locks.append(lock)
-            return
+            return _Taken(-1, previous)
         pid, command = _read_lock(lock)
         if pid == os.getpid():  # ours, from an earlier command of this process that did not end cleanly
-            _held.add(str(lock))
-            scope.locks.append(lock)
-            return
+            return _Taken(-1)
         if pid and pid_alive(pid):
             raise OutputBusy(f"{said}: being written by process {pid} ({command}); wait for it to finish or "
                              "stop it, then run again")
@@ -247,14 +322,18 @@ def own_output(path: str | os.PathLike, said: str = "") -> None:
             continue
         with contextlib.suppress(OSError):
             os.unlink(stale)
-        if scope.note is not None:
-            scope.note(f"{said}: took over the lock of process {pid or '?'} ({command}), which is no longer "
-                       "running; what it left is checked as usual")
+        previous = (pid, command)
     raise OutputBusy(f"{said}: cannot take its lock {lock}; another process keeps taking it")
 
 
 def _release(lock: Path) -> None:
-    _held.discard(str(lock))
+    fd = _held.pop(str(lock), -1)
+    if fd >= 0:  # the kernel's lock: the file removed while it is still held, then let go
+        with contextlib.suppress(OSError):
+            lock.unlink()
+        with contextlib.suppress(OSError):
+            os.close(fd)
+        return
     if _read_lock(lock)[0] == os.getpid():
         with contextlib.suppress(OSError):
             lock.unlink()
