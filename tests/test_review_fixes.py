@@ -128,3 +128,40 @@ print("ok")
 """
     res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+
+
+# ------------------------------------------------------------------ the view's burst mean: the file's rule
+def test_the_collect_views_burst_mean_leaves_out_saturated_readings_as_the_file_is_read():
+    """A burst with readings at full scale (no OVL flag) and one flagged overflowed: the mean
+    the page gets is the mean a file's burst is read with (calib.data.frames: those readings
+    left out), and those sensors are marked saturated."""
+    import numpy as np
+
+    from calib.data.frames import SATURATION_MARGIN, burst_means, saturated_readings
+    from calib.view.broadcast import Broadcaster
+    from calib.view.feeds import CollectFeed
+    from pirnet.geometry import SensorArray
+
+    fs = 8e-4
+    grid = SensorArray.grid(5, 5, 0.04, full_scale_T=fs)
+    rng = np.random.default_rng(3)
+    burst = rng.normal(20e-6, 1e-6, size=(5, grid.n, 3))
+    burst[1, 0, 2] = fs  # clipped at full scale, the chip did not say so
+    burst[3, 4, 0] = SATURATION_MARGIN * fs
+    ovl = np.zeros((5, grid.n), bool)
+    ovl[2, 7] = True  # flagged: all three axes of that reading left out
+    bg = rng.normal(0.0, 1e-6, size=(grid.n, 3))
+    b = Broadcaster()
+    seen = []
+    b.publish = seen.append
+    feed = CollectFeed(b, grid)
+    feed(1, 8, {"retakes": 0, "burst_T": burst, "overflow": ovl, "background_T": bg})
+    assert feed.errors == 0, feed.last_error
+    frame = next(m for m in seen if m["type"] == "frame")
+    valid = np.isfinite(burst)[None] & ~saturated_readings(burst[None], fs, ovl[None])
+    want, _ = burst_means(burst[None] - bg, valid)
+    got = np.array([s["B_T"] for s in frame["sensors"]])
+    assert np.allclose(got, grid.to_array_frame(want[0]), rtol=0, atol=1e-12)
+    assert abs(got[0, 2]) < 100e-6  # not pulled towards the full scale
+    states = [s["state"] for s in frame["sensors"]]
+    assert [i for i, st in enumerate(states) if st == "saturated"] == [0, 4, 7]

@@ -66,22 +66,56 @@ class Frames:
     notes: list[str] = field(default_factory=list)
 
 
+def saturated_readings(B: np.ndarray, full_scale_T: float | None, overflow=None) -> np.ndarray:
+    """(…, N, 3) bool: the reading components the validity rule leaves out as saturated — at
+    or above :data:`SATURATION_MARGIN` of ``full_scale_T`` (None: no full scale declared), or
+    of a reading the sensor flagged overflowed (``overflow`` (…, N), all three axes). ``B``
+    as read, before any background is subtracted."""
+    finite = np.isfinite(B)
+    clipped = np.zeros(B.shape, dtype=bool)
+    if full_scale_T:
+        clipped = np.abs(np.where(finite, B, 0.0)) >= SATURATION_MARGIN * full_scale_T
+    if overflow is not None:
+        clipped = clipped | np.asarray(overflow, dtype=bool)[..., None]
+    return clipped
+
+
+def burst_means(B: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each burst's mean over its ``valid`` readings of ``B`` (C, S, N, 3) — 0 where none is —
+    and the count behind each value (C, N, 3)."""
+    count = valid.sum(axis=1)
+    return np.where(valid, B, 0.0).sum(axis=1) / np.maximum(count, 1), count
+
+
+def live_burst(burst_T, full_scale_T: float | None, *, overflow=None,
+               background_T=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One burst as it is collected (``burst_T`` (S, N, 3), sensor axes, T; ``overflow`` (S, N)
+    the OVL flags; ``background_T`` (N, 3) the session's background mean, or None), under
+    the rule a file's bursts are read with: its mean (N, 3) over the readings that are
+    finite and not saturated, background less, the mask of the values that have one (N, 3),
+    and which sensors had a reading left out as saturated (N,)."""
+    B = np.asarray(burst_T, dtype=np.float64)[None]
+    clipped = saturated_readings(B, full_scale_T, None if overflow is None else np.asarray(overflow)[None])
+    valid = np.isfinite(B) & ~clipped
+    if background_T is not None:
+        B = B - np.asarray(background_T, dtype=np.float64)
+    mean, count = burst_means(B, valid)
+    return mean[0], count[0] > 0, clipped[0].any(axis=(0, 2))
+
+
 def valid_readings(ds: Dataset) -> tuple[np.ndarray, list[str]]:
     """(C, S, N, 3) bool, the validity rule, and notes on what it left out."""
     B = np.asarray(ds.B, dtype=np.float64)
     C, S, N = B.shape[:3]
     sample_ok = ds.valid_mask()[:, :, None, None]
     finite = np.isfinite(B)
-    clipped = np.zeros(B.shape, dtype=bool)
-    fs = ds.array.full_scale_T
-    if fs:
-        clipped = np.abs(np.where(finite, B, 0.0)) >= SATURATION_MARGIN * fs
+    ovl = None
     if "overflow" in ds.extras:
         ovl = np.asarray(ds.extras["overflow"], dtype=bool)
         if ovl.shape != (C, S, N):
             raise DatasetError(f"{ds.path}: /configs/overflow: has shape {ovl.shape}, expected "
                                f"{(C, S, N)} (one flag per reading of each sensor)")
-        clipped = clipped | ovl[..., None]
+    clipped = saturated_readings(B, ds.array.full_scale_T, ovl)
     notes = []
     n_clip = int((clipped & sample_ok).any(axis=-1).sum())
     if n_clip:
@@ -135,8 +169,7 @@ def prepare_readings(ds: Dataset, *, subtract_background: bool = True) -> Readin
     sigma, note = pooled_sigma(B, valid)
     notes += [note] if note else []
     B, bg = _subtract_background(ds, B, notes) if subtract_background else (B, None)
-    count = valid.sum(axis=1)
-    B_mean = np.where(valid, B, 0.0).sum(axis=1) / np.maximum(count, 1)
+    B_mean, count = burst_means(B, valid)
     return Readings(B, valid, B_mean, count, sigma, bg, np.asarray(ds.pose, dtype=np.float64), notes)
 
 
@@ -187,8 +220,7 @@ def prepare_stream(ds: Dataset, *, subtract_background: bool = True) -> StreamFr
     t = np.asarray(st["t"], dtype=np.float64)
     notes: list[str] = []
     finite = np.isfinite(B)
-    fs = ds.array.full_scale_T
-    clipped = np.abs(np.where(finite, B, 0.0)) >= SATURATION_MARGIN * fs if fs else np.zeros(B.shape, bool)
+    clipped = saturated_readings(B, ds.array.full_scale_T)
     if clipped.any():
         notes.append(f"{int(clipped.any(axis=-1).sum())} sensor readings at full scale were left out (saturated)")
     valid = finite & ~clipped

@@ -8,8 +8,10 @@
   in :attr:`TrackFeed.skipped`: the bench keeps them all, the page shows the newest).
 - :class:`CollectFeed` — ``progress(n_done, n_configs, info)`` of
   :func:`calib.bench.collect.collect`: the progress after each configuration and its burst
-  (the mean of its readings, the background less when this session captured one; the sensors
-  that overflowed marked saturated; the tracker's pose).
+  (the mean of its readings under the validity rule a file's bursts are read with —
+  :func:`calib.data.frames.live_burst`: saturated and overflowed readings left out — the
+  background less when this session captured one; the sensors with a reading left out marked
+  saturated; the tracker's pose).
 - :class:`Pacer` — a replay at ``speed`` × the recorded pace: waits after each frame until the
   next one is due (the solver's own time per frame is measured before, so it is not changed).
 
@@ -23,6 +25,7 @@ import time
 
 import numpy as np
 
+from calib.data.frames import live_burst
 from calib.view.broadcast import Broadcaster
 from calib.view.messages import array_plane, end_message, frame_message, progress_message, reason_names
 from pirnet.geometry import SensorArray
@@ -111,17 +114,12 @@ class CollectFeed:
             self.last.update(done=int(done), total=int(total), retakes=int(info.get("retakes", 0)),
                              saturated=int(info.get("saturated", 0)), frames_lost=int(info.get("frames_lost", 0)))
             self._progress("collecting" if done < total else "done")
-            if info.get("burst_T") is not None:
-                burst = np.asarray(info["burst_T"], dtype=float)  # (S, N, 3)
-                with np.errstate(invalid="ignore"):
-                    mean = np.nanmean(burst, axis=0) if np.isfinite(burst).any() else burst[0]
+            if info.get("burst_T") is not None:  # its mean as the file's bursts are read (calib.data.frames)
                 bg = info.get("background_T")
-                if bg is not None:
-                    mean = mean - np.asarray(bg, dtype=float)
-                ovl = info.get("overflow")
-                sat = None if ovl is None else np.asarray(ovl, dtype=bool).any(axis=0)
+                mean, valid, sat = live_burst(info["burst_T"], self.array.full_scale_T, overflow=info.get("overflow"),
+                                              background_T=bg)
                 self.b.publish(frame_message(self.array, self.plane, mean, k=done - 1, t_s=self.clock() - self.t0,
-                                             saturated=sat, tracker=info.get("pose"), n_frames=total,
+                                             valid=valid, saturated=sat, tracker=info.get("pose"), n_frames=total,
                                              extra={"config": int(done), "background_subtracted": bg is not None}))
         except Exception as e:  # never into the collection
             self.errors += 1
