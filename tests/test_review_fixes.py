@@ -3,6 +3,7 @@ collection, the view's burst mean under the saturation rule, the park pose again
 envelope, the view and rollback as library calls, the HDF5 signature where the format puts it
 — each asserting the exit code, the message and what is on disk afterwards."""
 
+import pytest
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -102,7 +103,8 @@ import os, subprocess, sys
 sys.modules["fcntl"] = None  # as on a system without it: import fcntl raises ImportError
 from pathlib import Path
 import calib.data.files as files
-assert files.fcntl is None
+import calib.data.ownership as ownership
+assert ownership.fcntl is None
 out = Path(sys.argv[1]) / "x.h5"
 lock = files.lock_path(out)
 notes = []
@@ -165,3 +167,142 @@ def test_the_collect_views_burst_mean_leaves_out_saturated_readings_as_the_file_
     assert abs(got[0, 2]) < 100e-6  # not pulled towards the full scale
     states = [s["state"] for s in frame["sensors"]]
     assert [i for i, st in enumerate(states) if st == "saturated"] == [0, 4, 7]
+
+
+# ------------------------------------------------------------------ collect --view --resume
+def test_collect_view_of_a_resumed_run_counts_the_configurations_on_disk_as_done(tmp_path, monkeypatch):
+    """A run stopped at 3 of 8, resumed with --view: the page starts at configuration 4 of 8,
+    and the time left is at this session's pace (its own configurations only)."""
+    import pytest
+    from test_view import PLAN, _spy_sessions
+
+    import calib.bench.collect as collect_mod
+    from calib.config.bench import DEFAULT_BENCH
+    from calib.data.dataset import read_dataset
+
+    plan, out = tmp_path / "plan.toml", tmp_path / "run.h5"
+    plan.write_text(PLAN)
+    real = collect_mod.collect
+
+    def stopped_at_3(*a, progress=None, **kw):
+        def step(done, total, info):
+            progress(done, total, info)
+            if done == 3:
+                raise KeyboardInterrupt
+
+        return real(*a, progress=step, **kw)
+
+    monkeypatch.setattr(collect_mod, "collect", stopped_at_3)
+    argv = ["collect", "--bench", str(DEFAULT_BENCH), "--plan", str(plan), "--out", str(out)]
+    assert runner.invoke(app, argv).exit_code == 130
+    monkeypatch.setattr(collect_mod, "collect", real)
+    sessions = _spy_sessions(monkeypatch)
+    r = runner.invoke(app, [*argv, "--resume", "--view", "--view-port", "0"])
+    assert r.exit_code == 0, r.output
+    assert read_dataset(str(out)).n_configs == 8
+    progress = sessions[0].received("progress")
+    first = progress[0]
+    assert (first["done"], first["config"], first["n_configs"], first["time_left_s"]) == (3, 4, 8, None)
+    later = [p for p in progress if 3 < p["done"] < 8]
+    assert later
+    for p in later:  # (8 − done) at the pace of the done − 3 this session collected
+        assert p["time_left_s"] == pytest.approx((8 - p["done"]) * p["elapsed_s"] / (p["done"] - 3))
+    assert sessions[0].received("end")[-1]["shown"] == 5
+
+
+# ------------------------------------------------------------------ the view as library calls
+def test_start_and_finish_view_as_library_calls():
+    """start_view serves the setup and says where; finish_view tells the pages how the work
+    ended, shuts the server down and says what the pages got; stopped_by says why."""
+    import urllib.request
+
+    from calib.view.messages import setup_message
+    from calib.view.session import finish_view, start_view, stopped_by
+    from pirnet.geometry import SensorArray
+
+    said: list[str] = []
+    setup = setup_message(SensorArray.grid(2, 2, 0.04), source="a test", kind="collect", n_configs=4)
+    session = start_view(setup, host=None, port=0, say=said.append)
+    assert said == [f"view: {session.url} (this machine only; the page only watches)"]
+    with urllib.request.urlopen(session.url, timeout=5) as page:
+        assert page.status == 200
+    published = []
+    session.broadcaster.publish = published.append
+    finish_view(session, stopped=stopped_by(KeyboardInterrupt()), say=said.append)
+    assert published[-1]["type"] == "end" and published[-1]["state"] == "stopped"
+    assert published[-1]["reason"] == "interrupted (Ctrl-C)"
+    assert said[-1].startswith("view: ") and "frames sent to" in said[-1]
+    assert stopped_by(ValueError("bad\nthing")) == "failed: bad thing"
+    try:
+        urllib.request.urlopen(session.url, timeout=2)
+        raise AssertionError("the server still answers")
+    except OSError:
+        pass
+    finish_view(None, stopped="x", say=said.append)  # no view: nothing said
+    assert len(said) == 2
+
+
+# ------------------------------------------------------------------ the park pose against the envelope
+@pytest.mark.parametrize("command", ["simulate", "collect"])
+def test_a_park_pose_outside_the_envelope_is_refused_before_any_work(tmp_path, command):
+    """The bench's park pose (where the magnet waits for the background captures) is checked
+    against the safety envelope with the plan, by calib simulate as by calib collect: one line
+    naming the bench file's park_pose_m, exit 2, no folder made, nothing written."""
+    from test_reliability import _plan
+
+    from calib.config.bench import DEFAULT_BENCH
+
+    plan = _plan(tmp_path, "p.toml")
+    bench = tmp_path / "parked-high.toml"
+    bench.write_text(f'extends = "{DEFAULT_BENCH}"\n\n[robot]\npark_pose_m = [0.0, 0.0, 0.9, 1.0, 0.0, 0.0]\n')
+    res = runner.invoke(app, [command, "--bench", str(bench), "--plan", str(plan),
+                              "--out", str(tmp_path / "new" / "run.h5")])
+    assert res.exit_code == 2, res.output
+    text = _text(res)
+    assert f"{bench}: park_pose_m refused:" in text and "safety envelope" in text
+    assert text.startswith("error:") and len(res.output.strip().splitlines()) <= 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.toml", "parked-high.toml"]
+
+
+# ------------------------------------------------------------------ the rollback and the whole-run rule as library calls
+def test_prepare_outputs_records_the_folders_it_makes_and_take_back_folders_removes_the_empty_ones(tmp_path):
+    from calib.data.files import prepare_outputs
+    from calib.data.ownership import command_scope, take_back_folders
+
+    (tmp_path / "old").mkdir()
+    outs = [(tmp_path / "a" / "b" / "x.json", "--json"), (tmp_path / "old" / "c" / "y.h5", "--out"),
+            (tmp_path / "kept" / "z.png", "--plot")]
+    with command_scope("calib test") as scope:
+        made = prepare_outputs(outs)
+        assert made == [tmp_path / "a" / "b", tmp_path / "old" / "c", tmp_path / "kept"]
+        (tmp_path / "kept" / "z.png").write_bytes(b"written")  # one output got written
+        removed = take_back_folders(scope)
+    assert sorted(removed) == sorted([tmp_path / "a" / "b", tmp_path / "a", tmp_path / "old" / "c"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept", "old"]  # a folder there before is kept
+    assert (tmp_path / "kept" / "z.png").read_bytes() == b"written" and not any((tmp_path / "old").iterdir())
+    assert scope.made_folders == []
+
+
+def test_require_all_complete_refuses_or_makes_the_note_a_caveat_of_the_command(tmp_path):
+    import shutil
+
+    import h5py
+    from test_reliability import _plan
+
+    from calib.data.completeness import IncompleteRunError, require_all_complete
+    from calib.data.files import json_text
+    from calib.data.ownership import command_scope
+
+    plan, run = _plan(tmp_path, "p.toml"), tmp_path / "run.h5"
+    assert runner.invoke(app, ["simulate", "--plan", str(plan), "--out", str(run)]).exit_code == 0
+    half = tmp_path / "half.h5"
+    shutil.copy(run, half)
+    with h5py.File(half, "a") as f:
+        f.attrs["n_planned"], f.attrs["n_complete"] = 16, 8
+    with command_scope("calib test"):
+        with pytest.raises(IncompleteRunError, match="incomplete run \\(8/16 configurations\\)"):
+            require_all_complete([run, None, half])
+        assert '"caveats"' not in json_text({"a": 1})
+        notes = require_all_complete([run, None, half], allow_incomplete=True)
+        assert notes == [f"built on an incomplete run: {half} has 8/16 configurations (--allow-incomplete)"]
+        assert '"caveats"' in json_text({"a": 1}) and notes[0] in json_text({"a": 1})

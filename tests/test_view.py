@@ -19,7 +19,6 @@ from helpers import line_trajectory
 from typer.testing import CliRunner
 
 import calib.bench.collect as collect_mod
-import calib.cli.view as cli_view
 from calib.cli import app
 from calib.config.bench import DEFAULT_BENCH
 from calib.errors import UserError
@@ -391,8 +390,10 @@ class _Watcher:
 
 def _spy_sessions(monkeypatch):
     """Every view a command starts, each with a page connected from its start."""
+    import calib.view.session as view_session
+
     seen = []
-    real = cli_view.start_view
+    real = view_session.start_view
 
     def spy(*a, **kw):
         s = real(*a, **kw)
@@ -402,12 +403,7 @@ def _spy_sessions(monkeypatch):
             time.sleep(0.01)
         return s
 
-    import calib.cli.bench as cli_bench
-    import calib.cli.track as cli_track
-
-    monkeypatch.setattr(cli_track, "start_view", spy)
-    monkeypatch.setattr(cli_bench, "start_view", spy)
-    monkeypatch.setattr(cli_view, "start_view", spy)
+    monkeypatch.setattr(view_session, "start_view", spy)  # every command's view is started there
     return seen
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from calib.bench.connect import open_bench
 from calib.bench.devices.array_link import ArrayLinkError
-from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+from calib.bench.devices.robot.envelope import EnvelopeError, park_tcp_target, plan_tcp_targets
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError
 from calib.config.bench import BenchConfig
@@ -156,7 +156,7 @@ def check_bench(cfg: BenchConfig, plan: Plan, *, frames: int = 200) -> BenchRepo
     try:
         tcp, _ = plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s,
                                   accel=cfg.accel_m_s2)
-        park = plan_tcp_targets(cfg.park_pose[None], cfg.geometry, cfg.envelope)[0][0]
+        park = park_tcp_target(cfg.park_pose, cfg.geometry, cfg.envelope, source=str(cfg.path))
         rep.add("plan fits the safety envelope", True, f"{plan.n_configs} targets")
     except EnvelopeError as e:
         rep.add("plan fits the safety envelope", False, f"{len(e.violations)} violations", str(e))

@@ -27,7 +27,7 @@ import numpy as np
 
 from calib.bench.connect import Bench, SimFaults, open_bench
 from calib.bench.devices.array_link import ArrayLinkError, Burst
-from calib.bench.devices.robot.envelope import plan_tcp_targets
+from calib.bench.devices.robot.envelope import park_tcp_target, plan_tcp_targets
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError, TrackerLost, average_pose
 from calib.bench.devices.tracker.registration import average_magnet_pose
@@ -154,6 +154,16 @@ class _Session:
         self.background_T = np.nanmean(np.asarray(b.B_T, dtype=np.float64), axis=0)
 
 
+def plan_targets(cfg: BenchConfig, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+    """The UR targets of ``plan`` (C, 6) and of the bench's park pose (6,), the whole plan and
+    the park pose checked against the bench's safety envelope (the one check ``calib
+    collect`` and ``calib simulate`` make before any work):
+    :class:`~calib.bench.devices.robot.envelope.EnvelopeError` for the plan,
+    :class:`~calib.bench.devices.robot.envelope.ParkPoseError` for the park pose."""
+    tcp_base, _ = plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s, accel=cfg.accel_m_s2)
+    return tcp_base, park_tcp_target(cfg.park_pose, cfg.geometry, cfg.envelope, source=str(cfg.path))
+
+
 def collect(
     cfg: BenchConfig,
     plan: Plan,
@@ -170,11 +180,7 @@ def collect(
     :class:`~calib.bench.devices.robot.envelope.EnvelopeError` before anything moves. ``operator(message)``
     asks the person at a real bench to do something (take the magnet off for a background
     capture) and returns when they have."""
-    # the whole plan, and the park pose, are checked before anything is connected or moved
-    tcp_base, _ = plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope,
-                                   speed=cfg.speed_m_s, accel=cfg.accel_m_s2)
-    tcp_park = plan_tcp_targets(cfg.park_pose[None], cfg.geometry, cfg.envelope,
-                                speed=cfg.speed_m_s, accel=cfg.accel_m_s2)[0][0]
+    tcp_base, tcp_park = plan_targets(cfg, plan)  # before anything is connected or moved
     digest = plan_digest(plan)
     if resume:
         # before the writer opens the file: resuming rewrites the root attributes, plan_sha256
@@ -309,6 +315,9 @@ def check_request(out: Path, *, resume: bool, overwrite: bool) -> None:
         raise UserError(f"--out {out}: is a folder; give a file name")
     if resume and not out.is_file():
         raise UserError(f"--out {out}: no such file to resume (leave out --resume to start a new run)")
+    if out.exists() and not (resume or overwrite):
+        raise UserError(f"--out {out}: file exists; add --resume to continue that run, or --overwrite "
+                        "to start a new one")
 
 
 def plan_to_collect(out: Path, plan: Path | None, *, resume: bool) -> tuple[Plan, Path, bool]:

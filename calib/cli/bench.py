@@ -22,7 +22,7 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
-from calib.cli.view import ViewHost, ViewPort, finish_view, start_view, stopped_by, view_request
+from calib.cli.view import ViewHost, ViewPort, say, view_request
 from calib.config.bench import DEFAULT_BENCH
 from calib.config.plan import DEFAULT_PLAN
 from calib.errors import UserError
@@ -114,13 +114,13 @@ def collect(
     if own:
         console.print(f"resuming with the run's own plan: {plan}", highlight=False)
     _check_envelope(cfg, p, plan)  # before anything connects or a bar is drawn
-    if out_path.exists() and not (resume or overwrite):
-        raise UserError(f"--out {out_path}: file exists; add --resume to continue that run, or --overwrite "
-                        "to start a new one")
     _prepare_outputs((out_path, "--out"), overwrite=True)
     console.print(f"bench {cfg.name} ({cfg.kind}), plan {p.name}: {p.n_configs} configurations × "
                   f"{p.samples_per_config} readings → {out_path}")
-    session, feed = _collect_view(cfg, p, out_path, view_host, view_port) if view else (None, None)
+    from calib.view.session import collect_view, finish_view, stopped_by
+
+    session, feed = (collect_view(cfg, p, out_path, resume=resume, host=view_host, port=view_port, say=say)
+                     if view else (None, None))
     try:
         with progress_bar() as bar:
             task = bar.add_task("collecting", total=p.n_configs)
@@ -128,28 +128,14 @@ def collect(
             res = run(cfg, p, str(out_path), resume=resume, overwrite=overwrite,
                       progress=step if feed is None else chain(step, feed), operator=_operator(bar))
     except BaseException as e:
-        finish_view(session, stopped=stopped_by(e))
+        finish_view(session, stopped=stopped_by(e), say=say)
         if isinstance(e, EnvelopeError):
             raise UserError(f"{plan}: {e}") from None
         raise
-    finish_view(session, stopped=res.stopped)
+    finish_view(session, stopped=res.stopped, say=say)
     _print_collected(res, out_path)
     if res.stopped:
         _stopped(res.stopped, bench, plan, out_path)
-
-
-def _collect_view(cfg, p, out_path: Path, view_host, view_port):
-    """The page of ``calib collect --view``, started, and the feed of the collection's progress."""
-    from calib.view.feeds import CollectFeed
-    from calib.view.messages import setup_message
-
-    session = start_view(setup_message(cfg.array, source=f"calib collect {out_path.name} (bench {cfg.name}, plan "
-                                       f"{p.name})", kind="collect", n_configs=p.n_configs),
-                         host=view_host, port=view_port, host_option="--view-host", port_option="--view-port")
-    feed = CollectFeed(session.broadcaster, cfg.array)
-    session.feeds.append(feed)
-    feed.start(p.n_configs)
-    return session, feed
 
 
 def _stopped(why: str, bench: Path, plan: Path, out_path: Path):

@@ -29,9 +29,8 @@ def _user_errors(fn):
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from calib.data.files import command_scope, release_locks
+        from calib.data.ownership import command_scope, take_back_folders
 
-        _made_folders.clear()
         with command_scope(_command_name(fn), note=_say_note) as scope:
             try:
                 return fn(*a, **kw)
@@ -40,13 +39,11 @@ def _user_errors(fn):
             except Exception as e:
                 if not isinstance(e, _fixable()):
                     raise
-                release_locks(scope)
-                _remove_empty_made_folders()
+                take_back_folders(scope)  # its locks released first
                 console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
                 raise typer.Exit(getattr(e, "exit_code", 2)) from None
             except KeyboardInterrupt:
-                release_locks(scope)
-                _remove_empty_made_folders()
+                take_back_folders(scope)  # its locks released first
                 kept = ", ".join(scope.published)
                 console.print(f"interrupted (Ctrl-C): {'kept ' + kept if kept else 'nothing written'} "
                               "(every output is published whole or not at all)", highlight=False, soft_wrap=True)
@@ -161,14 +158,12 @@ AllowIncomplete = Annotated[bool, typer.Option(
 
 
 def _whole_runs(*paths, allow: bool = False) -> None:
-    """Refuse a run stopped before its end (one line naming it and how to finish it) unless
-    ``allow``; then warn, and every output of the command carries the note."""
+    """Refuse a run stopped before its end unless ``allow``; then warn (every output of the
+    command carries the note: :func:`calib.data.completeness.require_all_complete`)."""
     from calib.data.completeness import require_all_complete
-    from calib.data.files import add_caveat
 
-    for note in require_all_complete([p for p in paths if p is not None], allow_incomplete=allow):
+    for note in require_all_complete(paths, allow_incomplete=allow):
         console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=True)
-        add_caveat(note)
 
 
 def _mm(value: float | None) -> float | None:
@@ -183,32 +178,18 @@ def _positive_fraction(value: float | None, option: str = "--fraction") -> None:
 
 
 def _check_envelope(cfg, plan, plan_path) -> None:
-    """The whole plan (and the park pose) against the bench's safety envelope, as
-    ``calib collect`` checks it, summarised in one line when it is refused."""
-    from calib.bench.devices.robot.envelope import EnvelopeError, plan_tcp_targets
+    """The whole plan and the bench's park pose against the bench's safety envelope, as
+    ``calib collect`` checks them (:func:`calib.bench.collect.plan_targets`), in one line
+    naming the plan or the bench file when refused."""
+    from calib.bench.collect import plan_targets
+    from calib.bench.devices.robot.envelope import EnvelopeError, ParkPoseError
 
     try:
-        plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope, speed=cfg.speed_m_s, accel=cfg.accel_m_s2)
+        plan_targets(cfg, plan)
+    except ParkPoseError as e:
+        raise UserError(str(e)) from None
     except EnvelopeError as e:
         raise UserError(f"{plan_path}: {e}") from None
-
-
-#: (folder, the topmost folder made with it) for this command's outputs: a command refused
-#: after making them (an input found malformed once read) takes back those it left empty, so
-#: nothing is left half-way; a folder that existed before is never touched
-_made_folders: list[tuple[Path, Path]] = []
-
-
-def _remove_empty_made_folders() -> None:
-    for folder, top in reversed(_made_folders):
-        for d in (folder, *folder.parents):
-            try:
-                d.rmdir()  # only an empty one
-            except OSError:
-                break
-            if d == top:
-                break
-    _made_folders.clear()
 
 
 def _say_made_folder(folder: Path) -> None:
@@ -237,17 +218,9 @@ def _stages(first: str):
 def _prepare_outputs(*outputs, overwrite: bool = False) -> None:
     """Check every ``(path, option)`` output before the work starts (an existing file needs
     --overwrite), then make the missing folders and say so; ``-`` is standard output."""
-    from calib.data.files import is_stdout, prepare_outputs
+    from calib.data.files import prepare_outputs
 
-    tops = {}
-    for path, _ in outputs:  # the topmost folder each output's mkdir will make
-        if path is not None and not is_stdout(path):
-            parent = Path(path).parent
-            missing = [d for d in (parent, *parent.parents) if str(d) not in ("", ".") and not d.exists()]
-            if missing:
-                tops[parent] = missing[-1]
-    for folder in prepare_outputs(outputs, overwrite=overwrite):
-        _made_folders.append((Path(folder), tops.get(Path(folder), Path(folder))))
+    for folder in prepare_outputs(outputs, overwrite=overwrite):  # taken back if the command fails
         _say_made_folder(folder)
 
 

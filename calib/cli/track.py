@@ -21,7 +21,7 @@ from calib.cli.common import (
     out,
     progress_bar,
 )
-from calib.cli.view import KeepOpen, ViewHost, ViewPort, finish_view, start_view, stopped_by, view_request
+from calib.cli.view import KeepOpen, ViewHost, ViewPort, say, view_request
 from calib.errors import UserError
 from calib.view.feeds import chain
 
@@ -62,6 +62,7 @@ def track(
     against the tracker's poses (their clock's lag estimated) when the recording has them.
     With --view the page shows it as it is tracked (live: once recorded, at the recorded pace)."""
     from calib.track.run import check_request, open_track
+    from calib.view.session import finish_view, stopped_by
 
     view_request(view, view_host=view_host, view_port=view_port, keep_open=keep_open)
     if check_request(method=method, replay=replay, bench=bench, plan=plan, record=record, realtime=realtime,
@@ -82,9 +83,9 @@ def track(
         _print_track(tr.summary)
         _write_outputs(tr, replay, out_path, plot, json_path, overwrite)
     except BaseException as e:
-        finish_view(session and session.view, stopped=stopped_by(e))
+        finish_view(session and session.view, stopped=stopped_by(e), say=say)
         raise
-    finish_view(session and session.view, keep_open=keep_open)
+    finish_view(session and session.view, keep_open=keep_open, say=say)
     if tr.result.untrusted:
         console.print(f"[bold red]error:[/] {tr.untrusted_message()}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
@@ -110,12 +111,12 @@ def _track_view(tr, replay: Path, view_host, view_port):
 
     from calib.track.run import TRACK_FLAGS
     from calib.view.messages import setup_message
-    from calib.view.session import tracker_at_frames
+    from calib.view.session import start_view, tracker_at_frames
 
     sf = tr.frames
     view = start_view(setup_message(tr.array, source=f"calib track {Path(replay).name}", kind="stream",
                                     method=tr.method.label, n_frames=len(sf.t)),
-                      host=view_host, port=view_port, host_option="--view-host", port_option="--view-port")
+                      host=view_host, port=view_port, say=say)
     return SimpleNamespace(view=view, feed=view.track_feed(tr.array, TRACK_FLAGS,
                                                            tracker=tracker_at_frames(sf.t, sf.pose_t, sf.pose)))
 

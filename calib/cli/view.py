@@ -1,5 +1,6 @@
 """``calib view``: the bench seen live in a browser — a replay here; ``calib track --view`` and
-``calib collect --view`` use the same helpers (:func:`start_view`, :func:`say_address`)."""
+``calib collect --view`` share its options (:data:`ViewPort`, :data:`ViewHost`,
+:func:`view_request`); the view itself is :mod:`calib.view`'s (``start_view``, ``finish_view``)."""
 
 from __future__ import annotations
 
@@ -25,45 +26,9 @@ def view_request(view: bool, *, view_host, view_port, keep_open: bool | None = N
         raise UserError(f"{', '.join(given)} {'is' if len(given) == 1 else 'are'} for the page of --view: add --view")
 
 
-def stopped_by(e: BaseException) -> str:
-    """Why the work stopped early, for the page."""
-    from calib.messages import one_line
-
-    return "interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"failed: {one_line(e) or type(e).__name__}"
-
-
-def start_view(setup: dict, *, host: str | None, port: int | None, host_option: str, port_option: str):
-    """A started :class:`calib.view.ViewSession` for ``setup``, its address said."""
-    from calib.view import ViewSession, bind_rule
-    from calib.view.server import DEFAULT_PORT
-
-    bind = bind_rule(host, DEFAULT_PORT if port is None else port, host_option=host_option)
-    session = ViewSession(setup, bind, port_option=port_option).start()
-    say_address(session)
-    return session
-
-
-def say_address(session) -> None:
-    b = session.server.bind
-    where = ("this machine only" if b.token is None else
-             "reachable from other machines: share the whole address, token included, only with those who should watch")
-    console.print(f"view: {session.url} ({where}; the page only watches)", highlight=False, soft_wrap=True)
-
-
-def finish_view(session, *, stopped: str | None = None, keep_open: bool = False) -> None:
-    """The end of the work: the pages told, kept open until Ctrl-C with ``keep_open``, the
-    server shut down, what the pages received and lost said."""
-    if session is None:
-        return
-    session.finish(stopped=stopped)
-    if keep_open:
-        console.print(f"view: still serving {session.url}; Ctrl-C to stop", highlight=False, soft_wrap=True)
-        try:
-            session.server.wait()
-        except KeyboardInterrupt:
-            pass
-    session.close()
-    console.print(session.report(), highlight=False, soft_wrap=True)
+def say(line: str) -> None:
+    """A line of the view (its address, what the pages got) on the terminal."""
+    console.print(line, highlight=False, soft_wrap=True)
 
 
 @_user_errors
@@ -80,7 +45,7 @@ def view(
     page is served on 127.0.0.1 unless --host says otherwise, can only watch, and a slow or
     closed page never slows the replay (its frames are dropped, counted and said)."""
     from calib.cli.track import _track_display
-    from calib.view import open_replay, run_replay
+    from calib.view.session import finish_view, open_replay, run_replay, start_view, stopped_by
 
     if replay is None:
         raise UserError("give --replay FILE (a stream or a collected run); calib track --view and calib collect "
@@ -91,16 +56,16 @@ def view(
     rep = open_replay(replay)
     for note in rep.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
-    session = start_view(rep.setup(), host=host, port=port, host_option="--host", port_option="--port")
+    session = start_view(rep.setup(), host=host, port=port, host_option="--host", port_option="--port", say=say)
     try:
         with _track_display(len(rep.t), rep.method.label) as show:
             res = run_replay(rep, session, speed=speed, progress=show)
     except BaseException as e:
-        finish_view(session, stopped=stopped_by(e))
+        finish_view(session, stopped=stopped_by(e), say=say)
         if isinstance(e, KeyboardInterrupt):
             raise typer.Exit(130) from None
         raise
     n = int(res.processed.sum())
     console.print(f"replayed {n} {'frames' if rep.kind == 'stream' else 'configurations'} of {replay} "
                   f"({rep.method.label}, {res.flags.sum()} flagged)", highlight=False, soft_wrap=True)
-    finish_view(session, keep_open=keep_open)
+    finish_view(session, keep_open=keep_open, say=say)

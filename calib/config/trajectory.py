@@ -405,14 +405,17 @@ def trajectory_as_plan(traj: Trajectory, rate_hz: float | None = None) -> Plan:
 def check_trajectory_envelope(traj: Trajectory, cfg) -> None:
     """Every pose at the tracker rate, each straight move between them, and the trajectory's
     peak speed and acceleration against the bench's safety envelope (``cfg``: a
-    :class:`~calib.config.bench.BenchConfig`), as ``calib collect`` checks a plan; raises
-    :class:`~calib.bench.devices.robot.envelope.EnvelopeError` listing every violation."""
-    from calib.bench.devices.robot.envelope import plan_tcp_targets
+    :class:`~calib.config.bench.BenchConfig`), as ``calib collect`` checks a plan, and the
+    bench's park pose (the background captures'); raises
+    :class:`~calib.bench.devices.robot.envelope.EnvelopeError` listing every violation
+    (:class:`~calib.bench.devices.robot.envelope.ParkPoseError` for the park pose)."""
+    from calib.bench.devices.robot.envelope import park_tcp_target, plan_tcp_targets
 
     plan = trajectory_as_plan(traj)
     speed, accel = traj.max_speed_m_s(), traj.max_accel_m_s2()
     plan_tcp_targets(plan.poses, cfg.geometry, cfg.envelope,
                      speed=speed if speed > 0 else None, accel=accel if accel > 0 else None)
+    park_tcp_target(cfg.park_pose, cfg.geometry, cfg.envelope, source=str(cfg.path))  # the background captures
 
 
 class StreamError(CalibError, ValueError):

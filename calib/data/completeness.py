@@ -87,10 +87,16 @@ def incomplete_note(said: str, c: Completeness) -> str:
 
 
 def require_all_complete(paths, *, allow_incomplete: bool = False) -> list[str]:
-    """:func:`require_complete` for each run; the notes of those used incomplete."""
+    """:func:`require_complete` for each run (None ones left out), before any work: the first
+    incomplete one refused unless ``allow_incomplete``; then each one's note is a caveat every
+    output of the running command carries (:func:`calib.data.files.add_caveat`). Returns the
+    notes of the runs used incomplete, for the command to warn."""
+    from calib.data.ownership import add_caveat
+
     notes = []
     for p in paths:
-        note = require_complete(p, allow_incomplete=allow_incomplete)
+        note = None if p is None else require_complete(p, allow_incomplete=allow_incomplete)
         if note:
             notes.append(note)
+            add_caveat(note)
     return notes

@@ -67,7 +67,7 @@ import numpy as np
 from calib.bench.connect import Bench, SimFaults, open_bench
 from calib.bench.devices.array_link import ArrayLinkError, Frame
 from calib.bench.devices.robot.base import ServoPath, servo_path, stop_requested
-from calib.bench.devices.robot.envelope import plan_tcp_targets
+from calib.bench.devices.robot.envelope import park_tcp_target
 from calib.bench.devices.robot.faults import RobotFault
 from calib.bench.devices.tracker.base import TrackerError
 from calib.config.bench import BenchConfig, registration_values
@@ -203,8 +203,7 @@ def record_stream(cfg: BenchConfig, traj: Trajectory, out: str | os.PathLike, *,
     path = servo_path(traj.poses, traj.duration_s, cfg.geometry, cfg.envelope, name=traj.name)
     tcp_park = None
     if background:
-        tcp_park = plan_tcp_targets(cfg.park_pose[None], cfg.geometry, cfg.envelope,
-                                    speed=cfg.speed_m_s, accel=cfg.accel_m_s2)[0][0]
+        tcp_park = park_tcp_target(cfg.park_pose, cfg.geometry, cfg.envelope, source=str(cfg.path))
     out = os.fspath(out)
     check_output(out, overwrite=overwrite)
     # published whole: what was recorded when the motion ends (completed, stopped by a fault

@@ -16,6 +16,15 @@ publishes:
 
 from calib.view.broadcast import Broadcaster
 from calib.view.server import Bind, ViewServer, bind_rule
-from calib.view.session import ViewSession, open_replay, run_replay
+from calib.view.session import (
+    ViewSession,
+    collect_view,
+    finish_view,
+    open_replay,
+    run_replay,
+    start_view,
+    stopped_by,
+)
 
-__all__ = ["Bind", "Broadcaster", "ViewServer", "ViewSession", "bind_rule", "open_replay", "run_replay"]
+__all__ = ["Bind", "Broadcaster", "ViewServer", "ViewSession", "bind_rule", "collect_view", "finish_view",
+           "open_replay", "run_replay", "start_view", "stopped_by"]

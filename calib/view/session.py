@@ -1,6 +1,7 @@
 """A view for one command: the broadcaster, the server on its thread, the feeds, and what is
-said at the end (:class:`ViewSession`); what is replayed (:func:`open_replay`,
-:func:`run_replay`).
+said at the end (:class:`ViewSession`; started and ended by :func:`start_view` and
+:func:`finish_view`, the page of ``calib collect --view`` by :func:`collect_view`); what is
+replayed (:func:`open_replay`, :func:`run_replay`).
 
 ``calib view --replay FILE``:
 
@@ -19,13 +20,14 @@ estimated over the whole track, which ``calib track`` does at the end).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from calib.view.broadcast import Broadcaster
-from calib.view.feeds import Pacer, TrackFeed, chain
+from calib.view.feeds import CollectFeed, Pacer, TrackFeed, chain
 from calib.view.messages import setup_message
 from calib.view.server import Bind, ViewServer
 
@@ -86,6 +88,71 @@ class ViewSession:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def start_view(setup: dict, *, host: str | None, port: int | None, host_option: str = "--view-host",
+               port_option: str = "--view-port", say: Callable[[str], None] | None = None) -> ViewSession:
+    """A started :class:`ViewSession` for ``setup`` on ``host``:``port`` (defaults 127.0.0.1 and
+    :data:`~calib.view.server.DEFAULT_PORT`; refusals name ``host_option`` and ``port_option``),
+    its address said through ``say``."""
+    from calib.view.server import DEFAULT_PORT, bind_rule
+
+    bind = bind_rule(host, DEFAULT_PORT if port is None else port, host_option=host_option)
+    session = ViewSession(setup, bind, port_option=port_option).start()
+    if say is not None:
+        say(address_line(session))
+    return session
+
+
+def address_line(session: ViewSession) -> str:
+    """Where the page is, and who can reach it."""
+    where = ("this machine only" if session.server.bind.token is None else
+             "reachable from other machines: share the whole address, token included, only with those who should watch")
+    return f"view: {session.url} ({where}; the page only watches)"
+
+
+def finish_view(session: ViewSession | None, *, stopped: str | None = None, keep_open: bool = False,
+                say: Callable[[str], None] | None = None) -> None:
+    """The end of the work: the pages told (``stopped``: why it ended early), kept open until
+    Ctrl-C with ``keep_open``, the server shut down, and what the pages received and lost
+    said through ``say``. Nothing without a session."""
+    if session is None:
+        return
+    session.finish(stopped=stopped)
+    if keep_open:
+        if say is not None:
+            say(f"view: still serving {session.url}; Ctrl-C to stop")
+        try:
+            session.server.wait()
+        except KeyboardInterrupt:
+            pass
+    session.close()
+    if say is not None:
+        say(session.report())
+
+
+def stopped_by(e: BaseException) -> str:
+    """Why the work stopped early, for the page."""
+    from calib.messages import one_line
+
+    return "interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"failed: {one_line(e) or type(e).__name__}"
+
+
+def collect_view(cfg, plan, out, *, resume: bool, host: str | None, port: int | None,
+                 say: Callable[[str], None] | None = None) -> tuple[ViewSession, CollectFeed]:
+    """The page of ``calib collect --view`` of ``plan`` on bench ``cfg`` into ``out``, started,
+    and the feed of the collection's progress; a resumed run's configurations already in
+    ``out`` count as done (configuration k of N, and the time left at this session's pace)."""
+    from calib.data.completeness import run_completeness
+
+    have = run_completeness(out) if resume else None
+    session = start_view(setup_message(cfg.array, source=f"calib collect {Path(out).name} (bench {cfg.name}, plan "
+                                       f"{plan.name})", kind="collect", n_configs=plan.n_configs),
+                         host=host, port=port, say=say)
+    feed = CollectFeed(session.broadcaster, cfg.array, done_at_start=0 if have is None else have.done)
+    session.feeds.append(feed)
+    feed.start(plan.n_configs)
+    return session, feed
 
 
 def tracker_at_frames(t_s, pose_t, pose) -> np.ndarray | None:

@@ -239,6 +239,23 @@ def plan_tcp_targets(magnet_targets: Any, geometry: RobotGeometry, envelope: Saf
                        what="plan", magnet_targets=m), tcp_array
 
 
+class ParkPoseError(EnvelopeError):
+    """The bench's park pose (where the magnet waits during a background capture) leaves the
+    safety envelope; the message names the bench file's ``park_pose_m``."""
+
+
+def park_tcp_target(park_pose: Any, geometry: RobotGeometry, envelope: SafetyEnvelope, *,
+                    source: str = "the bench") -> np.ndarray:
+    """The UR pose vector (6,) of the park pose ``park_pose`` (a magnet pose, array frame),
+    checked against the envelope as a plan's targets are — the one check of it, for every
+    command that parks the magnet (:class:`ParkPoseError`, naming ``source``'s
+    ``park_pose_m``)."""
+    try:
+        return plan_tcp_targets(np.asarray(park_pose, dtype=float)[None], geometry, envelope, check_moves=False)[0][0]
+    except EnvelopeError as e:
+        raise ParkPoseError(e.violations, 1, what=f"{source}: park_pose_m") from None
+
+
 def tcp_targets(tcp_array: Sequence[Transform], geometry: RobotGeometry, envelope: SafetyEnvelope, *,
                 speed: float | None = None, accel: float | None = None, check_moves: bool = True,
                 what: str = "targets", magnet_targets: Any = None) -> np.ndarray:
