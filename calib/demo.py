@@ -140,15 +140,9 @@ def plan_steps(out: Path, *, bench: Path | None = None, prior: Path | None = SHI
 def check_demo_folder(out: Path) -> None:
     """``--out`` must be a folder or a name one can be made at; it is then locked for this
     demo (a second demo on it is refused, naming the first)."""
-    from calib.data.files import OutputError, own_output
+    from calib.data.files import check_folder_output, own_output
 
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out}: is a file; give a folder for the demo")
-    for up in out.parents:
-        if up.exists():
-            if not up.is_dir():
-                raise OutputError(f"--out {out}: {up} is a file, not a folder")
-            break
+    check_folder_output(out, f"--out {out}", give="a folder for the demo")
     own_output(out, f"--out {out}")
 
 

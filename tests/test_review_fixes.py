@@ -306,3 +306,44 @@ def test_require_all_complete_refuses_or_makes_the_note_a_caveat_of_the_command(
         notes = require_all_complete([run, None, half], allow_incomplete=True)
         assert notes == [f"built on an incomplete run: {half} has 8/16 configurations (--allow-incomplete)"]
         assert '"caveats"' in json_text({"a": 1}) and notes[0] in json_text({"a": 1})
+
+
+# ------------------------------------------------------------------ one function each
+def test_flag_meanings_are_one_text_for_localize_track_and_accept():
+    from calib.localize import QUALITY, QUALITY_MEANING, flag_meanings
+    from calib.track.run import TRACK_FLAG_MEANING
+
+    m = flag_meanings(QUALITY)
+    assert list(m) == list(QUALITY) and m["no_signal"] == "the readings carry no magnet: their RMS is under 5× the noise"
+    assert m["poor_fit"] == "the model leaves over 5% of the field unexplained"
+    t = flag_meanings(["far", "gated"], TRACK_FLAG_MEANING)
+    assert t["far"] == m["far"] == "the estimate is over 0.5 m from the array" and "χ² gate" in t["gated"]
+    assert set(QUALITY_MEANING) <= set(TRACK_FLAG_MEANING)
+
+
+def test_torch_threads_sets_and_gives_back_the_count_however_the_block_ends():
+    import torch
+
+    from calib.machine import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(0) as n:  # at least one
+        assert n == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError), torch_threads(1):
+        raise RuntimeError("the work failed")
+    assert torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize("said,give", [("--out d", "a folder"), ("--out demo", "a folder for the demo")])
+def test_check_folder_output_refuses_a_file_at_the_name_or_on_the_way(tmp_path, said, give):
+    from calib.data.files import OutputError, check_folder_output
+
+    f = tmp_path / "f"
+    f.write_text("x")
+    assert check_folder_output(tmp_path / "new" / "d", said, give=give) == tmp_path / "new" / "d"
+    assert not (tmp_path / "new").exists()  # checked, not made
+    with pytest.raises(OutputError, match=f"^{said}: is a file; give {give}$"):
+        check_folder_output(f, said, give=give)
+    with pytest.raises(OutputError, match=f"^{said}: {f} is a file, not a folder$"):
+        check_folder_output(f / "sub" / "d", said, give=give)

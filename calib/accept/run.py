@@ -43,7 +43,7 @@ from calib.accept.paradigms import Paradigms, run_paradigms
 from calib.data.dataset import Dataset, read_dataset
 from calib.data.files import read_json_document, sha256_file
 from calib.errors import CalibError, UserError
-from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
+from calib.localize import QUALITY, Localization, flag_meanings
 from calib.messages import one_line
 from calib.provenance import software_versions
 
@@ -269,14 +269,10 @@ class Acceptance:
             "ground_truth": doc["ground_truth"],
             "methods": doc["methods"],
             "flagged": [dict(f) for f in self.flagged],
-            "flag_meanings": _flag_meanings(),
+            "flag_meanings": flag_meanings(QUALITY),
             "notes": list(self.notes),
             "provenance": dict(self.provenance),
         }
-
-
-def _flag_meanings() -> dict:
-    return {k: QUALITY_MEANING[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED, far=MAX_DISTANCE_M) for k in QUALITY}
 
 
 def flagged_frames(loc: Localization, configs: np.ndarray) -> list[dict]:
@@ -448,15 +444,11 @@ def run_acceptance(data, criteria: Criteria, *, model=None, lut=None, physics=No
     ds_file = read_dataset(str(data))
     held = held_out_configs(data, ds_file, model=model, lut=lut, physics=physics, resnet=resnet)
     ds = ds_file if held.all else ds_file.take(held.configs)
-    import torch
+    from calib.machine import torch_threads
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
-    try:
+    with torch_threads(threads):
         par = run_paradigms(ds, data=data, model=model, lut=lut, physics=physics, resnet=resnet,
                             latency_frames=latency_frames, progress=progress, max_survey_move_m=max_survey_move_m)
-    finally:
-        torch.set_num_threads(before)
     choice = choose_method(par, criteria, accepted)
     accepted = choice["method"]
     row = par.document["methods"][accepted]

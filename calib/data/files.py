@@ -78,13 +78,30 @@ def check_output(path: str | os.PathLike, *, overwrite: bool = False, option: st
     if p.exists() and not overwrite:
         raise OutputError(f"{said}: file exists; pass --overwrite to replace it")
     parent = p.parent if str(p.parent) else Path(".")
-    for up in (parent, *parent.parents):  # the nearest folder that exists must be a folder
+    _no_file_on_the_way(parent, said)
+    if not new_folder and not parent.is_dir():
+        raise OutputError(f"{said}: folder {parent} does not exist")
+    return p
+
+
+def _no_file_on_the_way(folder: Path, said: str) -> None:
+    """The nearest part of ``folder`` that exists must be a folder (:class:`OutputError`)."""
+    for up in (folder, *folder.parents):
         if up.exists():
             if not up.is_dir():
                 raise OutputError(f"{said}: {up} is a file, not a folder")
             break
-    if not new_folder and not parent.is_dir():
-        raise OutputError(f"{said}: folder {parent} does not exist")
+
+
+def check_folder_output(path: str | os.PathLike, said: str = "", *, give: str = "a folder") -> Path:
+    """An output that is a folder (``calib diagnose --out``, ``calib demo --out``), checked
+    before any work: refused (one line, naming it as ``said``) where a file has its name —
+    "is a file; give ``give``" — or where a file stands in its path. It is not made here."""
+    p = Path(path)
+    said = said or os.fspath(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{said}: is a file; give {give}")
+    _no_file_on_the_way(p.parent, said)
     return p
 
 

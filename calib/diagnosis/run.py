@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from calib.data.dataset import read_dataset
-from calib.data.files import OutputError, write_json
+from calib.data.files import OutputError, check_folder_output, write_json
 from calib.data.subsets import check_subset_matches, read_subset
 from calib.diagnosis.document import add_provenance
 from calib.diagnosis.engine import DiagnosisResult, diagnose
@@ -37,15 +37,7 @@ def output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
     """The folder the outputs will go to, checked before any work: refused (one line) where a
     file has its name or where a file stands in its path. It is made only when there is
     something to write (:func:`make_folder`)."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise OutputError(f"{option} {path}: is a file; give a folder")
-    for up in p.parents:  # the nearest part of the path that exists must be a folder
-        if up.exists():
-            if not up.is_dir():
-                raise OutputError(f"{option} {path}: {up} is a file, not a folder")
-            break
-    return p
+    return check_folder_output(path, f"{option} {path}")
 
 
 def check_output_folder(path: str | os.PathLike, names: tuple[str, ...] = OUTPUT_FILES, *,

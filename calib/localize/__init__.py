@@ -10,6 +10,7 @@ from calib.localize.quality import (
     QUALITY,
     QUALITY_MEANING,
     UNTRUSTED_RUN,
+    flag_meanings,
     quality,
     reason_counts,
 )
@@ -25,4 +26,4 @@ from calib.localize.run import (
 
 __all__ = ["MAX_DISTANCE_M", "MAX_UNEXPLAINED", "METHODS", "MIN_SNR", "NEEDS", "POSES_SCHEMA", "QUALITY",
            "QUALITY_MEANING", "SUMMARY_SCHEMA", "UNTRUSTED_RUN", "Localization", "Method", "MethodError",
-           "build_method", "check_request", "latencies", "localize", "quality", "reason_counts", "write_poses"]
+           "build_method", "check_request", "flag_meanings", "latencies", "localize", "quality", "reason_counts", "write_poses"]

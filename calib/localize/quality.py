@@ -25,6 +25,14 @@ MAX_DISTANCE_M = 0.5  # from the array's centre
 UNTRUSTED_RUN = 0.5  # a run with more flagged frames than this exits 1
 
 
+def flag_meanings(names, meanings: dict | None = None) -> dict[str, str]:
+    """What each flag of ``names`` means, in words with this verdict's thresholds filled in
+    (``meanings``: the table, default :data:`QUALITY_MEANING`; a tracker's adds its own) — the
+    one text of a flag every output gives."""
+    table = QUALITY_MEANING if meanings is None else meanings
+    return {k: table[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED, far=MAX_DISTANCE_M) for k in names}
+
+
 def quality(fr: Frames, pose: np.ndarray, res, table_flags: np.ndarray, center: np.ndarray,
             workspace=None) -> np.ndarray:
     """The reasons (bit mask, :data:`QUALITY`) each frame cannot be trusted; 0 for a good one.

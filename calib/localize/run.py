@@ -43,12 +43,9 @@ from calib.data.frames import Frames, prepare_frames, register_ground_truth, tra
 from calib.errors import UserError
 from calib.localize.methods import METHODS, Method, build_method
 from calib.localize.quality import (
-    MAX_DISTANCE_M,
-    MAX_UNEXPLAINED,
-    MIN_SNR,
     QUALITY,
-    QUALITY_MEANING,
     UNTRUSTED_RUN,
+    flag_meanings,
     quality,
     reason_counts,
 )
@@ -131,9 +128,7 @@ class Localization:
             **({} if self.latency_cpu_s is None else {"latency_cpu_ms": summarize(self.latency_cpu_s * 1e3)}),
             "flagged_fraction": float(self.flags.mean()) if self.flags.size else 0.0,
             "flagged": {"count": int(self.flags.sum()), "reasons": reason_counts(self.reasons),
-                        "meaning": {k: QUALITY_MEANING[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED,
-                                                                 far=MAX_DISTANCE_M)
-                                    for k in reason_counts(self.reasons)}},
+                        "meaning": flag_meanings(reason_counts(self.reasons))},
             "verdict": "untrusted" if self.untrusted else "ok",
             "files": dict(self.files),
             "files_sha256": self.files_sha256(),

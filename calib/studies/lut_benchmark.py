@@ -18,6 +18,7 @@ from calib.lut.executors import import_ray, on_ray, ray_connect
 from calib.lut.grid import COARSE_GRID, PAPER_GRID, LUTError, load_grid
 from calib.lut.source import model_spec
 from calib.lut.table_file import SCHEMA, create_table_file, read_table
+from calib.machine import torch_threads
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
@@ -159,20 +160,16 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
         model = perturbed_pirnet(array, magnet)
         sub = list(range(shards))
         model.field(paper.shard_poses(0)[0][:64])  # warm torch
-        threads0 = torch.get_num_threads()
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         n_dist = paper.distinct_entries() // paper.n_shards * len(sub)
         per_thread: dict[int, float] = {}
         tables: dict[int, list[ShardResult]] = {}
-        try:
-            for _ in range(2):
-                for th in sorted({1, cores}):
-                    torch.set_num_threads(th)
+        for _ in range(2):
+            for th in sorted({1, cores}):
+                with torch_threads(th):
                     t0 = time.perf_counter()
                     tables[th] = [compute_shard(model, paper, s, clip_T=clip_T) for s in sub]
                     per_thread[th] = min(per_thread.get(th, math.inf), time.perf_counter() - t0)
-        finally:
-            torch.set_num_threads(threads0)
         inproc = tables[1]
         t_in = min(per_thread.values())  # the better thread count (1 on a busy machine: docs/lut.md)
         build: dict[str, Any] = {"shards": len(sub), "distinct_entries": n_dist, "batch": DEFAULT_BATCH,

@@ -117,102 +117,100 @@ def benchmark_tracking(*, bench=DEFAULT_BENCH, model=None, lut=None, physics=Non
         return track_stream(sf.B, sf.t, methods[name], noise_T=sf.noise_T, valid=sf.valid, **kw)
 
     # ---- sustained rate, one core, warm-started, as fast as the solver goes
-    import torch
+    from calib.machine import torch_threads
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    circle = streams["circle"]
-    doc["rate_hz"], doc["latency_ms"] = {}, {}
-    for name in methods:
-        say(f"rate: {name}")
-        r = run(name, circle)
-        s = r.summary()
-        doc["rate_hz"][name] = s["rate_hz"]
-        doc["latency_ms"][name] = s["compute_ms"]
-    # ---- realtime replays: what is dropped at the sensor's rate and at 100 Hz
-    doc["realtime"] = {}
-    for name, rate in (("lm", 200.0), ("lm", 100.0), ("lut", 100.0), *((("loop", 100.0),) if "loop" in methods else ())):
-        say(f"realtime replay: {name} at {rate:g} Hz")
-        r = run(name, circle, realtime=True, rate_hz=rate)
-        lat = r.summary()["latency_ms"]
-        doc["realtime"][f"{name}_{rate:g}hz"] = {"dropped": int(r.dropped.size), "frames": int(len(r.t)),
-                                                 "output_rate_hz": r.summary()["output_rate_hz"],
-                                                 "latency_ms": {k: lat[k] for k in ("median", "p95", "p99", "max")},
-                                                 "buffer_frames": BUFFER_FRAMES}
-    doc["dropped_frames"] = int(sum(v["dropped"] for v in doc["realtime"].values()))
-    # ---- jitter on a static hold
-    say("jitter on a static hold")
-    hold = streams["hold"]
-    r = run("lm", hold, filter=FilterConfig())
-    raw_j, filt_j = frame_jitter_m(r.pose), frame_jitter_m(r.pose_filtered)
-    doc["jitter"] = {"raw_um": raw_j * 1e6, "filtered_um": filt_j * 1e6}
-    doc["jitter_ratio"] = filt_j / raw_j if raw_j > 0 else None
-    # ---- interference
-    say("interference: LM")
-    inter = streams["interference"]
-    interval = icfg.sim.effects.moving_interval()  # the array's clock (the stream records it too)
-    r_lm = run("lm", inter)
-    gt, lag = ground_truth(inter, r_lm.pose)
-    inside = _inside(inter.t, interval)
-    say("interference: LM + filter")
-    r_lmf = run("lm", inter, filter=FilterConfig())
-    best = "loop" if "loop" in methods else "physics" if "physics" in methods else "lut"
-    say(f"interference: {best} + filter")
-    r_bestf = run(best, inter, filter=FilterConfig())
-    say(f"interference: {best} + blind source separation + filter")
-    r_bss = run(best, inter, filter=FilterConfig(), separator=SeparatorConfig())
-    say(f"interference: {best} + interfered sensors left out + filter")
-    r_best = run(best, inter, filter=FilterConfig(), reject=RejectConfig())
-    r_lmr = run("lm", inter, filter=FilterConfig(), reject=RejectConfig())
-    doc["interference"] = {
-        "interval_s": list(interval) if interval else None, "best_method": best, "lag": lag,
-        "lm_mm": _mean_mm(r_lm.pose, gt, inside), "lm_filtered_mm": _mean_mm(r_lmf.pose_filtered, gt, inside),
-        "best_filtered_mm": _mean_mm(r_bestf.pose_filtered, gt, inside),
-        "best_bss_filtered_mm": _mean_mm(r_bss.pose_filtered, gt, inside),
-        "lm_rejecting_filtered_mm": _mean_mm(r_lmr.pose_filtered, gt, inside),
-        "filtered_pirnet_mm": _mean_mm(r_best.pose_filtered, gt, inside),
-        "pipeline": f"{best} + interfered sensors left out (RejectConfig) + adaptive Kalman filter",
-        "outside": {"lm_mm": _mean_mm(r_lm.pose, gt, ~inside),
-                    "filtered_pirnet_mm": _mean_mm(r_best.pose_filtered, gt, ~inside)},
-        "gated": {"lm_filtered": r_lmf.gated_count, "filtered_pirnet": r_best.gated_count},
-        "separator": r_bss.summary().get("separator"),
-        "reject": r_best.summary().get("reject"),
-    }
-    if best == "lut" and model is None:
-        doc["notes"].append("interference: no --model or --physics, so the 'PIRNet' row is the shipped prior's "
-                            "table, which corrects nothing on this bench: it measures the filter and the "
-                            "separation only")
-    lm_mm, fp = doc["interference"]["lm_mm"], doc["interference"]["filtered_pirnet_mm"]
-    doc["interference"]["ratio"] = fp / lm_mm if lm_mm and fp is not None else None
-    tracks["interference"] = {"t": inter.t, "gt": gt, "interval": interval,
-                              "poses": {"dipole LM": r_lm.pose, "dipole LM + filter": r_lmf.pose_filtered,
-                                        f"{METHODS[best]} + BSS + filter": r_bss.pose_filtered,
-                                        f"{METHODS[best]} + rejection + filter": r_best.pose_filtered}}
-    # ---- withdrawal: track length and Fréchet distance (Table V)
-    wd = streams["withdrawal"]
-    doc["withdrawal"] = {}
-    wposes = {}
-    for name in methods:
-        say(f"withdrawal: {name}")
-        r = run(name, wd, filter=FilterConfig())
-        wposes[name] = r
-    gt_w, lag_w = ground_truth(wd, wposes["lm"].pose)
-    ok = np.isfinite(gt_w).all(axis=1)
-    doc["withdrawal"]["lag"] = lag_w
-    doc["withdrawal"]["path_length_mm"] = trajs["withdrawal"].path_length_m() * 1e3
-    doc["withdrawal"]["ground_truth_length_mm"] = track_metrics(wd.t, gt_w, gt_w)["track_length_mm"]
-    doc["withdrawal"]["track_length_rate_hz"] = TRACK_LENGTH_RATE_HZ
-    doc["withdrawal"]["methods"] = {}
-    for name, r in wposes.items():
-        row = {}
-        for kind, pose in (("raw", r.pose), ("filtered", r.pose_filtered)):
-            m = ok & np.isfinite(pose).all(axis=1)
-            row[kind] = {**track_metrics(wd.t, pose, gt_w),
-                         "pos_err_mm": float(np.mean(position_error(pose[m], gt_w[m])) * 1e3)}
-        doc["withdrawal"]["methods"][name] = row
-    tracks["withdrawal"] = {"t": wd.t, "gt": gt_w, "interval": None,
-                            "poses": {f"{METHODS[n]}, filtered": r.pose_filtered for n, r in wposes.items()}}
-    torch.set_num_threads(threads)
+    with torch_threads(1):
+        circle = streams["circle"]
+        doc["rate_hz"], doc["latency_ms"] = {}, {}
+        for name in methods:
+            say(f"rate: {name}")
+            r = run(name, circle)
+            s = r.summary()
+            doc["rate_hz"][name] = s["rate_hz"]
+            doc["latency_ms"][name] = s["compute_ms"]
+        # ---- realtime replays: what is dropped at the sensor's rate and at 100 Hz
+        doc["realtime"] = {}
+        for name, rate in (("lm", 200.0), ("lm", 100.0), ("lut", 100.0), *((("loop", 100.0),) if "loop" in methods else ())):
+            say(f"realtime replay: {name} at {rate:g} Hz")
+            r = run(name, circle, realtime=True, rate_hz=rate)
+            lat = r.summary()["latency_ms"]
+            doc["realtime"][f"{name}_{rate:g}hz"] = {"dropped": int(r.dropped.size), "frames": int(len(r.t)),
+                                                     "output_rate_hz": r.summary()["output_rate_hz"],
+                                                     "latency_ms": {k: lat[k] for k in ("median", "p95", "p99", "max")},
+                                                     "buffer_frames": BUFFER_FRAMES}
+        doc["dropped_frames"] = int(sum(v["dropped"] for v in doc["realtime"].values()))
+        # ---- jitter on a static hold
+        say("jitter on a static hold")
+        hold = streams["hold"]
+        r = run("lm", hold, filter=FilterConfig())
+        raw_j, filt_j = frame_jitter_m(r.pose), frame_jitter_m(r.pose_filtered)
+        doc["jitter"] = {"raw_um": raw_j * 1e6, "filtered_um": filt_j * 1e6}
+        doc["jitter_ratio"] = filt_j / raw_j if raw_j > 0 else None
+        # ---- interference
+        say("interference: LM")
+        inter = streams["interference"]
+        interval = icfg.sim.effects.moving_interval()  # the array's clock (the stream records it too)
+        r_lm = run("lm", inter)
+        gt, lag = ground_truth(inter, r_lm.pose)
+        inside = _inside(inter.t, interval)
+        say("interference: LM + filter")
+        r_lmf = run("lm", inter, filter=FilterConfig())
+        best = "loop" if "loop" in methods else "physics" if "physics" in methods else "lut"
+        say(f"interference: {best} + filter")
+        r_bestf = run(best, inter, filter=FilterConfig())
+        say(f"interference: {best} + blind source separation + filter")
+        r_bss = run(best, inter, filter=FilterConfig(), separator=SeparatorConfig())
+        say(f"interference: {best} + interfered sensors left out + filter")
+        r_best = run(best, inter, filter=FilterConfig(), reject=RejectConfig())
+        r_lmr = run("lm", inter, filter=FilterConfig(), reject=RejectConfig())
+        doc["interference"] = {
+            "interval_s": list(interval) if interval else None, "best_method": best, "lag": lag,
+            "lm_mm": _mean_mm(r_lm.pose, gt, inside), "lm_filtered_mm": _mean_mm(r_lmf.pose_filtered, gt, inside),
+            "best_filtered_mm": _mean_mm(r_bestf.pose_filtered, gt, inside),
+            "best_bss_filtered_mm": _mean_mm(r_bss.pose_filtered, gt, inside),
+            "lm_rejecting_filtered_mm": _mean_mm(r_lmr.pose_filtered, gt, inside),
+            "filtered_pirnet_mm": _mean_mm(r_best.pose_filtered, gt, inside),
+            "pipeline": f"{best} + interfered sensors left out (RejectConfig) + adaptive Kalman filter",
+            "outside": {"lm_mm": _mean_mm(r_lm.pose, gt, ~inside),
+                        "filtered_pirnet_mm": _mean_mm(r_best.pose_filtered, gt, ~inside)},
+            "gated": {"lm_filtered": r_lmf.gated_count, "filtered_pirnet": r_best.gated_count},
+            "separator": r_bss.summary().get("separator"),
+            "reject": r_best.summary().get("reject"),
+        }
+        if best == "lut" and model is None:
+            doc["notes"].append("interference: no --model or --physics, so the 'PIRNet' row is the shipped prior's "
+                                "table, which corrects nothing on this bench: it measures the filter and the "
+                                "separation only")
+        lm_mm, fp = doc["interference"]["lm_mm"], doc["interference"]["filtered_pirnet_mm"]
+        doc["interference"]["ratio"] = fp / lm_mm if lm_mm and fp is not None else None
+        tracks["interference"] = {"t": inter.t, "gt": gt, "interval": interval,
+                                  "poses": {"dipole LM": r_lm.pose, "dipole LM + filter": r_lmf.pose_filtered,
+                                            f"{METHODS[best]} + BSS + filter": r_bss.pose_filtered,
+                                            f"{METHODS[best]} + rejection + filter": r_best.pose_filtered}}
+        # ---- withdrawal: track length and Fréchet distance (Table V)
+        wd = streams["withdrawal"]
+        doc["withdrawal"] = {}
+        wposes = {}
+        for name in methods:
+            say(f"withdrawal: {name}")
+            r = run(name, wd, filter=FilterConfig())
+            wposes[name] = r
+        gt_w, lag_w = ground_truth(wd, wposes["lm"].pose)
+        ok = np.isfinite(gt_w).all(axis=1)
+        doc["withdrawal"]["lag"] = lag_w
+        doc["withdrawal"]["path_length_mm"] = trajs["withdrawal"].path_length_m() * 1e3
+        doc["withdrawal"]["ground_truth_length_mm"] = track_metrics(wd.t, gt_w, gt_w)["track_length_mm"]
+        doc["withdrawal"]["track_length_rate_hz"] = TRACK_LENGTH_RATE_HZ
+        doc["withdrawal"]["methods"] = {}
+        for name, r in wposes.items():
+            row = {}
+            for kind, pose in (("raw", r.pose), ("filtered", r.pose_filtered)):
+                m = ok & np.isfinite(pose).all(axis=1)
+                row[kind] = {**track_metrics(wd.t, pose, gt_w),
+                             "pos_err_mm": float(np.mean(position_error(pose[m], gt_w[m])) * 1e3)}
+            doc["withdrawal"]["methods"][name] = row
+        tracks["withdrawal"] = {"t": wd.t, "gt": gt_w, "interval": None,
+                                "poses": {f"{METHODS[n]}, filtered": r.pose_filtered for n, r in wposes.items()}}
     doc["machine"] = {"cpu_count": os.cpu_count(), "torch_threads": 1}
     if tmp is not None:
         tmp.cleanup()

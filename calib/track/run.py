@@ -48,13 +48,11 @@ import numpy as np
 from calib.data.files import atomic_path, sha256_file
 from calib.errors import UserError
 from calib.localize import (
-    MAX_DISTANCE_M,
-    MAX_UNEXPLAINED,
-    MIN_SNR,
     QUALITY,
     QUALITY_MEANING,
     UNTRUSTED_RUN,
     Method,
+    flag_meanings,
     quality,
 )
 from pirnet import lm
@@ -174,8 +172,7 @@ class TrackResult:
             "gated": self.gated_count,
             "filter_resets": int(self.filter_resets),
             "flagged": {"count": int(self.flags.sum()), "reasons": counts,
-                        "meaning": {k: TRACK_FLAG_MEANING[k].format(snr=MIN_SNR, fit=MAX_UNEXPLAINED,
-                                                                    far=MAX_DISTANCE_M) for k in counts}},
+                        "meaning": flag_meanings(counts, TRACK_FLAG_MEANING)},
             "input_rate_hz": (F - 1) / span if span > 0 else None,
             "rate_hz": 1.0 / mean_compute if mean_compute > 0 else None,
             "output_rate_hz": (n - 1) / span if span > 0 and n > 1 else None,
