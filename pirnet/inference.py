@@ -135,6 +135,9 @@ class FusedPIRNet:
             self.gate_cnn = np.ascontiguousarray(w[:, :C].transpose(2, 3, 1, 0).reshape(-1, w.shape[0]), dtype=dt)
             self.gate_phy = _folded_taps(w[:, C:], r, c).astype(dt)
             self.gate_bias = _bias(net.gate, dt)
+            # the same fold for batches in torch (:meth:`batch`): the CNN half as a conv
+            self.gate_cnn_t = net.gate.weight.detach()[:, :C].contiguous(memory_format=torch.channels_last)
+            self.gate_phy_t = torch.from_numpy(self.gate_phy)
         elif self.fusion == "concat":
             w = _conv1_weight(net.mix, dt)  # (2C, C)
             self.mix_cnn, self.mix_phy, self.mix_bias = w[:C].copy(), w[C:].copy(), _bias(net.mix, dt)
@@ -228,6 +231,27 @@ class FusedPIRNet:
             gt = g[P:].reshape((T, P) + g.shape[1:]) * (sg * (1.0 - sg))
             F[1:] = gt * diff + sg * fc[1:] + (1.0 - sg) * fv[1:]
         return F.reshape(f_cnn.shape)
+
+    def batch(self, x: torch.Tensor, pin: torch.Tensor) -> torch.Tensor:
+        """The network on a batch in torch (oneDNN's convolutions, made for many rows):
+        ``x`` (R, C_in, r, c) channels-last and ``pin`` (R, n) in the network's dtype →
+        (R, 3, r, c). ``net(x, pin)`` with the gate's pose half folded as in the fused rows:
+        a 64-channel convolution and one product instead of a 128-channel convolution over
+        the concatenated maps (the concatenation itself cost as much as the convolution) —
+        ~1.3× per batch (docs/lut.md)."""
+        net = self.net
+        if self.fusion != "gated":
+            return net(x, pin)
+        R, (r, c) = x.shape[0], (self.r, self.c)
+        f_cnn = net.cnn(x)
+        v = net.phy(pin)
+        g = torch.conv2d(f_cnn, self.gate_cnn_t, net.gate.bias, padding=1)
+        g = g + (v @ self.gate_phy_t).view(R, r, c, -1).permute(0, 3, 1, 2)
+        sigma = torch.sigmoid(g)
+        y = net.head(sigma * f_cnn + (1.0 - sigma) * v[..., None, None])
+        if net.cfg.sensor_linear:
+            y = y + net.sensor_term(x)
+        return y
 
     def value(self, b: np.ndarray, pin: np.ndarray) -> np.ndarray:
         """The scaled output (P, 3, r, c) for the scaled inputs ``b`` (P, C_in, r, c) and

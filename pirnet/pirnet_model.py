@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as tF
 
 from .augmented import survey_effects
-from .dipole import dipole_field, dipole_field_and_jacobian, dipole_field_torch
+from .dipole import dipole_field_and_jacobian, dipole_field_torch
 from .forward import CompiledCore, DipoleModel, Remainder
 from .geometry import MagnetSpec, SensorArray
 from .inference import FusedPIRNet, OneThread, loop_inputs, loop_outputs
@@ -213,7 +213,7 @@ class PIRNetModel:
 
     The network is copied, frozen, and cast to ``dtype`` (float64 by default; float32 runs
     the network ~10× faster on CPU). ``inference``: how its value and tangents are evaluated
-    on the latency path (:meth:`delta_value`, :meth:`delta_and_jacobian`) — ``"fused"`` (the
+    on the latency path (:meth:`delta`, :meth:`delta_and_jacobian`) — ``"fused"`` (the
     default, :class:`pirnet.inference.FusedPIRNet`: its weights laid out for numpy's BLAS on
     one thread, for up to :data:`FUSED_MAX_ROWS` network rows — a frame or two; a batch takes
     the eager network) or ``"eager"`` (torch, :func:`pirnet_jvp`: the reference the benchmarks and
@@ -294,13 +294,20 @@ class PIRNetModel:
         return torch.as_tensor(p.reshape(-1, 6), dtype=torch.float64), lead
 
     def delta(self, poses: np.ndarray) -> np.ndarray:
-        """ΔB alone (..., N, 3)."""
-        p, lead = self._poses(poses)
-        n = self.array.n
+        """ΔB alone (..., N, 3). Under ``inference="fused"`` the network's inputs and its output
+        scaling are compiled (:meth:`_compiled_delta`): a frame or two through the fused
+        network, a batch through the eager one in chunks of ``chunk`` poses; under
+        ``"eager"`` (and for a shared prior not bound to a magnet, which it refuses) the torch
+        form :meth:`delta_torch` throughout. The two agree to rounding."""
+        p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
+        lead, n = np.shape(poses)[:-1], self.array.n
         out = np.empty((p.shape[0], n, 3))
-        with torch.no_grad():
+        compiled = self._compiled_io()
+        with torch.inference_mode():
             for i in range(0, p.shape[0], self.chunk):
-                out[i:i + self.chunk] = self.delta_torch(p[i:i + self.chunk]).numpy()
+                q = p[i:i + self.chunk]
+                out[i:i + self.chunk] = (self._compiled_delta(q, 0)[0] if compiled
+                                         else self.delta_torch(torch.from_numpy(q)).numpy())
         return out.reshape(*lead, n, 3)
 
     def field(self, poses: np.ndarray) -> np.ndarray:
@@ -351,7 +358,7 @@ class PIRNetModel:
         """:meth:`remainder` without ΔB's Jacobian (``reading_jac`` None): one network row per
         pose, for the chord passes of :func:`pirnet.lm._compiled`, which keep the Jacobian of
         an earlier linearisation. The base's remainder comes whole (value and Jacobian)."""
-        dB = self.delta_value(poses)
+        dB = self.delta(poses)
         br = self._base_remainder(poses)
         if br is None:
             return Remainder(reading=dB)
@@ -361,38 +368,21 @@ class PIRNetModel:
         fn = getattr(self.base, "remainder", None)
         return fn(poses) if fn is not None else None
 
-    def delta_value(self, poses: np.ndarray) -> np.ndarray:
-        """ΔB (P, N, 3) at ``poses`` (P, 6) — :meth:`delta`'s value with the network's inputs
-        from the compiled dipole (:mod:`pirnet.dipole`) instead of its torch form, under
-        ``torch.inference_mode`` (the latency path of the chord passes; the two agree to
-        rounding); a frame or two through the fused path (:meth:`_fused_delta`)."""
-        p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
-        if self._fused_fits(p.shape[0], 0):
-            return self._fused_delta(p, 0)[0]
-        pos, rot = self.array.positions, self.array.rotations
-        out = np.empty((p.shape[0], self.array.n, 3))
-        with torch.inference_mode():
-            for i in range(0, p.shape[0], self.chunk):
-                q = p[i:i + self.chunk]
-                Bs = torch.from_numpy(dipole_field(q, pos, self.moment, rot))
-                K = torch.from_numpy(kernel_fields(q, pos, self.moment, rot)) if self._kernel else None
-                b, pin, s = self.scaling.pirnet_in(Bs, torch.from_numpy(q), K)
-                out[i:i + self.chunk] = self.scaling.delta_out(self._network_value(b, pin), s).numpy()
-        return out
-
-    def _fused_fits(self, P: int, T: int) -> bool:
-        """Whether P poses with T tangents each take the fused path: a PIRNet under
-        ``inference="fused"`` on at most FUSED_MAX_ROWS rows, with its magnet descriptor bound
-        (a shared prior takes the torch path, which says what is missing)."""
+    def _compiled_io(self) -> bool:
+        """Whether the network's inputs and output scaling are compiled (:meth:`_compiled_delta`):
+        a PIRNet under ``inference="fused"`` with its magnet descriptor bound (a shared prior
+        takes the torch path, which says what is missing)."""
         sc = self.scaling
-        return (self.inference == "fused" and (1 + T) * P <= FUSED_MAX_ROWS
-                and (sc.magnet_range is None or sc.magnet_descriptor is not None))
+        return self.inference == "fused" and (sc.magnet_range is None or sc.magnet_descriptor is not None)
 
-    def _fused_delta(self, p: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray | None]:
+    def _compiled_delta(self, p: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray | None]:
         """ΔB (P, N, 3) at poses ``p`` (P, 6) and, for T = 5, its Jacobian (P, N, 3, 6) with
         the axis columns on the tangent plane (:meth:`delta_and_jacobian`'s ``axis_tangent``):
         the inputs and the output scaling compiled (:func:`pirnet.inference.loop_inputs`,
-        :func:`~pirnet.inference.loop_outputs`), the network fused; no torch call."""
+        :func:`~pirnet.inference.loop_outputs`); the network fused for up to
+        :data:`FUSED_MAX_ROWS` rows (no torch call), else the eager network on the
+        channels-last rows as they are (T = 0 only: a batch's linearisation takes
+        :func:`pirnet_jvp`)."""
         c = self.__dict__.get("_loop_consts")
         if c is None:
             sc, a = self.scaling, self.array
@@ -408,8 +398,15 @@ class PIRNetModel:
         pin = np.empty((R, 6 + desc.shape[0]))
         s, ds, D = np.empty(P), np.empty((T, P)), np.empty((P, 6, T))
         loop_inputs(p, pos, rot, has_rot, self.moment, s0sq, center, half, desc, self._kernel, T, X, pin, s, ds, D)
-        with OneThread():
-            Y = f.rows_last(X.reshape(R, f.r, f.c, -1).astype(f.dtype), pin.astype(f.dtype), P)
+        if R <= FUSED_MAX_ROWS:
+            with OneThread():
+                Y = f.rows_last(X.reshape(R, f.r, f.c, -1).astype(f.dtype), pin.astype(f.dtype), P)
+        else:  # NHWC storage seen as NCHW: the channels-last layout the network's weights have
+            assert T == 0, "a batch's tangents take pirnet_jvp"
+            x4 = torch.from_numpy(X.reshape(R, f.r, f.c, -1)).permute(0, 3, 1, 2).to(self.dtype)
+            with torch.inference_mode():
+                y = f.batch(x4, torch.from_numpy(pin).to(self.dtype))
+            Y = np.ascontiguousarray(y.permute(0, 2, 3, 1).numpy())
         dB, J = np.empty((P, N, 3)), np.empty((P, N, 3, 6) if T else (0, 0, 0, 6))
         loop_outputs(Y.reshape(R, N, 3), s, ds, D, float(self.scaling.delta_rel), dB, J)
         return dB, (J if T else None)
@@ -421,13 +418,6 @@ class PIRNetModel:
             np_dtype = np.float32 if self.dtype == torch.float32 else np.float64
             self._fused = FusedPIRNet(self.net, np_dtype)
         return self._fused
-
-    def _network_value(self, b: torch.Tensor, pin: torch.Tensor) -> torch.Tensor:
-        """The network's scaled output (float64) for scaled float64 inputs."""
-        if self.inference == "fused" and b.shape[0] <= FUSED_MAX_ROWS:
-            return torch.from_numpy(self.fused().value(b.numpy(), pin.numpy())).to(torch.float64)
-        b = b.to(self.dtype).contiguous(memory_format=torch.channels_last)
-        return self.net(b, pin.to(self.dtype)).to(torch.float64)
 
     def _network_jvp(self, b, bt, pin, pint) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's output and its tangents (float64), :func:`pirnet_jvp`'s contract."""
@@ -461,8 +451,8 @@ class PIRNetModel:
         :class:`pirnet.network.PIRNet` take the ``jacfwd`` route (6 ambient directions)."""
         p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
         P, n = p.shape[0], self.array.n
-        if axis_tangent and self._fused_fits(P, 5):
-            dB, Jf = self._fused_delta(p, 5)
+        if axis_tangent and self._compiled_io() and 6 * P <= FUSED_MAX_ROWS:
+            dB, Jf = self._compiled_delta(p, 5)
             assert Jf is not None  # T = 5: the Jacobian comes with the value
             return dB, Jf
         if not isinstance(self.net, PIRNet):

@@ -305,7 +305,8 @@ def test_tangent_plane_jacobian_and_value_path():
     np.testing.assert_array_equal(d5, d)
     np.testing.assert_allclose(J5, Jp, rtol=0, atol=1e-13 * np.abs(J).max())
     assert np.abs(J - Jp).max() > 1e-3 * np.abs(J).max()  # the radial part was there and is gone
-    np.testing.assert_allclose(m.delta_value(poses), m.delta(poses), rtol=0, atol=1e-14 * np.abs(d).max())
+    eager = PIRNetModel(m.array, m.moment, m.net, m.scaling, inference="eager")  # torch throughout
+    np.testing.assert_allclose(m.delta(poses), eager.delta(poses), rtol=0, atol=1e-14 * np.abs(d).max())
     r = m.remainder_value(poses)
     assert r.reading_jac is None and r.field is None
     np.testing.assert_allclose(r.reading, d, rtol=0, atol=1e-14 * np.abs(d).max())

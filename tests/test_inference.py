@@ -70,15 +70,15 @@ def test_the_snapshot_follows_the_weights():
     array = SensorArray.grid(5, 5, 0.04)
     m = PIRNetModel(array, 0.2, net, Scaling())
     p = np.array([[0.01, -0.02, 0.09, 0.0, 0.6, 0.8]])
-    before = m.delta_value(p)
+    before = m.delta(p)
     first = m.fused()
     with torch.no_grad():
         m.net.head.bias.add_(0.5)  # an in-place change of the model's own copy
     assert not first.current(m.net)
-    after = m.delta_value(p)
+    after = m.delta(p)
     assert m.fused() is not first and np.abs(after - before).max() > 0
     eager = PIRNetModel(array, 0.2, m.net, Scaling(), inference="eager")
-    np.testing.assert_allclose(after, eager.delta_value(p), rtol=0, atol=1e-12 * np.abs(after).max())
+    np.testing.assert_allclose(after, eager.delta(p), rtol=0, atol=1e-12 * np.abs(after).max())
 
 
 def test_the_model_and_its_solves_are_the_same_fused_or_eager():
@@ -115,7 +115,7 @@ def test_the_model_and_its_solves_are_the_same_fused_or_eager():
 def test_the_compiled_inputs_and_outputs_are_the_torch_scaling(cfg, dtype):
     """The fused path's compiled inputs and output scaling (loop_inputs, loop_outputs: no torch
     call) give the eager path's ΔB and Jacobian — rotated sensors, a bound magnet descriptor,
-    one and three frames."""
+    one and three frames (the fused network) and a batch of 40 (the eager network on them)."""
     from helpers import random_rotations
 
     from pirnet.geometry import MagnetSpec
@@ -134,18 +134,18 @@ def test_the_compiled_inputs_and_outputs_are_the_torch_scaling(cfg, dtype):
     calls = []
     fused.fused().rows_last = _spy(fused.fused().rows_last, calls)
     rng = np.random.default_rng(8)
-    p = np.column_stack([rng.uniform(-0.04, 0.04, 3), rng.uniform(-0.04, 0.04, 3), rng.uniform(0.07, 0.11, 3),
-                         rng.normal(size=(3, 3))])
+    p = np.column_stack([rng.uniform(-0.04, 0.04, 40), rng.uniform(-0.04, 0.04, 40), rng.uniform(0.07, 0.11, 40),
+                         rng.normal(size=(40, 3))])
     p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
     tol = 1e-12 if dtype == torch.float64 else 2e-6
-    for sl in (slice(0, 1), slice(0, 3)):
-        v1, v2 = fused.delta_value(p[sl]), eager.delta(p[sl])
+    for sl in (slice(0, 1), slice(0, 3), slice(0, 40)):  # 40 rows: the eager network on the compiled inputs
+        v1, v2 = fused.delta(p[sl]), eager.delta(p[sl])
         np.testing.assert_allclose(v1, v2, rtol=0, atol=tol * np.abs(v2).max())
         if sl.stop == 1:  # (1 + 5)·P rows within FUSED_MAX_ROWS: a linearisation of one frame
             (d1, j1), (d2, j2) = (m.delta_and_jacobian(p[sl], axis_tangent=True) for m in (fused, eager))
             np.testing.assert_allclose(d1, d2, rtol=0, atol=tol * np.abs(d2).max())
             np.testing.assert_allclose(j1, j2, rtol=0, atol=tol * np.abs(j2).max())
-    assert len(calls) == 3  # the compiled path did the work (values of 1 and 3 frames, one linearisation)
+    assert len(calls) == 3  # the fused network did the small ones (values of 1 and 3 frames, one linearisation)
 
 
 def _spy(fn, calls):
