@@ -1,10 +1,17 @@
-"""The machine a timing runs on: torch's thread count held for a piece of work
-(:func:`torch_threads`, the one set-and-restore of it)."""
+"""The machine a timing runs on: the cores this process may use (:func:`usable_cores`) and
+torch's thread count held for a piece of work (:func:`torch_threads`, the one set-and-restore
+of it)."""
 
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the system tells it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 @contextlib.contextmanager

@@ -101,10 +101,10 @@ def _print_solver_table(res: dict) -> None:
 def benchmark_lut_cmd(
     json_path: Annotated[Path | None, typer.Option("--json", help="Also write the result here (- is standard output, instead of the JSON line).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing --json file.")] = False,
-    shards: Annotated[int, typer.Option(min=1, max=561, help="Shards of the paper grid timed per executor.")] = 2,
+    shards: Annotated[int, typer.Option(min=1, max=561, help="Shards of the paper grid timed per executor.")] = 4,
     ray: Annotated[bool, typer.Option(help="Also time the Ray executor (needs Ray: pip install -e '.\\[cluster]').")] = False,
 ):
-    """PIRNet-LUT: build throughput (in-process; --ray: on a local Ray too), the paper grid's extrapolated build time,
+    """PIRNet-LUT: build throughput (in-process, in one worker process per core; --ray: on a local Ray too), the paper grid's extrapolated build time,
     load time of a paper-size table, query cost per frame against the dipole LM, direct vs
     inverse lookup accuracy (docs/lut.md)."""
     import torch

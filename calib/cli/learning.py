@@ -37,21 +37,24 @@ def lut_cmd(
     ray: Annotated[str | None, typer.Option(help="Run the shards as Ray tasks: 'auto' (attach to or start a local Ray) or a cluster ADDRESS (needs Ray: pip install -e '.\\[cluster]').")] = None,
     batch: Annotated[int | None, typer.Option(min=1, help="Poses per network call (default 256; a resume must use the same).")] = None,
     threads: Annotated[int, typer.Option(min=1, max=256, help="torch threads in this process (default 1: more help only on an idle machine and slow a build many-fold on a busy one, docs/lut.md; --ray auto uses every core, one thread per task).")] = 1,
+    workers: Annotated[str, typer.Option(help="Worker processes of this machine for the shards, one thread each: a number (1: in this process), or 'auto' (one per core for a table of at least 200 000 entries left, else 1). The table is the same bit for bit.")] = "auto",
 ):
     """Build a magnet's PIRNet-LUT (paper §II-C): for every grid pose, the corrected model's field
     solved by the uncorrected dipole LM; the table stores Δp and the orientation quaternion
     (docs/lut.md). Sharded, resumable (--resume), optionally on Ray."""
     import torch
 
-    from calib.lut.build import default_table_path
+    from calib.lut.build import default_table_path, parse_workers
 
     torch.set_num_threads(threads)
     if out_path is None:
         out_path = default_table_path(model if model is not None else physics)
-    _build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray, batch=batch)
+    _build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray, batch=batch,
+               workers=parse_workers(workers))
 
 
-def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=False, ray=None, batch=None):
+def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=False, ray=None, batch=None,
+               workers: int | str = "auto"):
     """``calib lut``'s build with its progress bar (also run by ``calib finetune --lut-grid``)."""
     from calib.lut.build import build_lut
 
@@ -69,7 +72,7 @@ def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=
 
     try:
         b = build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray,
-                      progress=step, batch=batch, make_folder=True)
+                      progress=step, batch=batch, make_folder=True, workers=workers)
     except KeyboardInterrupt:
         console.print(f"interrupted: {out_path}.partial keeps the shards done; run again with --resume",
                       highlight=False)

@@ -13,7 +13,7 @@ import numpy as np
 
 from calib.data.files import OutputError, check_output, publish
 from calib.data.frames import SATURATION_MARGIN
-from calib.lut.executors import import_ray, in_process, on_ray
+from calib.lut.executors import import_ray, in_process, in_workers, on_ray
 from calib.lut.grid import COARSE_GRID, LUTError, grid_for_workspace, is_auto_grid, load_grid, parse_auto_grid
 from calib.lut.source import Source, resolve_source
 from calib.lut.table_file import (
@@ -25,9 +25,15 @@ from calib.lut.table_file import (
     table_attrs,
     utc_now,
 )
+from calib.machine import usable_cores
 from pirnet.lut import BUILD_OPTIONS, DEFAULT_BATCH, STATUS_NOT_COMPUTED, STATUS_OK, LUTGrid
 
 Progress = Callable[[int, int], None]  # (entries done, entries in the table)
+
+#: ``workers="auto"``: one worker process per usable core when at least this many distinct
+#: entries are left to compute (~30 s on one core), else the build stays in this process (a
+#: worker takes a few seconds to start: import torch, rebuild the model)
+AUTO_WORKERS_MIN_ENTRIES = 200_000
 
 
 
@@ -81,7 +87,7 @@ def table_to_build(grid, out, checkpoint, *, overwrite: bool) -> Path:
 def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COARSE_GRID,
               out: str | os.PathLike = "luts/table.h5", *, resume: bool = False, overwrite: bool = False,
               ray: str | None = None, progress: Progress | None = None, batch: int | None = None,
-              clip: bool = True, make_folder: bool = False) -> LUTBuild:
+              clip: bool = True, make_folder: bool = False, workers: int | str = 1) -> LUTBuild:
     """Build (or with ``resume`` continue) the table of ``model`` (checkpoint path or
     PIRNetModel) and/or ``physics`` (physics.json path or Physics) on ``grid`` (a grid file
     or LUTGrid) into ``out``. ``ray``: None (shards in this process), "auto" (attach to or
@@ -91,10 +97,18 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
     a resume must use the batch the build started with). ``clip``:
     readings at or above the array's full scale (× SATURATION_MARGIN) are left out of the
     fit, as the runtime does. Existing ``out`` refused unless ``overwrite``, before any work;
-    ``make_folder``: a missing folder of ``out`` is made once the inputs are checked."""
+    ``make_folder``: a missing folder of ``out`` is made once the inputs are checked.
+    ``workers``: the shards in that many processes of this machine (one thread each), or
+    "auto" (one per usable core for a table of at least :data:`AUTO_WORKERS_MIN_ENTRIES`
+    entries left; else in this process); 1: in this process."""
     out = Path(out)
     if resume and overwrite:
         raise LUTError("--resume continues <out>.partial and --overwrite starts the table again: give one of them")
+    if workers != "auto" and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise LUTError(f"--workers must be a whole number ≥ 1 or 'auto', got {workers!r}")
+    if ray is not None and workers not in (1, "auto"):
+        raise LUTError("--ray runs the shards on Ray's workers and --workers on this machine's processes: "
+                       "give one of them")
     check_output(out, overwrite=overwrite, option="--out", new_folder=make_folder)
     if ray is not None:
         import_ray()
@@ -144,8 +158,13 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
         total = g.n_entries
         if progress is not None:
             progress(resumed * per, total)
-        it = (in_process(src.model, g, todo, batch, clip_T) if ray is None
-              else on_ray(src.spec, g, todo, batch, clip_T, ray))
+        n_workers = 1 if ray is not None else _workers(workers, len(todo) * distinct_per)
+        if ray is not None:
+            executor, it = f"ray ({ray})", on_ray(src.spec, g, todo, batch, clip_T, ray)
+        elif n_workers > 1:
+            executor, it = f"{n_workers} worker processes", in_workers(src.spec, g, todo, batch, clip_T, n_workers)
+        else:
+            executor, it = "in-process", in_process(src.model, g, todo, batch, clip_T)
         dsets = {k: f[k] for k in DSETS}
         for res in it:
             iz, ix = g.shard_index(res.shard)
@@ -166,13 +185,30 @@ def build_lut(model=None, physics=None, grid: str | os.PathLike | LUTGrid = COAR
         bad = int((status != STATUS_OK).sum())
         f.attrs["complete"] = True
         f.attrs["build_finished"] = utc_now()
-        f.attrs["executor"] = "in-process" if ray is None else f"ray ({ray})"
+        f.attrs["executor"] = executor
         f.attrs["entries_not_converged"] = bad
     finally:
         f.close()
     publish(part, out, overwrite=overwrite)
-    return LUTBuild(out, g, "in-process" if ray is None else f"ray ({ray})", g.n_shards, computed, resumed,
-                    entries, time.perf_counter() - t0, bad, src, notes)
+    return LUTBuild(out, g, executor, g.n_shards, computed, resumed, entries, time.perf_counter() - t0, bad, src,
+                    notes)
+
+
+def parse_workers(text: str) -> int | str:
+    """``--workers`` as typed: 'auto' or a whole number from 1 to 64."""
+    t = str(text).strip().lower()
+    if t == "auto":
+        return "auto"
+    if not t.isdigit() or not 1 <= int(t) <= 64:
+        raise LUTError(f"--workers {text}: give a whole number from 1 to 64, or 'auto'")
+    return int(t)
+
+
+def _workers(workers: int | str, entries_left: int) -> int:
+    """How many worker processes ``workers`` means for a build with ``entries_left`` entries."""
+    if workers == "auto":
+        return min(usable_cores(), 64) if entries_left >= AUTO_WORKERS_MIN_ENTRIES else 1
+    return int(workers)
 
 
 # --------------------------------------------------------------------------------------

@@ -1,9 +1,12 @@
-"""Where a table's shards are computed: in this process, or as Ray tasks on a local instance or
-a cluster (``--ray``); both give the same shards bit for bit."""
+"""Where a table's shards are computed: in this process, in worker processes of this machine
+(``--workers``), or as Ray tasks on a local instance or a cluster (``--ray``); all give the
+same shards bit for bit (one torch and one numba thread per worker, as the in-process build
+runs with ``--threads 1``)."""
 
 from __future__ import annotations
 
 import json
+import signal
 from collections.abc import Iterator
 from typing import Any
 
@@ -26,8 +29,9 @@ def in_process(model, grid: LUTGrid, todo: list[int], batch, clip_T) -> Iterator
 _WORKER_MODELS: dict[str, Any] = {}
 
 
-def ray_shard(spec: dict, grid_json: str, shard: int, batch, clip_T) -> ShardResult:
-    """A shard as a Ray task: the model rebuilt once per worker process, one thread."""
+def _worker_model(spec: dict):
+    """The model of ``spec`` in a worker process, rebuilt once per process, on one torch and
+    one numba thread (a worker is one core's share)."""
     import numba
     import torch
 
@@ -37,7 +41,48 @@ def ray_shard(spec: dict, grid_json: str, shard: int, batch, clip_T) -> ShardRes
     if model is None:
         _WORKER_MODELS.clear()
         model = _WORKER_MODELS[spec["fingerprint"]] = model_from_spec(spec)
-    return compute_shard(model, LUTGrid.from_dict(json.loads(grid_json)), shard, batch=batch, clip_T=clip_T)
+    return model
+
+
+def ray_shard(spec: dict, grid_json: str, shard: int, batch, clip_T) -> ShardResult:
+    """A shard as a Ray task."""
+    return compute_shard(_worker_model(spec), LUTGrid.from_dict(json.loads(grid_json)), shard, batch=batch,
+                         clip_T=clip_T)
+
+
+_POOL_JOB: dict[str, Any] = {}
+
+
+def _pool_start(spec: dict, grid_json: str, batch, clip_T) -> None:
+    """A worker process's start: Ctrl-C is the parent's to handle (it ends the pool), the model
+    and the grid made once."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _POOL_JOB.update(model=_worker_model(spec), grid=LUTGrid.from_dict(json.loads(grid_json)), batch=batch,
+                     clip_T=clip_T)
+
+
+def _pool_shard(shard: int) -> ShardResult:
+    j = _POOL_JOB
+    return compute_shard(j["model"], j["grid"], shard, batch=j["batch"], clip_T=j["clip_T"])
+
+
+def in_workers(spec: dict, grid: LUTGrid, todo: list[int], batch, clip_T, workers: int) -> Iterator[ShardResult]:
+    """The shards in ``workers`` processes of this machine (spawned, so that no torch or
+    OpenMP state is inherited), yielded as each finishes. When the consumer stops (an error,
+    a Ctrl-C in its progress), the workers are terminated: their unfinished shards are
+    simply not done, as in the other executors."""
+    import multiprocessing as mp
+
+    pool = mp.get_context("spawn").Pool(workers, initializer=_pool_start,
+                                        initargs=(spec, grid.to_json(), batch, clip_T))
+    try:
+        yield from pool.imap_unordered(_pool_shard, todo, chunksize=1)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
 
 
 def import_ray():

@@ -14,11 +14,11 @@ import numpy as np
 
 from calib.data.frames import SATURATION_MARGIN
 from calib.lut.build import build_lut
-from calib.lut.executors import import_ray, on_ray, ray_connect
+from calib.lut.executors import import_ray, in_workers, on_ray, ray_connect
 from calib.lut.grid import COARSE_GRID, PAPER_GRID, LUTError, load_grid
 from calib.lut.source import model_spec
 from calib.lut.table_file import SCHEMA, create_table_file, read_table
-from calib.machine import torch_threads
+from calib.machine import torch_threads, usable_cores
 from pirnet import lm
 from pirnet.augmented import Physics
 from pirnet.forward import DipoleModel
@@ -121,9 +121,10 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
 
     * ``build``: entries/s over the first ``shards`` shards of the paper grid with a
       paper-size PIRNet whose head is random (ΔB 3 % of the field), in-process with one torch
-      thread and with one per core (interleaved, best of two passes), and on a local Ray (same
-      shards; tables compared), and the extrapolated paper-grid build times; float32 rounding
-      of Δp against Δp;
+      thread and with one per core (interleaved, best of two passes), in one worker process per
+      core (``calib lut --workers``: their start timed apart) and on a local Ray (same shards;
+      tables compared), and the extrapolated paper-grid build times; float32 rounding of Δp
+      against Δp;
     * ``load``: a paper-size table file (made-up corrections: the size and layout of a real
       one) opened memory-mapped and read into memory;
     * ``query``: cost per frame of the compiled direct and inverse lookup, batched (a thread
@@ -160,7 +161,7 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
         model = perturbed_pirnet(array, magnet)
         sub = list(range(shards))
         model.field(paper.shard_poses(0)[0][:64])  # warm torch
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        cores = usable_cores()
         n_dist = paper.distinct_entries() // paper.n_shards * len(sub)
         per_thread: dict[int, float] = {}
         tables: dict[int, list[ShardResult]] = {}
@@ -188,6 +189,21 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
         build["dp_median_mm"] = float(np.median(np.linalg.norm(e.dp, axis=1)) * 1e3)
         build["dp_float32_rounding_max_mm"] = float(np.abs(e.dp.astype(np.float32) - e.dp).max() * 1e3)
         build["q_float32_rounding_max_deg"] = float(np.degrees(np.abs(e.q.astype(np.float32) - e.q).max() * 2))
+        # worker processes of this machine (calib lut --workers): their start (spawn, import
+        # torch, rebuild the model) timed on the small grid, then the same shards
+        spec = model_spec(model)
+        t0 = time.perf_counter()
+        list(in_workers(spec, warmup, [0] * cores, DEFAULT_BATCH, clip_T, cores))
+        t_start = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        wres = sorted(in_workers(spec, paper, sub, DEFAULT_BATCH, clip_T, cores), key=lambda r: r.shard)
+        t_w = time.perf_counter() - t0
+        w_rate = n_dist / max(t_w - t_start, 1e-9)  # the shards' rate once the workers run
+        build.update({"workers": cores, "workers_start_s": t_start, "workers_s": t_w, "workers_entries_per_s": w_rate,
+                      "workers_speed_vs_in_process": t_in / t_w,
+                      "paper_grid_workers_min": (t_start + paper.distinct_entries() / w_rate) / 60.0,
+                      "workers_identical": all(np.array_equal(a.dp, b.dp) and np.array_equal(a.q, b.q)
+                                               and np.array_equal(a.status, b.status) for a, b in zip(inproc, wres))})
         if ray:
             try:
                 rmod = import_ray()

@@ -22,6 +22,7 @@ from scipy.optimize import least_squares
 
 from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.data.files import sha256_file
+from calib.machine import usable_cores
 from pirnet import lm
 from pirnet.dipole import dipole_field, dipole_field_and_jacobian
 from pirnet.forward import DipoleModel
@@ -129,9 +130,5 @@ def benchmark_solver(n_single: int = 300, n_batch: int = 20000, sigma_T: float =
         "cold_start_success": float(success.mean()),
         "converged_fraction": float(res.converged.mean()),
         "median_iterations": float(np.median(res.iterations)),
-        "machine": f"{platform.processor() or platform.machine()}, {_cores()} cores",
+        "machine": f"{platform.processor() or platform.machine()}, {usable_cores()} cores",
     }
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
