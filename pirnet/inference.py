@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from .dipole import dipole_frame
-from .lm_kernels import tangent_basis_1
+from .lm_steps import tangent_basis_1
 from .network import SENSOR_LINEAR_SCALE, PIRNet
 
 _BLAS: list[Any] = []  # threadpoolctl's controllers of numpy's BLAS, found once

@@ -155,7 +155,7 @@ def test_any_sensor_layout():
 
 
 def test_compiled_tangent_basis_is_the_pose_convention():
-    from pirnet.lm_kernels import tangent_basis_1
+    from pirnet.lm_steps import tangent_basis_1
     from pirnet.pose import tangent_basis
 
     rng = np.random.default_rng(9)
@@ -172,7 +172,7 @@ def test_normal_equations_and_covariance_kernels_against_numpy(model):
     """The pose-only normal matrix (unrolled in registers) and the in-place SPD inverse are
     JᵀW²J, JᵀW²r and (JᵀW²J)⁻¹ computed plainly, with a masked reading left out."""
     from pirnet.dipole import dipole_field_and_jacobian
-    from pirnet.lm_kernels import _build, _invert_spd, tangent_basis_1
+    from pirnet.lm_steps import _build, _invert_spd, tangent_basis_1
 
     rng = np.random.default_rng(7)
     x = random_poses(rng, 1)[0]
