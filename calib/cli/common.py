@@ -83,16 +83,27 @@ MACHINE_INT = 2**63 - 1
 
 class CheckedGroup(TyperGroup):
     """The root group: checks the numbers the command about to run was given
-    (:func:`_check_numbers`) before its options are parsed, and ends a Ctrl-C that comes
-    before the command runs with one line and 130, as the command would."""
+    (:func:`_check_numbers`) before its options are parsed, says a usage error (a missing
+    option, a value out of its range, an unknown command) in one line, exit 2, as every
+    other error, and ends a Ctrl-C that comes before the command runs with one line and
+    130, as the command would."""
 
     def invoke(self, ctx):
+        from typer._click.exceptions import NoArgsIsHelpError, UsageError
+
         _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt:  # before the command's own handling began (_user_errors)
             console.print("interrupted (Ctrl-C): nothing done", highlight=False)
             raise typer.Exit(130) from None
+        except UsageError as e:
+            if isinstance(e, NoArgsIsHelpError):  # a group given no command: its help
+                raise
+            where = e.ctx.command_path if e.ctx is not None else ctx.command_path
+            console.print(f"[bold red]error:[/] {escape(e.format_message())} ({escape(where)} -h for help)",
+                          highlight=False, soft_wrap=True)
+            raise typer.Exit(e.exit_code) from None
 
 
 def _check_numbers(ctx, args: list[str]) -> None:
