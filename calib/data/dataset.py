@@ -30,6 +30,7 @@ import h5py
 import numpy as np
 
 from calib.data.checking import hdf5_reason
+from calib.data.files import hdf5_truncation
 from calib.data.schema import CONFIG_NAMES
 from calib.data.validate import inspect_file
 from calib.errors import CalibError
@@ -139,7 +140,6 @@ class Dataset:
         return out
 
 
-_TRUNCATED = re.compile(r"truncated file: eof = (\d+),.*stored_eof = (\d+)")
 _LOCKED = re.compile(r"unable to lock file", re.I)
 _ERRNO = re.compile(r"errno = (\d+)")
 
@@ -156,9 +156,9 @@ def open_problem(name: str, path: Any, e: BaseException) -> str:
     short, damaged, in use by a writer, or refused by the system; never HDF5's raw text."""
     size = os.path.getsize(path)
     reason = hdf5_reason(e) or one_line(e)
-    m = _TRUNCATED.search(reason)
-    if m:
-        eof, stored = int(m.group(1)), int(m.group(2))
+    cut = hdf5_truncation(reason)
+    if cut:
+        eof, stored = cut
         return f"{name}: truncated HDF5 file ({eof} of its {stored} bytes): {TRUNCATED_ADVICE}"
     if _LOCKED.search(reason):
         return (f"{name}: in use: another program has it open for writing (is calib collect "

@@ -468,9 +468,24 @@ def path_kind(path: str | os.PathLike) -> str:
         return f"a file that cannot be read ({os.strerror(e.errno) if e.errno else e})"
     if head.startswith(HDF5_SIGNATURE):
         return _hdf5_kind(p)
-    if head.startswith(b"PK\x03\x04") or head[:2] in (b"\x80\x02", b"\x80\x04", b"\x80\x05"):
-        return "a PyTorch checkpoint" if head.startswith(b"\x80") or b"data.pkl" in head else "a zip file"
+    if head[:2] in (b"\x80\x02", b"\x80\x04", b"\x80\x05"):
+        return "a PyTorch checkpoint"
+    if head.startswith(b"PK\x03\x04"):
+        import zipfile
+
+        what = "PyTorch checkpoint" if b"data.pkl" in head else "zip file"
+        return f"a {what}" if zipfile.is_zipfile(p) else f"a truncated or damaged {what}"
     return _text_kind(p, head)
+
+
+#: h5py's words for a file cut short (its end before the end its header records)
+_TRUNCATED = re.compile(r"truncated file: eof = (\d+),.*stored_eof = (\d+)")
+
+
+def hdf5_truncation(reason: BaseException | str) -> tuple[int, int] | None:
+    """``(bytes there, bytes its header says)`` when h5py refused a file for being cut short."""
+    m = _TRUNCATED.search(str(reason))
+    return (int(m.group(1)), int(m.group(2))) if m else None
 
 
 def _hdf5_kind(p: Path) -> str:
@@ -479,8 +494,9 @@ def _hdf5_kind(p: Path) -> str:
 
         with h5py.File(p, "r") as h:
             schema = h.attrs.get("schema")
-    except Exception:  # noqa: BLE001 - a damaged file is still named by its signature
-        return "an HDF5 file"
+    except Exception as e:  # noqa: BLE001 - a damaged file is still named by its signature
+        cut = hdf5_truncation(e)
+        return f"a truncated HDF5 file ({cut[0]} of its {cut[1]} bytes)" if cut else "a damaged HDF5 file"
     if isinstance(schema, bytes):
         schema = schema.decode("utf-8", errors="replace")
     return f"an HDF5 file (schema {schema})" if schema else "an HDF5 file"
@@ -506,6 +522,41 @@ def _text_kind(p: Path, head: bytes) -> str:
     except (OSError, ValueError):
         return "a text file"
     return "a TOML file"
+
+
+#: :func:`path_kind`'s words for the inputs options expect, for :func:`require_kind`
+DATASET_KIND = ("an HDF5 file (schema pirnet-calib/",)
+LUT_KIND = ("an HDF5 file (schema pirnet-lut/",)
+CHECKPOINT_KIND = ("a PyTorch checkpoint",)
+PHYSICS_KIND = ("a JSON file (schema pirnet-physics/",)
+TEXT_KINDS = ("a text file", "a TOML file", "a JSON file")
+
+#: the material a method is built from, by its option: the kind it must be, and its name
+MATERIAL = {"--model": (CHECKPOINT_KIND, "a PIRNet checkpoint of calib finetune"),
+            "--lut": (LUT_KIND, "a lookup table of calib lut (HDF5)"),
+            "--physics": (PHYSICS_KIND, "a pirnet-physics/1 file (JSON)"),
+            "--resnet": (CHECKPOINT_KIND, "a ResNet checkpoint of calib train-resnet")}
+
+
+def require_kind(path: str | os.PathLike, kinds: tuple[str, ...], expected: str, said: str = "",
+                 error: type[Exception] = CalibError) -> str:
+    """The check of an input by its kind, before any work reads it: what is at ``path``
+    (:func:`path_kind`) must start with one of ``kinds``, else ``error`` in one line naming
+    what it is (:func:`not_what_expected`; ``said``: the path as the user typed it, with its
+    option). Returns the kind. What the file holds is the reader's to check."""
+    kind = path_kind(path)
+    if not kind.startswith(kinds):
+        raise error(not_what_expected(path, expected, said))
+    return kind
+
+
+def require_material(error: type[Exception] = CalibError, **given) -> None:
+    """Each material file given (``model=``, ``lut=``, ``physics=``, ``resnet=``: a path or
+    None) checked by its kind (:data:`MATERIAL`, :func:`require_kind`) before any work."""
+    for name, path in given.items():
+        if path is not None:
+            kinds, expected = MATERIAL[f"--{name}"]
+            require_kind(path, kinds, expected, f"--{name} {path}", error)
 
 
 def is_hdf5(path: str | os.PathLike) -> bool:

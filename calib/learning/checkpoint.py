@@ -15,7 +15,6 @@ import json
 import os
 import zipfile
 
-import h5py
 import torch
 
 from calib.provenance import software_versions
@@ -96,11 +95,11 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
 
 def _not_a_checkpoint(path: str) -> str:
     """What a file that torch's weights-only load refused is, in words for the user."""
-    try:
-        if h5py.is_hdf5(path):
-            return f"an HDF5 file (a dataset or a table?), not a {FORMAT} checkpoint"
-    except OSError:
-        pass
+    from calib.data.files import path_kind
+
+    kind = path_kind(path)
+    if kind == "a folder" or kind.startswith(("an HDF5", "a damaged HDF5", "a truncated")):
+        return f"{kind}, not a {FORMAT} checkpoint"
     if os.path.getsize(path) == 0:
         return "an empty file, not a checkpoint"
     if not zipfile.is_zipfile(path):

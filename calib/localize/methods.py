@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.data.dataset import Dataset
-from calib.data.files import is_hdf5, not_what_expected
+from calib.data.files import LUT_KIND, require_kind
 from calib.errors import CalibError
 from calib.lut.table_file import read_table
 from calib.messages import one_line
@@ -145,12 +145,12 @@ def _read_table(path, ds: Dataset, **survey):
 
     from pirnet.pirnet_model import array_from_dict, check_compatible, checkpoint_physics, magnet_from_dict
 
-    if not is_hdf5(path):
-        raise MethodError(not_what_expected(path, "a lookup table of calib lut (HDF5)", f"--lut {path}"))
+    require_kind(path, LUT_KIND, "a lookup table of calib lut (HDF5)", f"--lut {path}", MethodError)
     try:
         table = read_table(path)
     except (OSError, ValueError, KeyError) as e:
-        raise MethodError(f"--lut {path}: {one_line(e)}") from None
+        why = one_line(e)
+        raise MethodError(f"--lut {why}" if why.startswith(f"{path}: ") else f"--lut {path}: {why}") from None
     a = table.attrs
     magnet = json.loads(a["magnet"]) if a.get("magnet") else None
     physics = json.loads(a["registration_physics"]) if a.get("registration_physics") else None
