@@ -40,7 +40,7 @@ from calib.accept.criteria import (
     resolve_method,
 )
 from calib.accept.paradigms import Paradigms, run_paradigms
-from calib.data.dataset import Dataset, read_dataset
+from calib.data.dataset import Dataset, open_checked, read_dataset
 from calib.data.files import read_json_document, sha256_file
 from calib.errors import CalibError, UserError
 from calib.localize import MAX_DISTANCE_M, MAX_UNEXPLAINED, MIN_SNR, QUALITY, QUALITY_MEANING, Localization
@@ -404,14 +404,20 @@ def check_request(criteria: Criteria, *, method: str | None = None, model=None, 
         raise AcceptanceError(str(e)) from None
 
 
-def check_inputs(criteria=None, *, method: str | None = None, model=None, lut=None, physics=None, resnet=None,
-                 diagnosis=None, study=None, pdf: bool = False) -> Criteria:
-    """``calib accept``'s inputs, checked before any work: the criteria file (default
-    :data:`calib.accept.criteria.DEFAULT_CRITERIA`), the material of the method asked
-    (:func:`check_request`), the diagnosis and study the report shows, a browser for the PDF.
-    The criteria."""
+def check_inputs(criteria=None, *, method: str | None = None, dataset=None, model=None, lut=None, physics=None,
+                 resnet=None, diagnosis=None, study=None, pdf: bool = False) -> Criteria:
+    """``calib accept``'s inputs, checked before any work (before its report folder is made):
+    the criteria file (default :data:`calib.accept.criteria.DEFAULT_CRITERIA`), the material
+    of the method asked (:func:`check_request`), the dataset and each material file by its
+    kind, the diagnosis and study the report shows, a browser for the PDF. The criteria."""
+    from calib.data.files import DATASET_KIND, require_kind, require_material
+
     crit = load_criteria(criteria or DEFAULT_CRITERIA)
     check_request(crit, method=method, model=model, lut=lut, physics=physics, resnet=resnet)
+    if dataset is not None:
+        open_checked(dataset).close()  # missing, a folder, cut short: said as the reader says it
+        require_kind(dataset, DATASET_KIND, "a dataset (HDF5, pirnet-calib/1)", error=AcceptanceError)
+    require_material(AcceptanceError, model=model, lut=lut, physics=physics, resnet=resnet)
     if diagnosis is not None:
         read_json_input(diagnosis, "pirnet-diagnosis/", "--diagnosis")
     if study is not None:

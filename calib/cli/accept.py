@@ -48,8 +48,8 @@ def accept(
     from calib.accept.report import report_paths, write_report
     from calib.accept.run import check_inputs, default_report_dir, run_acceptance
 
-    crit = check_inputs(criteria, method=method, model=model, lut=lut, physics=physics, resnet=resnet,
-                        diagnosis=diagnosis, study=study, pdf=pdf)
+    crit = check_inputs(criteria, method=method, dataset=dataset, model=model, lut=lut, physics=physics,
+                        resnet=resnet, diagnosis=diagnosis, study=study, pdf=pdf)
     _whole_runs(dataset, allow=allow_incomplete)
     if out_dir is None:
         out_dir = default_report_dir(dataset)

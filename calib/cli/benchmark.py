@@ -179,8 +179,10 @@ def benchmark_tracking_cmd(
     moving soft-magnetic instrument (LM, LM + filter, best paradigm + separation + filter),
     track length and Fréchet distance of a withdrawal. About 5–7 minutes on 2 cores (the
     realtime replays run at their streams' pace; 5 min measured with the defaults)."""
+    from calib.data.files import require_material
     from calib.studies.tracking_benchmark import FIGURE_STREAMS, benchmark_tracking, figure_path, tracking_figures
 
+    require_material(model=model, lut=lut, physics=physics)  # the inputs before the outputs and the work
     _prepare_outputs((json_path, "--json"), overwrite=overwrite)
     if figures is not None:
         for stream in FIGURE_STREAMS:

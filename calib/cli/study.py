@@ -60,8 +60,9 @@ def study_paper_recipe(
     residual field can represent at all (the exact residual at the truth), the learning curve at
     5–100 % (the paper's fine-tuning and ours), the magnet registered, and each of the bench's
     effects alone. About 16 minutes on 2 cores."""
-    from calib.studies.paper_recipe import run_study
+    from calib.studies.paper_recipe import run_study, study_bench
 
+    study_bench(bench)  # the inputs before the outputs
     _prepare_outputs((out_dir / "paper-recipe.json", "--out"), overwrite=overwrite)
     run_study(out_dir, bench=bench, quick=quick, log=lambda s: console.print(s, highlight=False))
     console.print(f"wrote {out_dir / 'paper-recipe.json'}", highlight=False)

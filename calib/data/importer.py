@@ -195,7 +195,7 @@ def _raw_from_tables(m: Mapping, table_path: Path, fmt: str, variables: dict | N
                        skip_rows=m.table.skip_rows, mapping_file=m.file, tsv=fmt == "tsv")
     bg = _side(m, table_path, fmt, variables, b.table, background_path, b.variable, "background", notes)
     if survey_path is not None and not own_survey:
-        raise m.fail("sensors.survey.table", "a survey table was given, but the mapping reads the "
+        raise m.fail("sensors.survey.table", f"--survey {survey_path} was given, but the mapping reads the "
                                              "survey from the main table")
     survey_tab = None
     if own_survey:

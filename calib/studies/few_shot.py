@@ -45,7 +45,7 @@ from calib.config.bench import DEFAULT_BENCH, load_bench
 from calib.config.loader import PROCEDURES_DIR
 from calib.config.plan import DEFAULT_PLAN, Plan, load_plan
 from calib.data.dataset import read_dataset
-from calib.data.files import atomic_path, prepare_outputs, sha256_file, write_json, write_text
+from calib.data.files import TEXT_KINDS, atomic_path, prepare_outputs, require_kind, sha256_file, write_json, write_text
 from calib.data.subsets import Subset, select
 from calib.diagnosis.engine import diagnose
 from calib.errors import UserError
@@ -132,6 +132,7 @@ def few_shot_study(st: StudySettings, work: str | os.PathLike, figure: str | os.
     is checked before the study starts (:func:`study_outputs`): an existing one is replaced
     only with ``overwrite`` (``--overwrite``)."""
     figure = Path(figure)
+    load_bench(st.bench)  # the inputs before the outputs
     check_results_section(results_md, overwrite)
     prepare_outputs(study_outputs(st, work, figure), overwrite=overwrite)
     res = run_study(st, work, log=log)
@@ -159,6 +160,8 @@ def check_results_section(results_md: str | os.PathLike | None, overwrite: bool)
     p = Path(results_md)
     if p.is_dir():
         raise UserError(f"--results {results_md}: is a folder; give a Markdown file")
+    if p.exists():
+        require_kind(p, TEXT_KINDS, "a Markdown file", f"--results {results_md}", UserError)
     if not overwrite and p.is_file() and MARK_BEGIN in p.read_text(encoding="utf-8", errors="replace"):
         raise UserError(f"--results {results_md}: has a few-shot section already; pass --overwrite to replace it")
 

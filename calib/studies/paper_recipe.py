@@ -152,13 +152,20 @@ def registered_rows(cfg, work: Path, *, fractions=(0.2, 0.5), log: Log = print) 
     return out
 
 
+def study_bench(bench: str | os.PathLike = DEFAULT_BENCH):
+    """The bench the study simulates, checked (before its outputs are: ``calib study
+    paper-recipe`` refuses a bench that is not a simulated one before any work)."""
+    cfg = load_bench(bench)
+    if cfg.sim is None:
+        raise ProcedureError(f"{bench}: not a simulated bench (kind = \"{cfg.kind}\"): the study simulates its runs")
+    return cfg
+
+
 def run_study(out: str | os.PathLike, *, bench: str | os.PathLike = DEFAULT_BENCH, quick: bool = False,
               log: Log = print) -> dict:
     """The four experiments; ``quick``: the learning curve at 20 % and 100 % only."""
     t0 = time.perf_counter()
-    cfg = load_bench(bench)
-    if cfg.sim is None:
-        raise ProcedureError(f"{bench}: not a simulated bench (kind = \"{cfg.kind}\"): the study simulates its runs")
+    cfg = study_bench(bench)
     out = Path(out)
     work = out / "runs"
     work.mkdir(parents=True, exist_ok=True)
