@@ -162,3 +162,18 @@ def test_path_kind_names_a_truncated_file(files):
     assert path_kind(files / "cut-model.pt") == "a truncated or damaged PyTorch checkpoint"
     assert path_kind(files / "model.pt") == "a PyTorch checkpoint"
 
+
+
+# ------------------------------------------------------------------ a folder named as a folder
+@pytest.mark.parametrize("argv, said", [
+    (["import", "{DIR}", "--mapping", str(ROOT / "procedures/import/long-csv.toml"), "--out", "{tmp}/x.h5"],
+     "error: {DIR}: a folder, not a CSV/TSV table"),  # was IsADirectoryError's words
+    (["register", "robot-array", "--bench", "{DIR}", "--out", "{tmp}/b.toml"],
+     "error: --bench {DIR}: a folder, not a bench file (TOML)"),  # was 'no such file'
+])
+def test_a_folder_given_for_a_file_is_said_to_be_a_folder(files, tmp_path, argv, said):
+    fill = {"DIR": files / "DIR", "tmp": tmp_path}
+    res = runner.invoke(app, [a.format(**fill) for a in argv])
+    assert res.exit_code == 2
+    assert _one_line(res) == said.format(**fill)
+    assert os.listdir(tmp_path) == [] and os.listdir(files / "DIR") == []

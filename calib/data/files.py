@@ -496,7 +496,7 @@ def _hdf5_kind(p: Path) -> str:
             schema = h.attrs.get("schema")
     except Exception as e:  # noqa: BLE001 - a damaged file is still named by its signature
         cut = hdf5_truncation(e)
-        return f"a truncated HDF5 file ({cut[0]} of its {cut[1]} bytes)" if cut else "a damaged HDF5 file"
+        return f"a truncated HDF5 file ({cut[0]} of its {cut[1]} bytes)" if cut else "an HDF5 file"
     if isinstance(schema, bytes):
         schema = schema.decode("utf-8", errors="replace")
     return f"an HDF5 file (schema {schema})" if schema else "an HDF5 file"

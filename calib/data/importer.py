@@ -23,7 +23,7 @@ import numpy as np
 
 from calib.config.loader import ProcedureError
 from calib.data.dataset import DatasetError, survey_line
-from calib.data.files import check_output, sha256_file
+from calib.data.files import check_output, not_what_expected, sha256_file
 from calib.data.interop.build import build_dataset
 from calib.data.interop.grouping import Raw
 from calib.data.interop.mapping import Mapping, load_mapping
@@ -97,8 +97,9 @@ def _side(m: Mapping, table_path: Path, fmt: str, variables: dict | None, templa
         path, found = table_path, variables
     else:
         path = Path(given) if given is not None else table_path.parent / template.format(stem=table_path.stem)
-        if not path.exists():
-            raise m.fail(f"{key}.table", f"{path}: no such file" + (f" (from {template!r})" if given is None else ""))
+        if not path.is_file():  # missing, or a folder: said as what it is
+            raise m.fail(f"{key}.table", not_what_expected(path, "a table (CSV, TSV or .mat)")
+                         + (f" (from {template!r})" if given is None else ""))
         fmt = _fmt_of(m, path, None, f"{key}.table")
         found = read_variables(path) if fmt == "mat" else None
     if fmt != "mat":

@@ -98,7 +98,7 @@ def _not_a_checkpoint(path: str) -> str:
     from calib.data.files import path_kind
 
     kind = path_kind(path)
-    if kind == "a folder" or kind.startswith(("an HDF5", "a damaged HDF5", "a truncated")):
+    if kind == "a folder" or kind.startswith(("an HDF5", "a truncated")):
         return f"{kind}, not a {FORMAT} checkpoint"
     if os.path.getsize(path) == 0:
         return "an empty file, not a checkpoint"

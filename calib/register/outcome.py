@@ -30,6 +30,7 @@ import numpy as np
 from calib.config.bench import BenchConfig
 from calib.config.edit import BenchFileEdit, short_float
 from calib.config.registrations import REGISTRATIONS
+from calib.data.files import not_what_expected
 from calib.errors import UserError
 from pirnet.pose import axis_angle_between
 from pirnet.rigid import Transform, transform_error
@@ -158,7 +159,7 @@ def check_destination(bench: Path, out: Path | None, in_place: bool) -> None:
     if not in_place and out is None:
         raise UserError("give --out NEW.toml (a new bench file) or --in-place (replace --bench after a backup)")
     if not bench.is_file():
-        raise UserError(f"--bench {bench}: no such file")
+        raise UserError(not_what_expected(bench, "a bench file (TOML)", f"--bench {bench}"))
     if out is not None:
         if out.exists() and out.resolve() == bench.resolve():
             raise UserError(f"--out {out} is --bench itself: use --in-place (it keeps a backup)")

@@ -35,6 +35,7 @@ import numpy as np
 
 from calib.config.loader import ProcedureError
 from calib.data.dataset import DatasetError
+from calib.data.files import not_what_expected
 from calib.data.interop.units import scale_text, scale_values
 
 FORMATS = ("csv", "tsv", "mat")
@@ -141,8 +142,8 @@ def read_csv(path: str | os.PathLike, *, delimiter: str | None = None, comment: 
     try:
         with open(path, encoding="utf-8-sig", newline="") as fh:
             raw = fh.read().splitlines()
-    except FileNotFoundError:
-        raise DatasetError(f"{name}: no such file") from None
+    except (FileNotFoundError, IsADirectoryError):
+        raise DatasetError(not_what_expected(path, "a CSV/TSV table", name)) from None
     except UnicodeDecodeError as e:
         raise DatasetError(f"{name}: not a UTF-8 text table (byte {e.start} is {e.object[e.start]:#04x}); "
                            "a CSV/TSV file is text (a spreadsheet must be saved as CSV first)") from None
