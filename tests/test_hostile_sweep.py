@@ -11,7 +11,7 @@ command or option is swept without touching this file; what a command needs besi
 hostile value (its minimal valid invocation) is in :data:`BASE`, and the few options that only
 mean something with another (``localize --lut`` with ``--method lut``) in :data:`WITH`.
 
-Slow (about 2 minutes on 2 cores, ~650 cases): ``.venv/bin/pytest -m slow tests/test_hostile_sweep.py``;
+Slow (about 1½ minutes on 2 cores, 648 cases, 22 skipped where the hostile file is the kind the option takes): ``.venv/bin/pytest -m slow tests/test_hostile_sweep.py``;
 ``SWEEP_LOG=FILE`` appends every case's command line and answer to FILE, to read them through.
 """
 

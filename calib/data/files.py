@@ -524,26 +524,21 @@ def _text_kind(p: Path, head: bytes) -> str:
     return "a TOML file"
 
 
-#: :func:`path_kind`'s words for the inputs options expect, for :func:`require_kind`
-DATASET_KIND = ("an HDF5 file (schema pirnet-calib/",)
-LUT_KIND = ("an HDF5 file (schema pirnet-lut/",)
-CHECKPOINT_KIND = ("a PyTorch checkpoint",)
-PHYSICS_KIND = ("a JSON file (schema pirnet-physics/",)
+#: :func:`path_kind`'s words for the inputs options expect (:func:`require_kind`), and the material
+#: a method is built from, by its option: the kind it must be, and its name
+DATASET_KIND, LUT_KIND = ("an HDF5 file (schema pirnet-calib/",), ("an HDF5 file (schema pirnet-lut/",)
 TEXT_KINDS = ("a text file", "a TOML file", "a JSON file")
-
-#: the material a method is built from, by its option: the kind it must be, and its name
-MATERIAL = {"--model": (CHECKPOINT_KIND, "a PIRNet checkpoint of calib finetune"),
+MATERIAL = {"--model": (("a PyTorch checkpoint",), "a PIRNet checkpoint of calib finetune"),
             "--lut": (LUT_KIND, "a lookup table of calib lut (HDF5)"),
-            "--physics": (PHYSICS_KIND, "a pirnet-physics/1 file (JSON)"),
-            "--resnet": (CHECKPOINT_KIND, "a ResNet checkpoint of calib train-resnet")}
+            "--physics": (("a JSON file (schema pirnet-physics/",), "a pirnet-physics/1 file (JSON)"),
+            "--resnet": (("a PyTorch checkpoint",), "a ResNet checkpoint of calib train-resnet")}
 
 
 def require_kind(path: str | os.PathLike, kinds: tuple[str, ...], expected: str, said: str = "",
                  error: type[Exception] = CalibError) -> str:
-    """The check of an input by its kind, before any work reads it: what is at ``path``
-    (:func:`path_kind`) must start with one of ``kinds``, else ``error`` in one line naming
-    what it is (:func:`not_what_expected`; ``said``: the path as the user typed it, with its
-    option). Returns the kind. What the file holds is the reader's to check."""
+    """An input checked by its kind before any work: :func:`path_kind` must start with one of
+    ``kinds``, else ``error`` in one line (:func:`not_what_expected`; ``said``: the path as
+    typed, with its option). Returns the kind; what the file holds is its reader's to check."""
     kind = path_kind(path)
     if not kind.startswith(kinds):
         raise error(not_what_expected(path, expected, said))
@@ -552,11 +547,10 @@ def require_kind(path: str | os.PathLike, kinds: tuple[str, ...], expected: str,
 
 def require_material(error: type[Exception] = CalibError, **given) -> None:
     """Each material file given (``model=``, ``lut=``, ``physics=``, ``resnet=``: a path or
-    None) checked by its kind (:data:`MATERIAL`, :func:`require_kind`) before any work."""
+    None) checked by its kind (:data:`MATERIAL`) before any work."""
     for name, path in given.items():
         if path is not None:
-            kinds, expected = MATERIAL[f"--{name}"]
-            require_kind(path, kinds, expected, f"--{name} {path}", error)
+            require_kind(path, *MATERIAL[f"--{name}"], f"--{name} {path}", error)
 
 
 def is_hdf5(path: str | os.PathLike) -> bool:
