@@ -189,19 +189,19 @@ def benchmark_lut(*, work: str | os.PathLike | None = None, shards: int = 2, ray
         build["dp_median_mm"] = float(np.median(np.linalg.norm(e.dp, axis=1)) * 1e3)
         build["dp_float32_rounding_max_mm"] = float(np.abs(e.dp.astype(np.float32) - e.dp).max() * 1e3)
         build["q_float32_rounding_max_deg"] = float(np.degrees(np.abs(e.q.astype(np.float32) - e.q).max() * 2))
-        # worker processes of this machine (calib lut --workers): their start (spawn, import
-        # torch, rebuild the model) timed on the small grid, then the same shards
+        # worker processes of this machine (calib lut --workers) on the same shards: each
+        # shard's own seconds (ShardResult.seconds, in its worker) give the rate once the
+        # workers run; the rest of the wall time is the pool's start (spawn, import torch,
+        # rebuild the model), paid once per build
         spec = model_spec(model)
-        t0 = time.perf_counter()
-        list(in_workers(spec, warmup, [0] * cores, DEFAULT_BATCH, clip_T, cores))
-        t_start = time.perf_counter() - t0
         t0 = time.perf_counter()
         wres = sorted(in_workers(spec, paper, sub, DEFAULT_BATCH, clip_T, cores), key=lambda r: r.shard)
         t_w = time.perf_counter() - t0
-        w_rate = n_dist / max(t_w - t_start, 1e-9)  # the shards' rate once the workers run
-        build.update({"workers": cores, "workers_start_s": t_start, "workers_s": t_w, "workers_entries_per_s": w_rate,
-                      "workers_speed_vs_in_process": t_in / t_w,
-                      "paper_grid_workers_min": (t_start + paper.distinct_entries() / w_rate) / 60.0,
+        per_entry = sum(r.seconds for r in wres) / n_dist  # one worker's seconds per entry
+        t_start = max(t_w - per_entry * n_dist / cores, 0.0)
+        build.update({"workers": cores, "workers_s": t_w, "workers_start_s": t_start,
+                      "workers_entries_per_s": cores / per_entry, "workers_speed_vs_in_process": t_in / t_w,
+                      "paper_grid_workers_min": (t_start + paper.distinct_entries() * per_entry / cores) / 60.0,
                       "workers_identical": all(np.array_equal(a.dp, b.dp) and np.array_equal(a.q, b.q)
                                                and np.array_equal(a.status, b.status) for a, b in zip(inproc, wres))})
         if ray:
