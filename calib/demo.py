@@ -80,18 +80,20 @@ class Step:
 
     def to_run(self, *, resume: bool, overwrite: bool, redo: bool) -> list[str] | None:
         """The argv to run this step with (None: skip it, it is done): under ``resume``, a
-        stopped output resumed, a half-made or stale one (``redo``: an earlier step ran)
-        made again."""
+        stopped output resumed, a half-made or stale one (``redo``: an earlier step ran, so
+        what it was made from changed) made again — a stopped table too: resumed, it would
+        be built on the model the earlier run made, not on this run's."""
         if overwrite:
             return [*self.argv, "--overwrite"]
         if not resume:
             return list(self.argv)
         state = self.state()
-        if state == "done" and not (redo and self.depends):
+        stale = redo and self.depends
+        if state == "done" and not stale:
             return None
-        if state == "partial":
+        if state == "partial" and not stale:
             return [*self.argv, "--resume"]
-        return [*self.argv, "--overwrite"] if state in ("done", "some") else list(self.argv)
+        return [*self.argv, "--overwrite"] if state in ("done", "some", "partial") else list(self.argv)
 
 
 def plan_steps(out: Path, *, bench: Path | None = None, prior: Path | None = SHIPPED_PRIOR,

@@ -243,6 +243,22 @@ def test_a_partial_build_of_another_model_is_not_resumed(tmp_path, physics):
     assert b.shards_resumed == 0 and out.exists()
 
 
+def test_a_partial_build_of_another_fine_tuned_model_is_not_resumed(tmp_path):
+    """A PIRNet model trained again (other weights) is another model: its table is never
+    resumed from the partial of the one before (what ``calib demo --resume`` relies on once it
+    redid the fine-tuning); the same model resumes it."""
+    first, again = (perturbed_pirnet(ARRAY, MAGNET, small=True, seed=s) for s in (1, 2))
+    out = tmp_path / "t.h5"
+    with pytest.raises(KeyboardInterrupt):
+        build_lut(first, None, TINY, out, progress=lambda d, n: (_ for _ in ()).throw(KeyboardInterrupt)
+                  if d else None)
+    with pytest.raises(LUTError, match="was started with another model; pass --overwrite"):
+        build_lut(again, None, TINY, out, resume=True)
+    assert partial_path(out).exists() and not out.exists()
+    b = build_lut(first, None, TINY, out, resume=True)
+    assert b.shards_resumed == 1 and out.exists()
+
+
 # ----------------------------------------------------------------------------- the query
 
 

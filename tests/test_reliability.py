@@ -278,7 +278,10 @@ def test_demo_resume_resumes_a_stopped_run_and_redoes_what_follows(half_run, tmp
     lut = steps[-2]
     lut.outputs[0].parent.mkdir(parents=True)
     Path(f"{lut.outputs[0]}.partial").write_bytes(b"")
-    assert lut.state() == "partial" and lut.to_run(resume=True, overwrite=False, redo=True)[-1] == "--resume"
+    assert lut.state() == "partial"
+    assert lut.to_run(resume=True, overwrite=False, redo=False)[-1] == "--resume"  # its model is the one on disk
+    # an earlier step ran (the model was made again): the table is started again on this run's model
+    assert lut.to_run(resume=True, overwrite=False, redo=True)[-1] == "--overwrite"
 
 
 def test_demo_out_under_a_file_is_refused_without_a_resume_hint(tmp_path):
