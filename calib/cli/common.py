@@ -64,14 +64,12 @@ def _fixable() -> tuple[type, ...]:
     return (CalibError, CheckpointError, GridError)
 
 
-def _command_name(fn) -> str:
-    """The running command as ``calib NAME`` (for the lock an output carries)."""
-    import click
+_invoked: list[str] = []  # the command line's command, as typed (set by CheckedGroup)
 
-    ctx = click.get_current_context(silent=True)
-    if ctx is not None:
-        return " ".join(["calib", *ctx.command_path.split()[1:]])
-    return f"calib {fn.__name__}"
+
+def _command_name(fn) -> str:
+    """The running command as ``calib NAME`` (for the lock an output carries), as typed."""
+    return " ".join(["calib", *_invoked]) if _invoked else f"calib {fn.__name__}"
 
 
 def _say_note(text: str) -> None:
@@ -101,8 +99,10 @@ def _check_numbers(ctx, args: list[str]) -> None:
     one line naming the option, exit 2 (a range check would say "should be ≤ 1" of NaN, and a
     huge seed would fail deep in the work)."""
     cmd = ctx.command
+    _invoked.clear()
     while hasattr(cmd, "get_command") and args:
         cmd = cmd.get_command(ctx, args[0])
+        _invoked.append(args[0])
         args = args[1:]
         if cmd is None:
             return

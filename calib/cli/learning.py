@@ -71,8 +71,9 @@ def _build_lut(model, physics, grid, out_path: Path, *, resume=False, overwrite=
         b = build_lut(model, physics, grid, out_path, resume=resume, overwrite=overwrite, ray=ray,
                       progress=step, batch=batch, make_folder=True)
     except KeyboardInterrupt:
-        console.print(f"interrupted: {out_path}.partial keeps the shards done; run again with --resume",
-                      highlight=False)
+        bar.stop()  # the bar's last line before the one that says what was kept
+        console.print(f"interrupted (Ctrl-C): {out_path}.partial keeps the shards done; run again with --resume",
+                      highlight=False, soft_wrap=True)
         raise typer.Exit(130) from None
     finally:
         bar.stop()
