@@ -195,6 +195,26 @@ def test_two_collects_on_one_out_one_is_refused(tmp_path):
     assert _stray(tmp_path) == []
 
 
+def test_a_lock_names_the_command_as_typed_and_ctrl_c_is_the_last_line(tmp_path, monkeypatch):
+    """The lock says ``calib lut`` (the command's name, not its function's); a Ctrl-C says
+    what was kept in its last line, exit 130, and the lock is gone."""
+    import calib.lut.build as build
+
+    out, seen = tmp_path / "t.h5", []
+
+    def stop(*a, **kw):
+        seen.append(lock_path(out).read_text())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "resolve_source", stop)
+    res = runner.invoke(app, ["lut", "--physics", str(ROOT / "README.md"), "--grid",
+                              str(ROOT / "procedures/lut/tiny.toml"), "--out", str(out)])
+    assert res.exit_code == 130, res.output
+    assert seen and seen[0].startswith(f"{os.getpid()} calib lut\n")
+    assert res.output.strip().splitlines()[-1].startswith("interrupted (Ctrl-C)")
+    assert _stray(tmp_path) == []
+
+
 def test_own_output_is_reentrant_and_scoped(tmp_path):
     out = tmp_path / "x.h5"
     own_output(out)  # outside a command: no lock
