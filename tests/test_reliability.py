@@ -417,3 +417,61 @@ def test_collect_killed_at_random_points_resumes_to_the_uninterrupted_run(tmp_pa
     np.testing.assert_array_equal(a.extras["target_pose"], b.extras["target_pose"])
     assert sorted(a.extras) == sorted(b.extras) and a.B.shape == b.B.shape
     assert np.abs(a.pose[:, :3] - b.pose[:, :3]).max() < 1e-3
+
+
+# ------------------------------------------------------------------ Ctrl-C at start and at the end
+def _calib_script() -> list[str]:
+    script = Path(sys.executable).parent / "calib"  # the console script, as a user starts it
+    return [str(script)] if script.exists() else CALIB
+
+
+def _wait_until_loaded(pid: int, what: str, timeout: float = 30.0) -> bool:
+    """Until process ``pid`` has mapped a library whose path holds ``what``."""
+    def loaded():
+        try:
+            return what in Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            return True  # ended
+    return _wait_for(loaded, timeout)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4])
+def test_ctrl_c_while_the_command_line_starts_exits_130_in_one_line(tiny, tmp_path, delay):
+    """SIGINT at small delays once the interpreter runs calib's code (numpy loaded: the
+    command line is being imported; before that the interpreter's own start is Python's):
+    130 and one line saying nothing was written, never death by SIGINT or a traceback."""
+    plan, _ = tiny
+    out = tmp_path / "s.h5"
+    p = subprocess.Popen([*_calib_script(), "simulate", "--plan", str(plan), "--out", str(out)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert _wait_until_loaded(p.pid, "_multiarray_umath")
+    time.sleep(delay)
+    p.send_signal(signal.SIGINT)
+    text, _ = p.communicate(timeout=60)
+    if p.returncode == 0:
+        pytest.skip("the run finished before the signal")
+    assert p.returncode == 130, (p.returncode, text)
+    assert "Traceback" not in text and "Exception ignored" not in text, text
+    lines = text.strip().splitlines()
+    assert lines[-1].startswith("interrupted (Ctrl-C)"), text
+    assert all(line.startswith("simulating") for line in lines[:-1]), text  # its progress bar at most
+    assert not out.exists() and _stray(tmp_path) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.15])
+def test_ctrl_c_once_the_command_has_ended_keeps_its_exit_code(tmp_path, delay):
+    """A Ctrl-C after the command said its last line (the interpreter shutting down, a few
+    hundred ms with numpy, rich and h5py loaded) changes nothing: its own exit code (2 here),
+    not death by SIGINT."""
+    log = tmp_path / "log"
+    with open(log, "w") as f:
+        p = subprocess.Popen([*_calib_script(), "validate", str(tmp_path / "none.h5")], cwd=ROOT, stdout=f, stderr=f)
+        assert _wait_for(lambda: "no such file" in log.read_text() or p.poll() is not None)
+        time.sleep(delay)
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    assert p.returncode == 2, (p.returncode, log.read_text())
+    assert log.read_text().strip().splitlines() == [f"✗ {tmp_path / 'none.h5'}: no such file"]

@@ -84,13 +84,23 @@ class CheckedGroup(TyperGroup):
     (:func:`_check_numbers`) before its options are parsed, and ends a Ctrl-C that comes
     before the command runs with one line and 130, as the command would."""
 
+    def make_context(self, *a, **kw):
+        try:  # parsing the root's options (typer would end a Ctrl-C here with 130 and no word)
+            return super().make_context(*a, **kw)
+        except KeyboardInterrupt:
+            _interrupted_before_the_command()
+
     def invoke(self, ctx):
-        _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
         try:
+            _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
             return super().invoke(ctx)
         except KeyboardInterrupt:  # before the command's own handling began (_user_errors)
-            console.print("interrupted (Ctrl-C): nothing done", highlight=False)
-            raise typer.Exit(130) from None
+            _interrupted_before_the_command()
+
+
+def _interrupted_before_the_command() -> None:
+    console.print("interrupted (Ctrl-C): nothing done", highlight=False)
+    raise typer.Exit(130) from None
 
 
 def _check_numbers(ctx, args: list[str]) -> None:
