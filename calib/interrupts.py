@@ -10,12 +10,19 @@ units, in the command's own loop. A second Ctrl-C while one is held is honoured 
 
 Outside a critical section Ctrl-C behaves as Python's default: ``KeyboardInterrupt`` where the
 program is. The handler is installed, from the main thread, by the first critical section.
+
+A Ctrl-C that lands in a C library's Python callback outside any critical section (numba
+loading a cached kernel through llvmlite's object-cache callback, an h5py finalizer) would be
+printed as "Exception ignored" and lost; :func:`deliver_swallowed_interrupts` makes such a
+swallowed ``KeyboardInterrupt`` arrive again a moment later, where the program is.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 
@@ -61,3 +68,23 @@ def critical() -> Iterator[None]:
         if _depth == 0 and _held:
             _held = False
             raise KeyboardInterrupt
+
+
+def _on_unraisable(u) -> None:
+    if u.exc_type is not None and issubclass(u.exc_type, KeyboardInterrupt):
+        # swallowed by the C code that called back into Python: the same Ctrl-C, a moment
+        # later (the callback has returned by then), where the program is
+        threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return
+    _previous_hook(u)
+
+
+_previous_hook = sys.unraisablehook
+
+
+def deliver_swallowed_interrupts() -> None:
+    """Install the hook that delivers again a Ctrl-C a C callback swallowed (idempotent)."""
+    global _previous_hook
+    if sys.unraisablehook is not _on_unraisable:
+        _previous_hook = sys.unraisablehook
+        sys.unraisablehook = _on_unraisable

@@ -475,3 +475,25 @@ def test_ctrl_c_once_the_command_has_ended_keeps_its_exit_code(tmp_path, delay):
         p.wait(timeout=60)
     assert p.returncode == 2, (p.returncode, log.read_text())
     assert log.read_text().strip().splitlines() == [f"✗ {tmp_path / 'none.h5'}: no such file"]
+
+
+def test_a_ctrl_c_a_c_callback_swallowed_arrives_again(monkeypatch):
+    """A KeyboardInterrupt raised inside a Python callback that C code called (as numba's
+    cache loading calls llvmlite's, where a Ctrl-C was printed "Exception ignored" and the
+    command went on to exit 0) is delivered again a moment later, where the program is."""
+    import ctypes
+
+    from calib.interrupts import deliver_swallowed_interrupts
+
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)  # restored after the test
+    deliver_swallowed_interrupts()
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    callback = ctypes.CFUNCTYPE(None)(ctrl_c)
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        callback()  # ctypes swallows it …
+        time.sleep(5)  # … and it arrives here
+    assert time.monotonic() - t0 < 4

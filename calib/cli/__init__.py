@@ -52,7 +52,10 @@ def _root(version: Annotated[bool, typer.Option("--version", callback=_version, 
     """Magnetic capsule tracking calibration: simulate, collect, localize, diagnose, fine-tune."""
     import warnings
 
+    from calib.interrupts import deliver_swallowed_interrupts
+
     warnings.showwarning = _show_warning
+    deliver_swallowed_interrupts()  # a Ctrl-C a C callback swallowed is not lost
 
 
 
