@@ -43,6 +43,9 @@ def main() -> None:
     # registered first, so run last of the exit callbacks: what follows them is the
     # interpreter's teardown, where no Python handler runs
     atexit.register(signal.signal, signal.SIGINT, signal.SIG_IGN)
+    from calib.interrupts import deliver_swallowed_interrupts  # light: no numpy, no torch
+
+    deliver_swallowed_interrupts()  # a Ctrl-C swallowed by an import's callback is not lost
     try:
         from calib.cli import app
 
