@@ -209,6 +209,26 @@ def test_two_collects_on_one_out_one_is_refused(tmp_path):
     assert _stray(tmp_path) == []
 
 
+def test_a_lock_names_the_command_as_typed_and_ctrl_c_is_the_last_line(tmp_path, monkeypatch):
+    """The lock says ``calib lut`` (the command's name, not its function's); a Ctrl-C says
+    what was kept in its last line, exit 130, and the lock is gone."""
+    import calib.lut.build as build
+
+    out, seen = tmp_path / "t.h5", []
+
+    def stop(*a, **kw):
+        seen.append(lock_path(out).read_text())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "resolve_source", stop)
+    res = runner.invoke(app, ["lut", "--physics", str(ROOT / "README.md"), "--grid",
+                              str(ROOT / "procedures/lut/tiny.toml"), "--out", str(out)])
+    assert res.exit_code == 130, res.output
+    assert seen and seen[0].startswith(f"{os.getpid()} calib lut\n")
+    assert res.output.strip().splitlines()[-1].startswith("interrupted (Ctrl-C)")
+    assert _stray(tmp_path) == []
+
+
 def test_own_output_is_reentrant_and_scoped(tmp_path):
     out = tmp_path / "x.h5"
     own_output(out)  # outside a command: no lock
@@ -291,7 +311,10 @@ def test_demo_resume_resumes_a_stopped_run_and_redoes_what_follows(half_run, tmp
     lut = steps[-2]
     lut.outputs[0].parent.mkdir(parents=True)
     Path(f"{lut.outputs[0]}.partial").write_bytes(b"")
-    assert lut.state() == "partial" and lut.to_run(resume=True, overwrite=False, redo=True)[-1] == "--resume"
+    assert lut.state() == "partial"
+    assert lut.to_run(resume=True, overwrite=False, redo=False)[-1] == "--resume"  # its model is the one on disk
+    # an earlier step ran (the model was made again): the table is started again on this run's model
+    assert lut.to_run(resume=True, overwrite=False, redo=True)[-1] == "--overwrite"
 
 
 def test_demo_out_under_a_file_is_refused_without_a_resume_hint(tmp_path):
@@ -407,3 +430,83 @@ def test_collect_killed_at_random_points_resumes_to_the_uninterrupted_run(tmp_pa
     np.testing.assert_array_equal(a.extras["target_pose"], b.extras["target_pose"])
     assert sorted(a.extras) == sorted(b.extras) and a.B.shape == b.B.shape
     assert np.abs(a.pose[:, :3] - b.pose[:, :3]).max() < 1e-3
+
+
+# ------------------------------------------------------------------ Ctrl-C at start and at the end
+def _calib_script() -> list[str]:
+    script = Path(sys.executable).parent / "calib"  # the console script, as a user starts it
+    return [str(script)] if script.exists() else CALIB
+
+
+def _wait_until_loaded(pid: int, what: str, timeout: float = 30.0) -> bool:
+    """Until process ``pid`` has mapped a library whose path holds ``what``."""
+    def loaded():
+        try:
+            return what in Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            return True  # ended
+    return _wait_for(loaded, timeout)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4])
+def test_ctrl_c_while_the_command_line_starts_exits_130_in_one_line(tiny, tmp_path, delay):
+    """SIGINT at small delays once the interpreter runs calib's code (numpy loaded: the
+    command line is being imported; before that the interpreter's own start is Python's):
+    130 and one line saying nothing was written, never death by SIGINT or a traceback."""
+    plan, _ = tiny
+    out = tmp_path / "s.h5"
+    p = subprocess.Popen([*_calib_script(), "simulate", "--plan", str(plan), "--out", str(out)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert _wait_until_loaded(p.pid, "_multiarray_umath")
+    time.sleep(delay)
+    p.send_signal(signal.SIGINT)
+    text, _ = p.communicate(timeout=60)
+    if p.returncode == 0:
+        pytest.skip("the run finished before the signal")
+    assert p.returncode == 130, (p.returncode, text)
+    assert "Traceback" not in text and "Exception ignored" not in text, text
+    lines = text.strip().splitlines()
+    assert lines[-1].startswith("interrupted (Ctrl-C)"), text
+    assert all(line.startswith("simulating") for line in lines[:-1]), text  # its progress bar at most
+    assert not out.exists() and _stray(tmp_path) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.15])
+def test_ctrl_c_once_the_command_has_ended_keeps_its_exit_code(tmp_path, delay):
+    """A Ctrl-C after the command said its last line (the interpreter shutting down, a few
+    hundred ms with numpy, rich and h5py loaded) changes nothing: its own exit code (2 here),
+    not death by SIGINT."""
+    log = tmp_path / "log"
+    with open(log, "w") as f:
+        p = subprocess.Popen([*_calib_script(), "validate", str(tmp_path / "none.h5")], cwd=ROOT, stdout=f, stderr=f)
+        assert _wait_for(lambda: "no such file" in log.read_text() or p.poll() is not None)
+        time.sleep(delay)
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    assert p.returncode == 2, (p.returncode, log.read_text())
+    assert log.read_text().strip().splitlines() == [f"✗ {tmp_path / 'none.h5'}: no such file"]
+
+
+def test_a_ctrl_c_a_c_callback_swallowed_arrives_again(monkeypatch):
+    """A KeyboardInterrupt raised inside a Python callback that C code called (as numba's
+    cache loading calls llvmlite's, where a Ctrl-C was printed "Exception ignored" and the
+    command went on to exit 0) is delivered again a moment later, where the program is."""
+    import ctypes
+
+    from calib.interrupts import deliver_swallowed_interrupts
+
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)  # restored after the test
+    deliver_swallowed_interrupts()
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    callback = ctypes.CFUNCTYPE(None)(ctrl_c)
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        callback()  # ctypes swallows it …
+        time.sleep(5)  # … and it arrives here
+    assert time.monotonic() - t0 < 4

@@ -61,14 +61,12 @@ def _fixable() -> tuple[type, ...]:
     return (CalibError, CheckpointError, GridError)
 
 
-def _command_name(fn) -> str:
-    """The running command as ``calib NAME`` (for the lock an output carries)."""
-    import click
+_invoked: list[str] = []  # the command line's command, as typed (set by CheckedGroup)
 
-    ctx = click.get_current_context(silent=True)
-    if ctx is not None:
-        return " ".join(["calib", *ctx.command_path.split()[1:]])
-    return f"calib {fn.__name__}"
+
+def _command_name(fn) -> str:
+    """The running command as ``calib NAME`` (for the lock an output carries), as typed."""
+    return " ".join(["calib", *_invoked]) if _invoked else f"calib {fn.__name__}"
 
 
 def _say_note(text: str) -> None:
@@ -85,15 +83,20 @@ class CheckedGroup(TyperGroup):
     other error, and ends a Ctrl-C that comes before the command runs with one line and
     130, as the command would."""
 
+    def make_context(self, *a, **kw):
+        try:  # parsing the root's options (typer would end a Ctrl-C here with 130 and no word)
+            return super().make_context(*a, **kw)
+        except KeyboardInterrupt:
+            _interrupted_before_the_command()
+
     def invoke(self, ctx):
         from typer._click.exceptions import NoArgsIsHelpError, UsageError
 
-        _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
         try:
+            _check_numbers(ctx, [*ctx._protected_args, *ctx.args])
             return super().invoke(ctx)
         except KeyboardInterrupt:  # before the command's own handling began (_user_errors)
-            console.print("interrupted (Ctrl-C): nothing done", highlight=False)
-            raise typer.Exit(130) from None
+            _interrupted_before_the_command()
         except UsageError as e:
             if isinstance(e, NoArgsIsHelpError):  # a group given no command: its help
                 raise
@@ -103,14 +106,21 @@ class CheckedGroup(TyperGroup):
             raise typer.Exit(e.exit_code) from None
 
 
+def _interrupted_before_the_command() -> None:
+    console.print("interrupted (Ctrl-C): nothing done", highlight=False)
+    raise typer.Exit(130) from None
+
+
 def _check_numbers(ctx, args: list[str]) -> None:
     """Every number option of the command about to run, checked as typed, before anything
     parses it: NaN and infinity are refused, and so is an integer beyond a machine integer —
     one line naming the option, exit 2 (a range check would say "should be ≤ 1" of NaN, and a
     huge seed would fail deep in the work)."""
     cmd = ctx.command
+    _invoked.clear()
     while hasattr(cmd, "get_command") and args:
         cmd = cmd.get_command(ctx, args[0])
+        _invoked.append(args[0])
         args = args[1:]
         if cmd is None:
             return
