@@ -49,6 +49,7 @@ from .lm_kernels import (
     propose_batch,
     solve_core_par,
     solve_core_seq,
+    solve_frame,
     start_accepted,
     update_batch,
 )
@@ -104,6 +105,18 @@ class LMOptions:
     def __post_init__(self) -> None:
         if self.n_starts < 1:
             raise ValueError(f"n_starts must be >= 1, got {self.n_starts}")
+
+    def kernel_options(self, moment: float) -> np.ndarray:
+        """[moment, max_iter, λ0, ftol, estimate_background, estimate_scale] as
+        :func:`pirnet.lm_kernels.solve_frame` takes them; made once per moment, read only."""
+        cache = self.__dict__.setdefault("_kernel_options", {})
+        arr = cache.get(moment)
+        if arr is None:
+            arr = np.array([moment, self.max_iter, self.lambda0, self.ftol, self.estimate_background,
+                            self.estimate_scale], dtype=np.float64)
+            arr.flags.writeable = False
+            cache[moment] = arr
+        return arr
 
     def acceptance(self) -> np.ndarray:
         """The acceptance rule as the kernels take it: (χ², residual, agreement); made once
@@ -218,6 +231,9 @@ def solve(
     """
     B = np.asarray(B, dtype=np.float64)
     if B.ndim == 2:
+        core = None if force_generic else _core_of(model)
+        if core is not None and not core.has_remainder:  # one frame: one compiled call
+            return _one_frame(model, core, B, noise_T, valid, x0, options, seeder)
         B = B[None]
         if valid is not None:
             valid = np.asarray(valid)[None]
@@ -251,13 +267,20 @@ def solve(
             seeds = np.concatenate([warm[:, None], seeds], axis=1)
         sig = 0.5 * np.einsum("pm,pm->p", w * bs, w * bs)
         _generic(model, bm, w, seeds, rot, has_rot, options, sig, x_out, st_out, cov, aux)
-    ss, nv = aux[:, 0], aux[:, 1]
-    if not known:
-        cov *= (2.0 * st_out[:, 0] / np.maximum(nv - n, 1))[:, None, None]
     basis = np.empty((P, 2, 3))
     basis_batch(x_out, basis)
+    return _result(x_out, st_out, cov, aux, basis, known, use_bg, use_scale)
+
+
+def _result(x_out, st_out, cov, aux, basis, known: bool, use_bg: bool, use_scale: bool) -> LMResult:
+    """The result of a solve from the kernels' arrays (this call's own: views need no copy);
+    the covariance scaled by the residual variance when the noise was not given."""
+    nx = x_out.shape[1]
+    ss, nv = aux[:, 0], aux[:, 1]
+    if not known:
+        cov *= (2.0 * st_out[:, 0] / np.maximum(nv - (nx - 1), 1))[:, None, None]
     si = 6 + 3 * use_bg
-    return LMResult(  # x_out and st_out are this call's own: views of them need no copy
+    return LMResult(
         pose=x_out[:, :6] if nx == 6 else x_out[:, :6].copy(),
         background=x_out[:, 6:9].copy() if use_bg else None,
         scale=x_out[:, si].copy() if use_scale else None,
@@ -272,6 +295,52 @@ def solve(
     )
 
 
+def _one_frame(model, core: CompiledCore, B: np.ndarray, noise_T, valid, x0, opts: LMOptions,
+               seeder: SeedGrid | None) -> LMResult:
+    """:func:`solve` of one frame (N, 3) of a compiled core without remainder in one compiled
+    call (:func:`pirnet.lm_kernels.solve_frame`: weights, seeds, LM, the tangent basis) — the
+    general path's arithmetic, with the dozens of small numpy steps around its kernel (most of
+    a single frame's time once the caches are cold) gone. The same result bit for bit."""
+    N = B.shape[0]
+    known = noise_T is not None
+    sig = noise_T if known else NOMINAL_SIGMA_T
+    if isinstance(sig, float | int) or np.ndim(sig) == 0:
+        key = (float(sig), N)
+        inv = _INV_SIGMA.get(key)
+        if inv is None:
+            if len(_INV_SIGMA) > 64:
+                _INV_SIGMA.clear()
+            inv = _INV_SIGMA[key] = np.full(3 * N, 1.0 / float(sig))
+    else:  # as _weights broadcasts it
+        w = np.empty((1, N, 3))
+        np.divide(1.0, np.asarray(sig, dtype=np.float64), out=w)
+        inv = w.reshape(3 * N)
+    if valid is None:
+        ok = _ALL_VALID.get(N)
+        if ok is None:
+            ok = _ALL_VALID[N] = np.ones((N, 3), dtype=np.bool_)
+    else:
+        v = np.asarray(valid, dtype=np.bool_).reshape(N, -1)
+        ok = np.ascontiguousarray(np.broadcast_to(v, (N, 3)))
+    use_bg, use_scale = opts.estimate_background, opts.estimate_scale
+    nx = 6 + 3 * use_bg + use_scale
+    seeder = seeder or SeedGrid.default(model.array, model.moment, use_bg)
+    if seeder.with_background != use_bg:
+        raise ValueError("seeder background setting does not match the LM options")
+    warm = _warm_states(x0, 1, nx) if x0 is not None else np.zeros((1, nx))
+    x_out, st_out = np.empty((1, nx)), np.zeros((1, 3))
+    cov, aux, basis = np.empty((1, nx - 1, nx - 1)), np.zeros((1, 2)), np.empty((1, 2, 3))
+    static = core.static_reading_flat()
+    ktuple, cpar, cflag = core.kernel_args()
+    solve_frame(np.ascontiguousarray(B), inv, ok, _NO_STATIC if static is None else static[0], warm, x0 is not None,
+                seeder.kernel_tuple(), min(opts.n_starts, seeder.centers.shape[0]), ktuple, cpar, cflag,
+                opts.kernel_options(float(core.moment)), opts.acceptance(), x_out, st_out, cov, aux, basis)
+    return _result(x_out, st_out, cov, aux, basis, known, use_bg, use_scale)
+
+
+_INV_SIGMA: dict = {}
+_ALL_VALID: dict = {}
+_NO_STATIC = np.zeros(0)
 _NO_ROT = np.zeros((1, 3, 3))
 _EMPTY_Y = np.zeros((0, 1))
 _EMPTY_U = np.zeros(0, dtype=np.bool_)

@@ -367,3 +367,53 @@ def basis_batch(X, out):
 def invert_batch(A, out):
     for p in nb.prange(A.shape[0]):
         _invert_spd(A[p], out[p])
+
+
+# --------------------------------------------------------------------------------------
+# one frame, whole: what pirnet.lm.solve's general path does for it, in one compiled call
+
+
+@_nb
+def solve_frame(B, inv_sigma, valid, static, warm, has_warm, seedt, n_grid, core, cpar, cflag, opt, acc,
+                x_out, st_out, cov_out, aux_out, basis_out):
+    """One frame ``B`` (N, 3) of a compiled core without remainder, from the readings to the
+    result's arrays: the weights (``inv_sigma`` per reading; 0 where ``valid`` (N, 3) is
+    False or the reading not finite), the seeds' readings less the core's ``static`` reading
+    (3N; empty: none), seeds and LM (:func:`_solve_one`, the frame's projections scored inline)
+    and the axis' tangent basis (``basis_out`` (1, 2, 3)). ``seedt`` = (Q, G, Rinv,
+    centers); ``opt`` = [moment, max_iter, λ0, ftol, use_bg, use_scale]. Returns whether
+    every reading was finite. The arithmetic is the general path's (the same poses, bit for
+    bit: tests/test_lm.py)."""
+    N = B.shape[0]
+    M = 3 * N
+    bm = np.empty((1, M))
+    w = np.empty((1, M))
+    finite = True
+    for i in range(N):
+        for a in range(3):
+            v = B[i, a]
+            m = 3 * i + a
+            if np.isfinite(v):
+                bm[0, m] = v
+                w[0, m] = inv_sigma[m] if valid[i, a] else 0.0
+            else:
+                finite = False
+                bm[0, m] = 0.0
+                w[0, m] = 0.0
+    bs = bm
+    if static.shape[0] > 0:
+        bs = np.empty((1, M))
+        for m in range(M):
+            bs[0, m] = bm[0, m] - static[m]
+    Q, G, Rinv, centers = seedt
+    rin = np.zeros((1, N, 3))  # no remainder: 1-row placeholders, never read
+    Jin = np.zeros((1, N, 3, 6))
+    xr = np.zeros((1, 6))
+    _solve_one(0, bm, bs, w, np.zeros((0, 1)), np.zeros(0, dtype=np.bool_), Q, warm, has_warm, G, Rinv,
+               centers, n_grid, core, cpar, cflag, rin, Jin, rin, Jin, xr, opt[0], opt[4] != 0.0,
+               opt[5] != 0.0, np.int64(opt[1]), opt[2], opt[3], acc, x_out, st_out, cov_out, aux_out)
+    e = tangent_basis_1(x_out[0, 3], x_out[0, 4], x_out[0, 5])
+    for k in range(3):
+        basis_out[0, 0, k] = e[k]
+        basis_out[0, 1, k] = e[3 + k]
+    return finite

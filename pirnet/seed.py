@@ -80,6 +80,10 @@ class SeedGrid:
         _CACHE[key] = grid
         return grid
 
+    def kernel_tuple(self) -> tuple:
+        """(Q, G, Rinv, centers) as :func:`pirnet.lm_kernels.solve_frame` takes them."""
+        return (self.Q, self.G, self.Rinv, self.centers)
+
     @property
     def q(self) -> int:
         return self.G.shape[2]

@@ -200,3 +200,46 @@ def test_normal_equations_and_covariance_kernels_against_numpy(model):
         np.testing.assert_allclose(out, np.linalg.inv(S), rtol=1e-9, atol=1e-12)
     _invert_spd(np.diag([1.0, 0.0, 1.0]), out := np.empty((3, 3)))
     assert np.isnan(out).all()  # singular: unobservable, never a number
+
+
+def test_a_single_frame_is_the_batch_path_bit_for_bit(model):
+    """solve() of one frame (N, 3) takes one compiled call (solve_frame); its result is the
+    general path's for the same frame as a batch of one (P = 1), every field bit for bit —
+    scalar and per-reading noise, unknown noise, masked and non-finite readings, a warm start,
+    the background and moment scale estimated, a model with a static reading."""
+    from pirnet.augmented import Physics
+
+    rng = np.random.default_rng(11)
+    gt = random_poses(rng, 6)
+    B = model.field(gt) + rng.normal(size=(6, 25, 3)) * SIGMA
+    mask = np.ones((25, 3), bool)
+    mask[3] = False
+    bad = B[4].copy()
+    bad[7, 1] = np.nan
+    bad[9, 0] = np.inf
+    sig = np.full((25, 3), SIGMA)
+    sig[5] *= 3
+    phys = Physics(model.array, MagnetSpec.paper_ring(), {"sensor_offset": rng.normal(scale=1e-6, size=75),
+                                                          "sensor_gain": rng.normal(scale=0.01, size=75)})
+    assert phys.compiled_core().static_reading_flat() is not None  # the seeds subtract its offsets
+    cases = [(model, B[0], {"noise_T": SIGMA}), (model, B[1], {}), (model, B[2], {"noise_T": sig}),
+             (model, B[3], {"noise_T": SIGMA, "valid": mask}), (model, B[3], {"noise_T": SIGMA, "valid": mask[:, 0]}),
+             (model, bad, {"noise_T": SIGMA}), (model, B[5], {"noise_T": SIGMA, "x0": gt[5]}),
+             (model, B[0] + 2e-6, {"noise_T": SIGMA, "options": lm.LMOptions(estimate_background=True,
+                                                                              estimate_scale=True)})]
+    cases.append((phys, phys.field(gt[0]) + rng.normal(size=(25, 3)) * SIGMA, {"noise_T": SIGMA}))
+    for m, b, kw in cases:
+        one = lm.solve(m, b, **kw)
+        kb = dict(kw)
+        for k in ("valid", "x0"):
+            if k in kb:
+                kb[k] = np.asarray(kb[k])[None]
+        ref = lm.solve(m, b[None], **kb)
+        for f in ("pose", "iterations", "converged", "cost", "rms_T", "cov", "basis", "n_valid", "background", "scale"):
+            a, r = getattr(one, f), getattr(ref, f)
+            if r is None:
+                assert a is None
+            else:
+                np.testing.assert_array_equal(a, r, err_msg=f)
+        assert one.noise_known == ref.noise_known
+    assert lm.solve(model, B[0], noise_T=SIGMA).converged.all()
