@@ -230,6 +230,9 @@ def solve(
     per iteration instead (the reference path; every model has it).
     """
     B = np.asarray(B, dtype=np.float64)
+    if B.ndim not in (2, 3) or B.shape[-2:] != (model.array.n, 3):
+        raise ValueError(f"readings of shape {B.shape} for an array of {model.array.n} sensors: give (N, 3) or "
+                         f"(P, N, 3) with N = {model.array.n}")
     if B.ndim == 2:
         core = None if force_generic else _core_of(model)
         if core is not None and not core.has_remainder:  # one frame: one compiled call

@@ -243,3 +243,11 @@ def test_a_single_frame_is_the_batch_path_bit_for_bit(model):
                 np.testing.assert_array_equal(a, r, err_msg=f)
         assert one.noise_known == ref.noise_known
     assert lm.solve(model, B[0], noise_T=SIGMA).converged.all()
+
+
+def test_readings_of_another_array_are_refused(model):
+    """The compiled kernels index the readings by the model's sensors: readings of another
+    number of sensors are refused before any of them runs."""
+    for shape in ((24, 3), (3, 26, 3), (25, 2), (75,)):
+        with pytest.raises(ValueError, match="25 sensors"):
+            lm.solve(model, np.zeros(shape))

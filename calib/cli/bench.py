@@ -112,7 +112,7 @@ def collect(
     cfg = load_bench(bench)
     p, plan, own = plan_to_collect(out_path, plan, resume=resume)
     if own:
-        console.print(f"resuming with the run's own plan: {plan}", highlight=False)
+        console.print(f"resuming with the run's own plan: {plan}", highlight=False, soft_wrap=True)
     _check_envelope(cfg, p, plan)  # before anything connects or a bar is drawn
     _prepare_outputs((out_path, "--out"), overwrite=True)
     console.print(f"bench {cfg.name} ({cfg.kind}), plan {p.name}: {p.n_configs} configurations × "
