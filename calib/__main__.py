@@ -46,11 +46,16 @@ def main() -> None:
     from calib.interrupts import deliver_swallowed_interrupts  # light: no numpy, no torch
 
     deliver_swallowed_interrupts()  # a Ctrl-C swallowed by an import's callback is not lost
+    # while the command line is imported a Ctrl-C ends the start at once instead of raising
+    # KeyboardInterrupt inside an import (numpy turns one raised in its C initialisation into
+    # "ImportError: numpy._core.multiarray failed to import"); nothing is written yet
+    signal.signal(signal.SIGINT, lambda signum, frame: _started())
     try:
         from calib.cli import app
 
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # the commands' own Ctrl-C from here
         code = app()  # typer: a Ctrl-C inside the command line is its exit 130, said by the command
-    except KeyboardInterrupt:  # before the command line took over: importing it, building it
+    except KeyboardInterrupt:  # before the command line took over: building it
         _started()
     except SystemExit as e:  # the command's end (typer exits by SystemExit)
         code = e.code
