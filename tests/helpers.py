@@ -74,3 +74,23 @@ passes = 2
 law = "fixed"
 axis = [0.0, 1.0, 0.0]
 """
+
+
+def stop_collect_at(monkeypatch, k: int):
+    """``calib collect`` interrupted by a Ctrl-C once ``k`` configurations are written (its
+    progress callback raises KeyboardInterrupt after reporting the k-th); returns the real
+    ``collect``, to put back for a resume."""
+    import calib.bench.collect as collect_mod
+
+    real = collect_mod.collect
+
+    def interrupted(*a, progress=None, **kw):
+        def step(done, total, info):
+            progress(done, total, info)
+            if done == k:
+                raise KeyboardInterrupt
+
+        return real(*a, progress=step, **kw)
+
+    monkeypatch.setattr(collect_mod, "collect", interrupted)
+    return real

@@ -15,6 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from helpers import stop_collect_at
 from typer.testing import CliRunner
 
 import calib.bench.collect as collect_mod
@@ -592,17 +593,7 @@ def test_cli_fault_exits_3_with_a_resume_hint_then_resume_completes(tmp_path, mo
 def test_cli_ctrl_c_exits_130(tmp_path, monkeypatch):
     plan = write_plan_toml(tmp_path / "plan.toml")
     out = tmp_path / "run.h5"
-    real = collect_mod.collect
-
-    def interrupted(*a, progress=None, **kw):
-        def step(done, total, info):
-            progress(done, total, info)
-            if done == 3:
-                raise KeyboardInterrupt
-
-        return real(*a, progress=step, **kw)
-
-    monkeypatch.setattr(collect_mod, "collect", interrupted)
+    stop_collect_at(monkeypatch, 3)
     res = cli("--plan", plan, "--out", out)
     assert res.exit_code == 130, res.output
     assert "--resume" in res.output

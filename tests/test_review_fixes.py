@@ -174,28 +174,18 @@ def test_collect_view_of_a_resumed_run_counts_the_configurations_on_disk_as_done
     """A run stopped at 3 of 8, resumed with --view: the page starts at configuration 4 of 8,
     and the time left is at this session's pace (its own configurations only)."""
     import pytest
+    from helpers import stop_collect_at
     from test_view import PLAN, _spy_sessions
 
-    import calib.bench.collect as collect_mod
     from calib.config.bench import DEFAULT_BENCH
     from calib.data.dataset import read_dataset
 
     plan, out = tmp_path / "plan.toml", tmp_path / "run.h5"
     plan.write_text(PLAN)
-    real = collect_mod.collect
-
-    def stopped_at_3(*a, progress=None, **kw):
-        def step(done, total, info):
-            progress(done, total, info)
-            if done == 3:
-                raise KeyboardInterrupt
-
-        return real(*a, progress=step, **kw)
-
-    monkeypatch.setattr(collect_mod, "collect", stopped_at_3)
+    real = stop_collect_at(monkeypatch, 3)
     argv = ["collect", "--bench", str(DEFAULT_BENCH), "--plan", str(plan), "--out", str(out)]
     assert runner.invoke(app, argv).exit_code == 130
-    monkeypatch.setattr(collect_mod, "collect", real)
+    monkeypatch.setattr("calib.bench.collect.collect", real)
     sessions = _spy_sessions(monkeypatch)
     r = runner.invoke(app, [*argv, "--resume", "--view", "--view-port", "0"])
     assert r.exit_code == 0, r.output

@@ -15,10 +15,9 @@ import urllib.request
 
 import numpy as np
 import pytest
-from helpers import line_trajectory
+from helpers import line_trajectory, stop_collect_at
 from typer.testing import CliRunner
 
-import calib.bench.collect as collect_mod
 from calib.cli import app
 from calib.config.bench import DEFAULT_BENCH
 from calib.errors import UserError
@@ -442,17 +441,7 @@ def test_collect_view_shows_the_whole_run_then_ctrl_c_stops_it_as_without_the_vi
     assert all(f["tracker"] is not None and f["background_subtracted"] for f in bursts)
     assert sessions[0].received("end")[-1]["state"] == "done"
 
-    real = collect_mod.collect
-
-    def interrupted(*a, progress=None, **kw):
-        def step(done, total, info):
-            progress(done, total, info)
-            if done == 3:
-                raise KeyboardInterrupt
-
-        return real(*a, progress=step, **kw)
-
-    monkeypatch.setattr(collect_mod, "collect", interrupted)
+    stop_collect_at(monkeypatch, 3)
     out2 = tmp_path / "run2.h5"
     r = runner.invoke(app, ["collect", "--bench", str(DEFAULT_BENCH), "--plan", str(plan), "--out", str(out2),
                             "--view", "--view-port", "0"])
