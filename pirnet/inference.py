@@ -9,17 +9,18 @@ holds the network's weights once, laid out for matrix products, and evaluates
 * the value with T tangents per pose (the rows PIRNet-in-the-Loop linearises with: 1 + T rows
   per pose, primal first, tangent k of pose i at row P + k·P + i),
 
-as a handful of numpy matrix products on OpenBLAS held to **one thread** for the call (the
-latency path: a frame's solve runs on one core, and OpenBLAS' own threads would fight the
-solver and any other process for the machine). Each 3×3 convolution is one product of the
-map's 3×3 neighbourhoods (``im2col``, through one gather of the zero-padded map) with the
-kernel; ReLU passes a tangent where its primal is positive; biases go on primal rows only; the
-gate's sigmoid multiplies a tangent by σ(1 − σ) — the same rules as
-:func:`pirnet.pirnet_model.pirnet_jvp`, the eager reference it is tested against (to 1e-6
-relative in float32, to rounding in float64). One saving the eager form cannot make: the pose
-branch's features are constant over the map, so their half of the gate's 3×3 convolution is
-folded into one (C, r·c·C) matrix per network (the taps that fall inside the map, summed per
-pixel) and costs a 1×1 product instead of a 3×3 one.
+in a few compiled calls per pass (:mod:`pirnet.network_kernels`: one per layer, each gathering
+the 3×3 neighbourhoods of a zero-bordered channels-last map, multiplying on BLAS and writing
+bias, residual and ReLU into the next map in the same sweep), with BLAS held to **one thread**
+for the call (the latency path: a frame's solve runs on one core, and OpenBLAS' own threads
+would fight the solver and any other process for the machine). ReLU passes a tangent where
+its primal is positive; biases go on primal rows only; the gate's sigmoid multiplies a
+tangent by σ(1 − σ) — the same rules as :func:`pirnet.pirnet_model.pirnet_jvp`, the eager
+reference it is tested against (to 1e-6 relative in float32, to rounding in float64). One
+saving the eager form cannot make: the pose branch's features are constant over the map, so
+their half of the gate's 3×3 convolution is folded (the taps that fall inside the map, summed
+per pixel): one 64 × 64 matrix per kind of pixel — corner, edge, interior, nine on a 5 × 5
+grid — instead of a 3×3 convolution.
 
 docs/solver.md says what else was tried (a frozen TorchScript graph, torch's own matrix
 products, a numba convolution) and what each measured.
@@ -36,6 +37,7 @@ import torch
 from .dipole import dipole_frame
 from .lm_steps import tangent_basis_1
 from .network import SENSOR_LINEAR_SCALE, PIRNet
+from .network_kernels import constant_map_conv, conv1, conv3, dense, gate, sensor_linear
 
 _BLAS: list[Any] = []  # threadpoolctl's controllers of numpy's BLAS, found once
 
@@ -81,22 +83,28 @@ def _conv1_weight(conv: Any, dtype) -> np.ndarray:
     return np.ascontiguousarray(w.reshape(w.shape[0], -1).T)
 
 
-def _bias(m: Any, dtype) -> np.ndarray | None:
+def _bias(m: Any, dtype) -> np.ndarray:
+    """The layer's bias, or an empty vector (the kernels' "no bias")."""
     b = getattr(m, "bias", None)
-    return None if b is None else _np(b, dtype)
+    return np.empty(0, dtype) if b is None else _np(b, dtype)
 
 
-def _folded_taps(w: np.ndarray, r: int, c: int) -> np.ndarray:
+def _folded_classes(w: np.ndarray, r: int, c: int) -> tuple[np.ndarray, np.ndarray]:
     """A 3×3 convolution's weights (C_out, C, 3, 3) applied to a map constant over (r, c)
-    with zero padding, as one matrix (C, r·c·C_out): per pixel the sum of the taps inside."""
-    out = np.zeros((r, c, w.shape[1], w.shape[0]))
+    with zero padding: per pixel the sum of the taps inside the map, which is one of a few
+    matrices (9 on a grid of at least 3 × 3: corner, edge or interior). Returns those
+    matrices side by side (C, n_classes·C_out) and each pixel's class (r·c,)."""
+    mats: list[np.ndarray] = []
+    cls = np.empty(r * c, dtype=np.int64)
     for i in range(r):
         for j in range(c):
-            for di in range(3):
-                for dj in range(3):
-                    if 0 <= i + di - 1 < r and 0 <= j + dj - 1 < c:
-                        out[i, j] += w[:, :, di, dj].T
-    return np.ascontiguousarray(out.transpose(2, 0, 1, 3).reshape(w.shape[1], -1))
+            m = sum((w[:, :, di, dj].T for di in range(3) for dj in range(3)
+                     if 0 <= i + di - 1 < r and 0 <= j + dj - 1 < c), np.zeros(w.shape[1::-1]))
+            k = next((n for n, a in enumerate(mats) if np.array_equal(a, m)), len(mats))
+            if k == len(mats):
+                mats.append(m)
+            cls[i * c + j] = k
+    return np.ascontiguousarray(np.concatenate(mats, axis=1)), cls
 
 
 class FusedPIRNet:
@@ -115,9 +123,7 @@ class FusedPIRNet:
         r, c = self.r, self.c = net.cfg.grid_shape
         self.coords = (np.ascontiguousarray(_np(enc.coords, dt).transpose(1, 2, 0))
                        if enc.coord_channels else None)
-        # each pixel's 3×3 neighbourhood as indices into the zero-padded map, flattened
-        self._taps = np.array([(i + di) * (c + 2) + (j + dj) for i in range(r) for j in range(c)
-                               for di in range(3) for dj in range(3)], dtype=np.intp)
+        self._no_res = np.empty((0, 1, 1, 1), dt)  # the kernels' "no residual"
         self.stem = (_conv3_weight(enc.stem, dt), _bias(enc.stem, dt))
         self.blocks = []
         for m in enc.blocks:
@@ -133,7 +139,11 @@ class FusedPIRNet:
         if self.fusion == "gated":
             w = net.gate.weight.detach().to(torch.float64).numpy()
             self.gate_cnn = np.ascontiguousarray(w[:, :C].transpose(2, 3, 1, 0).reshape(-1, w.shape[0]), dtype=dt)
-            self.gate_phy = _folded_taps(w[:, C:], r, c).astype(dt)
+            fold, self.gate_class = _folded_classes(w[:, C:], r, c)
+            self.gate_fold = fold.astype(dt)
+            # the same per pixel (C, r·c·C) for batches in torch (:meth:`batch`)
+            Co = w.shape[0]
+            self.gate_phy = np.concatenate([fold[:, k * Co:(k + 1) * Co] for k in self.gate_class], axis=1).astype(dt)
             self.gate_bias = _bias(net.gate, dt)
             # the same fold for batches in torch (:meth:`batch`): the CNN half as a conv
             self.gate_cnn_t = net.gate.weight.detach()[:, :C].contiguous(memory_format=torch.channels_last)
@@ -153,30 +163,6 @@ class FusedPIRNet:
         at each in-place change)."""
         return net is self.net and self._param_versions() == self._versions
 
-    # ------------------------------------------------------------------ layers
-    def _conv3(self, X: np.ndarray, w: np.ndarray, b: np.ndarray | None, P: int) -> np.ndarray:
-        R, r, c, C = X.shape
-        xp = np.zeros((R, (r + 2) * (c + 2), C), self.dtype)
-        xp.reshape(R, r + 2, c + 2, C)[:, 1:-1, 1:-1] = X
-        out = (xp[:, self._taps].reshape(R * r * c, 9 * C) @ w).reshape(R, r, c, -1)
-        if b is not None:
-            out[:P] += b
-        return out
-
-    @staticmethod
-    def _conv1(X: np.ndarray, w: np.ndarray, b: np.ndarray | None, P: int) -> np.ndarray:
-        out = (X.reshape(-1, X.shape[-1]) @ w).reshape(X.shape[:-1] + (w.shape[1],))
-        if b is not None:
-            out[:P] += b
-        return out
-
-    @staticmethod
-    def _relu(X: np.ndarray, P: int) -> np.ndarray:
-        """In place: every row where its primal row is positive (the primal: plain ReLU)."""
-        V = X.reshape((X.shape[0] // P, P) + X.shape[1:])
-        V *= V[0] > 0
-        return X
-
     # ------------------------------------------------------------------ the network
     def _rows(self, b: np.ndarray, pin: np.ndarray, P: int) -> np.ndarray:
         """The network on stacked rows: ``b`` (R, C_in, r, c), ``pin`` (R, n), the first P
@@ -186,51 +172,65 @@ class FusedPIRNet:
 
     def rows_last(self, X: np.ndarray, pin: np.ndarray, P: int) -> np.ndarray:
         """:meth:`_rows` channels-last: ``X`` (R, r, c, C_in) in this network's dtype →
-        (R, r, c, 3); numpy's BLAS on the caller's threads."""
+        (R, r, c, 3); each layer one compiled call (:mod:`pirnet.network_kernels`), its
+        matrix product on BLAS on the caller's threads."""
         dt, (r, c) = self.dtype, (self.r, self.c)
-        R = X.shape[0]
-        sim = X[..., :3]  # the B_sim channels, before the coordinates join
+        R, C_in = X.shape[0], X.shape[-1]
+        no_res = self._no_res
+        # the input, zero-bordered, with the coordinate channels on primal rows
+        a = np.zeros((R, r + 2, c + 2, C_in + (2 if self.coords is not None else 0)), dt)
+        a[:, 1:-1, 1:-1, :C_in] = X
         if self.coords is not None:
-            co = np.zeros((R, r, c, 2), dt)
-            co[:P] = self.coords
-            X = np.concatenate([X, co], axis=-1)
-        X = self._relu(self._conv3(X, *self.stem, P), P)
-        for conv1, conv2, short in self.blocks:
-            s = X if short is None else self._conv1(X, *short, P)
-            X = self._relu(s + self._conv3(self._relu(self._conv3(X, *conv1, P), P), *conv2, P), P)
-        if self.fusion == "none":
-            F = X
+            a[:P, 1:-1, 1:-1, C_in:] = self.coords
+        w, b = self.stem
+        h = np.zeros((R, r + 2, c + 2, w.shape[1]), dt)
+        conv3(a, w, b, P, no_res, 0, True, h, 1)
+        for (w1, b1), (w2, b2), short in self.blocks:
+            if short is None:
+                s, so = h, 1
+            else:
+                s, so = np.empty((R, r, c, short[0].shape[1]), dt), 0
+                conv1(h, 1, short[0], short[1], P, s, 0)
+            mid = np.zeros((R, r + 2, c + 2, w1.shape[1]), dt)
+            conv3(h, w1, b1, P, no_res, 0, True, mid, 1)
+            h = np.zeros((R, r + 2, c + 2, w2.shape[1]), dt)
+            conv3(mid, w2, b2, P, s, so, True, h, 1)
+        if self.fusion == "gated":
+            v = self._pose_branch(pin, P)
+            g = np.empty((R, r, c, self.gate_cnn.shape[1]), dt)
+            constant_map_conv(v, self.gate_fold, self.gate_class, g)
+            conv3(h, self.gate_cnn, self.gate_bias, P, g, 0, False, g, 0)
+            F = np.empty_like(g)
+            gate(h, 1, g, v, P, F)
+        elif self.fusion == "none":
+            F = np.ascontiguousarray(h[:, 1:-1, 1:-1])
         else:
-            v = np.asarray(pin, dtype=dt)
-            for w, bias in self.phy:
-                v = v @ w
-                v[:P] += bias
-                self._relu(v, P)
-            F = self._fuse(X, v, P)
-        y = self._conv1(F, *self.head, P)
+            F = self._fuse(np.ascontiguousarray(h[:, 1:-1, 1:-1]), self._pose_branch(pin, P), P)
+        w, b = self.head
+        y = np.empty((R, r, c, w.shape[1]), dt)
+        conv1(F, 0, w, b, P, y, 0)
         if self.sensor_lin is not None:  # linear in the input: the same map on every row
-            y += np.einsum("rcab,nrcb->nrca", self.sensor_lin, sim)
+            sensor_linear(y, self.sensor_lin, X)
         return y
 
+    def _pose_branch(self, pin: np.ndarray, P: int) -> np.ndarray:
+        v = np.ascontiguousarray(pin, dtype=self.dtype)
+        for w, bias in self.phy:
+            v = dense(v, w, bias, P, True)
+        return v
+
     def _fuse(self, f_cnn: np.ndarray, v: np.ndarray, P: int) -> np.ndarray:
+        """The ungated fusions (the gate is :func:`pirnet.network_kernels.gate`)."""
         R, r, c, C = f_cnn.shape
         fp = v.reshape(R, 1, 1, C)
         if self.fusion == "sum":
-            return f_cnn + fp
-        if self.fusion == "concat":
-            mixed = self._conv1(f_cnn, self.mix_cnn, self.mix_bias, P) + (v @ self.mix_phy).reshape(R, 1, 1, C)
-            return self._relu(mixed, P)
-        g = self._conv3(f_cnn, self.gate_cnn, self.gate_bias, P) + (v @ self.gate_phy).reshape(R, r, c, C)
-        T = R // P - 1
-        sg = 1.0 / (1.0 + np.exp(-g[:P]))
-        fc, fv = f_cnn.reshape((T + 1, P) + f_cnn.shape[1:]), fp.reshape((T + 1, P) + fp.shape[1:])
-        diff = fc[0] - fv[0]
-        F = np.empty_like(fc)
-        F[0] = fv[0] + sg * diff
-        if T:
-            gt = g[P:].reshape((T, P) + g.shape[1:]) * (sg * (1.0 - sg))
-            F[1:] = gt * diff + sg * fc[1:] + (1.0 - sg) * fv[1:]
-        return F.reshape(f_cnn.shape)
+            return np.ascontiguousarray(f_cnn + fp)
+        mixed = np.empty_like(f_cnn)
+        conv1(f_cnn, 0, self.mix_cnn, self.mix_bias, P, mixed, 0)
+        mixed += (v @ self.mix_phy).reshape(R, 1, 1, C)
+        V = mixed.reshape((R // P, P) + mixed.shape[1:])
+        V *= V[0] > 0
+        return mixed
 
     def batch(self, x: torch.Tensor, pin: torch.Tensor) -> torch.Tensor:
         """The network on a batch in torch (oneDNN's convolutions, made for many rows):

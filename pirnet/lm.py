@@ -34,7 +34,6 @@ fallback.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +52,7 @@ from .lm_kernels import (
     start_accepted,
     update_batch,
 )
+from .lm_passes import Passes
 from .seed import SeedGrid
 
 NOMINAL_SIGMA_T = 1e-7  # residual scale when the noise is not given (0.1 µT)
@@ -233,8 +233,8 @@ def solve(
     if B.ndim not in (2, 3) or B.shape[-2:] != (model.array.n, 3):
         raise ValueError(f"readings of shape {B.shape} for an array of {model.array.n} sensors: give (N, 3) or "
                          f"(P, N, 3) with N = {model.array.n}")
+    core = None if force_generic else _core_of(model)
     if B.ndim == 2:
-        core = None if force_generic else _core_of(model)
         if core is not None and not core.has_remainder:  # one frame: one compiled call
             return _one_frame(model, core, B, noise_T, valid, x0, options, seeder)
         B = B[None]
@@ -257,7 +257,6 @@ def solve(
     arr = model.array
     rot = arr.rotations if arr.rotations is not None else _NO_ROT
     has_rot = arr.rotations is not None
-    core = None if force_generic else _core_of(model)
     if core is not None:
         _compiled(model, core, bm, w, x0 is not None, warm, seeder, options, x_out, st_out, cov, aux)
     else:
@@ -429,7 +428,7 @@ def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_
     if not core.has_remainder:
         run(None, None, warm[:, :6], warm, has_warm, n_grid, (x_out, st_out, cov, aux))
         return
-    passes = _Passes(model, P, N, opts)
+    passes = Passes(model, P, N, opts)
     rem0 = passes.evaluate(np.arange(P), warm[:, :6]) if has_warm else None
     run(None, rem0, warm[:, :6], warm, has_warm, n_grid, (x_out, st_out, cov, aux))
     idx = np.arange(P)
@@ -449,78 +448,13 @@ def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_
         outs = (np.empty((m, nx)), np.zeros((m, 3)), np.empty((m,) + cov.shape[1:]), np.zeros((m, 2)))
         run(idx, rem, xref[:, :6], xref, True, 0, outs)
         xn, stn, cvn, axn = outs
-        moved = ((np.abs(xn[:, :3] - xref[:, :3]).max(axis=1) > opts.pass_tol)
-                 | (np.abs(xn[:, 3:6] - xref[:, 3:6]).max(axis=1) > opts.pass_tol))
+        moved = np.abs(xn[:, :6] - xref[:, :6]).max(axis=1) > opts.pass_tol  # position (m) or axis
         stn[:, 2] += st_out[idx, 2]
         x_out[idx], st_out[idx], cov[idx], aux[idx] = xn, stn, cvn, axn
         idx = idx[moved]
         if idx.size == 0:
             break
     st_out[idx, 1] = 0.0  # still moving after the last pass: not a fixed point
-
-
-def _pose_dist(a, b):
-    """|Δx| in the tangent metric (m and rad together) between poses (…, ≥6)."""
-    return np.sqrt(((a[:, :6] - b[:, :6]) ** 2).sum(axis=1))
-
-
-class _Passes:
-    """The remainder evaluations of :func:`_compiled`'s passes, per frame: the linearisation
-    kept for chord passes and where the last evaluation was."""
-
-    def __init__(self, model, P, N, opts: LMOptions):
-        self.model, self.opts, self.N = model, opts, N
-        self.value_fn: Callable[[np.ndarray], Remainder | None] | None = (
-            getattr(model, "remainder_value", None) if opts.chord_radius > 0.0 else None)
-        self.x_lin = np.zeros((P, 6))
-        self.has_lin = np.zeros(P, dtype=bool)
-        self.J: dict[str, np.ndarray] = {}  # stage → (P, N, 3, 6) the kept Jacobian
-        self.x_prev = np.zeros((P, 6))
-        self.has_prev = np.zeros(P, dtype=bool)
-
-    def _mode(self, idx, X):
-        """True where the frame linearises (value and Jacobian), False: value alone — with
-        J̃ = 0 while the passes still move more than ``linearise_below``, with the kept
-        Jacobian (a chord) within ``chord_radius`` of where it was taken."""
-        o = self.opts
-        if self.value_fn is None:
-            return np.ones(idx.size, dtype=bool)
-        near_lin = _pose_dist(X, self.x_lin[idx]) <= o.chord_radius
-        settling = self.has_prev[idx] & (_pose_dist(X, self.x_prev[idx]) <= o.linearise_below)
-        return np.where(self.has_lin[idx], ~near_lin, settling)
-
-    def evaluate(self, idx, X) -> Remainder | None:
-        """The remainder at poses X (m, 6) of frames ``idx``: linearised, or its value with
-        the kept Jacobian (zero before the first linearisation)."""
-        full = self._mode(idx, X)
-        m = idx.size
-        parts = [(sel, r) for sel, r in ((full, self.model.remainder(X[full]) if full.any() else None),
-                                         (~full, self.value_fn(X[~full])
-                                          if self.value_fn is not None and (~full).any() else None))
-                 if r is not None]
-        self.x_prev[idx], self.has_prev[idx] = X, True
-        if not parts:
-            return None
-        out = {}
-        for stage in ("field", "reading"):
-            got = [(sel, getattr(r, stage), getattr(r, stage + "_jac")) for sel, r in parts]
-            if all(v is None for _, v, _ in got):
-                continue
-            R, J = np.zeros((m, self.N, 3)), np.zeros((m, self.N, 3, 6))
-            fresh = np.zeros(m, dtype=bool)
-            for sel, v, j in got:
-                if v is not None:
-                    R[sel] = v
-                if j is not None:
-                    J[sel], fresh[sel] = j, True
-            kept = self.J.setdefault(stage, np.zeros((self.x_lin.shape[0], self.N, 3, 6)))
-            stale = ~fresh & self.has_lin[idx]
-            J[stale] = kept[idx[stale]]
-            kept[idx[full]] = J[full]
-            out[stage] = (R, J)
-        self.x_lin[idx[full]], self.has_lin[idx[full]] = X[full], True
-        f, r = out.get("field", (None, None)), out.get("reading", (None, None))
-        return Remainder(f[0], f[1], r[0], r[1])
 
 
 def _generic(model, bm, w, seeds, rot, has_rot, opts, sig, x_out, st_out, cov_out, aux_out):

@@ -171,3 +171,22 @@ def test_numpys_blas_threads_are_given_back():
     finally:
         for lib, n in zip(libs, before):
             lib.set_num_threads(n)
+
+
+@pytest.mark.parametrize("grid, classes", [((4, 4), 9), ((3, 6), 9), ((2, 2), 4), ((1, 4), 3)])
+def test_other_grids_fold_the_gate_per_kind_of_pixel_and_equal_the_eager_network(grid, classes):
+    """The gate's pose half folds into one matrix per kind of pixel (which taps fall inside the
+    map): 9 on grids of 3 × 3 and more, fewer on thinner ones; the compiled layers equal the
+    eager network on each grid."""
+    cfg = NetConfig(zero_head=False, grid_shape=grid)
+    net = _net(cfg)
+    g = torch.Generator().manual_seed(3)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    b, bt, pin, pint = r(2, 12, *grid), r(10, 12, *grid), r(2, cfg.pose_inputs), r(10, cfg.pose_inputs)
+    with torch.inference_mode():
+        y, yt = pirnet_jvp(net, b, bt, pin, pint)
+    f = FusedPIRNet(net, np.float64)
+    assert f.gate_fold.shape[1] == classes * cfg.channels and set(f.gate_class) == set(range(classes))
+    fy, fyt = f.value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
+    np.testing.assert_allclose(fy, y.numpy(), rtol=0, atol=1e-12 * float(y.abs().max()))
+    np.testing.assert_allclose(fyt, yt.numpy(), rtol=0, atol=1e-12 * float(yt.abs().max()))
