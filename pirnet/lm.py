@@ -52,7 +52,7 @@ from .lm_kernels import (
     start_accepted,
     update_batch,
 )
-from .lm_passes import Passes
+from .lm_passes import Passes, commit_pass
 from .seed import SeedGrid
 
 NOMINAL_SIGMA_T = 1e-7  # residual scale when the noise is not given (0.1 µT)
@@ -448,10 +448,7 @@ def _compiled(model, core: CompiledCore, bm, w, has_warm, warm, seeder, opts, x_
         outs = (np.empty((m, nx)), np.zeros((m, 3)), np.empty((m,) + cov.shape[1:]), np.zeros((m, 2)))
         run(idx, rem, xref[:, :6], xref, True, 0, outs)
         xn, stn, cvn, axn = outs
-        moved = np.abs(xn[:, :6] - xref[:, :6]).max(axis=1) > opts.pass_tol  # position (m) or axis
-        stn[:, 2] += st_out[idx, 2]
-        x_out[idx], st_out[idx], cov[idx], aux[idx] = xn, stn, cvn, axn
-        idx = idx[moved]
+        idx = idx[commit_pass(idx, xn, stn, cvn, axn, xref, x_out, st_out, cov, aux, opts.pass_tol)]
         if idx.size == 0:
             break
     st_out[idx, 1] = 0.0  # still moving after the last pass: not a fixed point

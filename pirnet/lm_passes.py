@@ -7,14 +7,42 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numba as nb
 import numpy as np
 
 from .forward import Remainder
 
 
-def _pose_dist(a, b):
-    """|Δx| in the tangent metric (m and rad together) between poses (…, ≥6)."""
-    return np.sqrt(((a[:, :6] - b[:, :6]) ** 2).sum(axis=1))
+@nb.njit(cache=True, nogil=True)
+def _modes(idx, X, x_lin, has_lin, x_prev, has_prev, chord_radius, linearise_below):
+    """Per frame of ``idx``: True to linearise — away from the kept linearisation by more than
+    ``chord_radius``, or (none kept yet) moved less than ``linearise_below`` since the last
+    evaluation; distances in the tangent metric (m and rad together)."""
+    out = np.empty(idx.size, dtype=np.bool_)
+    for n in range(idx.size):
+        q = idx[n]
+        ref, tol = (x_lin[q], chord_radius) if has_lin[q] else (x_prev[q], linearise_below)
+        d = 0.0
+        for k in range(6):
+            d += (X[n, k] - ref[k]) ** 2
+        near = np.sqrt(d) <= tol
+        out[n] = not near if has_lin[q] else (has_prev[q] and near)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def commit_pass(idx, xn, stn, cvn, axn, xref, x_out, st_out, cov, aux, pass_tol):
+    """A pass's solutions of frames ``idx`` into the outputs (its iterations added to theirs);
+    returns which frames moved more than ``pass_tol`` (m or rad, any coordinate) from ``xref``."""
+    moved = np.zeros(idx.size, dtype=np.bool_)
+    for n in range(idx.size):
+        q = idx[n]
+        for k in range(6):
+            if abs(xn[n, k] - xref[n, k]) > pass_tol:
+                moved[n] = True
+        stn[n, 2] += st_out[q, 2]
+        x_out[q], st_out[q], cov[q], aux[q] = xn[n], stn[n], cvn[n], axn[n]
+    return moved
 
 
 class Passes:
@@ -38,9 +66,7 @@ class Passes:
         o = self.opts
         if self.value_fn is None:
             return np.ones(idx.size, dtype=bool)
-        near_lin = _pose_dist(X, self.x_lin[idx]) <= o.chord_radius
-        settling = self.has_prev[idx] & (_pose_dist(X, self.x_prev[idx]) <= o.linearise_below)
-        return np.where(self.has_lin[idx], ~near_lin, settling)
+        return _modes(idx, X, self.x_lin, self.has_lin, self.x_prev, self.has_prev, o.chord_radius, o.linearise_below)
 
     def evaluate(self, idx, X) -> Remainder | None:
         """The remainder at poses X (m, 6) of frames ``idx``: linearised, or its value with
