@@ -568,6 +568,25 @@ def test_cli_collect_refuses_an_existing_file(tmp_path):
     assert read_clean(out).n_configs == N_CONFIGS
 
 
+def test_cli_collect_on_a_file_it_did_not_write_offers_only_overwrite(tmp_path):
+    """A file calib collect did not write (a simulated run, not HDF5 at all) cannot be
+    resumed: the refusal says so and offers --overwrite alone."""
+    plan = write_plan_toml(tmp_path / "plan.toml")
+    sim = tmp_path / "sim.h5"
+    with h5py.File(sim, "w") as f:
+        f.attrs["schema"] = "pirnet-dataset/1"  # an HDF5 file without the run's plan hash
+    text = tmp_path / "notes.h5"
+    text.write_text("not hdf5")
+    for out in (sim, text):
+        stamp = out.read_bytes()
+        res = cli("--plan", plan, "--out", out)
+        assert res.exit_code == 2, res.output
+        line = one_line(res.output)
+        assert str(out) in line and "not a calib collect run" in line and "--overwrite" in line
+        assert "--resume" not in line
+        assert out.read_bytes() == stamp
+
+
 def test_cli_fault_exits_3_with_a_resume_hint_then_resume_completes(tmp_path, monkeypatch):
     plan = write_plan_toml(tmp_path / "plan.toml")
     out = tmp_path / "run.h5"

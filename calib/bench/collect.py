@@ -316,8 +316,20 @@ def check_request(out: Path, *, resume: bool, overwrite: bool) -> None:
     if resume and not out.is_file():
         raise UserError(f"--out {out}: no such file to resume (leave out --resume to start a new run)")
     if out.exists() and not (resume or overwrite):
+        if not _is_collection_run(out):
+            raise UserError(f"--out {out}: file exists and is not a calib collect run, so it cannot be "
+                            "resumed; --overwrite replaces it")
         raise UserError(f"--out {out}: file exists; add --resume to continue that run, or --overwrite "
                         "to start a new one")
+
+
+def _is_collection_run(path: Path) -> bool:
+    """Whether ``path`` is an HDF5 file that calib collect wrote (it records its plan's hash)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return "plan_sha256" in f.attrs
+    except (OSError, ValueError):
+        return False
 
 
 def plan_to_collect(out: Path, plan: Path | None, *, resume: bool) -> tuple[Plan, Path, bool]:
