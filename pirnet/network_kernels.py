@@ -37,12 +37,12 @@ def _finish(y, b, P, res, ro, relu, out, oo):
                         v += b[ch]
                     if has_r:
                         v += res[k, i + ro, j + ro, ch]
-                    if relu:
+                    if relu:  # as v·(primal > 0): a NaN stays NaN, as in torch
                         if k < P:
-                            if not v > 0:
+                            if v < 0:
                                 v = 0.0
                         elif not out[q, i + oo, j + oo, ch] > 0:
-                            v = 0.0
+                            v *= 0.0
                     out[k, i + oo, j + oo, ch] = v
                 n += 1
 
@@ -127,11 +127,14 @@ def dense(v, w, b, P, relu):
         if k < P:
             for j in range(m):
                 out[k, j] += b[j]
-        if relu:
+        if relu:  # as v·(primal > 0), the primal's own sign first
             q = k % P
             for j in range(m):
-                if not out[q, j] > 0:
-                    out[k, j] = 0.0
+                if k < P:
+                    if out[k, j] < 0:
+                        out[k, j] = 0.0
+                elif not out[q, j] > 0:
+                    out[k, j] *= 0.0
     return out
 
 

@@ -190,3 +190,19 @@ def test_other_grids_fold_the_gate_per_kind_of_pixel_and_equal_the_eager_network
     fy, fyt = f.value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
     np.testing.assert_allclose(fy, y.numpy(), rtol=0, atol=1e-12 * float(y.abs().max()))
     np.testing.assert_allclose(fyt, yt.numpy(), rtol=0, atol=1e-12 * float(yt.abs().max()))
+
+
+def test_a_nan_input_stays_nan_as_in_the_eager_network():
+    """ReLU passes NaN on (v·(v > 0)), so a NaN reading or pose gives a NaN output where the
+    eager network gives one, never a finite number made up from it."""
+    cfg = VARIANTS[0]
+    net = _net(cfg)
+    b, bt, pin, pint = _inputs(cfg, P=2, T=5, seed=5)
+    b[1, 0, 2, 2] = float("nan")
+    bt[3, 1, 0, 0] = float("nan")
+    with torch.inference_mode():
+        y, yt = pirnet_jvp(net, b, bt, pin, pint)
+    fy, fyt = FusedPIRNet(net, np.float64).value_and_tangents(b.numpy(), bt.numpy(), pin.numpy(), pint.numpy())
+    assert np.isnan(y.numpy()).any() and np.isnan(yt.numpy()).any()
+    np.testing.assert_array_equal(np.isnan(fy), np.isnan(y.numpy()))
+    np.testing.assert_array_equal(np.isnan(fyt), np.isnan(yt.numpy()))
