@@ -176,7 +176,9 @@ def test_collect_needs_out_and_refuses_an_existing_one_before_connecting(tiny_pl
     assert r.exit_code == 2 and "--out" in r.output  # a new run is named by the user
     before = tiny_run.read_bytes()
     r = runner.invoke(app, ["collect", "--plan", str(tiny_plan), "--out", str(tiny_run)])
-    assert r.exit_code == 2 and f"--out {tiny_run}: file exists" in r.output and "--resume" in r.output
+    # a simulated run is not one calib collect can continue: --overwrite is the one way on
+    assert r.exit_code == 2 and f"--out {tiny_run}: file exists; pass --overwrite" in r.output
+    assert "calib collect did not write it" in r.output and "--resume" not in r.output
     assert "collecting" not in r.output and tiny_run.read_bytes() == before
 
 

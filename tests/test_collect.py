@@ -582,7 +582,7 @@ def test_cli_collect_on_a_file_it_did_not_write_offers_only_overwrite(tmp_path):
         res = cli("--plan", plan, "--out", out)
         assert res.exit_code == 2, res.output
         line = one_line(res.output)
-        assert str(out) in line and "not a calib collect run" in line and "--overwrite" in line
+        assert f"{out}: file exists; pass --overwrite" in line and "calib collect did not write it" in line
         assert "--resume" not in line
         assert out.read_bytes() == stamp
 

@@ -317,8 +317,8 @@ def check_request(out: Path, *, resume: bool, overwrite: bool) -> None:
         raise UserError(f"--out {out}: no such file to resume (leave out --resume to start a new run)")
     if out.exists() and not (resume or overwrite):
         if not _is_collection_run(out):
-            raise UserError(f"--out {out}: file exists and is not a calib collect run, so it cannot be "
-                            "resumed; --overwrite replaces it")
+            raise UserError(f"--out {out}: file exists; pass --overwrite to replace it (calib collect did "
+                            "not write it, so it cannot be resumed)")
         raise UserError(f"--out {out}: file exists; add --resume to continue that run, or --overwrite "
                         "to start a new one")
 
