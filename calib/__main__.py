@@ -28,15 +28,18 @@ def _ended(code: int) -> None:
     that code (everything it wrote is published), and once the interpreter stops running
     Python code (it restores SIGINT's default before tearing the modules down) it is ignored."""
 
-    def now(signum, frame) -> None:
-        for s in (sys.stdout, sys.stderr):
-            try:
-                s.flush()
-            except Exception:
-                pass
-        os._exit(code)
+    signal.signal(signal.SIGINT, lambda signum, frame: exit_now(code))
 
-    signal.signal(signal.SIGINT, now)
+
+def exit_now(code: int) -> None:
+    """End the process at once with ``code``, after publishing what stdout and stderr hold
+    (no exit callbacks, no teardown)."""
+    for s in (sys.stdout, sys.stderr):
+        try:
+            s.flush()
+        except Exception:
+            pass
+    os._exit(code)
 
 
 def main() -> None:

@@ -26,6 +26,8 @@ from pathlib import Path
 
 
 def _child(req: dict, ready: int) -> None:
+    from calib.__main__ import exit_now  # imported by the server already: no cost here
+
     code = 1
     try:
         fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
@@ -47,12 +49,7 @@ def _child(req: dict, ready: int) -> None:
         traceback.print_exc()
         code = 1
     finally:
-        for s in (sys.stdout, sys.stderr):
-            try:
-                s.flush()
-            except Exception:
-                pass
-        os._exit(code)
+        exit_now(code)
 
 
 def serve() -> None:

@@ -94,3 +94,14 @@ def stop_collect_at(monkeypatch, k: int):
 
     monkeypatch.setattr(collect_mod, "collect", interrupted)
     return real
+
+
+def ctrl_c_after(entries: int):
+    """A progress callback for ``build_lut`` that acts as a Ctrl-C once ``entries`` table
+    entries are reported done."""
+
+    def stop(done, total):
+        if done >= entries:
+            raise KeyboardInterrupt
+
+    return stop

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import random_poses, unit
+from helpers import ctrl_c_after, random_poses, unit
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -200,12 +200,8 @@ def test_resume_after_an_interruption_is_bit_identical(tmp_path, physics, coarse
     out = tmp_path / "t.h5"
     k = 4
 
-    def stop_after(done, total):
-        if done >= k * 100:  # entries: 100 per shard (5 y × 5 polar × 4 azimuth)
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        build_lut(None, physics, COARSE, out, progress=stop_after)
+    with pytest.raises(KeyboardInterrupt):  # entries: 100 per shard (5 y × 5 polar × 4 azimuth)
+        build_lut(None, physics, COARSE, out, progress=ctrl_c_after(k * 100))
     assert not out.exists() and partial_path(out).exists()
     assert len(calls) == k
     with pytest.raises(OutputError, match="--resume"):  # a partial build is not silently restarted

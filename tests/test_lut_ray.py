@@ -8,6 +8,8 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e '.[cluster]')")
 
+from helpers import ctrl_c_after  # noqa: E402
+
 from calib.config.bench import DEFAULT_BENCH, load_bench  # noqa: E402
 from calib.config.loader import PROCEDURES_DIR  # noqa: E402
 from calib.lut.build import build_lut  # noqa: E402
@@ -49,12 +51,8 @@ def test_ray_resumes_an_in_process_partial_build(local_ray, tmp_path):
     ref = build_lut(None, phys, COARSE, tmp_path / "ref.h5")
     out = tmp_path / "t.h5"
 
-    def stop(done, total):
-        if done >= 500:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        build_lut(None, phys, COARSE, out, progress=stop)
+        build_lut(None, phys, COARSE, out, progress=ctrl_c_after(500))
     b = build_lut(None, phys, COARSE, out, resume=True, ray="auto")
     assert b.shards_resumed == 5 and b.shards_computed == 10
     tables_equal(ref.out, b.out)

@@ -5,6 +5,7 @@ table, and the option's values are checked before any work. The process builds a
 
 import numpy as np
 import pytest
+from helpers import ctrl_c_after
 from typer.testing import CliRunner
 
 from calib.cli import app
@@ -48,12 +49,8 @@ def test_an_interrupted_worker_build_resumes_to_the_same_table(tmp_path):
     ref = build_lut(m, None, COARSE, tmp_path / "ref.h5")
     out = tmp_path / "t.h5"
 
-    def stop(done, total):
-        if done >= 500:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        build_lut(m, None, COARSE, out, workers=2, progress=stop)
+        build_lut(m, None, COARSE, out, workers=2, progress=ctrl_c_after(500))
     assert not out.exists() and (tmp_path / "t.h5.partial").exists()
     b = build_lut(m, None, COARSE, out, resume=True, workers=2)
     assert b.shards_resumed >= 5 and b.shards_resumed + b.shards_computed == 15
